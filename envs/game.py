@@ -1,0 +1,293 @@
+"""The rules of sumo-ant, computed for a batch of games at once.
+
+``SumoAntGames`` holds M games that share one compiled scene (one ``MjModel``, one ``MjData``
+per game). Physics runs game by game; observations, rewards and the end of a game are computed
+for the whole batch with NumPy, so the PettingZoo environment (M = 1) and the batched form used
+by rollout workers (``envs.vector``) run the very same code. The facts come from
+``../shared/docs/sumo-ant-spec.md``; ``envs/sumo_ant_v0.py`` documents them for users.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+
+import mujoco
+import numpy as np
+
+from envs import scene
+
+OBS_SIZE = 120
+ACTION_SIZE = scene.ANT_NU
+NUM_AGENTS = 2
+
+FORCE_CLIP = 100.0
+"""Contact forces are observed as abs(clip(cfrc_ext, -FORCE_CLIP, FORCE_CLIP))."""
+FALL_Z = 0.29
+"""An ant loses when its torso z + fall_z_offset < FALL_Z."""
+START_RADIUS = 1.15
+START_HEIGHT = 1.25
+QPOS_NOISE = 0.1
+"""Reset noise: qpos += U(-QPOS_NOISE, QPOS_NOISE)."""
+QVEL_NOISE = 0.1
+"""Reset noise: qvel += QVEL_NOISE * N(0, 1)."""
+
+CTRL_COST = 0.1
+PUSH_COEF = 10.0
+MOVE_COEF = 0.1
+SHAPING_TERMS = ("ctrl_reward", "push_opp_reward", "move_to_opp_reward")
+"""Names of the shaping components, in the order they are summed (RoboSumo's names)."""
+
+# Layout of the per-game state vector from which observations are gathered.
+_NQ, _NV, _NBODY = 2 * scene.ANT_NQ, 2 * scene.ANT_NV, 1 + 2 * scene.ANT_NBODY
+_QVEL_AT = _NQ
+_FORCE_AT = _NQ + _NV
+_STATE_SIZE = _FORCE_AT + 6 * _NBODY
+
+
+class Outcome(enum.IntEnum):
+    """How a game ended for one agent; NONE while it runs."""
+
+    NONE = 0
+    WIN = 1
+    LOSS = 2
+    DRAW = 3
+
+    @property
+    def label(self) -> str:
+        return self.name.lower()
+
+
+@dataclasses.dataclass(frozen=True)
+class GameConfig:
+    """Rules of a game that a user may change. Validated on construction."""
+
+    max_cycles: int = 500
+    """Control steps after which a game nobody has lost ends in a draw (the paper's tests: 5000)."""
+    win_reward: float = 2000.0
+    """Main reward of the winner."""
+    lose_reward: float = -2000.0
+    """Main reward of the loser."""
+    draw_reward: float = -1000.0
+    """Main reward of both agents on a draw (the paper's training counts a draw as a loss: -2000)."""
+    fall_z_offset: float = 0.0
+    """Added to the torso z before the fall test and in the observation (the original's demos: -0.5)."""
+
+    def __post_init__(self):
+        if isinstance(self.max_cycles, bool) or not isinstance(self.max_cycles, (int, np.integer)):
+            raise TypeError(f"max_cycles must be an integer, got {self.max_cycles!r}")
+        if self.max_cycles < 1:
+            raise ValueError(f"max_cycles must be >= 1, got {self.max_cycles}")
+        for name in ("win_reward", "lose_reward", "draw_reward", "fall_z_offset"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+                raise TypeError(f"{name} must be a number, got {value!r}")
+            if not math.isfinite(value):
+                raise ValueError(f"{name} must be finite, got {value}")
+
+
+@dataclasses.dataclass
+class StepResult:
+    """What one control step of M games produced; every array has the games on axis 0."""
+
+    obs: np.ndarray
+    """(M, 2, 120) observation of each agent after the step."""
+    reward: np.ndarray
+    """(M, 2) main_reward + shaping_reward."""
+    main_reward: np.ndarray
+    """(M, 2) win, loss or draw reward; 0 while the game runs."""
+    shaping_reward: np.ndarray
+    """(M, 2) sum of the shaping terms."""
+    shaping_terms: dict[str, np.ndarray]
+    """Each shaping term by name, (M, 2)."""
+    terminated: np.ndarray
+    """(M,) bool: the game ended at this step (win, loss, simultaneous fall, or step limit)."""
+    outcome: np.ndarray
+    """(M, 2) int8 ``Outcome`` codes of each agent."""
+    episode_length: np.ndarray
+    """(M,) control steps played in each game, this one included."""
+
+
+def _agent_indices(model: mujoco.MjModel):
+    """Addresses of each ant's qpos, qvel and bodies in the compiled scene, by name."""
+    qpos, qvel, bodies = [], [], []
+    for prefix in scene.ANT_PREFIXES:
+        root = model.joint(prefix + "root").id
+        torso = model.body(prefix + "torso").id
+        qpos.append(int(model.jnt_qposadr[root]))
+        qvel.append(int(model.jnt_dofadr[root]))
+        bodies.append(torso)
+    return qpos, qvel, bodies
+
+
+def _observation_index(model: mujoco.MjModel) -> np.ndarray:
+    """(2, 120) indices into the state vector [qpos, qvel, forces] giving each agent's observation."""
+    qpos, qvel, bodies = _agent_indices(model)
+    rows = []
+    for me, opp in ((0, 1), (1, 0)):
+        own_bodies = np.arange(bodies[me], bodies[me] + scene.ANT_NBODY)
+        row = np.concatenate([
+            qpos[me] + np.arange(scene.ANT_NQ),
+            _QVEL_AT + qvel[me] + np.arange(scene.ANT_NV),
+            (_FORCE_AT + 6 * own_bodies[:, None] + np.arange(6)).ravel(),
+            qpos[opp] + np.arange(7),
+            _FORCE_AT + 6 * bodies[opp] + np.arange(6),
+        ])
+        rows.append(row)
+    index = np.stack(rows)
+    assert index.shape == (NUM_AGENTS, OBS_SIZE)
+    return index
+
+
+class SumoAntGames:
+    """M sumo-ant games on one compiled scene: reset, step, observe, judge.
+
+    This class knows no API convention: it takes and returns arrays. The PettingZoo environment
+    and the batched form wrap it.
+    """
+
+    def __init__(self, num_games: int, config: GameConfig | None = None, model: mujoco.MjModel | None = None):
+        if isinstance(num_games, bool) or not isinstance(num_games, (int, np.integer)) or num_games < 1:
+            raise ValueError(f"num_games must be a positive integer, got {num_games!r}")
+        self.config = config if config is not None else GameConfig()
+        self.model = model if model is not None else scene.compile_scene()
+        self.datas = [mujoco.MjData(self.model) for _ in range(num_games)]
+        self.num_games = int(num_games)
+        qpos, _, _ = _agent_indices(self.model)
+        self._torso_qpos = np.array(qpos)
+        self._torso_xy = self._torso_qpos[:, None] + np.arange(2)
+        self._obs_index = _observation_index(self.model)
+        self._obs_offset = np.zeros(OBS_SIZE)
+        self._obs_offset[[2, 109]] = self.config.fall_z_offset  # own and opponent torso z
+        c = self.config
+        self._main_by_outcome = np.array([0.0, c.win_reward, c.lose_reward, c.draw_reward])
+        self._state = np.zeros((num_games, _STATE_SIZE))
+        self._xy = np.zeros((num_games, NUM_AGENTS, 2))
+        self.steps = np.zeros(num_games, dtype=np.int64)
+        """Control steps played in each game since its reset."""
+
+    # --- physics ---------------------------------------------------------------------------
+    def _read(self, game: int) -> None:
+        """Copy one game's qpos, qvel and contact forces into the state vector."""
+        data, row = self.datas[game], self._state[game]
+        row[:_QVEL_AT] = data.qpos
+        row[_QVEL_AT:_FORCE_AT] = data.qvel
+        row[_FORCE_AT:] = data.cfrc_ext.reshape(-1)
+
+    def _observe(self, games) -> np.ndarray:
+        state = self._state[games]
+        state[:, _FORCE_AT:] = np.abs(np.clip(state[:, _FORCE_AT:], -FORCE_CLIP, FORCE_CLIP))
+        return state[:, self._obs_index] + self._obs_offset
+
+    def reset_game(self, game: int, rng: np.random.Generator) -> np.ndarray:
+        """Start game ``game`` afresh with randomness from ``rng``; returns its (2, 120) observation."""
+        model, data = self.model, self.datas[game]
+        mujoco.mj_resetData(model, data)
+        phi = rng.uniform(0.0, 2.0 * np.pi)
+        qpos = model.qpos0.copy()
+        for i, adr in enumerate(self._torso_qpos):
+            angle = phi + i * np.pi
+            qpos[adr:adr + 3] = (START_RADIUS * np.cos(angle), START_RADIUS * np.sin(angle), START_HEIGHT)
+        qpos += rng.uniform(-QPOS_NOISE, QPOS_NOISE, size=model.nq)
+        qvel = QVEL_NOISE * rng.standard_normal(model.nv)
+        for adr in self._torso_qpos:  # the original leaves the noisy quaternion unnormalised
+            quat = qpos[adr + 3:adr + 7]
+            quat /= np.linalg.norm(quat)
+        data.qpos[:] = qpos
+        data.qvel[:] = qvel
+        mujoco.mj_forward(model, data)
+        mujoco.mj_rnePostConstraint(model, data)
+        self._read(game)
+        self._xy[game] = qpos[self._torso_xy]
+        self.steps[game] = 0
+        return self._observe([game])[0]
+
+    def check_actions(self, actions) -> np.ndarray:
+        """Actions as a float64 (M, 2, 8) array; refuses a wrong shape or a non-finite value."""
+        actions = np.asarray(actions, dtype=np.float64)
+        expected = (self.num_games, NUM_AGENTS, ACTION_SIZE)
+        if actions.shape != expected:
+            raise ValueError(f"actions must have shape {expected}, got {actions.shape}")
+        if not np.isfinite(actions).all():
+            game, agent, motor = np.argwhere(~np.isfinite(actions))[0]
+            raise ValueError(
+                f"action of agent {agent} in game {game} is not finite: motor {motor} = "
+                f"{actions[game, agent, motor]} (actions must be finite; out-of-range values are clamped)"
+            )
+        return actions
+
+    def step(self, actions) -> StepResult:
+        """One control step (FRAME_SKIP MuJoCo steps) of every game; ``actions`` is (M, 2, 8).
+
+        Games that have ended must be reset by the caller before they are stepped again.
+        """
+        actions = self.check_actions(actions)
+        model = self.model
+        xy_before = self._xy.copy()
+        for game, data in enumerate(self.datas):
+            data.ctrl[:] = actions[game].reshape(-1)
+            mujoco.mj_step(model, data, nstep=scene.FRAME_SKIP)
+            mujoco.mj_rnePostConstraint(model, data)
+            self._read(game)
+        self.steps += 1
+        qpos = self._state[:, :_QVEL_AT]
+        xy = qpos[:, self._torso_xy]
+        self._xy[:] = xy
+        torso_z = qpos[:, self._torso_qpos + 2] + self.config.fall_z_offset
+        obs = self._observe(slice(None))
+
+        # Shaping: control cost, pushing the opponent away from the centre, moving towards it.
+        opp_xy = xy[:, ::-1]
+        ctrl = -CTRL_COST * np.square(actions).sum(axis=-1)
+        push = -PUSH_COEF * np.exp(-np.linalg.norm(opp_xy, axis=-1))
+        velocity = (xy - xy_before) / scene.CONTROL_DT
+        direction = opp_xy - xy_before
+        direction /= np.maximum(np.linalg.norm(direction, axis=-1, keepdims=True), 1e-12)
+        move = MOVE_COEF * np.maximum((velocity * direction).sum(axis=-1), 0.0)
+        shaping = ctrl + push + move
+
+        # The end of a game: out of bounds or fallen loses; both at once, or the step limit, draws.
+        lost = (torso_z < FALL_Z) | (np.abs(xy).max(axis=-1) >= scene.OUT_OF_BOUNDS)
+        one_lost = lost.any(axis=1, keepdims=True)
+        both_lost = lost.all(axis=1, keepdims=True)
+        timeout = (self.steps >= self.config.max_cycles)[:, None]
+        outcome = np.where(lost, Outcome.LOSS, Outcome.WIN)
+        outcome = np.where(both_lost | (~one_lost & timeout), Outcome.DRAW, outcome)
+        outcome = np.where(one_lost | timeout, outcome, Outcome.NONE).astype(np.int8)
+        main = self._main_by_outcome[outcome]
+        return StepResult(
+            obs=obs,
+            reward=main + shaping,
+            main_reward=main,
+            shaping_reward=shaping,
+            shaping_terms=dict(zip(SHAPING_TERMS, (ctrl, push, move))),
+            terminated=outcome[:, 0] != Outcome.NONE,
+            outcome=outcome,
+            episode_length=self.steps.copy(),
+        )
+
+    # --- saving and restoring -------------------------------------------------------------
+    _STATE_SIG = mujoco.mjtState.mjSTATE_INTEGRATION
+
+    def get_state(self) -> dict[str, np.ndarray]:
+        """Everything needed to continue these games bit for bit (physics, warm start, step counts)."""
+        size = mujoco.mj_stateSize(self.model, self._STATE_SIG)
+        physics = np.zeros((self.num_games, size))
+        for game, data in enumerate(self.datas):
+            mujoco.mj_getState(self.model, data, physics[game], self._STATE_SIG)
+        return {"physics": physics, "steps": self.steps.copy(), "xy": self._xy.copy()}
+
+    def set_state(self, state: dict[str, np.ndarray]) -> None:
+        """Restore what ``get_state`` returned (from games on the same scene)."""
+        physics = np.asarray(state["physics"], dtype=np.float64)
+        size = mujoco.mj_stateSize(self.model, self._STATE_SIG)
+        if physics.shape != (self.num_games, size):
+            raise ValueError(f"physics state must have shape {(self.num_games, size)}, got {physics.shape}")
+        for game, data in enumerate(self.datas):
+            mujoco.mj_setState(self.model, data, physics[game], self._STATE_SIG)
+            mujoco.mj_forward(self.model, data)
+            mujoco.mj_rnePostConstraint(self.model, data)
+            self._read(game)
+        self.steps[:] = state["steps"]
+        self._xy[:] = state["xy"]

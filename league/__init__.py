@@ -1,0 +1,1 @@
+"""The league: the checkpoint store, matches, tournaments, ratings."""

@@ -1,0 +1,1 @@
+"""The learning side: networks, the policy-consolidation cascade, PPO baselines, the trainer."""

@@ -1,0 +1,1 @@
+"""Long-running services (the league service)."""
