@@ -17,8 +17,10 @@ $(STAMP): pyproject.toml
 test: $(STAMP)
 	MUJOCO_GL=$${MUJOCO_GL:-osmesa} $(VPY) -m pytest -q
 
+# The self-play trainer on its defaults (the paper's PC preset, 10 updates: about 10 minutes here).
+# Extra flags: make train ARGS="--algo clip --run-id clip-try"
 train: $(STAMP)
-	$(VPY) -m envs.sumo_ant_v0 --games 3
+	$(VPY) selfplay/train.py --local $(ARGS)
 
 # Debian's OSMesa, for headless rendering on the CPU (MUJOCO_GL=osmesa); needs root.
 system-deps:
@@ -28,6 +30,7 @@ system-deps:
 
 bench: $(STAMP)
 	$(VPY) bench/env_throughput.py
+	$(VPY) bench/learner_update.py
 
 clean-venv:
 	rm -rf $(VENV)

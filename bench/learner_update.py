@@ -1,0 +1,111 @@
+"""Time of one learner update on a paper-sized batch, and the trainer's sampling rate.
+
+Prints, from one run in this process:
+- the time of one full update (131,072 samples, 6 epochs x 32 minibatches) for ``pc`` (8 policies)
+  and ``clip`` (1 policy), and their ratio; the old distributions of every cascade level, which
+  the collector computes at the end of a batch, are timed with the update;
+- the trainer's sampling rate (``RolloutCollector`` with 16 games, both seats acted by the policy)
+  next to the batched environment's bare rate (``SumoAntVectorEnv(16)`` under random actions);
+- the update's share of the time needed to collect its batch at that sampling rate.
+
+Goals: the update takes <= 15 % of the time to collect its batch; sampling >= 0.85 of bare.
+
+    python bench/learner_update.py [--samples 131072] [--sampling-steps 512]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+from envs.game import ACTION_SIZE, OBS_SIZE
+from envs.vector import SumoAntVectorEnv
+from selfplay.config import TrainConfig, preset
+from selfplay.learner import Batch, Learner
+from selfplay.rollout import RolloutCollector
+
+
+def synthetic_batch(learner: Learner, samples: int, streams: int, rng: np.random.Generator) -> tuple[Batch, float]:
+    """A batch shaped like a real one (T x 16 streams); returns it and the seconds spent on old distributions."""
+    steps = samples // streams
+    obs = rng.normal(size=(steps, streams, OBS_SIZE)).astype(np.float32)
+    begin = time.perf_counter()
+    old_mean, old_log_std = learner.all_distributions(obs.reshape(-1, OBS_SIZE))
+    seconds = time.perf_counter() - begin
+    batch = Batch(
+        obs=obs, actions=rng.normal(size=(steps, streams, ACTION_SIZE)).astype(np.float32),
+        log_probs=rng.normal(-11, 1, size=(steps, streams)).astype(np.float32),
+        values=rng.normal(size=(steps, streams)).astype(np.float32),
+        rewards=rng.normal(size=(steps, streams)), main_rewards=np.zeros((steps, streams)),
+        shaping_rewards=np.zeros((steps, streams)), dones=rng.random((steps, streams)) < 0.005,
+        last_values=np.zeros(streams), old_mean=old_mean.reshape(old_mean.shape[0], steps, streams, ACTION_SIZE),
+        old_log_std=old_log_std,
+    )
+    return batch, seconds
+
+
+def time_update(algo: str, samples: int) -> float:
+    config = TrainConfig(**preset(algo))
+    torch.manual_seed(0)
+    learner = Learner(config, OBS_SIZE, ACTION_SIZE)
+    batch, old_seconds = synthetic_batch(learner, samples, 16, np.random.default_rng(0))
+    begin = time.perf_counter()
+    learner.update(batch, torch.Generator().manual_seed(0))
+    return old_seconds + time.perf_counter() - begin
+
+
+def bare_batched_rate(steps: int) -> float:
+    env = SumoAntVectorEnv(16, max_cycles=500)
+    env.reset(seed=0)
+    actions = np.random.default_rng(0).normal(size=(64, 16, 2, ACTION_SIZE))
+    begin = time.perf_counter()
+    for t in range(steps):
+        env.step(actions[t % 64])
+    return steps * 16 / (time.perf_counter() - begin)
+
+
+def trainer_sampling_rate(steps: int) -> float:
+    config = TrainConfig(**preset("pc"))
+    learner = Learner(config, OBS_SIZE, ACTION_SIZE)
+    collector = RolloutCollector(SumoAntVectorEnv(16, max_cycles=500), horizon=steps, learn_from="seat0",
+                                 total_steps=config.total_steps, shaping_fraction=0.15)
+    collector.reset(seed=0)
+    begin = time.perf_counter()
+    collector.collect(learner, 0, torch.Generator().manual_seed(0))
+    return steps * 16 / (time.perf_counter() - begin)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--samples", type=int, default=16 * 8192, help="samples per update (multiple of 512)")
+    parser.add_argument("--sampling-steps", type=int, default=512, help="control steps of 16 games to time sampling")
+    args = parser.parse_args()
+    if args.samples < 512 or args.samples % 512:
+        parser.error(f"--samples must be a positive multiple of 512, got {args.samples}")
+    if args.sampling_steps < 8:
+        parser.error(f"--sampling-steps must be >= 8, got {args.sampling_steps}")
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
+    bare = bare_batched_rate(args.sampling_steps)
+    sampling = trainer_sampling_rate(args.sampling_steps)
+    bare_after = bare_batched_rate(args.sampling_steps)
+    bare = (bare + bare_after) / 2  # measured before and after, against drift of the machine's load
+    pc = time_update("pc", args.samples)
+    clip = time_update("clip", args.samples)
+    collect_seconds = args.samples / sampling
+    print(f"update of {args.samples:,} samples (6 epochs x 32 minibatches):")
+    print(f"  pc (8 policies)   {pc:8.2f} s")
+    print(f"  clip (1 policy)   {clip:8.2f} s")
+    print(f"  pc / clip         {pc / clip:8.2f}")
+    print("sampling, 16 games:")
+    print(f"  batched env, random actions  {bare:8.0f} steps/s")
+    print(f"  trainer (policy acts)        {sampling:8.0f} steps/s   ratio {sampling / bare:.3f}")
+    print(f"collecting {args.samples:,} samples at the trainer's rate: {collect_seconds:.1f} s")
+    print(f"  pc update / collection       {pc / collect_seconds:8.3f}")
+    print(f"  clip update / collection     {clip / collect_seconds:8.3f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,233 @@
+"""The trainer's configuration: one typed dataclass, presets from the paper, and its command line.
+
+``TrainConfig`` holds every knob with a docstring; ``preset(algo)`` gives the paper's self-play
+column of table S1 for each algorithm; ``parse_args`` builds the command line from the dataclass
+(``--algo`` picks the preset, every other flag overrides one field) and refuses a bad value with
+a message naming it before anything starts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import inspect
+import math
+import re
+import textwrap
+
+ALGORITHMS = ("pc", "fixed_kl", "adaptive_kl", "clip")
+PAPER_BATCH = 16 * 8192
+
+
+@dataclasses.dataclass
+class TrainConfig:
+    """Everything a self-play training run depends on. Defaults: the paper's PC self-play preset."""
+
+    # --- algorithm ---
+    algo: str = "pc"
+    """Algorithm: pc (policy consolidation), fixed_kl, adaptive_kl or clip (PPO baselines)."""
+    num_policies: int = 8
+    """Policies in the cascade, the visible one included (pc: 8, i.e. 7 hidden; baselines: 1)."""
+    beta: float = 0.1
+    """KL coefficient of the visible policy (pc: beta_k = beta * omega^(k-1)); adaptive_kl: its start."""
+    omega: float = 4.0
+    """Ratio of timescales of consecutive policies of the cascade."""
+    omega_12: float = 0.25
+    """Weight of KL(pi_1 || pi_2,old): how much the visible policy is pulled to its history."""
+    kl_direction: str = "reverse"
+    """Self KL terms: reverse = KL(pi || pi_old) (the paper's main results), forward = KL(pi_old || pi)."""
+    d_targ: float = 0.01
+    """adaptive_kl: target KL; beta doubles above 1.5 * d_targ and halves below d_targ / 1.5."""
+    clip_coef: float = 0.2
+    """clip: the clipping range of the probability ratio."""
+    lr: float = 1e-4
+    """Adam step size of the visible policy; policy k gets omega^(1-k) * lr."""
+    adam_eps: float = 1e-8
+    """Adam epsilon."""
+    max_grad_norm: float = 0.5
+    """Gradient-norm clip, applied to each policy of the cascade on its own."""
+    vf_coef: float = 0.5
+    """Coefficient of the value loss."""
+    ent_coef: float = 0.0
+    """Coefficient of the visible policy's entropy bonus (the paper: 0)."""
+    gamma: float = 0.995
+    """Discount factor."""
+    gae_lambda: float = 0.95
+    """GAE parameter lambda."""
+    epochs: int = 6
+    """Passes over each batch per update."""
+    minibatches: int = 32
+    """Minibatches per epoch."""
+    hidden: int = 64
+    """Width of both hidden layers of every policy."""
+    obs_clip: float = 10.0
+    """Normalised observations are clipped to [-obs_clip, obs_clip]."""
+
+    # --- self-play ---
+    num_envs: int = 16
+    """Games played at once; both seats of each are played by the current policy."""
+    horizon: int = 8192
+    """Control steps per game per update (a batch holds num_envs * horizon steps)."""
+    total_steps: int = 10 * PAPER_BATCH
+    """Environment steps (games x control steps) of the run; the paper: 600,000,000."""
+    shaping_fraction: float = 0.15
+    """Alpha falls linearly from 1 to 0 over this fraction of total_steps; then the main reward alone."""
+    learn_from: str = "seat0"
+    """Whose experience is learnt from: seat0 (the paper) or both seats."""
+    max_cycles: int = 500
+    """Control steps after which a training game is a draw."""
+    draw_reward: float = -2000.0
+    """Main reward of a draw (the paper's training counts a draw as a loss)."""
+
+    # --- run ---
+    seed: int = 0
+    """Seed of everything: networks, actions, minibatches, games."""
+    run_id: str = ""
+    """Name of the run in the league; empty: ALGO-seedSEED."""
+    league: str = "runs"
+    """Where snapshots and training state go: a folder, file://..., or s3://bucket/prefix."""
+    s3_endpoint: str = ""
+    """S3 endpoint (host:port or URL) for an S3-compatible server; empty: AWS."""
+    save_every: int = 10
+    """A snapshot every this many updates (and one at the end)."""
+    resume: bool = False
+    """Continue the run from its saved training state."""
+    logdir: str = ""
+    """TensorBoard folder; empty: <league>/<run_id>/tensorboard for a local league, else runs/<run_id>/tensorboard."""
+    torch_threads: int = 0
+    """Threads of torch's CPU kernels; 0: torch's default."""
+    quiet: bool = False
+    """Print no progress lines (TensorBoard still gets the metrics)."""
+
+    def __post_init__(self):
+        if not self.run_id:
+            self.run_id = f"{self.algo}-seed{self.seed}"
+
+    @property
+    def batch_steps(self) -> int:
+        """Environment steps per update."""
+        return self.num_envs * self.horizon
+
+    @property
+    def num_updates(self) -> int:
+        return math.ceil(self.total_steps / self.batch_steps)
+
+    @property
+    def seats_learnt(self) -> int:
+        return 2 if self.learn_from == "both" else 1
+
+    def validate(self) -> "TrainConfig":
+        """Raise ``ValueError`` naming the first bad value; return self."""
+        def bad(name, rule):
+            raise ValueError(f"--{name.replace('_', '-')} {rule}, got {getattr(self, name)!r}")
+
+        if self.algo not in ALGORITHMS:
+            bad("algo", f"must be one of {', '.join(ALGORITHMS)}")
+        if self.kl_direction not in ("reverse", "forward"):
+            bad("kl_direction", "must be reverse or forward")
+        if self.learn_from not in ("seat0", "both"):
+            bad("learn_from", "must be seat0 or both")
+        for name in ("num_policies", "epochs", "minibatches", "hidden", "num_envs", "horizon",
+                     "total_steps", "max_cycles", "save_every"):
+            if getattr(self, name) < 1:
+                bad(name, "must be >= 1")
+        if self.torch_threads < 0:
+            bad("torch_threads", "must be >= 0")
+        if self.algo != "pc" and self.num_policies != 1:
+            bad("num_policies", f"must be 1 for {self.algo} (only pc has a cascade)")
+        for name in ("beta", "lr", "adam_eps", "max_grad_norm", "clip_coef", "d_targ", "obs_clip"):
+            if not getattr(self, name) > 0 or not math.isfinite(getattr(self, name)):
+                bad(name, "must be a positive number")
+        for name in ("vf_coef", "ent_coef", "omega_12"):
+            if not getattr(self, name) >= 0 or not math.isfinite(getattr(self, name)):
+                bad(name, "must be >= 0")
+        if not self.omega >= 1 or not math.isfinite(self.omega):
+            bad("omega", "must be >= 1")
+        for name in ("gamma", "gae_lambda"):
+            if not 0 <= getattr(self, name) <= 1:
+                bad(name, "must be in [0, 1]")
+        if not 0 <= self.shaping_fraction <= 1:
+            bad("shaping_fraction", "must be in [0, 1]")
+        if not math.isfinite(self.draw_reward):
+            bad("draw_reward", "must be finite")
+        samples = self.batch_steps * self.seats_learnt
+        if samples % self.minibatches:
+            bad("minibatches", f"must divide the batch of {samples} samples")
+        if self.total_steps < self.batch_steps:
+            bad("total_steps", f"must hold at least one batch ({self.batch_steps} steps)")
+        if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", self.run_id):
+            bad("run_id", "must be letters, digits, '.', '_' or '-'")
+        if not self.league:
+            bad("league", "must be a folder or a URI")
+        return self
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "TrainConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(values) - known
+        if unknown:
+            raise ValueError(f"unknown configuration keys: {sorted(unknown)}")
+        return cls(**values)
+
+
+def preset(algo: str) -> dict:
+    """The paper's self-play settings (table S1) for ``algo``, as overrides of ``TrainConfig``."""
+    presets = {
+        "pc": dict(num_policies=8, beta=0.1, omega=4.0, omega_12=0.25),
+        "fixed_kl": dict(num_policies=1, beta=1.0, omega_12=0.0),
+        "adaptive_kl": dict(num_policies=1, beta=1.0, omega_12=0.0, d_targ=0.01),
+        "clip": dict(num_policies=1, clip_coef=0.2, omega_12=0.0),
+    }
+    if algo not in presets:
+        raise ValueError(f"--algo must be one of {', '.join(ALGORITHMS)}, got {algo!r}")
+    return dict(algo=algo, **presets[algo])
+
+
+def field_docs(cls) -> dict[str, str]:
+    """The docstring written under each field of a dataclass, by field name."""
+    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    body = tree.body[0].body
+    docs = {}
+    for node, following in zip(body, body[1:]):
+        if (isinstance(node, ast.AnnAssign) and isinstance(following, ast.Expr)
+                and isinstance(following.value, ast.Constant) and isinstance(following.value.value, str)):
+            docs[node.target.id] = " ".join(following.value.value.split())
+    return docs
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="selfplay/train.py",
+        description="Self-play training of sumo ants with policy consolidation or a PPO baseline.",
+    )
+    parser.add_argument("--local", action="store_true", help="run in this one process (no Ray)")
+    docs = field_docs(TrainConfig)
+    for field in dataclasses.fields(TrainConfig):
+        flag = "--" + field.name.replace("_", "-")
+        help_text = docs.get(field.name, "")
+        if field.type in ("bool", bool):
+            parser.add_argument(flag, action="store_true", default=None, help=help_text)
+        else:
+            kind = {"int": int, "float": float, "str": str}[field.type if isinstance(field.type, str) else field.type.__name__]
+            parser.add_argument(flag, type=kind, default=None, help=f"{help_text} (default: %(default)s)")
+    return parser
+
+
+def parse_args(argv=None) -> tuple[TrainConfig, argparse.Namespace]:
+    """The configuration asked for on the command line: the preset of --algo, then each flag."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    values = preset(args.algo or "pc") if (args.algo or "pc") in ALGORITHMS else {"algo": args.algo}
+    for field in dataclasses.fields(TrainConfig):
+        given = getattr(args, field.name)
+        if given is not None:
+            values[field.name] = given
+    try:
+        config = TrainConfig(**values).validate()
+    except ValueError as error:
+        parser.error(str(error))
+    return config, args

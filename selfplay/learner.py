@@ -1,0 +1,242 @@
+"""The learner: GAE, the loss of each algorithm written as named terms, and the update.
+
+``Learner`` owns the cascade (one policy for the PPO baselines), the observation normaliser and
+one Adam per policy. It takes a ``Batch`` of experience and updates; it knows nothing of
+environments, processes or files, so the local trainer and a Ray actor use it unchanged.
+
+The loss minimised on each minibatch (notes: policy-consolidation-notes.md)::
+
+    loss = policy_loss + kl_penalty + vf_coef * value_loss - ent_coef * entropy
+
+| algo | policy_loss | kl_penalty |
+| --- | --- | --- |
+| pc | -E[ratio * A] | L^PPO + L^CASC over the whole cascade (``selfplay.pc``) |
+| fixed_kl | -E[ratio * A] | beta * KL, self term of a one-policy cascade |
+| adaptive_kl | -E[ratio * A] | the same, beta doubled or halved after each update by d_targ |
+| clip | -E[min(ratio * A, clip(ratio, 1 - eps, 1 + eps) * A)] | none |
+
+A is the GAE advantage, normalised per minibatch; ratio = pi_1(a|s) / pi_1,old(a|s).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import torch
+
+from selfplay.config import TrainConfig
+from selfplay.networks import Cascade, RunningNormaliser
+from selfplay.pc import CascadeKL, cascade_kl_terms, gaussian_kl, penalty_from_terms
+
+LOG_2PI = math.log(2.0 * math.pi)
+
+
+def gaussian_log_prob(mean, log_std, action) -> torch.Tensor:
+    """log N(action; mean, exp(log_std)^2), summed over the action axis."""
+    z = (action - mean) * torch.exp(-log_std)
+    return (-0.5 * z**2 - log_std - 0.5 * LOG_2PI).sum(dim=-1)
+
+
+def gaussian_entropy(log_std) -> torch.Tensor:
+    return (log_std + 0.5 * (LOG_2PI + 1.0)).sum(dim=-1)
+
+
+def compute_gae(rewards, values, dones, last_values, *, gamma: float, lam: float):
+    """Generalised advantage estimates and returns, (T, S) arrays.
+
+    ``dones[t]`` marks that the game ended with transition t: no bootstrapping across it (every
+    end of a sumo game is a termination). ``last_values`` (S,) bootstraps the unfinished games.
+    """
+    rewards = np.asarray(rewards, dtype=np.float64)
+    values = np.asarray(values, dtype=np.float64)
+    not_done = 1.0 - np.asarray(dones, dtype=np.float64)
+    advantages = np.zeros_like(rewards)
+    next_value = np.asarray(last_values, dtype=np.float64)
+    running = np.zeros_like(next_value)
+    for t in range(rewards.shape[0] - 1, -1, -1):
+        delta = rewards[t] + gamma * next_value * not_done[t] - values[t]
+        running = delta + gamma * lam * not_done[t] * running
+        advantages[t] = running
+        next_value = values[t]
+    return advantages, advantages + values
+
+
+@dataclasses.dataclass
+class Batch:
+    """Experience of one update: T control steps of S learnt-from streams (games x seats)."""
+
+    obs: np.ndarray
+    """(T, S, obs) raw observations (float32)."""
+    actions: np.ndarray
+    """(T, S, A) actions as sampled (before MuJoCo's clamping)."""
+    log_probs: np.ndarray
+    """(T, S) log pi_1,old(a|s) of the behaviour policy."""
+    values: np.ndarray
+    """(T, S) value estimates at collection."""
+    rewards: np.ndarray
+    """(T, S) alpha * shaping + (1 - alpha) * main."""
+    main_rewards: np.ndarray
+    shaping_rewards: np.ndarray
+    dones: np.ndarray
+    """(T, S) bool: the game ended with this transition."""
+    last_values: np.ndarray
+    """(S,) value of the state after the last transition."""
+    old_mean: np.ndarray
+    """(N, T, S, A) every cascade level's mean at collection."""
+    old_log_std: np.ndarray
+    """(N, 1, A) every cascade level's log-std at collection."""
+
+    @property
+    def num_samples(self) -> int:
+        return self.obs.shape[0] * self.obs.shape[1]
+
+
+class Learner:
+    """Updates a cascade (or a single PPO policy) from batches of experience."""
+
+    def __init__(self, config: TrainConfig, obs_size: int, action_size: int):
+        self.config = config
+        self.cascade = Cascade(config.num_policies, obs_size, action_size, config.hidden)
+        self.normaliser = RunningNormaliser(obs_size, clip=config.obs_clip)
+        self.optimisers = [
+            torch.optim.Adam(policy.parameters(), lr=self.learning_rate(k), eps=config.adam_eps)
+            for k, policy in enumerate(self.cascade.policies)
+        ]
+        self.beta = float(config.beta)
+        """The KL coefficient in force (adaptive_kl changes it after each update)."""
+
+    def learning_rate(self, index: int) -> float:
+        """Adam step size of policy k = index + 1: omega^(1-k) * lr."""
+        return self.config.lr * self.config.omega ** (-index)
+
+    # --- the loss -------------------------------------------------------------------------
+    def kl_terms(self, mean, log_std, old_mean, old_log_std) -> CascadeKL:
+        return cascade_kl_terms(mean, log_std, old_mean, old_log_std, reverse=self.config.kl_direction == "reverse")
+
+    def loss_terms(self, obs, actions, old_log_probs, advantages, returns, old_mean, old_log_std) -> dict:
+        """The named terms of the loss on one minibatch of normalised observations."""
+        c = self.config
+        mean, log_std, value = self.cascade(obs)
+        log_probs = gaussian_log_prob(mean[0], log_std[0], actions)
+        ratio = torch.exp(log_probs - old_log_probs)
+        advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+        if c.algo == "clip":
+            clipped = torch.clamp(ratio, 1.0 - c.clip_coef, 1.0 + c.clip_coef)
+            policy_loss = -torch.min(ratio * advantages, clipped * advantages).mean()
+        else:
+            policy_loss = -(ratio * advantages).mean()
+        terms = self.kl_terms(mean, log_std, old_mean, old_log_std)
+        if c.algo == "clip":
+            kl_penalty = torch.zeros((), dtype=mean.dtype)
+        else:
+            kl_penalty = penalty_from_terms(terms, beta=self.beta, omega=c.omega, omega_12=c.omega_12)
+        value_loss = ((value - returns) ** 2).mean()
+        entropy = gaussian_entropy(log_std[0]).mean()
+        loss = policy_loss + kl_penalty + c.vf_coef * value_loss - c.ent_coef * entropy
+        with torch.no_grad():
+            clip_fraction = ((ratio - 1.0).abs() > c.clip_coef).float().mean()
+        return dict(loss=loss, policy_loss=policy_loss, kl_penalty=kl_penalty, value_loss=value_loss,
+                    entropy=entropy, kl=terms, clip_fraction=clip_fraction)
+
+    # --- the update -----------------------------------------------------------------------
+    def update(self, batch: Batch, generator: torch.Generator) -> dict:
+        """Epochs of minibatch steps on ``batch``; then adaptive beta and the normaliser. Returns metrics."""
+        c = self.config
+        advantages, returns = compute_gae(batch.rewards, batch.values, batch.dones, batch.last_values,
+                                          gamma=c.gamma, lam=c.gae_lambda)
+        n = batch.num_samples
+        obs_size = batch.obs.shape[-1]
+        obs = self.normaliser.normalise(torch.as_tensor(batch.obs.reshape(n, obs_size), dtype=torch.float32))
+        actions = torch.as_tensor(batch.actions.reshape(n, -1), dtype=torch.float32)
+        old_log_probs = torch.as_tensor(batch.log_probs.reshape(n), dtype=torch.float32)
+        adv = torch.as_tensor(advantages.reshape(n), dtype=torch.float32)
+        ret = torch.as_tensor(returns.reshape(n), dtype=torch.float32)
+        old_mean = torch.as_tensor(batch.old_mean.reshape(batch.old_mean.shape[0], n, -1), dtype=torch.float32)
+        old_log_std = torch.as_tensor(batch.old_log_std, dtype=torch.float32)
+        size = n // c.minibatches
+        sums: dict[str, float] = {}
+        kl_sums = None
+        steps = 0
+        for _ in range(c.epochs):
+            order = torch.randperm(n, generator=generator)
+            for start in range(0, size * c.minibatches, size):
+                index = order[start:start + size]
+                terms = self.loss_terms(obs[index], actions[index], old_log_probs[index], adv[index], ret[index],
+                                        old_mean[:, index], old_log_std)
+                for optimiser in self.optimisers:
+                    optimiser.zero_grad(set_to_none=True)
+                terms["loss"].backward()
+                for policy, optimiser in zip(self.cascade.policies, self.optimisers):
+                    torch.nn.utils.clip_grad_norm_(policy.parameters(), c.max_grad_norm)
+                    optimiser.step()
+                steps += 1
+                for name in ("loss", "policy_loss", "kl_penalty", "value_loss", "entropy", "clip_fraction"):
+                    sums[name] = sums.get(name, 0.0) + float(terms[name].detach())
+                kl = torch.stack([terms["kl"].self_kl, terms["kl"].to_deeper, terms["kl"].to_shallower]).detach()
+                kl_sums = kl if kl_sums is None else kl_sums + kl
+        metrics = {name: total / steps for name, total in sums.items()}
+        kl_means = (kl_sums / steps).numpy()
+        metrics["kl_self"] = kl_means[0]
+        metrics["kl_to_deeper"] = kl_means[1]
+        metrics["kl_to_shallower"] = kl_means[2]
+        metrics["beta"] = self.beta
+        if c.algo == "adaptive_kl":
+            metrics["kl_after_update"] = self.adapt_beta(obs, old_mean[:1], old_log_std[:1])
+        metrics["explained_variance"] = explained_variance(batch.values.reshape(n), returns.reshape(n))
+        self.normaliser.update(batch.obs.reshape(n, obs_size))
+        return metrics
+
+    def adapt_beta(self, obs, old_mean, old_log_std) -> float:
+        """PPO's adaptive rule on the KL measured after the update over the whole batch."""
+        with torch.no_grad():
+            mean, log_std, _ = self.cascade.visible(obs)
+            log_std = torch.broadcast_to(log_std, mean.shape)
+            old_ls = torch.broadcast_to(old_log_std[0], mean.shape)
+            if self.config.kl_direction == "reverse":
+                kl = gaussian_kl(mean, log_std, old_mean[0], old_ls).mean()
+            else:
+                kl = gaussian_kl(old_mean[0], old_ls, mean, log_std).mean()
+        kl = float(kl)
+        d = self.config.d_targ
+        if kl > 1.5 * d:
+            self.beta *= 2.0
+        elif kl < d / 1.5:
+            self.beta /= 2.0
+        return kl
+
+    # --- acting -----------------------------------------------------------------------------
+    @torch.no_grad()
+    def all_distributions(self, raw_obs: np.ndarray):
+        """Every cascade level's mean (N, B, A) and log-std (N, 1, A) on raw observations (B, obs)."""
+        obs = self.normaliser.normalise(torch.as_tensor(raw_obs, dtype=torch.float32))
+        mean, log_std, _ = self.cascade(obs)
+        return mean.numpy(), log_std.numpy()
+
+    # --- saving -----------------------------------------------------------------------------
+    def optimiser_state(self) -> tuple[dict[str, np.ndarray], list]:
+        """Adam moments as named arrays, and the parameter groups (JSON-able)."""
+        arrays, groups = {}, []
+        for k, optimiser in enumerate(self.optimisers):
+            state = optimiser.state_dict()
+            for pid, entries in state["state"].items():
+                for key, value in entries.items():
+                    arrays[f"optim/{k}/{pid}/{key}"] = torch.as_tensor(value).numpy().copy()
+            groups.append(state["param_groups"])
+        return arrays, groups
+
+    def load_optimiser_state(self, arrays: dict[str, np.ndarray], groups: list) -> None:
+        for k, optimiser in enumerate(self.optimisers):
+            state: dict = {}
+            prefix = f"optim/{k}/"
+            for name, value in arrays.items():
+                if name.startswith(prefix):
+                    pid, key = name[len(prefix):].split("/")
+                    state.setdefault(int(pid), {})[key] = torch.from_numpy(np.array(value))
+            optimiser.load_state_dict({"state": state, "param_groups": groups[k]})
+
+
+def explained_variance(predicted: np.ndarray, target: np.ndarray) -> float:
+    variance = np.var(target)
+    return float("nan") if variance == 0 else float(1.0 - np.var(target - predicted) / variance)

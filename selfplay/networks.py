@@ -1,0 +1,149 @@
+"""The networks: Gaussian MLP policies, the cascade of them, and running observation normalisation.
+
+Each policy is an MLP with two hidden layers of 64 ReLUs giving the mean of a diagonal Gaussian,
+and a state-independent log standard deviation per action. The value head shares the visible
+policy's trunk. The cascade evaluates all its policies at once (one matrix product per layer
+over the stacked weights), but every policy keeps its own parameters so that it can have its own
+optimiser and gradient clip.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import numpy as np
+import torch
+from torch import nn
+
+
+class RunningNormaliser:
+    """Running mean and variance of observations; normalises to mean 0, variance 1, clipped.
+
+    As in OpenAI baselines: statistics merged batch by batch (Chan et al.'s parallel update),
+    ``(x - mean) / sqrt(var + eps)`` clipped to [-clip, clip].
+    """
+
+    def __init__(self, size: int, clip: float = 10.0, eps: float = 1e-8):
+        self.mean = np.zeros(size)
+        self.var = np.ones(size)
+        self.count = 0.0
+        self.clip = float(clip)
+        self.eps = float(eps)
+
+    def update(self, batch: np.ndarray) -> None:
+        batch = np.asarray(batch, dtype=np.float64).reshape(-1, self.mean.shape[0])
+        n = batch.shape[0]
+        if n == 0:
+            return
+        batch_mean, batch_var = batch.mean(axis=0), batch.var(axis=0)
+        total = self.count + n
+        delta = batch_mean - self.mean
+        m2 = self.var * self.count + batch_var * n + delta**2 * self.count * n / total
+        self.mean = self.mean + delta * n / total
+        self.var = m2 / total
+        self.count = total
+
+    def normalise(self, obs: torch.Tensor) -> torch.Tensor:
+        mean = torch.as_tensor(self.mean, dtype=obs.dtype, device=obs.device)
+        std = torch.as_tensor(np.sqrt(self.var + self.eps), dtype=obs.dtype, device=obs.device)
+        return torch.clamp((obs - mean) / std, -self.clip, self.clip)
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        return {"mean": self.mean.copy(), "var": self.var.copy(), "count": np.array(self.count),
+                "clip": np.array(self.clip), "eps": np.array(self.eps)}
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        if np.shape(state["mean"]) != self.mean.shape:
+            raise ValueError(f"normaliser of size {np.shape(state['mean'])} does not fit size {self.mean.shape}")
+        self.mean = np.array(state["mean"], dtype=np.float64)
+        self.var = np.array(state["var"], dtype=np.float64)
+        self.count = float(state["count"])
+        self.clip = float(state["clip"])
+        self.eps = float(state["eps"])
+
+
+def _init_linear(layer: nn.Linear, gain: float) -> nn.Linear:
+    nn.init.orthogonal_(layer.weight, gain)
+    nn.init.zeros_(layer.bias)
+    return layer
+
+
+class GaussianPolicy(nn.Module):
+    """One policy of the cascade: obs -> 64 -> 64 -> Gaussian mean, and a free log-std per action.
+
+    Only the visible policy carries the value head, on the same trunk.
+    """
+
+    def __init__(self, obs_size: int, action_size: int, hidden: int = 64, with_value: bool = False):
+        super().__init__()
+        self.layer1 = _init_linear(nn.Linear(obs_size, hidden), math.sqrt(2))
+        self.layer2 = _init_linear(nn.Linear(hidden, hidden), math.sqrt(2))
+        self.mean_head = _init_linear(nn.Linear(hidden, action_size), 0.01)
+        self.log_std = nn.Parameter(torch.zeros(action_size))
+        self.value_head = _init_linear(nn.Linear(hidden, 1), 1.0) if with_value else None
+
+    def trunk(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.relu(self.layer2(torch.relu(self.layer1(obs))))
+
+    def forward(self, obs: torch.Tensor):
+        """Mean (B, A), log-std (A,) and, for the visible policy, value (B,)."""
+        features = self.trunk(obs)
+        value = self.value_head(features).squeeze(-1) if self.value_head is not None else None
+        return self.mean_head(features), self.log_std, value
+
+    def policy_parameters(self):
+        """The parameters that define the action distribution (not the value head)."""
+        return [p for name, p in self.named_parameters() if not name.startswith("value_head")]
+
+
+class Cascade(nn.Module):
+    """N policies: ``policies[0]`` is the visible pi_1 (it acts, it has the value head), the rest hidden.
+
+    Hidden policies start as exact copies of the visible one.
+    """
+
+    def __init__(self, num_policies: int, obs_size: int, action_size: int, hidden: int = 64):
+        super().__init__()
+        if num_policies < 1:
+            raise ValueError(f"a cascade needs at least one policy, got {num_policies}")
+        visible = GaussianPolicy(obs_size, action_size, hidden, with_value=True)
+        hidden_policies = []
+        for _ in range(num_policies - 1):
+            policy = GaussianPolicy(obs_size, action_size, hidden, with_value=False)
+            for mine, theirs in zip(policy.policy_parameters(), visible.policy_parameters()):
+                mine.data.copy_(theirs.data)
+            hidden_policies.append(policy)
+        self.policies = nn.ModuleList([visible] + hidden_policies)
+        self.obs_size, self.action_size, self.hidden = obs_size, action_size, hidden
+
+    @property
+    def num_policies(self) -> int:
+        return len(self.policies)
+
+    @property
+    def visible(self) -> GaussianPolicy:
+        return self.policies[0]
+
+    def forward(self, obs: torch.Tensor):
+        """All policies on the same states: mean (N, B, A), log-std (N, 1, A), value (B,)."""
+        p = self.policies
+        if len(p) == 1:
+            mean, log_std, value = p[0](obs)
+            return mean.unsqueeze(0), log_std.view(1, 1, -1), value
+        w1 = torch.cat([q.layer1.weight for q in p])  # (N * H, obs)
+        b1 = torch.cat([q.layer1.bias for q in p])
+        h1 = torch.relu(torch.addmm(b1, obs, w1.t()))  # (B, N * H)
+        h1 = h1.view(obs.shape[0], len(p), self.hidden).transpose(0, 1)  # (N, B, H)
+        w2 = torch.stack([q.layer2.weight for q in p]).transpose(1, 2)  # (N, H, H)
+        b2 = torch.stack([q.layer2.bias for q in p]).unsqueeze(1)
+        h2 = torch.relu(torch.baddbmm(b2, h1, w2))
+        wm = torch.stack([q.mean_head.weight for q in p]).transpose(1, 2)  # (N, H, A)
+        bm = torch.stack([q.mean_head.bias for q in p]).unsqueeze(1)
+        mean = torch.baddbmm(bm, h2, wm)
+        log_std = torch.stack([q.log_std for q in p]).unsqueeze(1)
+        value = p[0].value_head(h2[0]).squeeze(-1)
+        return mean, log_std, value
+
+    def copy(self) -> "Cascade":
+        return copy.deepcopy(self)

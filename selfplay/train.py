@@ -1,0 +1,95 @@
+"""Self-play training of sumo ants with policy consolidation or a PPO baseline.
+
+    python selfplay/train.py --local                       # one process, the PC preset
+    python selfplay/train.py --local --algo clip --total-steps 2000000
+    python selfplay/train.py --local --run-id pc-seed0 --resume
+
+Every flag is a field of ``selfplay.config.TrainConfig`` (``--help`` lists them with the
+preset's defaults); a bad value is refused before anything starts. Progress is printed after
+each update and written to TensorBoard; snapshots go to the league store (``--league``).
+"""
+
+from __future__ import annotations
+
+import sys
+
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+from selfplay.config import TrainConfig, parse_args
+
+
+def format_levels(values) -> str:
+    return "[" + " ".join(f"{v:.2g}" for v in values) + "]"
+
+
+def progress_line(report, config: TrainConfig) -> str:
+    g, m = report.games, report.learner
+    seconds = report.collect_seconds + report.update_seconds
+    line = (
+        f"update {report.update}/{config.num_updates}  steps {report.steps:,}  "
+        f"{config.batch_steps / seconds:,.0f} steps/s (sampling {config.batch_steps / report.collect_seconds:,.0f}, "
+        f"update {report.update_seconds:.1f}s)  alpha {g['alpha']:.2f}  "
+        f"games {g['games']}: win {g['win_rate']:.2f} draw {g['draw_rate']:.2f} loss {g['loss_rate']:.2f} "
+        f"len {g['episode_length']:.0f}\n"
+        f"    loss {m['loss']:.3g}  pg {m['policy_loss']:.3g}  kl_pen {m['kl_penalty']:.3g}  "
+        f"vf {m['value_loss']:.3g}  ent {m['entropy']:.3g}  beta {m['beta']:.3g}  "
+        f"KL self {format_levels(m['kl_self'])}"
+    )
+    if config.num_policies > 1:
+        line += f"  to_deeper {format_levels(m['kl_to_deeper'])}  to_shallower {format_levels(m['kl_to_shallower'])}"
+    return line
+
+
+def train_local(config: TrainConfig, console: Console | None = None) -> None:
+    """Run ``config`` in this process, with progress on the console and in TensorBoard."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    from selfplay.trainer import Trainer, default_logdir, report_scalars
+
+    console = console or Console()
+    trainer = Trainer(config)
+    logdir = default_logdir(config, trainer.store)
+    writer = SummaryWriter(logdir, purge_step=trainer.steps or None)
+    where = f"{config.league}/{config.run_id}"
+    console.print(f"[bold]{config.algo}[/] run [bold]{config.run_id}[/]: {config.num_updates} updates of "
+                  f"{config.batch_steps:,} steps; snapshots in {where}; TensorBoard: {logdir}"
+                  + (f"; resumed at step {trainer.steps:,}" if config.resume else ""))
+    columns = [TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed:,}/{task.total:,} steps"),
+               TimeElapsedColumn(), TimeRemainingColumn()]
+    with Progress(*columns, console=console, disable=config.quiet) as progress:
+        task = progress.add_task("training", total=config.num_updates * config.batch_steps, completed=trainer.steps)
+
+        def on_update(report, snapshot_path):
+            for tag, value in report_scalars(report, config.batch_steps).items():
+                writer.add_scalar(tag, value, report.steps)
+            writer.flush()
+            progress.update(task, completed=report.steps)
+            if not config.quiet:
+                progress.console.print(progress_line(report, config))
+                if snapshot_path:
+                    progress.console.print(f"    snapshot: {snapshot_path}")
+
+        trainer.run(on_update=on_update)
+    writer.close()
+    snapshots = trainer.store.snapshots(config.run_id)
+    console.print(f"done: {trainer.steps:,} steps; {len(snapshots)} snapshots of run {config.run_id} in "
+                  f"{trainer.store.uri} (latest: {snapshots[-1].path if snapshots else 'none'})")
+
+
+def main(argv=None) -> int:
+    config, args = parse_args(argv)
+    if not args.local:
+        print("distributed training on Ray is not available yet: pass --local to train in this process",
+              file=sys.stderr)
+        return 2
+    try:
+        train_local(config)
+    except (FileExistsError, FileNotFoundError, ValueError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,78 @@
+"""GAE, the alpha schedule and the observation normaliser against hand-computed values."""
+
+import numpy as np
+import pytest
+import torch
+
+from selfplay.learner import compute_gae
+from selfplay.networks import RunningNormaliser
+from selfplay.rollout import shaping_alpha
+
+
+def test_gae_by_hand():
+    gamma, lam = 0.9, 0.8
+    rewards = np.array([[1.0], [2.0], [3.0], [4.0]])
+    values = np.array([[0.5], [1.0], [1.5], [2.0]])
+    dones = np.array([[False], [True], [False], [False]])  # the game ends with transition 1
+    last = np.array([3.0])
+    # Backwards, by hand:
+    d3 = 4.0 + gamma * 3.0 - 2.0
+    a3 = d3
+    d2 = 3.0 + gamma * 2.0 - 1.5
+    a2 = d2 + gamma * lam * a3
+    d1 = 2.0 + 0.0 - 1.0  # terminal: no bootstrap
+    a1 = d1
+    d0 = 1.0 + gamma * 1.0 - 0.5
+    a0 = d0 + gamma * lam * a1
+    advantages, returns = compute_gae(rewards, values, dones, last, gamma=gamma, lam=lam)
+    np.testing.assert_allclose(advantages[:, 0], [a0, a1, a2, a3], rtol=1e-12)
+    np.testing.assert_allclose(returns, advantages + values, rtol=1e-12)
+
+
+def test_gae_streams_are_independent():
+    rng = np.random.default_rng(0)
+    rewards, values = rng.normal(size=(20, 3)), rng.normal(size=(20, 3))
+    dones, last = rng.random((20, 3)) < 0.2, rng.normal(size=3)
+    together, _ = compute_gae(rewards, values, dones, last, gamma=0.99, lam=0.95)
+    for s in range(3):
+        alone, _ = compute_gae(rewards[:, s:s + 1], values[:, s:s + 1], dones[:, s:s + 1], last[s:s + 1],
+                               gamma=0.99, lam=0.95)
+        np.testing.assert_allclose(together[:, s], alone[:, 0])
+
+
+def test_alpha_falls_linearly_over_the_first_fraction():
+    total = 1_000_000
+    assert shaping_alpha(0, total, 0.15) == 1.0
+    assert shaping_alpha(75_000, total, 0.15) == pytest.approx(0.5)
+    assert shaping_alpha(150_000, total, 0.15) == 0.0
+    assert shaping_alpha(900_000, total, 0.15) == 0.0
+    assert shaping_alpha(10, total, 0.0) == 0.0
+    steps = np.arange(0, 150_001, 15_000)
+    alphas = np.array([shaping_alpha(s, total, 0.15) for s in steps])
+    np.testing.assert_allclose(np.diff(alphas), -0.1, atol=1e-12)
+
+
+def test_normaliser_matches_the_statistics_of_everything_seen():
+    rng = np.random.default_rng(0)
+    data = rng.normal(3.0, 2.0, size=(1000, 5)) * np.arange(1, 6)
+    norm = RunningNormaliser(5)
+    for chunk in np.array_split(data, 7):
+        norm.update(chunk)
+    np.testing.assert_allclose(norm.mean, data.mean(axis=0), rtol=1e-10)
+    np.testing.assert_allclose(norm.var, data.var(axis=0), rtol=1e-10)
+    out = norm.normalise(torch.as_tensor(data, dtype=torch.float64)).numpy()
+    np.testing.assert_allclose(out.mean(axis=0), 0.0, atol=1e-9)
+    np.testing.assert_allclose(out.std(axis=0), 1.0, atol=1e-6)
+    far = norm.normalise(torch.full((1, 5), 1e9, dtype=torch.float64))
+    assert torch.all(far == 10.0)  # clipped
+
+
+def test_normaliser_state_round_trip():
+    norm = RunningNormaliser(3)
+    norm.update(np.arange(12.0).reshape(4, 3))
+    other = RunningNormaliser(3)
+    other.load_state_dict(norm.state_dict())
+    assert np.array_equal(other.mean, norm.mean) and np.array_equal(other.var, norm.var)
+    assert other.count == norm.count
+    with pytest.raises(ValueError, match="size"):
+        RunningNormaliser(4).load_state_dict(norm.state_dict())

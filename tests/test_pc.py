@@ -1,0 +1,226 @@
+"""Policy consolidation's loss against the paper's formula, and the learner's wiring of it."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from torch.distributions import Independent, Normal, kl_divergence
+
+from envs.game import ACTION_SIZE, OBS_SIZE
+from selfplay.config import TrainConfig, preset
+from selfplay.learner import Batch, Learner, gaussian_entropy, gaussian_log_prob
+from selfplay.networks import Cascade
+from selfplay.pc import cascade_kl_penalty, cascade_kl_terms, gaussian_kl
+
+
+def kl_1d(mp, sp, mq, sq):
+    """KL(N(mp, sp^2) || N(mq, sq^2)) by hand."""
+    return math.log(sq / sp) + (sp**2 + (mp - mq) ** 2) / (2 * sq**2) - 0.5
+
+
+def test_gaussian_kl_matches_torch():
+    g = torch.Generator().manual_seed(0)
+    mp, mq = torch.randn(5, 7, 3, generator=g), torch.randn(5, 7, 3, generator=g)
+    lp, lq = torch.randn(5, 7, 3, generator=g) * 0.5, torch.randn(5, 7, 3, generator=g) * 0.5
+    ours = gaussian_kl(mp, lp, mq, lq)
+    theirs = kl_divergence(Independent(Normal(mp, lp.exp()), 1), Independent(Normal(mq, lq.exp()), 1))
+    torch.testing.assert_close(ours, theirs, rtol=1e-5, atol=1e-6)
+
+
+def test_log_prob_and_entropy_match_torch():
+    g = torch.Generator().manual_seed(1)
+    mean, log_std, action = torch.randn(4, 8, generator=g), torch.randn(8, generator=g) * 0.3, torch.randn(4, 8, generator=g)
+    dist = Independent(Normal(mean, log_std.exp()), 1)
+    torch.testing.assert_close(gaussian_log_prob(mean, log_std, action), dist.log_prob(action))
+    torch.testing.assert_close(gaussian_entropy(log_std), dist.entropy()[0])
+
+
+# A three-policy cascade, one state (B = 1) and one action dimension, numbers chosen by hand.
+MEAN = [0.3, -0.2, 0.5]
+STD = [1.0, 0.8, 1.2]
+OLD_MEAN = [0.0, 0.1, 0.4]
+OLD_STD = [0.9, 1.0, 1.1]
+
+
+def tensors():
+    t = lambda xs: torch.tensor(xs, dtype=torch.float64).view(3, 1, 1)  # noqa: E731
+    return t(MEAN), t(STD).log(), t(OLD_MEAN), t(OLD_STD).log()
+
+
+def hand_penalty(beta, omega, omega_12, reverse=True):
+    """L^PPO + L^CASC written out term by term from the notes, for N = 3."""
+    m, s, om, os_ = MEAN, STD, OLD_MEAN, OLD_STD
+    if reverse:
+        self_terms = [kl_1d(m[k], s[k], om[k], os_[k]) for k in range(3)]
+    else:
+        self_terms = [kl_1d(om[k], os_[k], m[k], s[k]) for k in range(3)]
+    ppo = sum(beta * omega**k * self_terms[k] for k in range(3))
+    casc = omega_12 * kl_1d(m[0], s[0], om[1], os_[1])
+    casc += omega * kl_1d(m[1], s[1], om[0], os_[0]) + kl_1d(m[1], s[1], om[2], os_[2])  # k = 2
+    casc += omega * kl_1d(m[2], s[2], om[1], os_[1]) + 0.0  # k = N = 3: pi_4,old := pi_3, KL = 0
+    return ppo + casc
+
+
+@pytest.mark.parametrize("reverse", [True, False])
+@pytest.mark.parametrize("beta, omega, omega_12", [(0.1, 4.0, 0.25), (0.5, 4.0, 1.0), (2.0, 1.5, 0.0)])
+def test_penalty_matches_the_paper_formula(beta, omega, omega_12, reverse):
+    mean, log_std, old_mean, old_log_std = tensors()
+    ours = cascade_kl_penalty(mean, log_std, old_mean, old_log_std, beta=beta, omega=omega, omega_12=omega_12,
+                              reverse=reverse)
+    assert ours.dim() == 0
+    assert float(ours) == pytest.approx(hand_penalty(beta, omega, omega_12, reverse), rel=1e-12)
+
+
+def test_penalty_is_the_batch_mean_and_broadcasts_log_std():
+    g = torch.Generator().manual_seed(2)
+    n, b, a = 4, 6, 3
+    mean, old_mean = torch.randn(n, b, a, generator=g), torch.randn(n, b, a, generator=g)
+    log_std, old_log_std = torch.randn(n, 1, a, generator=g) * 0.2, torch.randn(n, 1, a, generator=g) * 0.2
+    kwargs = dict(beta=0.1, omega=4.0, omega_12=0.25)
+    whole = cascade_kl_penalty(mean, log_std, old_mean, old_log_std, **kwargs)
+    per_state = [cascade_kl_penalty(mean[:, i:i + 1], log_std, old_mean[:, i:i + 1], old_log_std, **kwargs) for i in range(b)]
+    torch.testing.assert_close(whole, torch.stack(per_state).mean())
+
+
+def test_one_policy_is_fixed_kl():
+    g = torch.Generator().manual_seed(3)
+    mean, old_mean = torch.randn(1, 9, 8, generator=g), torch.randn(1, 9, 8, generator=g)
+    log_std, old_log_std = torch.zeros(1, 1, 8), torch.full((1, 1, 8), 0.1)
+    for omega_12 in (0.0, 0.7):  # pi_2,old := pi_1 when N = 1: the cross term vanishes
+        penalty = cascade_kl_penalty(mean, log_std, old_mean, old_log_std, beta=0.5, omega=4.0, omega_12=omega_12)
+        expected = 0.5 * gaussian_kl(mean, log_std.expand_as(mean), old_mean, old_log_std.expand_as(mean)).mean()
+        torch.testing.assert_close(penalty, expected)
+
+
+def test_penalty_is_zero_when_nothing_moved_and_all_equal():
+    mean = torch.randn(8, 5, 8).expand(8, 5, 8).clone()
+    mean[:] = mean[0]
+    log_std = torch.zeros(8, 1, 8)
+    assert float(cascade_kl_penalty(mean, log_std, mean, log_std, beta=0.1, omega=4, omega_12=0.25)) == pytest.approx(0, abs=1e-12)
+    terms = cascade_kl_terms(mean, log_std, mean, log_std)
+    assert terms.to_deeper[-1] == 0 and terms.to_shallower[0] == 0
+
+
+def test_stacked_cascade_forward_equals_each_policy():
+    torch.manual_seed(0)
+    cascade = Cascade(5, OBS_SIZE, ACTION_SIZE)
+    for p in cascade.policies[1:]:  # make the hidden policies differ from the visible one
+        for q in p.parameters():
+            q.data.add_(0.1 * torch.randn_like(q))
+    obs = torch.randn(7, OBS_SIZE)
+    mean, log_std, value = cascade(obs)
+    for k, policy in enumerate(cascade.policies):
+        m, ls, v = policy(obs)
+        torch.testing.assert_close(mean[k], m)
+        torch.testing.assert_close(log_std[k, 0], ls)
+        if k == 0:
+            torch.testing.assert_close(value, v)
+        else:
+            assert v is None and policy.value_head is None
+
+
+def test_hidden_policies_start_as_copies():
+    torch.manual_seed(0)
+    cascade = Cascade(8, OBS_SIZE, ACTION_SIZE)
+    visible = cascade.visible.policy_parameters()
+    for policy in cascade.policies[1:]:
+        for a, b in zip(policy.policy_parameters(), visible):
+            assert torch.equal(a, b) and a.data_ptr() != b.data_ptr()
+
+
+def test_each_policy_has_its_own_adam_with_scaled_learning_rate():
+    config = TrainConfig(**preset("pc"), lr=3e-4)
+    learner = Learner(config, OBS_SIZE, ACTION_SIZE)
+    assert len(learner.optimisers) == 8
+    for k, (policy, optimiser) in enumerate(zip(learner.cascade.policies, learner.optimisers)):
+        assert isinstance(optimiser, torch.optim.Adam)
+        assert optimiser.param_groups[0]["lr"] == pytest.approx(3e-4 * 4.0 ** (1 - (k + 1)))
+        owned = {id(p) for p in optimiser.param_groups[0]["params"]}
+        assert owned == {id(p) for p in policy.parameters()}
+
+
+def random_batch(seed=0, steps=64, streams=4, num_policies=1, learner=None):
+    rng = np.random.default_rng(seed)
+    obs = rng.normal(size=(steps, streams, OBS_SIZE)).astype(np.float32)
+    if learner is not None:
+        old_mean, old_log_std = learner.all_distributions(obs.reshape(-1, OBS_SIZE))
+        old_mean = old_mean.reshape(num_policies, steps, streams, ACTION_SIZE)
+    actions = rng.normal(size=(steps, streams, ACTION_SIZE)).astype(np.float32)
+    return Batch(
+        obs=obs, actions=actions,
+        log_probs=rng.normal(-11, 0.5, size=(steps, streams)).astype(np.float32),
+        values=rng.normal(size=(steps, streams)).astype(np.float32),
+        rewards=rng.normal(size=(steps, streams)), main_rewards=np.zeros((steps, streams)),
+        shaping_rewards=np.zeros((steps, streams)), dones=rng.random((steps, streams)) < 0.05,
+        last_values=np.zeros(streams), old_mean=old_mean, old_log_std=old_log_std,
+    )
+
+
+def updated_parameters(config):
+    torch.manual_seed(0)
+    learner = Learner(config, OBS_SIZE, ACTION_SIZE)
+    batch = random_batch(learner=learner, num_policies=config.num_policies)
+    learner.update(batch, torch.Generator().manual_seed(0))
+    return [p.detach().clone() for p in learner.cascade.visible.parameters()], learner
+
+
+def test_pc_with_one_policy_and_no_history_equals_fixed_kl():
+    common = dict(beta=0.7, epochs=2, minibatches=4, num_envs=4, horizon=64, total_steps=256)
+    pc, _ = updated_parameters(TrainConfig(algo="pc", num_policies=1, omega_12=0.0, **common).validate())
+    fixed, _ = updated_parameters(TrainConfig(algo="fixed_kl", num_policies=1, omega_12=0.0, **common).validate())
+    for a, b in zip(pc, fixed):
+        assert torch.equal(a, b)
+    # and the cascade does change the update when it has hidden policies
+    cascade, _ = updated_parameters(TrainConfig(algo="pc", num_policies=3, omega_12=0.25, **common).validate())
+    assert any(not torch.equal(a, b) for a, b in zip(cascade, fixed))
+
+
+def test_history_flows_one_level_deeper_per_update():
+    """Hidden policies are pulled only by *old* neighbours, so update u moves policies 1 .. u."""
+    config = TrainConfig(**preset("pc"), epochs=2, minibatches=4, num_envs=4, horizon=64, total_steps=256).validate()
+    torch.manual_seed(0)
+    learner = Learner(config, OBS_SIZE, ACTION_SIZE)
+    initial = [[p.detach().clone() for p in policy.parameters()] for policy in learner.cascade.policies]
+    for update in range(1, 4):
+        batch = random_batch(seed=update, learner=learner, num_policies=8)
+        old = batch.old_mean.copy()
+        metrics = learner.update(batch, torch.Generator().manual_seed(update))
+        assert np.array_equal(batch.old_mean, old)  # the old distributions stay fixed during an update
+        moved = [any(not torch.equal(a, b) for a, b in zip(policy.parameters(), initial[k]))
+                 for k, policy in enumerate(learner.cascade.policies)]
+        assert moved == [k < update for k in range(8)]
+        assert metrics["kl_self"].shape == (8,) and np.all(np.isfinite(metrics["kl_self"]))
+
+
+def test_adaptive_beta_doubles_and_halves():
+    config = TrainConfig(**preset("adaptive_kl"), num_envs=4, horizon=64, total_steps=256, minibatches=4).validate()
+    learner = Learner(config, OBS_SIZE, ACTION_SIZE)
+    obs = torch.randn(32, OBS_SIZE)
+    mean, log_std, _ = learner.cascade(obs)
+    far = (mean + 1.0).detach()
+    learner.beta = 1.0
+    kl = learner.adapt_beta(obs, far, log_std.detach())
+    assert kl > 1.5 * 0.01 and learner.beta == 2.0
+    learner.adapt_beta(obs, mean.detach(), log_std.detach())  # no change at all: KL 0 < d_targ / 1.5
+    assert learner.beta == 1.0
+    near = (mean + np.sqrt(2 * 0.01 / 8)).detach()  # KL = 8 * d^2 / 2 = 0.01, inside the band
+    learner.adapt_beta(obs, near, log_std.detach())
+    assert learner.beta == 1.0
+
+
+def test_clip_loss_is_the_clipped_surrogate():
+    config = TrainConfig(**preset("clip"), num_envs=4, horizon=64, total_steps=256, minibatches=4).validate()
+    learner = Learner(config, OBS_SIZE, ACTION_SIZE)
+    g = torch.Generator().manual_seed(0)
+    obs, actions = torch.randn(16, OBS_SIZE, generator=g), torch.randn(16, ACTION_SIZE, generator=g)
+    mean, log_std, _ = learner.cascade(obs)
+    logp = gaussian_log_prob(mean[0], log_std[0], actions).detach()
+    old_logp = logp + torch.randn(16, generator=g) * 0.3
+    adv = torch.randn(16, generator=g)
+    terms = learner.loss_terms(obs, actions, old_logp, adv, torch.zeros(16), mean.detach(), log_std.detach())
+    ratio = torch.exp(logp - old_logp)
+    a = (adv - adv.mean()) / (adv.std() + 1e-8)
+    expected = -torch.min(ratio * a, torch.clamp(ratio, 0.8, 1.2) * a).mean()
+    torch.testing.assert_close(terms["policy_loss"], expected)
+    assert float(terms["kl_penalty"]) == 0.0

@@ -1,0 +1,173 @@
+"""Local self-play training end to end: presets, refusals, snapshots that act, exact resume."""
+
+import glob
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from envs import sumo_ant_v0
+from envs.vector import SumoAntVectorEnv
+from league.store import LeagueStore
+from selfplay.config import TrainConfig, parse_args, preset
+from selfplay.learner import Learner
+from selfplay.rollout import RolloutCollector, shaping_alpha
+from selfplay.trainer import Trainer
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TINY = dict(num_envs=2, horizon=256, minibatches=4, epochs=2, save_every=2, quiet=True)
+
+
+def tiny_config(tmp_path, **overrides) -> TrainConfig:
+    values = dict(preset("pc"), **TINY, total_steps=4 * 512, league=str(tmp_path), seed=3)
+    values.update(overrides)
+    return TrainConfig(**values).validate()
+
+
+def cascade_arrays(trainer):
+    return {k: v.detach().clone() for k, v in trainer.learner.cascade.state_dict().items()}
+
+
+def test_presets_reproduce_the_papers_self_play_column():
+    for algo in ("pc", "fixed_kl", "adaptive_kl", "clip"):
+        config, _ = parse_args(["--local", "--algo", algo])
+        assert (config.num_envs, config.horizon, config.epochs, config.minibatches) == (16, 8192, 6, 32)
+        assert (config.gamma, config.gae_lambda, config.lr, config.vf_coef) == (0.995, 0.95, 1e-4, 0.5)
+        assert config.max_grad_norm == 0.5 and config.hidden == 64 and config.draw_reward == -2000.0
+        assert config.shaping_fraction == 0.15 and config.save_every == 10 and config.learn_from == "seat0"
+        assert config.algo == algo and config.run_id == f"{algo}-seed0"
+    pc, _ = parse_args(["--local"])
+    assert (pc.num_policies, pc.beta, pc.omega_12, pc.omega) == (8, 0.1, 0.25, 4.0)
+    clip, _ = parse_args(["--local", "--algo", "clip", "--clip-coef", "0.3"])
+    assert clip.num_policies == 1 and clip.clip_coef == 0.3
+    adaptive, _ = parse_args(["--local", "--algo", "adaptive_kl"])
+    assert adaptive.d_targ == 0.01
+
+
+@pytest.mark.parametrize("argv, named", [
+    (["--gamma", "1.5"], "--gamma"),
+    (["--algo", "ppo"], "--algo"),
+    (["--num-envs", "0"], "--num-envs"),
+    (["--algo", "clip", "--num-policies", "4"], "--num-policies"),
+    (["--minibatches", "7"], "--minibatches"),
+    (["--learn-from", "seat1"], "--learn-from"),
+    (["--kl-direction", "sideways"], "--kl-direction"),
+    (["--run-id", "a/b"], "--run-id"),
+    (["--total-steps", "100"], "--total-steps"),
+    (["--lr", "-1"], "--lr"),
+    (["--horizon", "many"], "--horizon"),
+])
+def test_bad_flags_are_refused_with_a_message_naming_them(argv, named, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        parse_args(["--local"] + argv)
+    assert exit_info.value.code == 2
+    assert named in capsys.readouterr().err
+
+
+def test_rewards_are_mixed_by_alpha_and_both_seats_can_be_learnt():
+    config = TrainConfig(**preset("clip"), num_envs=2, horizon=64, total_steps=500, minibatches=4,
+                         learn_from="both").validate()
+    learner = Learner(config, 120, 8)
+    collector = RolloutCollector(SumoAntVectorEnv(2), horizon=64, learn_from="both", total_steps=500,
+                                 shaping_fraction=0.15)
+    collector.reset(seed=0)
+    batch, stats = collector.collect(learner, 0, torch.Generator().manual_seed(0))
+    assert batch.obs.shape == (64, 4, 120) and batch.old_mean.shape == (1, 64, 4, 8)
+    alpha = np.array([shaping_alpha(t * 2, 500, 0.15) for t in range(64)])[:, None]
+    np.testing.assert_allclose(batch.rewards, alpha * batch.shaping_rewards + (1 - alpha) * batch.main_rewards)
+    assert alpha[0, 0] == 1.0 and alpha[-1, 0] == 0.0
+    # the seats of one game are two streams, and they see each other's side of the same game
+    assert not np.array_equal(batch.obs[:, 0], batch.obs[:, 1])
+    np.testing.assert_array_equal(batch.obs[:, 0, 107:114], batch.obs[:, 1, 0:7])
+
+
+def test_short_seeded_run_saves_snapshots_that_load_and_act(tmp_path):
+    config = tiny_config(tmp_path)
+    trainer = Trainer(config)
+    trainer.run()
+    store = LeagueStore(str(tmp_path))
+    assert store.runs() == [config.run_id]
+    assert [s.step for s in store.snapshots(config.run_id)] == [1024, 2048]
+    policy = store.load_policy(config.run_id)
+    assert policy.step == 2048 and policy.algo == "pc" and policy.metadata["config"]["seed"] == 3
+    assert policy.cascade.num_policies == 8
+    for k, (a, b) in enumerate(zip(policy.cascade.state_dict().values(), trainer.learner.cascade.state_dict().values())):
+        assert torch.equal(a, b)
+    env = sumo_ant_v0.parallel_env(max_cycles=50)
+    observations, _ = env.reset(seed=0)
+    generator = torch.Generator().manual_seed(0)
+    while env.agents:
+        actions = {"ant_0": policy.act(observations["ant_0"]),
+                   "ant_1": policy.act(observations["ant_1"], deterministic=False, policy_index=7, generator=generator)}
+        assert actions["ant_0"].shape == (8,) and np.all(np.isfinite(actions["ant_0"]))
+        observations, *_ = env.step(actions)
+    batch_actions = policy.act(np.zeros((5, 120)))
+    assert batch_actions.shape == (5, 8)
+    with pytest.raises(ValueError, match="policy_index"):
+        policy.act(np.zeros(120), policy_index=8)
+
+
+def test_seeded_runs_are_reproducible(tmp_path):
+    a = Trainer(tiny_config(tmp_path / "a", total_steps=2 * 512))
+    a.run()
+    b = Trainer(tiny_config(tmp_path / "b", total_steps=2 * 512))
+    b.run()
+    c = Trainer(tiny_config(tmp_path / "c", total_steps=2 * 512, seed=4))
+    c.run()
+    wa, wb, wc = cascade_arrays(a), cascade_arrays(b), cascade_arrays(c)
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    assert not all(torch.equal(wa[k], wc[k]) for k in wa)
+
+
+@pytest.mark.parametrize("algo, first", [("pc", 2), ("adaptive_kl", 1)])
+def test_resume_continues_exactly(tmp_path, algo, first):
+    overrides = dict(preset(algo))
+    straight = Trainer(tiny_config(tmp_path / "straight", **overrides))
+    straight.run()
+    split = Trainer(tiny_config(tmp_path / "split", **overrides))
+    split.run(stop_after=first)
+    del split
+    resumed = Trainer(tiny_config(tmp_path / "split", resume=True, **overrides))
+    assert resumed.updates == first
+    resumed.run()
+    assert resumed.steps == straight.steps == 4 * 512
+    ws, wr = cascade_arrays(straight), cascade_arrays(resumed)
+    assert all(torch.equal(ws[k], wr[k]) for k in ws)
+    assert np.array_equal(straight.learner.normaliser.mean, resumed.learner.normaliser.mean)
+    assert straight.learner.beta == resumed.learner.beta
+    a, b = LeagueStore(str(tmp_path / "straight")), LeagueStore(str(tmp_path / "split"))
+    arrays_a, _ = a.load_snapshot(straight.config.run_id)
+    arrays_b, _ = b.load_snapshot(straight.config.run_id)
+    assert all(np.array_equal(arrays_a[k], arrays_b[k]) for k in arrays_a)
+
+
+def test_runs_are_never_overwritten_and_resume_checks_settings(tmp_path):
+    Trainer(tiny_config(tmp_path, total_steps=512)).run()
+    with pytest.raises(FileExistsError, match="--resume"):
+        Trainer(tiny_config(tmp_path, total_steps=512))
+    with pytest.raises(ValueError, match="gamma"):
+        Trainer(tiny_config(tmp_path, total_steps=1024, resume=True, gamma=0.9))
+    with pytest.raises(FileNotFoundError, match="other-run"):
+        Trainer(tiny_config(tmp_path, run_id="other-run", resume=True))
+    more = Trainer(tiny_config(tmp_path, total_steps=1024, resume=True))  # a longer budget is fine
+    more.run()
+    assert more.steps == 1024
+
+
+def test_command_line_trains_and_writes_tensorboard(tmp_path):
+    league = tmp_path / "league"
+    command = [sys.executable, os.path.join(ROOT, "selfplay", "train.py"), "--local", "--algo", "clip",
+               "--num-envs", "2", "--horizon", "128", "--minibatches", "2", "--epochs", "1",
+               "--total-steps", "512", "--save-every", "1", "--league", str(league), "--run-id", "cli-run"]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    assert "snapshot" in done.stdout and "steps/s" in done.stdout and "win" in done.stdout
+    assert [s.step for s in LeagueStore(str(league)).snapshots("cli-run")] == [256, 512]
+    assert glob.glob(str(league / "cli-run" / "tensorboard" / "events.out.tfevents.*"))
+    again = subprocess.run(command, capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert again.returncode == 2 and "already exists" in again.stderr
+    refused = subprocess.run(command[:3] + ["--gamma", "3"], capture_output=True, text=True, timeout=300)
+    assert refused.returncode == 2 and "--gamma" in refused.stderr
