@@ -25,7 +25,7 @@ from envs.game import ACTION_SIZE, OBS_SIZE
 from envs.vector import SumoAntVectorEnv
 from selfplay.config import TrainConfig, preset
 from selfplay.learner import Batch, Learner
-from selfplay.rollout import RolloutCollector
+from selfplay.rollout import ActingModel, RolloutCollector
 
 
 def synthetic_batch(learner: Learner, samples: int, streams: int, rng: np.random.Generator) -> tuple[Batch, float]:
@@ -33,7 +33,7 @@ def synthetic_batch(learner: Learner, samples: int, streams: int, rng: np.random
     steps = samples // streams
     obs = rng.normal(size=(steps, streams, OBS_SIZE)).astype(np.float32)
     begin = time.perf_counter()
-    old_mean, old_log_std = learner.all_distributions(obs.reshape(-1, OBS_SIZE))
+    old_mean, old_log_std = ActingModel(learner.cascade, learner.normaliser).all_distributions(obs.reshape(-1, OBS_SIZE))
     seconds = time.perf_counter() - begin
     batch = Batch(
         obs=obs, actions=rng.normal(size=(steps, streams, ACTION_SIZE)).astype(np.float32),
@@ -53,7 +53,7 @@ def time_update(algo: str, samples: int) -> float:
     learner = Learner(config, OBS_SIZE, ACTION_SIZE)
     batch, old_seconds = synthetic_batch(learner, samples, 16, np.random.default_rng(0))
     begin = time.perf_counter()
-    learner.update(batch, torch.Generator().manual_seed(0))
+    learner.update(batch)
     return old_seconds + time.perf_counter() - begin
 
 
@@ -74,7 +74,7 @@ def trainer_sampling_rate(steps: int) -> float:
                                  total_steps=config.total_steps, shaping_fraction=0.15)
     collector.reset(seed=0)
     begin = time.perf_counter()
-    collector.collect(learner, 0, torch.Generator().manual_seed(0))
+    collector.collect(ActingModel(learner.cascade, learner.normaliser), 0, torch.Generator().manual_seed(0))
     return steps * 16 / (time.perf_counter() - begin)
 
 

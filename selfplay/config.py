@@ -100,6 +100,14 @@ class TrainConfig:
     quiet: bool = False
     """Print no progress lines (TensorBoard still gets the metrics)."""
 
+    # --- distributed (Ray) ---
+    num_workers: int = 2
+    """Ray rollout actors sharing the num_envs games (without --local)."""
+    overlap: bool = False
+    """Ray: collect the next batch with the previous weights while the learner updates."""
+    learner_gpus: float = 0.0
+    """Ray: GPUs for the learner actor (0: it runs on a CPU)."""
+
     def __post_init__(self):
         if not self.run_id:
             self.run_id = f"{self.algo}-seed{self.seed}"
@@ -134,6 +142,10 @@ class TrainConfig:
                 bad(name, "must be >= 1")
         if self.torch_threads < 0:
             bad("torch_threads", "must be >= 0")
+        if not 1 <= self.num_workers <= self.num_envs:
+            bad("num_workers", f"must be between 1 and --num-envs ({self.num_envs})")
+        if not self.learner_gpus >= 0:
+            bad("learner_gpus", "must be >= 0")
         if self.algo != "pc" and self.num_policies != 1:
             bad("num_policies", f"must be 1 for {self.algo} (only pc has a cascade)")
         for name in ("beta", "lr", "adam_eps", "max_grad_norm", "clip_coef", "d_targ", "obs_clip"):

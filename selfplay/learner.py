@@ -29,6 +29,7 @@ import torch
 from selfplay.config import TrainConfig
 from selfplay.networks import Cascade, RunningNormaliser
 from selfplay.pc import CascadeKL, cascade_kl_terms, gaussian_kl, penalty_from_terms
+from selfplay.policy import load_model_into, model_arrays, model_metadata
 
 LOG_2PI = math.log(2.0 * math.pi)
 
@@ -96,9 +97,11 @@ class Batch:
 class Learner:
     """Updates a cascade (or a single PPO policy) from batches of experience."""
 
-    def __init__(self, config: TrainConfig, obs_size: int, action_size: int):
+    def __init__(self, config: TrainConfig, obs_size: int, action_size: int, device: str = "cpu"):
+        """Networks initialised from torch's global generator (seed it first); minibatches from ``config.seed``."""
         self.config = config
-        self.cascade = Cascade(config.num_policies, obs_size, action_size, config.hidden)
+        self.device = torch.device(device)
+        self.cascade = Cascade(config.num_policies, obs_size, action_size, config.hidden).to(self.device)
         self.normaliser = RunningNormaliser(obs_size, clip=config.obs_clip)
         self.optimisers = [
             torch.optim.Adam(policy.parameters(), lr=self.learning_rate(k), eps=config.adam_eps)
@@ -106,6 +109,8 @@ class Learner:
         ]
         self.beta = float(config.beta)
         """The KL coefficient in force (adaptive_kl changes it after each update)."""
+        self.generator = torch.Generator().manual_seed(config.seed)
+        """Random stream of the minibatch order."""
 
     def learning_rate(self, index: int) -> float:
         """Adam step size of policy k = index + 1: omega^(1-k) * lr."""
@@ -141,26 +146,28 @@ class Learner:
                     entropy=entropy, kl=terms, clip_fraction=clip_fraction)
 
     # --- the update -----------------------------------------------------------------------
-    def update(self, batch: Batch, generator: torch.Generator) -> dict:
+    def update(self, batch: Batch) -> dict:
         """Epochs of minibatch steps on ``batch``; then adaptive beta and the normaliser. Returns metrics."""
         c = self.config
+        generator = self.generator
         advantages, returns = compute_gae(batch.rewards, batch.values, batch.dones, batch.last_values,
                                           gamma=c.gamma, lam=c.gae_lambda)
         n = batch.num_samples
         obs_size = batch.obs.shape[-1]
-        obs = self.normaliser.normalise(torch.as_tensor(batch.obs.reshape(n, obs_size), dtype=torch.float32))
-        actions = torch.as_tensor(batch.actions.reshape(n, -1), dtype=torch.float32)
-        old_log_probs = torch.as_tensor(batch.log_probs.reshape(n), dtype=torch.float32)
-        adv = torch.as_tensor(advantages.reshape(n), dtype=torch.float32)
-        ret = torch.as_tensor(returns.reshape(n), dtype=torch.float32)
-        old_mean = torch.as_tensor(batch.old_mean.reshape(batch.old_mean.shape[0], n, -1), dtype=torch.float32)
-        old_log_std = torch.as_tensor(batch.old_log_std, dtype=torch.float32)
+        tensor = lambda a: torch.as_tensor(a, dtype=torch.float32).to(self.device)  # noqa: E731
+        obs = self.normaliser.normalise(tensor(batch.obs.reshape(n, obs_size)))
+        actions = tensor(batch.actions.reshape(n, -1))
+        old_log_probs = tensor(batch.log_probs.reshape(n))
+        adv = tensor(advantages.reshape(n))
+        ret = tensor(returns.reshape(n))
+        old_mean = tensor(batch.old_mean.reshape(batch.old_mean.shape[0], n, -1))
+        old_log_std = tensor(batch.old_log_std)
         size = n // c.minibatches
         sums: dict[str, float] = {}
         kl_sums = None
         steps = 0
         for _ in range(c.epochs):
-            order = torch.randperm(n, generator=generator)
+            order = torch.randperm(n, generator=generator).to(self.device)
             for start in range(0, size * c.minibatches, size):
                 index = order[start:start + size]
                 terms = self.loss_terms(obs[index], actions[index], old_log_probs[index], adv[index], ret[index],
@@ -177,7 +184,7 @@ class Learner:
                 kl = torch.stack([terms["kl"].self_kl, terms["kl"].to_deeper, terms["kl"].to_shallower]).detach()
                 kl_sums = kl if kl_sums is None else kl_sums + kl
         metrics = {name: total / steps for name, total in sums.items()}
-        kl_means = (kl_sums / steps).numpy()
+        kl_means = (kl_sums / steps).cpu().numpy()
         metrics["kl_self"] = kl_means[0]
         metrics["kl_to_deeper"] = kl_means[1]
         metrics["kl_to_shallower"] = kl_means[2]
@@ -206,35 +213,40 @@ class Learner:
             self.beta /= 2.0
         return kl
 
-    # --- acting -----------------------------------------------------------------------------
-    @torch.no_grad()
-    def all_distributions(self, raw_obs: np.ndarray):
-        """Every cascade level's mean (N, B, A) and log-std (N, 1, A) on raw observations (B, obs)."""
-        obs = self.normaliser.normalise(torch.as_tensor(raw_obs, dtype=torch.float32))
-        mean, log_std, _ = self.cascade(obs)
-        return mean.numpy(), log_std.numpy()
+    def weights(self) -> dict[str, np.ndarray]:
+        """The policy as arrays (cascade and normaliser), for the rollout workers and snapshots."""
+        return model_arrays(self.cascade, self.normaliser)
+
+    def model_metadata(self) -> dict:
+        return model_metadata(self.cascade)
 
     # --- saving -----------------------------------------------------------------------------
-    def optimiser_state(self) -> tuple[dict[str, np.ndarray], list]:
-        """Adam moments as named arrays, and the parameter groups (JSON-able)."""
-        arrays, groups = {}, []
+    def training_state(self) -> tuple[dict[str, np.ndarray], dict]:
+        """Arrays and JSON metadata that let ``load_training_state`` continue this learner exactly."""
+        arrays = self.weights()
+        groups = []
         for k, optimiser in enumerate(self.optimisers):
             state = optimiser.state_dict()
             for pid, entries in state["state"].items():
                 for key, value in entries.items():
-                    arrays[f"optim/{k}/{pid}/{key}"] = torch.as_tensor(value).numpy().copy()
+                    arrays[f"optim/{k}/{pid}/{key}"] = torch.as_tensor(value).cpu().numpy().copy()
             groups.append(state["param_groups"])
-        return arrays, groups
+        arrays["learner/generator"] = self.generator.get_state().numpy()
+        return arrays, {"optimiser_groups": groups, "beta": self.beta}
 
-    def load_optimiser_state(self, arrays: dict[str, np.ndarray], groups: list) -> None:
+    def load_training_state(self, arrays: dict[str, np.ndarray], metadata: dict) -> None:
+        load_model_into(self.cascade, self.normaliser, arrays)
         for k, optimiser in enumerate(self.optimisers):
             state: dict = {}
             prefix = f"optim/{k}/"
             for name, value in arrays.items():
                 if name.startswith(prefix):
                     pid, key = name[len(prefix):].split("/")
-                    state.setdefault(int(pid), {})[key] = torch.from_numpy(np.array(value))
-            optimiser.load_state_dict({"state": state, "param_groups": groups[k]})
+                    tensor = torch.from_numpy(np.array(value))
+                    state.setdefault(int(pid), {})[key] = tensor if key == "step" else tensor.to(self.device)
+            optimiser.load_state_dict({"state": state, "param_groups": metadata["optimiser_groups"][k]})
+        self.beta = float(metadata["beta"])
+        self.generator.set_state(torch.from_numpy(np.array(arrays["learner/generator"])))
 
 
 def explained_variance(predicted: np.ndarray, target: np.ndarray) -> float:

@@ -25,14 +25,20 @@ def model_metadata(cascade: Cascade) -> dict:
             "action_size": cascade.action_size, "hidden": cascade.hidden}
 
 
+def load_model_into(cascade: Cascade, normaliser: RunningNormaliser, arrays: dict[str, np.ndarray]) -> None:
+    """Copy ``model_arrays`` output into an existing cascade and normaliser of the same shape."""
+    params = {name[len("cascade/"):]: torch.from_numpy(np.array(v)) for name, v in arrays.items()
+              if name.startswith("cascade/")}
+    cascade.load_state_dict(params, strict=True)
+    normaliser.load_state_dict({name[len("normaliser/"):]: v for name, v in arrays.items()
+                                if name.startswith("normaliser/")})
+
+
 def load_model(arrays: dict[str, np.ndarray], metadata: dict) -> tuple[Cascade, RunningNormaliser]:
     """A cascade and normaliser rebuilt from ``model_arrays`` output and ``model_metadata``."""
     cascade = Cascade(metadata["num_policies"], metadata["obs_size"], metadata["action_size"], metadata["hidden"])
-    params = {name[len("cascade/"):]: torch.from_numpy(v) for name, v in arrays.items() if name.startswith("cascade/")}
-    cascade.load_state_dict(params, strict=True)
     normaliser = RunningNormaliser(metadata["obs_size"])
-    normaliser.load_state_dict({name[len("normaliser/"):]: v for name, v in arrays.items()
-                                if name.startswith("normaliser/")})
+    load_model_into(cascade, normaliser, arrays)
     return cascade, normaliser
 
 

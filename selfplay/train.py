@@ -32,9 +32,9 @@ def progress_line(report, config: TrainConfig) -> str:
         f"update {report.update_seconds:.1f}s)  alpha {g['alpha']:.2f}  "
         f"games {g['games']}: win {g['win_rate']:.2f} draw {g['draw_rate']:.2f} loss {g['loss_rate']:.2f} "
         f"len {g['episode_length']:.0f}\n"
-        f"    loss {m['loss']:.3g}  pg {m['policy_loss']:.3g}  kl_pen {m['kl_penalty']:.3g}  "
-        f"vf {m['value_loss']:.3g}  ent {m['entropy']:.3g}  beta {m['beta']:.3g}  "
-        f"KL self {format_levels(m['kl_self'])}"
+        f"  loss {m['loss']:.3g}  pg {m['policy_loss']:.3g}  kl_pen {m['kl_penalty']:.3g}  "
+        f"vf {m['value_loss']:.3g}  ent {m['entropy']:.3g}  beta {m['beta']:.3g}\n"
+        f"  KL self {format_levels(m['kl_self'])}"
     )
     if config.num_policies > 1:
         line += f"  to_deeper {format_levels(m['kl_to_deeper'])}  to_shallower {format_levels(m['kl_to_shallower'])}"
@@ -47,7 +47,7 @@ def train_local(config: TrainConfig, console: Console | None = None) -> None:
 
     from selfplay.trainer import Trainer, default_logdir, report_scalars
 
-    console = console or Console()
+    console = console or Console(soft_wrap=True)
     trainer = Trainer(config)
     logdir = default_logdir(config, trainer.store)
     writer = SummaryWriter(logdir, purge_step=trainer.steps or None)
@@ -68,7 +68,7 @@ def train_local(config: TrainConfig, console: Console | None = None) -> None:
             if not config.quiet:
                 progress.console.print(progress_line(report, config))
                 if snapshot_path:
-                    progress.console.print(f"    snapshot: {snapshot_path}")
+                    progress.console.print(f"  snapshot: {snapshot_path}")
 
         trainer.run(on_update=on_update)
     writer.close()

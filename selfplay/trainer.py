@@ -1,9 +1,12 @@
-"""Single-process self-play training: collect, update, log, snapshot, resume.
+"""Self-play training: collect, update, log, snapshot, resume.
 
-``Trainer`` ties the pieces together in one process: a ``SumoAntVectorEnv`` of ``num_envs`` games,
-a ``RolloutCollector`` that plays both seats with the current policy, a ``Learner`` that updates
-it, and a ``LeagueStore`` that receives a snapshot every ``save_every`` updates and at the end,
-with the full training state beside it so that ``resume`` continues the run exactly.
+``Trainer`` runs the loop of one run: the sampler collects a batch with the current weights, the
+learner updates, and the ``LeagueStore`` receives a snapshot every ``save_every`` updates and at
+the end, with the full training state beside it so that ``resume`` continues the run exactly.
+
+The sampler and the learner are either plain objects in this process (``LocalSampler`` around one
+``RolloutWorker`` holding every game, and ``Learner``), or their Ray counterparts of
+``selfplay.distributed`` with the same methods: the loop is the same code.
 """
 
 from __future__ import annotations
@@ -17,15 +20,14 @@ import numpy as np
 import torch
 
 from envs.game import ACTION_SIZE, OBS_SIZE
-from envs.vector import SumoAntVectorEnv
 from league.store import CheckpointError, LeagueStore
 from selfplay.config import TrainConfig
-from selfplay.learner import Learner
-from selfplay.policy import load_model, model_arrays, model_metadata
-from selfplay.rollout import RolloutCollector
+from selfplay.learner import Batch, Learner
+from selfplay.rollout import EpisodeStats, RolloutWorker
 
 # Fields that may differ when a run is resumed; every other field must match the stored run.
-RESUMABLE_CHANGES = ("total_steps", "resume", "quiet", "logdir", "torch_threads", "league", "s3_endpoint")
+RESUMABLE_CHANGES = ("total_steps", "resume", "quiet", "logdir", "torch_threads", "league", "s3_endpoint",
+                     "num_workers", "overlap", "learner_gpus")
 
 
 @dataclasses.dataclass
@@ -38,12 +40,47 @@ class UpdateReport:
     update_seconds: float
     games: dict
     learner: dict
+    notes: list[str] = dataclasses.field(default_factory=list)
+    """Events worth a line in the log (a worker restarted, a fragment collected again)."""
+
+
+class LocalSampler:
+    """Collects batches in this process with one worker that holds every game of the run."""
+
+    def __init__(self, config: TrainConfig):
+        self.worker = RolloutWorker(config, worker_index=0, first_game=0, num_games=config.num_envs)
+        self.notes: list[str] = []
+
+    def collect(self, weights: dict[str, np.ndarray], start_step: int) -> tuple[Batch, EpisodeStats]:
+        return self.worker.collect(weights, start_step)
+
+    def get_state(self) -> list[tuple[dict, dict]]:
+        return [self.worker.get_state()]
+
+    def set_state(self, states: list[tuple[dict, dict]]) -> None:
+        if len(states) != 1:
+            raise CheckpointError(f"training state holds {len(states)} workers' games; a local run has one worker")
+        self.worker.set_state(*states[0])
+
+    def close(self) -> None:
+        pass
+
+
+def split_games(num_envs: int, num_workers: int) -> list[tuple[int, int]]:
+    """(first game, number of games) of each worker, as even as possible."""
+    base, extra = divmod(num_envs, num_workers)
+    shares, first = [], 0
+    for w in range(num_workers):
+        count = base + (1 if w < extra else 0)
+        shares.append((first, count))
+        first += count
+    return shares
 
 
 class Trainer:
-    """Self-play training of one run, in this process."""
+    """Self-play training of one run."""
 
-    def __init__(self, config: TrainConfig, store: LeagueStore | None = None):
+    def __init__(self, config: TrainConfig, store: LeagueStore | None = None, *, sampler=None, learner=None):
         self.config = config.validate()
         self.store = store if store is not None else LeagueStore(config.league, config.s3_endpoint)
         if config.torch_threads:
@@ -58,23 +95,18 @@ class Trainer:
                 "pass --resume to continue it, or choose another --run-id"
             )
         torch.manual_seed(config.seed)  # network initialisation
-        self.env = SumoAntVectorEnv(config.num_envs, max_cycles=config.max_cycles, draw_reward=config.draw_reward)
-        self.learner = Learner(config, OBS_SIZE, ACTION_SIZE)
-        self.generator = torch.Generator().manual_seed(config.seed)
-        """Random stream of actions and minibatch order."""
-        self.collector = RolloutCollector(self.env, horizon=config.horizon, learn_from=config.learn_from,
-                                          total_steps=config.total_steps, shaping_fraction=config.shaping_fraction)
+        self.learner = learner if learner is not None else Learner(config, OBS_SIZE, ACTION_SIZE)
+        self.sampler = sampler if sampler is not None else LocalSampler(config)
         self.steps = 0
         self.updates = 0
         if config.resume:
             self._load_training_state()
         else:
-            self.collector.reset(seed=config.seed)
             self.store.write_run_config(config.run_id, config.to_dict())
 
     def _check_resumable(self, stored: dict) -> None:
         mine = self.config.to_dict()
-        changed = [k for k in mine if k not in RESUMABLE_CHANGES and stored.get(k) != mine[k]]
+        changed = [k for k in mine if k not in RESUMABLE_CHANGES and k in stored and stored[k] != mine[k]]
         if changed:
             detail = ", ".join(f"{k}: stored {stored.get(k)!r}, asked {mine[k]!r}" for k in changed)
             raise ValueError(f"--resume: the run {self.config.run_id!r} was made with other settings ({detail})")
@@ -82,80 +114,74 @@ class Trainer:
     # --- the loop --------------------------------------------------------------------------
     def train_one_update(self) -> UpdateReport:
         begin = time.perf_counter()
-        batch, stats = self.collector.collect(self.learner, self.steps, self.generator)
+        batch, stats = self.sampler.collect(self.learner.weights(), self.steps)
         collected = time.perf_counter()
-        metrics = self.learner.update(batch, self.generator)
+        metrics = self.learner.update(batch)
         done = time.perf_counter()
         self.steps += self.config.batch_steps
         self.updates += 1
-        return UpdateReport(self.updates, self.steps, collected - begin, done - collected, stats.summary(), metrics)
+        notes, self.sampler.notes = list(self.sampler.notes), []
+        return UpdateReport(self.updates, self.steps, collected - begin, done - collected, stats.summary(), metrics,
+                            notes)
 
-    def run(self, stop_after: int | None = None, on_update=None) -> None:
-        """Train until ``total_steps`` (or ``stop_after`` more updates), saving as configured.
+    def run(self, stop_after: int | None = None, on_update=None, should_stop=None) -> None:
+        """Train until ``total_steps`` (or ``stop_after`` more updates, or ``should_stop()``), saving as configured.
 
-        ``on_update(report, snapshot_path)`` is called after each update (path None when none was saved).
+        ``on_update(report, snapshot_path)`` is called after each update (path None when none was
+        saved). Stopping early always saves the training state, so ``resume`` continues from there.
         """
         c = self.config
         target = c.num_updates if stop_after is None else min(c.num_updates, self.updates + stop_after)
         while self.updates < target:
             report = self.train_one_update()
+            stopping = self.updates == target or (should_stop is not None and should_stop())
             path = None
             if self.updates % c.save_every == 0 or self.updates == c.num_updates:
                 path = self.save()
-            elif self.updates == target:
+            elif stopping:
                 self.save_training_state()  # stopped early: keep what --resume needs
             if on_update is not None:
                 on_update(report, path)
+            if stopping:
+                break
 
     # --- saving ----------------------------------------------------------------------------
     def snapshot_metadata(self) -> dict:
-        return dict(model_metadata(self.learner.cascade), algo=self.config.algo, config=self.config.to_dict(),
+        return dict(self.learner.model_metadata(), algo=self.config.algo, config=self.config.to_dict(),
                     step=self.steps, updates=self.updates,
                     saved_at=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"))
 
     def save(self) -> str:
         """A snapshot at the current step, and the training state beside it."""
-        path = self.store.save_snapshot(self.config.run_id, self.steps,
-                                        model_arrays(self.learner.cascade, self.learner.normaliser),
+        path = self.store.save_snapshot(self.config.run_id, self.steps, self.learner.weights(),
                                         self.snapshot_metadata())
         self.save_training_state()
         return path
 
     def save_training_state(self) -> str:
-        arrays = model_arrays(self.learner.cascade, self.learner.normaliser)
-        optimiser_arrays, groups = self.learner.optimiser_state()
-        arrays.update(optimiser_arrays)
-        arrays["rng/torch"] = self.generator.get_state().numpy()
-        collector = self.collector.get_state()
-        env = collector["env"]
-        arrays["env/physics"] = env["games"]["physics"]
-        arrays["env/steps"] = env["games"]["steps"]
-        arrays["env/xy"] = env["games"]["xy"]
-        arrays["env/obs"] = env["obs"]
-        arrays["collector/main_return"] = collector["main_return"]
-        arrays["collector/shaping_return"] = collector["shaping_return"]
-        metadata = dict(self.snapshot_metadata(), beta=self.learner.beta, optimiser_groups=groups,
-                        env_rngs=env["rngs"])
+        arrays, learner_meta = self.learner.training_state()
+        workers = []
+        for w, (worker_arrays, worker_meta) in enumerate(self.sampler.get_state()):
+            arrays.update({f"worker/{w}/{name}": value for name, value in worker_arrays.items()})
+            workers.append(worker_meta)
+        metadata = dict(self.snapshot_metadata(), learner=learner_meta, workers=workers)
         return self.store.save_training_state(self.config.run_id, arrays, metadata)
 
     def _load_training_state(self) -> None:
         arrays, metadata = self.store.load_training_state(self.config.run_id)
-        cascade, normaliser = load_model(arrays, metadata)
-        if cascade.num_policies != self.learner.cascade.num_policies:
+        if metadata["num_policies"] != self.config.num_policies:
             raise CheckpointError("training state holds another cascade than the configuration asks for")
-        self.learner.cascade.load_state_dict(cascade.state_dict())
-        self.learner.normaliser.load_state_dict(normaliser.state_dict())
-        self.learner.load_optimiser_state(arrays, metadata["optimiser_groups"])
-        self.learner.beta = float(metadata["beta"])
-        self.generator.set_state(torch.from_numpy(arrays["rng/torch"]))
-        self.collector.set_state({
-            "env": {"games": {"physics": arrays["env/physics"], "steps": arrays["env/steps"], "xy": arrays["env/xy"]},
-                    "rngs": metadata["env_rngs"], "obs": arrays["env/obs"]},
-            "main_return": arrays["collector/main_return"],
-            "shaping_return": arrays["collector/shaping_return"],
-        })
+        self.learner.load_training_state(arrays, metadata["learner"])
+        states = []
+        for w, worker_meta in enumerate(metadata["workers"]):
+            prefix = f"worker/{w}/"
+            states.append(({n[len(prefix):]: v for n, v in arrays.items() if n.startswith(prefix)}, worker_meta))
+        self.sampler.set_state(states)
         self.steps = int(metadata["step"])
         self.updates = int(metadata["updates"])
+
+    def close(self) -> None:
+        self.sampler.close()
 
 
 def default_logdir(config: TrainConfig, store: LeagueStore) -> str:

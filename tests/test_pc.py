@@ -11,6 +11,7 @@ from envs.game import ACTION_SIZE, OBS_SIZE
 from selfplay.config import TrainConfig, preset
 from selfplay.learner import Batch, Learner, gaussian_entropy, gaussian_log_prob
 from selfplay.networks import Cascade
+from selfplay.rollout import ActingModel
 from selfplay.pc import cascade_kl_penalty, cascade_kl_terms, gaussian_kl
 
 
@@ -144,7 +145,7 @@ def random_batch(seed=0, steps=64, streams=4, num_policies=1, learner=None):
     rng = np.random.default_rng(seed)
     obs = rng.normal(size=(steps, streams, OBS_SIZE)).astype(np.float32)
     if learner is not None:
-        old_mean, old_log_std = learner.all_distributions(obs.reshape(-1, OBS_SIZE))
+        old_mean, old_log_std = ActingModel(learner.cascade, learner.normaliser).all_distributions(obs.reshape(-1, OBS_SIZE))
         old_mean = old_mean.reshape(num_policies, steps, streams, ACTION_SIZE)
     actions = rng.normal(size=(steps, streams, ACTION_SIZE)).astype(np.float32)
     return Batch(
@@ -161,7 +162,7 @@ def updated_parameters(config):
     torch.manual_seed(0)
     learner = Learner(config, OBS_SIZE, ACTION_SIZE)
     batch = random_batch(learner=learner, num_policies=config.num_policies)
-    learner.update(batch, torch.Generator().manual_seed(0))
+    learner.update(batch)
     return [p.detach().clone() for p in learner.cascade.visible.parameters()], learner
 
 
@@ -185,7 +186,7 @@ def test_history_flows_one_level_deeper_per_update():
     for update in range(1, 4):
         batch = random_batch(seed=update, learner=learner, num_policies=8)
         old = batch.old_mean.copy()
-        metrics = learner.update(batch, torch.Generator().manual_seed(update))
+        metrics = learner.update(batch)
         assert np.array_equal(batch.old_mean, old)  # the old distributions stay fixed during an update
         moved = [any(not torch.equal(a, b) for a, b in zip(policy.parameters(), initial[k]))
                  for k, policy in enumerate(learner.cascade.policies)]

@@ -14,7 +14,7 @@ from envs.vector import SumoAntVectorEnv
 from league.store import LeagueStore
 from selfplay.config import TrainConfig, parse_args, preset
 from selfplay.learner import Learner
-from selfplay.rollout import RolloutCollector, shaping_alpha
+from selfplay.rollout import ActingModel, RolloutCollector, shaping_alpha
 from selfplay.trainer import Trainer
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -74,7 +74,8 @@ def test_rewards_are_mixed_by_alpha_and_both_seats_can_be_learnt():
     collector = RolloutCollector(SumoAntVectorEnv(2), horizon=64, learn_from="both", total_steps=500,
                                  shaping_fraction=0.15)
     collector.reset(seed=0)
-    batch, stats = collector.collect(learner, 0, torch.Generator().manual_seed(0))
+    batch, stats = collector.collect(ActingModel(learner.cascade, learner.normaliser), 0,
+                                     torch.Generator().manual_seed(0))
     assert batch.obs.shape == (64, 4, 120) and batch.old_mean.shape == (1, 64, 4, 8)
     alpha = np.array([shaping_alpha(t * 2, 500, 0.15) for t in range(64)])[:, None]
     np.testing.assert_allclose(batch.rewards, alpha * batch.shaping_rewards + (1 - alpha) * batch.main_rewards)
