@@ -189,6 +189,7 @@ class Learner:
         metrics["kl_to_deeper"] = kl_means[1]
         metrics["kl_to_shallower"] = kl_means[2]
         metrics["beta"] = self.beta
+        metrics["samples"] = n
         if c.algo == "adaptive_kl":
             metrics["kl_after_update"] = self.adapt_beta(obs, old_mean[:1], old_log_std[:1])
         metrics["explained_variance"] = explained_variance(batch.values.reshape(n), returns.reshape(n))

@@ -11,7 +11,13 @@ each update and written to TensorBoard; snapshots go to the league store (``--le
 
 from __future__ import annotations
 
+import os
+import signal
 import sys
+
+# Run as a script (``python selfplay/train.py``, also from a Ray job's working directory): import the
+# project next to this file, not an installed copy.
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
@@ -41,14 +47,36 @@ def progress_line(report, config: TrainConfig) -> str:
     return line
 
 
-def train_local(config: TrainConfig, console: Console | None = None) -> None:
-    """Run ``config`` in this process, with progress on the console and in TensorBoard."""
+class StopRequest:
+    """Set by SIGTERM or SIGINT: the trainer saves after the update under way and exits cleanly.
+
+    A second signal stops at once (the default behaviour comes back).
+    """
+
+    def __init__(self):
+        self.requested = False
+
+    def __call__(self, signum, frame):
+        self.requested = True
+        print(f"\n{signal.Signals(signum).name}: saving after this update, then stopping "
+              "(send it again to stop at once)", file=sys.stderr, flush=True)
+        signal.signal(signum, signal.SIG_DFL)
+
+    def install(self) -> None:
+        signal.signal(signal.SIGTERM, self)
+        signal.signal(signal.SIGINT, self)
+
+
+def train(config: TrainConfig, backend: str = "local", console: Console | None = None) -> None:
+    """Run ``config`` (in this process, or on Ray), with progress on the console and in TensorBoard."""
     from torch.utils.tensorboard import SummaryWriter
 
     from selfplay.trainer import Trainer, default_logdir, report_scalars
 
     console = console or Console(soft_wrap=True)
-    trainer = Trainer(config)
+    trainer = Trainer(config, backend=backend)
+    stop = StopRequest()
+    stop.install()
     logdir = default_logdir(config, trainer.store)
     writer = SummaryWriter(logdir, purge_step=trainer.steps or None)
     where = f"{config.league}/{config.run_id}"
@@ -65,13 +93,19 @@ def train_local(config: TrainConfig, console: Console | None = None) -> None:
                 writer.add_scalar(tag, value, report.steps)
             writer.flush()
             progress.update(task, completed=report.steps)
+            for note in report.notes:
+                progress.console.print(f"[yellow]  note: {note}[/]")
             if not config.quiet:
                 progress.console.print(progress_line(report, config))
                 if snapshot_path:
                     progress.console.print(f"  snapshot: {snapshot_path}")
 
-        trainer.run(on_update=on_update)
+        trainer.run(on_update=on_update, should_stop=lambda: stop.requested)
     writer.close()
+    trainer.close()
+    if stop.requested:
+        console.print(f"stopped at step {trainer.steps:,}; training state saved: continue with "
+                      f"--run-id {config.run_id} --resume")
     snapshots = trainer.store.snapshots(config.run_id)
     console.print(f"done: {trainer.steps:,} steps; {len(snapshots)} snapshots of run {config.run_id} in "
                   f"{trainer.store.uri} (latest: {snapshots[-1].path if snapshots else 'none'})")
@@ -79,12 +113,14 @@ def train_local(config: TrainConfig, console: Console | None = None) -> None:
 
 def main(argv=None) -> int:
     config, args = parse_args(argv)
-    if not args.local:
-        print("distributed training on Ray is not available yet: pass --local to train in this process",
-              file=sys.stderr)
-        return 2
+    backend = "local" if args.local else "ray"
+    if backend == "ray":
+        import ray
+
+        # Joins the cluster of RAY_ADDRESS (set by `ray job submit`), else starts Ray on this machine.
+        ray.init(log_to_driver=False)
     try:
-        train_local(config)
+        train(config, backend)
     except (FileExistsError, FileNotFoundError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2

@@ -51,15 +51,21 @@ class LocalSampler:
         self.worker = RolloutWorker(config, worker_index=0, first_game=0, num_games=config.num_envs)
         self.notes: list[str] = []
 
-    def collect(self, weights: dict[str, np.ndarray], start_step: int) -> tuple[Batch, EpisodeStats]:
-        return self.worker.collect(weights, start_step)
+    def submit(self, learner: Learner, start_step: int) -> tuple[Batch, EpisodeStats]:
+        """Collect at once (one process has nothing to overlap); ``gather`` hands the result over."""
+        return self.worker.collect(learner.weights(), start_step)
+
+    def gather(self, pending: tuple[Batch, EpisodeStats]) -> tuple[Batch, EpisodeStats]:
+        return pending
 
     def get_state(self) -> list[tuple[dict, dict]]:
         return [self.worker.get_state()]
 
     def set_state(self, states: list[tuple[dict, dict]]) -> None:
         if len(states) != 1:
-            raise CheckpointError(f"training state holds {len(states)} workers' games; a local run has one worker")
+            self.notes.append(f"the saved state holds {len(states)} workers' games and a local run has one "
+                              "worker: it starts new games")
+            return
         self.worker.set_state(*states[0])
 
     def close(self) -> None:
@@ -80,7 +86,10 @@ def split_games(num_envs: int, num_workers: int) -> list[tuple[int, int]]:
 class Trainer:
     """Self-play training of one run."""
 
-    def __init__(self, config: TrainConfig, store: LeagueStore | None = None, *, sampler=None, learner=None):
+    def __init__(self, config: TrainConfig, store: LeagueStore | None = None, *, backend: str = "local"):
+        """``backend``: "local" (everything in this process) or "ray" (actors on the Ray cluster joined)."""
+        if backend not in ("local", "ray"):
+            raise ValueError(f"backend must be 'local' or 'ray', got {backend!r}")
         self.config = config.validate()
         self.store = store if store is not None else LeagueStore(config.league, config.s3_endpoint)
         if config.torch_threads:
@@ -94,11 +103,21 @@ class Trainer:
                 f"run {config.run_id!r} already exists in the league {config.league!r}: "
                 "pass --resume to continue it, or choose another --run-id"
             )
-        torch.manual_seed(config.seed)  # network initialisation
-        self.learner = learner if learner is not None else Learner(config, OBS_SIZE, ACTION_SIZE)
-        self.sampler = sampler if sampler is not None else LocalSampler(config)
+        if config.overlap and backend == "local":
+            raise ValueError("--overlap needs Ray: one process cannot collect while it updates (drop --local)")
+        if backend == "ray":
+            from selfplay.distributed import RayLearner, RaySampler
+
+            self.learner = RayLearner(config)
+            self.sampler = RaySampler(config)
+        else:
+            torch.manual_seed(config.seed)  # network initialisation
+            self.learner = Learner(config, OBS_SIZE, ACTION_SIZE)
+            self.sampler = LocalSampler(config)
         self.steps = 0
         self.updates = 0
+        self._pending = None
+        """With ``overlap``: the collection under way for the next update."""
         if config.resume:
             self._load_training_state()
         else:
@@ -113,9 +132,19 @@ class Trainer:
 
     # --- the loop --------------------------------------------------------------------------
     def train_one_update(self) -> UpdateReport:
+        """Collect a batch (or take the one collected during the last update) and update on it.
+
+        With ``overlap``, the next batch is started with the current weights before the update, so
+        it is one update behind the learner; the update's ratio uses the logged behaviour
+        distribution, so it stays a valid PPO update.
+        """
         begin = time.perf_counter()
-        batch, stats = self.sampler.collect(self.learner.weights(), self.steps)
+        pending = self._pending if self._pending is not None else self.sampler.submit(self.learner, self.steps)
+        self._pending = None
+        batch, stats = self.sampler.gather(pending)
         collected = time.perf_counter()
+        if self.config.overlap and self.updates + 1 < self.config.num_updates:
+            self._pending = self.sampler.submit(self.learner, self.steps + self.config.batch_steps)
         metrics = self.learner.update(batch)
         done = time.perf_counter()
         self.steps += self.config.batch_steps
@@ -161,7 +190,10 @@ class Trainer:
     def save_training_state(self) -> str:
         arrays, learner_meta = self.learner.training_state()
         workers = []
-        for w, (worker_arrays, worker_meta) in enumerate(self.sampler.get_state()):
+        # With a collection under way the games are ahead of the learner: they are not saved, and a
+        # resumed run starts new games (everything else continues exactly).
+        worker_states = [] if self._pending is not None else self.sampler.get_state()
+        for w, (worker_arrays, worker_meta) in enumerate(worker_states):
             arrays.update({f"worker/{w}/{name}": value for name, value in worker_arrays.items()})
             workers.append(worker_meta)
         metadata = dict(self.snapshot_metadata(), learner=learner_meta, workers=workers)
@@ -176,11 +208,14 @@ class Trainer:
         for w, worker_meta in enumerate(metadata["workers"]):
             prefix = f"worker/{w}/"
             states.append(({n[len(prefix):]: v for n, v in arrays.items() if n.startswith(prefix)}, worker_meta))
-        self.sampler.set_state(states)
+        if states:
+            self.sampler.set_state(states)
         self.steps = int(metadata["step"])
         self.updates = int(metadata["updates"])
 
     def close(self) -> None:
+        """Stop the workers (a collection still under way is dropped)."""
+        self._pending = None
         self.sampler.close()
 
 

@@ -1,17 +1,15 @@
 """The checkpoint store: the Arrow file format, its refusals, local and S3 filesystems."""
 
 import os
-import socket
 import subprocess
 import sys
-import time
-import urllib.request
 
 import numpy as np
 import pyarrow as pa
 import pytest
 
 from league.store import CheckpointError, LeagueStore, decode_arrays, encode_arrays
+from servers import free_port, wait_for_http
 
 ARRAYS = {
     "weights": np.arange(12, dtype=np.float32).reshape(3, 4),
@@ -116,12 +114,6 @@ def test_file_uri_and_atomic_writes(tmp_path):
     assert leftovers == []
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def s3_server():
     """moto's S3-compatible server on 127.0.0.1, started and stopped by this test."""
@@ -130,15 +122,7 @@ def s3_server():
     process = subprocess.Popen([moto, "-H", "127.0.0.1", "-p", str(port)],
                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        deadline = time.monotonic() + 30
-        while True:
-            try:
-                urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=1)
-                break
-            except OSError:
-                if time.monotonic() > deadline or process.poll() is not None:
-                    raise RuntimeError("moto_server did not start")
-                time.sleep(0.2)
+        wait_for_http(f"http://127.0.0.1:{port}/", process, 30, "moto_server")
         env = {"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing", "AWS_DEFAULT_REGION": "us-east-1"}
         old = {k: os.environ.get(k) for k in env}
         os.environ.update(env)

@@ -172,3 +172,9 @@ def test_command_line_trains_and_writes_tensorboard(tmp_path):
     assert again.returncode == 2 and "already exists" in again.stderr
     refused = subprocess.run(command[:3] + ["--gamma", "3"], capture_output=True, text=True, timeout=300)
     assert refused.returncode == 2 and "--gamma" in refused.stderr
+
+
+def test_overlap_needs_ray(tmp_path):
+    with pytest.raises(ValueError, match="--overlap needs Ray"):
+        Trainer(tiny_config(tmp_path, overlap=True))
+    assert not LeagueStore(str(tmp_path)).runs()  # refused before anything was written

@@ -1,0 +1,201 @@
+"""Self-play on a real local Ray: workers and learner as actors, ray job submit, faults survived.
+
+A Ray head is started by this module on 127.0.0.1 (``ray start --head --block``, token
+authentication with a token made here) and stopped by its own process id at the end.
+"""
+
+import os
+import secrets
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+import pytest
+import ray
+import torch
+
+from league.store import LeagueStore
+from selfplay.config import TrainConfig, preset
+from selfplay.distributed import RayLearner, RaySampler
+from selfplay.rollout import concatenate
+from selfplay.trainer import Trainer
+from servers import free_port, wait_for_http
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+BIN = os.path.dirname(sys.executable)
+SMALL = dict(num_envs=4, num_workers=2, horizon=128, minibatches=4, epochs=2, save_every=1, quiet=True)
+
+
+@pytest.fixture(scope="module")
+def head():
+    """A Ray head on 127.0.0.1, started and stopped (by its process id) by this module."""
+    port, dashboard = free_port(), free_port()
+    temp_dir = tempfile.mkdtemp(prefix="ray", dir="/tmp")
+    env = dict(os.environ, RAY_AUTH_TOKEN=secrets.token_hex(32), PATH=BIN + os.pathsep + os.environ["PATH"])
+    env.pop("RAY_ADDRESS", None)
+    process = subprocess.Popen(
+        [os.path.join(BIN, "ray"), "start", "--head", "--block", "--node-ip-address", "127.0.0.1",
+         "--port", str(port), "--dashboard-host", "127.0.0.1", "--dashboard-port", str(dashboard),
+         "--num-cpus", "4", "--temp-dir", temp_dir, "--disable-usage-stats"],
+        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        wait_for_http(f"http://127.0.0.1:{dashboard}/api/version", process, 120, "the Ray head")
+        yield {"address": f"127.0.0.1:{port}", "dashboard": f"http://127.0.0.1:{dashboard}", "env": env}
+    finally:
+        process.send_signal(signal.SIGTERM)
+        try:
+            process.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            process.kill()
+        shutil.rmtree(temp_dir, ignore_errors=True)
+
+
+@pytest.fixture
+def connected(head):
+    """This test process as a Ray driver on the head."""
+    token = os.environ.get("RAY_AUTH_TOKEN")
+    os.environ["RAY_AUTH_TOKEN"] = head["env"]["RAY_AUTH_TOKEN"]
+    ray.init(address=head["address"], log_to_driver=False, _node_ip_address="127.0.0.1")
+    try:
+        yield head
+    finally:
+        ray.shutdown()
+        if token is None:
+            os.environ.pop("RAY_AUTH_TOKEN", None)
+        else:
+            os.environ["RAY_AUTH_TOKEN"] = token
+
+
+def small_config(tmp_path, **overrides) -> TrainConfig:
+    values = dict(preset("pc"), **SMALL, total_steps=3 * 4 * 128, league=str(tmp_path / "league"), seed=5)
+    values.update(overrides)
+    return TrainConfig(**values).validate()
+
+
+def train_on_ray(config):
+    """Train ``config`` with Ray actors; the report of each update."""
+    trainer = Trainer(config, backend="ray")
+    reports = []
+    try:
+        trainer.run(on_update=lambda report, path: reports.append(report))
+    finally:
+        trainer.close()
+    return reports
+
+
+def test_ray_run_trains_saves_and_samples_exactly_the_batch_asked(connected, tmp_path):
+    config = small_config(tmp_path, learn_from="both")
+    reports = train_on_ray(config)
+    assert [r.learner["samples"] for r in reports] == [4 * 128 * 2] * 3
+    store = LeagueStore(config.league)
+    assert [s.step for s in store.snapshots(config.run_id)] == [512, 1024, 1536]
+    policy = store.load_policy(config.run_id)
+    assert policy.act(np.zeros(120)).shape == (8,)
+
+
+def test_overlapped_collection_trains_on_whole_batches(connected, tmp_path):
+    config = small_config(tmp_path, overlap=True, total_steps=4 * 512)
+    reports = train_on_ray(config)
+    assert [r.learner["samples"] for r in reports] == [512] * 4
+    assert [s.step for s in LeagueStore(config.league).snapshots(config.run_id)] == [512, 1024, 1536, 2048]
+    assert all(np.isfinite(r.learner["loss"]) for r in reports)
+
+
+def test_one_ray_worker_reproduces_the_local_run(connected, tmp_path):
+    threads = torch.get_num_threads()
+    local = Trainer(small_config(tmp_path / "local", num_workers=1, torch_threads=1))
+    local.run()
+    torch.set_num_threads(threads)
+    distributed = Trainer(small_config(tmp_path / "ray", num_workers=1, torch_threads=1), backend="ray")
+    try:
+        distributed.run()
+    finally:
+        distributed.close()
+    a = LeagueStore(str(tmp_path / "local" / "league")).load_snapshot("pc-seed5")[0]
+    b = LeagueStore(str(tmp_path / "ray" / "league")).load_snapshot("pc-seed5")[0]
+    assert all(np.array_equal(a[k], b[k]) for k in a)
+
+
+def test_a_killed_worker_is_restarted_and_its_fragment_collected_again(connected, tmp_path):
+    config = small_config(tmp_path, horizon=4000, total_steps=4 * 4000)
+    torch.manual_seed(0)
+    sampler, learner = RaySampler(config), RayLearner(config)
+    try:
+        pids = sampler.process_ids()
+        pending = sampler.submit(learner, 0)
+        time.sleep(1.0)  # the workers are now playing
+        os.kill(pids[0], signal.SIGKILL)
+        batch_refs, stats = sampler.gather(pending)
+        assert any("rollout worker 0 died" in note for note in sampler.notes)
+        batch = concatenate(ray.get(batch_refs))
+        assert batch.obs.shape == (4000, 4, 120) and batch.num_samples == 4 * 4000
+        assert np.all(np.abs(batch.obs).sum(axis=-1) > 0)  # no hole where the lost fragment was
+        assert sampler.process_ids()[0] != pids[0]
+        metrics = learner.update(batch_refs)
+        assert metrics["samples"] == 4 * 4000
+    finally:
+        sampler.close()
+
+
+def driver(head, tmp_path, *flags, **kwargs):
+    env = dict(head["env"], RAY_ADDRESS=head["address"])
+    command = [sys.executable, os.path.join(ROOT, "selfplay", "train.py"), "--num-envs", "4", "--num-workers", "2",
+               "--horizon", "128", "--minibatches", "4", "--epochs", "1", "--save-every", "1",
+               "--league", str(tmp_path / "league"), "--run-id", "ray-run", *flags]
+    return subprocess.Popen(command, env=env, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True, **kwargs)
+
+
+def wait_for(path, process, timeout=180):
+    deadline = time.monotonic() + timeout
+    while not os.path.exists(path):
+        if process.poll() is not None:
+            raise AssertionError(f"the driver exited early:\n{process.stdout.read()}")
+        if time.monotonic() > deadline:
+            raise AssertionError(f"{path} did not appear")
+        time.sleep(0.2)
+
+
+def test_killed_driver_resumes_and_sigterm_saves_cleanly(head, tmp_path):
+    state = tmp_path / "league" / "ray-run" / "training-state.arrow"
+    first = driver(head, tmp_path, "--total-steps", str(40 * 512))
+    wait_for(state, first)
+    first.send_signal(signal.SIGKILL)
+    first.wait(timeout=60)
+    saved = LeagueStore(str(tmp_path / "league")).load_training_state("ray-run")[1]["step"]
+    assert saved >= 512
+    # Resumed, then stopped by SIGTERM: it saves and exits cleanly.
+    second = driver(head, tmp_path, "--total-steps", str(40 * 512), "--resume")
+    deadline = time.monotonic() + 180
+    store = LeagueStore(str(tmp_path / "league"))
+    while store.load_training_state("ray-run")[1]["step"] <= saved:
+        assert second.poll() is None and time.monotonic() < deadline
+        time.sleep(0.2)
+    second.send_signal(signal.SIGTERM)
+    out, _ = second.communicate(timeout=180)
+    assert second.returncode == 0, out
+    assert "resumed at step" in out and "training state saved" in out
+    stopped = store.load_training_state("ray-run")[1]["step"]
+    assert saved < stopped < 40 * 512
+    # And a last resume runs to the end of a shorter budget already passed: nothing more to do.
+    third = driver(head, tmp_path, "--total-steps", str(stopped + 512), "--resume")
+    out, _ = third.communicate(timeout=300)
+    assert third.returncode == 0, out
+    steps = [s.step for s in store.snapshots("ray-run")]
+    assert steps[-1] == stopped + 512 and steps == sorted(set(steps))
+
+
+def test_ray_job_submit_end_to_end(head, tmp_path):
+    league = tmp_path / "league"
+    command = [os.path.join(BIN, "ray"), "job", "submit", "--address", head["dashboard"], "--working-dir", ROOT,
+               "--", "python", "selfplay/train.py", "--num-envs", "4", "--num-workers", "2", "--horizon", "128",
+               "--minibatches", "4", "--epochs", "1", "--total-steps", "1024", "--league", str(league),
+               "--run-id", "job-run"]
+    done = subprocess.run(command, env=head["env"], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "succeeded" in (done.stdout + done.stderr).lower()
+    assert [s.step for s in LeagueStore(str(league)).snapshots("job-run")] == [1024]
