@@ -113,8 +113,10 @@ class LearnerActor:
     """A ``Learner`` in its own process; the driver calls its methods by name."""
 
     def __init__(self, config: TrainConfig):
-        # The learner asks Ray for no CPU (it works while the workers wait, and the reverse) and uses them all.
-        set_torch_threads(config, os.cpu_count() or 1)
+        # The learner asks Ray for no CPU: in the synchronous loop it works while the workers wait, and
+        # uses every core; with --overlap it leaves the workers theirs (on a shared machine).
+        cores = os.cpu_count() or 1
+        set_torch_threads(config, max(1, cores - config.num_workers) if config.overlap else cores)
         torch.manual_seed(config.seed)  # the same initial networks as a local run
         device = "cuda" if config.learner_gpus > 0 and torch.cuda.is_available() else "cpu"
         self.learner = Learner(config, OBS_SIZE, ACTION_SIZE, device=device)

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 
 import numpy as np
 import torch
@@ -149,6 +150,7 @@ class Learner:
     def update(self, batch: Batch) -> dict:
         """Epochs of minibatch steps on ``batch``; then adaptive beta and the normaliser. Returns metrics."""
         c = self.config
+        begin = time.perf_counter()
         generator = self.generator
         advantages, returns = compute_gae(batch.rewards, batch.values, batch.dones, batch.last_values,
                                           gamma=c.gamma, lam=c.gae_lambda)
@@ -194,6 +196,7 @@ class Learner:
             metrics["kl_after_update"] = self.adapt_beta(obs, old_mean[:1], old_log_std[:1])
         metrics["explained_variance"] = explained_variance(batch.values.reshape(n), returns.reshape(n))
         self.normaliser.update(batch.obs.reshape(n, obs_size))
+        metrics["update_seconds"] = time.perf_counter() - begin
         return metrics
 
     def adapt_beta(self, obs, old_mean, old_log_std) -> float:

@@ -15,6 +15,7 @@ of an update is the concatenation of the workers' fragments (``concatenate``).
 from __future__ import annotations
 
 import dataclasses
+import time
 
 import numpy as np
 import torch
@@ -57,10 +58,13 @@ class EpisodeStats:
     total_shaping_return: float = 0.0
     alpha: float = 0.0
     """Shaping weight at the last step of the collection."""
+    seconds: float = 0.0
+    """Wall time of the collection inside the worker (the slowest worker's, once merged)."""
 
     def merge(self, other: "EpisodeStats") -> "EpisodeStats":
         summed = {f.name: getattr(self, f.name) + getattr(other, f.name) for f in dataclasses.fields(self)}
         summed["alpha"] = other.alpha
+        summed["seconds"] = max(self.seconds, other.seconds)
         return EpisodeStats(**summed)
 
     def summary(self) -> dict[str, float]:
@@ -148,6 +152,7 @@ class RolloutCollector:
         """``horizon`` control steps of every game, from env step ``start_step`` of the run."""
         if self.obs is None:
             raise RuntimeError("call reset(seed) before collect()")
+        begin = time.perf_counter()
         env, seats, T = self.env, self.seats, self.horizon
         M, S = env.num_games, len(self.seats)
         obs_size, action_size = self.obs.shape[-1], env.single_action_space.shape[0]
@@ -197,6 +202,7 @@ class RolloutCollector:
             dones=flat(done_buf), last_values=last_value.reshape(M, 2)[:, seats].reshape(M * S),
             old_mean=old_mean.reshape(old_mean.shape[0], T, M * S, action_size), old_log_std=old_log_std,
         )
+        stats.seconds = time.perf_counter() - begin
         return batch, stats
 
     def get_state(self) -> dict:

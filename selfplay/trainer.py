@@ -40,6 +40,8 @@ class UpdateReport:
     update_seconds: float
     games: dict
     learner: dict
+    worker_seconds: float = 0.0
+    """Time the slowest worker spent collecting, measured inside it (the rest of collect_seconds is transport)."""
     notes: list[str] = dataclasses.field(default_factory=list)
     """Events worth a line in the log (a worker restarted, a fragment collected again)."""
 
@@ -151,7 +153,7 @@ class Trainer:
         self.updates += 1
         notes, self.sampler.notes = list(self.sampler.notes), []
         return UpdateReport(self.updates, self.steps, collected - begin, done - collected, stats.summary(), metrics,
-                            notes)
+                            stats.seconds, notes)
 
     def run(self, stop_after: int | None = None, on_update=None, should_stop=None) -> None:
         """Train until ``total_steps`` (or ``stop_after`` more updates, or ``should_stop()``), saving as configured.

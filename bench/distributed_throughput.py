@@ -1,0 +1,135 @@
+"""Environment steps per second through Ray, against one worker alone and the bare batched env.
+
+Prints, from one run on this machine (all on the same cores):
+- the batched environment's bare rate (``SumoAntVectorEnv`` of one worker's share of the games,
+  random actions, in this process);
+- one ``RolloutWorker`` alone, in this process (the policy acting, both seats);
+- ``--num-workers`` Ray workers collecting together (``RaySampler``), and their speed-up over one;
+- the whole training loop through Ray (sampling plus updates), synchronous, with Ray's share of an
+  iteration: the time that is neither physics nor learning, i.e. the driver's wall time minus
+  what the workers and the learner measured inside themselves (transfers, scheduling);
+- the same loop with ``--overlap``: an iteration's time against the sampling time alone.
+
+Goals: 2 workers >= 1.8 x one worker; Ray's share < 5 %; with --overlap an iteration <= 1.1 x
+the sampling time alone.
+
+    python bench/distributed_throughput.py [--num-envs 16] [--num-workers 2] [--horizon 512] [--updates 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+import time
+
+import numpy as np
+import ray
+import torch
+
+from envs.vector import SumoAntVectorEnv
+from selfplay.config import TrainConfig, preset
+from selfplay.distributed import RayLearner, RaySampler
+from selfplay.learner import Learner
+from selfplay.rollout import RolloutWorker
+from selfplay.trainer import Trainer
+
+
+def bare_rate(num_games: int, steps: int) -> float:
+    env = SumoAntVectorEnv(num_games)
+    env.reset(seed=0)
+    actions = np.random.default_rng(0).normal(size=(64, num_games, 2, 8))
+    begin = time.perf_counter()
+    for t in range(steps):
+        env.step(actions[t % 64])
+    return steps * num_games / (time.perf_counter() - begin)
+
+
+def one_worker_rate(config: TrainConfig, num_games: int) -> float:
+    torch.set_num_threads(1)
+    worker = RolloutWorker(config, 0, 0, num_games)
+    weights = Learner(config, 120, 8).weights()
+    worker.collect(weights, 0)  # warm-up
+    begin = time.perf_counter()
+    worker.collect(weights, 0)
+    return config.horizon * num_games / (time.perf_counter() - begin)
+
+
+def ray_workers_rate(config: TrainConfig, rounds: int) -> float:
+    sampler, learner = RaySampler(config), RayLearner(config)
+    try:
+        sampler.gather(sampler.submit(learner, 0))  # warm-up: actors started, weights shipped
+        times = []
+        for _ in range(rounds):
+            begin = time.perf_counter()
+            sampler.gather(sampler.submit(learner, 0))
+            times.append(time.perf_counter() - begin)
+    finally:
+        sampler.close()
+        ray.kill(learner.actor)
+    return config.batch_steps / statistics.median(times)
+
+
+def training_loop(config: TrainConfig) -> list:
+    with tempfile.TemporaryDirectory() as league:
+        trainer = Trainer(TrainConfig(**dict(config.to_dict(), league=league)), backend="ray")
+        reports = []
+        try:
+            trainer.run(on_update=lambda report, path: reports.append((report, time.perf_counter())))
+        finally:
+            trainer.close()
+    return reports
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--algo", default="pc", help="algorithm of the training loop")
+    parser.add_argument("--num-envs", type=int, default=16)
+    parser.add_argument("--num-workers", type=int, default=2)
+    parser.add_argument("--horizon", type=int, default=512, help="control steps per game per update")
+    parser.add_argument("--updates", type=int, default=4, help="updates of each training loop (the first is warm-up)")
+    args = parser.parse_args()
+    if args.updates < 2:
+        parser.error(f"--updates must be >= 2 (the first is a warm-up), got {args.updates}")
+    config = TrainConfig(**preset(args.algo), num_envs=args.num_envs, num_workers=args.num_workers,
+                         horizon=args.horizon, total_steps=args.updates * args.num_envs * args.horizon,
+                         save_every=10**9, quiet=True).validate()
+    share = args.num_envs // args.num_workers
+    ray.init(num_cpus=args.num_workers, include_dashboard=False, log_to_driver=False)
+    bare = bare_rate(share, args.horizon)
+    single = one_worker_rate(config, share)
+    together = ray_workers_rate(config, rounds=2)
+    sync = training_loop(config)
+    overlap = training_loop(TrainConfig(**dict(config.to_dict(), overlap=True)))
+    bare_after = bare_rate(share, args.horizon)
+    bare = (bare + bare_after) / 2
+    ray.shutdown()
+
+    steady = [r for r, _ in sync[1:]]
+    wall = sum(r.collect_seconds + r.update_seconds for r in steady)
+    inside = sum(r.worker_seconds + r.learner["update_seconds"] for r in steady)
+    sync_rate = config.batch_steps * len(steady) / wall
+    sampling_alone = config.batch_steps / together
+    ends = [t for _, t in overlap]
+    overlap_iteration = statistics.median(np.diff(ends))
+    print(f"{args.num_envs} games, {args.num_workers} workers ({share} games each), horizon {args.horizon}, "
+          f"{args.algo} ({config.num_policies} policies), {config.batch_steps:,} steps per update")
+    print(f"{'':44} {'steps/s':>9} {'/ bare':>8} {'/ bare x workers':>17}")
+    rows = [
+        ("batched env, bare (one core)", bare),
+        ("one worker alone (policy acting)", single),
+        (f"{args.num_workers} workers through Ray", together),
+        ("training loop through Ray (sync)", sync_rate),
+        ("training loop through Ray (--overlap)", config.batch_steps / overlap_iteration),
+    ]
+    for name, rate in rows:
+        print(f"{name:44} {rate:9.0f} {rate / bare:8.3f} {rate / (bare * args.num_workers):17.3f}")
+    print(f"{args.num_workers} workers / one worker:            {together / single:6.2f}   (goal >= 1.8)")
+    print(f"Ray's share of a sync iteration:          {(wall - inside) / wall:6.1%}   (goal < 5 %)"
+          f"   [wall {wall / len(steady):.2f} s, inside workers + learner {inside / len(steady):.2f} s]")
+    print(f"--overlap iteration / sampling alone:     {overlap_iteration / sampling_alone:6.2f}   (goal <= 1.1)"
+          f"   [{overlap_iteration:.2f} s vs {sampling_alone:.2f} s]")
+
+
+if __name__ == "__main__":
+    main()
