@@ -124,6 +124,12 @@ def main(argv=None) -> int:
     except (FileExistsError, FileNotFoundError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
+    except Exception as error:  # the learner actor or the cluster died: say how to continue
+        if backend == "ray" and type(error).__module__.startswith("ray"):
+            print(f"error: Ray failed ({type(error).__name__}: {error}); the run can continue from its last saved "
+                  f"state with --run-id {config.run_id} --resume", file=sys.stderr)
+            return 1
+        raise
     return 0
 
 
