@@ -217,20 +217,27 @@ class SumoAntGames:
             )
         return actions
 
-    def step(self, actions) -> StepResult:
+    def step(self, actions, active: np.ndarray | None = None) -> StepResult:
         """One control step (FRAME_SKIP MuJoCo steps) of every game; ``actions`` is (M, 2, 8).
 
-        Games that have ended must be reset by the caller before they are stepped again.
+        ``active`` (M,) bool, optional: only those games move (the others' entries in the result
+        repeat their last state and mean nothing). Games that have ended must be reset by the
+        caller before they are stepped again.
         """
         actions = self.check_actions(actions)
         model = self.model
         xy_before = self._xy.copy()
-        for game, data in enumerate(self.datas):
+        playing = range(self.num_games) if active is None else np.flatnonzero(active)
+        for game in playing:
+            data = self.datas[game]
             data.ctrl[:] = actions[game].reshape(-1)
             mujoco.mj_step(model, data, nstep=scene.FRAME_SKIP)
             mujoco.mj_rnePostConstraint(model, data)
             self._read(game)
-        self.steps += 1
+        if active is None:
+            self.steps += 1
+        else:
+            self.steps[active] += 1
         qpos = self._state[:, :_QVEL_AT]
         xy = qpos[:, self._torso_xy]
         self._xy[:] = xy

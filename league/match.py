@@ -1,0 +1,142 @@
+"""Players and matches: one player against another for a number of games, with the paper's test rules.
+
+A match plays ``games`` games at once (one ``envs.game.SumoAntGames`` batch, one forward pass for
+all games of a side), the player in seat 0 of the even games and seat 1 of the odd ones, each game
+ending at a win, a loss or the draw at ``max_steps`` (the paper's tests: 5000). The player scores
+1 for a win, 0.5 for a draw, 0 for a loss. Game g starts from ``game_seed(seed, g)``, so every
+match of a tournament starts from the same positions, and a match is reproducible wherever it
+runs (in this process or as a Ray task).
+
+A player is a snapshot (``PlayerSpec(run, step, policy_index)``) or a reference opponent:
+``random`` (uniform actions in [-1, 1], seeded) or ``still`` (zero actions: it never walks off the
+mat by itself, so it has to be pushed).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import torch
+
+from envs.game import ACTION_SIZE, GameConfig, Outcome, SumoAntGames
+from league.store import LeagueStore
+
+REFERENCE_PLAYERS = ("random", "still")
+
+
+@dataclasses.dataclass(frozen=True)
+class PlayerSpec:
+    """Who plays: a run's snapshot at ``step`` (policy ``policy_index`` of its cascade), or a reference."""
+
+    run: str
+    step: int = -1
+    policy_index: int = 0
+
+    @property
+    def is_reference(self) -> bool:
+        return self.run in REFERENCE_PLAYERS
+
+    @property
+    def label(self) -> str:
+        if self.is_reference:
+            return self.run
+        hidden = f"/pi{self.policy_index + 1}" if self.policy_index else ""
+        return f"{self.run}@{self.step}{hidden}"
+
+
+class SnapshotPlayer:
+    """A stored policy: the mean action, or a sample when ``stochastic``."""
+
+    def __init__(self, policy, policy_index: int = 0, stochastic: bool = False):
+        if not 0 <= policy_index < policy.cascade.num_policies:
+            raise ValueError(f"--policy-index {policy_index} is out of range: the snapshot's cascade has "
+                             f"{policy.cascade.num_policies} policies (0 is the visible one)")
+        self.policy, self.policy_index, self.stochastic = policy, policy_index, stochastic
+
+    def act(self, obs: np.ndarray, generator: torch.Generator) -> np.ndarray:
+        return self.policy.act(obs, deterministic=not self.stochastic, policy_index=self.policy_index,
+                               generator=generator)
+
+
+class RandomPlayer:
+    """Uniform random actions in [-1, 1], from the match's generator."""
+
+    def act(self, obs: np.ndarray, generator: torch.Generator) -> np.ndarray:
+        return (torch.rand((obs.shape[0], ACTION_SIZE), generator=generator) * 2.0 - 1.0).numpy()
+
+
+class StillPlayer:
+    """Zero actions: the ant stands where it landed."""
+
+    def act(self, obs: np.ndarray, generator: torch.Generator) -> np.ndarray:
+        return np.zeros((obs.shape[0], ACTION_SIZE))
+
+
+def load_player(store: LeagueStore | None, spec: PlayerSpec, stochastic: bool = False):
+    if spec.run == "random":
+        return RandomPlayer()
+    if spec.run == "still":
+        return StillPlayer()
+    if store is None:
+        raise ValueError(f"player {spec.label} is a snapshot: a store is needed to load it")
+    return SnapshotPlayer(store.load_policy(spec.run, spec.step), spec.policy_index, stochastic)
+
+
+def game_seed(seed: int, game: int) -> np.random.SeedSequence:
+    return np.random.SeedSequence([seed, game])
+
+
+@dataclasses.dataclass
+class MatchResult:
+    """A match from the player's side."""
+
+    player: PlayerSpec
+    opponent: PlayerSpec
+    games: int
+    wins: int
+    draws: int
+    losses: int
+    steps: int
+    """Control steps played over all games."""
+    seed: int
+    max_steps: int
+
+    @property
+    def score(self) -> float:
+        return (self.wins + 0.5 * self.draws) / self.games
+
+
+def play_match(player, opponent, *, games: int = 30, max_steps: int = 5000, seed: int = 0,
+               player_spec: PlayerSpec | None = None, opponent_spec: PlayerSpec | None = None,
+               on_game_end=None) -> MatchResult:
+    """``games`` games of ``player`` against ``opponent``, seats alternated; see the module docstring."""
+    if games < 1:
+        raise ValueError(f"--games must be >= 1, got {games}")
+    if max_steps < 1:
+        raise ValueError(f"--max-steps must be >= 1, got {max_steps}")
+    core = SumoAntGames(games, GameConfig(max_cycles=max_steps))
+    obs = np.stack([core.reset_game(g, np.random.default_rng(game_seed(seed, g))) for g in range(games)])
+    player_seat = np.arange(games) % 2
+    active = np.ones(games, dtype=bool)
+    generator = torch.Generator().manual_seed(seed)
+    actions = np.zeros((games, 2, ACTION_SIZE))
+    wins = draws = losses = steps = 0
+    while active.any():
+        idx = np.flatnonzero(active)
+        seat = player_seat[idx]
+        actions[idx, seat] = player.act(obs[idx, seat], generator)
+        actions[idx, 1 - seat] = opponent.act(obs[idx, 1 - seat], generator)
+        result = core.step(actions, active)
+        obs[idx] = result.obs[idx]
+        steps += len(idx)
+        for g in idx[result.terminated[idx]]:
+            outcome = result.outcome[g, player_seat[g]]
+            wins += int(outcome == Outcome.WIN)
+            draws += int(outcome == Outcome.DRAW)
+            losses += int(outcome == Outcome.LOSS)
+            active[g] = False
+            if on_game_end is not None:
+                on_game_end()
+    return MatchResult(player_spec or PlayerSpec("?"), opponent_spec or PlayerSpec("?"), games, wins, draws,
+                       losses, steps, seed, max_steps)

@@ -1,0 +1,130 @@
+"""Ratings of every player over all stored results: a Bradley-Terry fit (``choix``), on the Elo scale.
+
+    python -m league.ratings [--league URI]
+
+Each game of every stored tournament counts: a win as one comparison won, a draw as one won each
+way (half a win each). The strengths are fitted by ``choix.opt_pairwise`` (maximum a posteriori,
+a small L2 prior so that players never beaten or never winning stay finite) and shown as Elo-like
+ratings, 1500 for the mean player and 400 points for odds of 10 to 1. The ratings are printed per
+run against training steps and drawn as a PNG in the league (``<league>/ratings.png``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import io
+import math
+import sys
+
+import choix
+import numpy as np
+import pyarrow as pa
+from rich.console import Console
+from rich.table import Table
+
+from league.store import LeagueStore
+
+ELO_SCALE = 400.0 / math.log(10.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class Rating:
+    run: str
+    step: int
+    policy_index: int
+    rating: float
+    games: int
+
+
+def fit_ratings(results: pa.Table, alpha: float = 0.01) -> list[Rating]:
+    """Bradley-Terry ratings of every player in ``results`` (rows as ``league.tournament`` stores them)."""
+    rows = results.to_pylist()
+    players: dict[tuple, int] = {}
+    games: dict[tuple, int] = {}
+
+    def index(run, step, policy_index) -> int:
+        key = (run, int(step), int(policy_index))
+        return players.setdefault(key, len(players))
+
+    comparisons: list[tuple[int, int]] = []
+    for row in rows:
+        p = index(row["player_run"], row["player_step"], row["player_policy_index"])
+        o = index(row["opponent_run"], row["opponent_step"], row["opponent_policy_index"])
+        comparisons += [(p, o)] * row["wins"] + [(o, p)] * row["losses"] + [(p, o), (o, p)] * row["draws"]
+        for key in ((row["player_run"], row["player_step"], row["player_policy_index"]),
+                    (row["opponent_run"], row["opponent_step"], row["opponent_policy_index"])):
+            games[(key[0], int(key[1]), int(key[2]))] = games.get((key[0], int(key[1]), int(key[2])), 0) + row["games"]
+    if not players:
+        return []
+    strengths = choix.opt_pairwise(len(players), comparisons, alpha=alpha)
+    strengths = strengths - strengths.mean()
+    ratings = [Rating(run, step, pi, 1500.0 + ELO_SCALE * float(strengths[i]), games[(run, step, pi)])
+               for (run, step, pi), i in players.items()]
+    return sorted(ratings, key=lambda r: (r.run, r.policy_index, r.step))
+
+
+def plot_ratings(ratings: list[Rating]) -> bytes:
+    """Rating against training step, one line per run (and hidden policy)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4), dpi=100)
+    series: dict[str, list[Rating]] = {}
+    for r in ratings:
+        label = r.run if r.policy_index == 0 else f"{r.run} pi{r.policy_index + 1}"
+        series.setdefault(label, []).append(r)
+    for label, points in sorted(series.items()):
+        points.sort(key=lambda r: r.step)
+        if points[0].step < 0:  # a reference player: a level line
+            ax.axhline(points[0].rating, linestyle=":", color="grey")
+            ax.annotate(label, (0, points[0].rating), fontsize=8, color="grey")
+        else:
+            ax.plot([r.step for r in points], [r.rating for r in points], "o-", label=label)
+    ax.set_xlabel("training step")
+    ax.set_ylabel("rating (Bradley-Terry, Elo scale)")
+    ax.set_title("ratings over all stored results")
+    if any(p[0].step >= 0 for p in series.values()):
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png")
+    plt.close(fig)
+    return buffer.getvalue()
+
+
+def main(argv=None) -> int:
+    from league.tournament import load_all_results
+
+    parser = argparse.ArgumentParser(prog="python -m league.ratings", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--league", default="runs", help="the store (default: runs)")
+    parser.add_argument("--s3-endpoint", default="", help="S3 endpoint for an S3-compatible server")
+    args = parser.parse_args(argv)
+    try:
+        store = LeagueStore(args.league, args.s3_endpoint)
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    results = load_all_results(store)
+    if results is None or results.num_rows == 0:
+        print(f"error: no tournament results in the league {args.league!r}: run python -m league.tournament first",
+              file=sys.stderr)
+        return 2
+    ratings = fit_ratings(results)
+    table = Table(title=f"ratings from {results.num_rows} matches")
+    for column in ("player", "step", "rating", "games"):
+        table.add_column(column, justify="left" if column == "player" else "right")
+    for r in ratings:
+        name = r.run if r.policy_index == 0 else f"{r.run} (pi{r.policy_index + 1})"
+        table.add_row(name, "-" if r.step < 0 else str(r.step), f"{r.rating:.0f}", str(r.games))
+    Console().print(table)
+    path = f"{store.root}/ratings.png"
+    store.write_bytes(path, plot_ratings(ratings))
+    print(f"plot: {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

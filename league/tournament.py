@@ -1,0 +1,298 @@
+"""Tournaments: a run against its own history, or two runs at equal training stages (figure 5).
+
+    python -m league.tournament --vs-history --run RUN [--at STEP] [--league URI]
+    python -m league.tournament --cross RUN_A RUN_B [--league URI]
+    python -m league.tournament --run RUN --opponent random|still
+
+``--vs-history``: the final snapshot of RUN (or the one at ``--at``) against every earlier snapshot
+(figure 5a). ``--cross``: each snapshot of A against B's snapshot at the same step (figure 5b).
+``--opponent``: every snapshot of RUN against a reference player. ``--policy-index K`` plays
+policy K of the cascade (0 the visible one; the paper's section 4.3.1) for the run under test.
+Every match uses the tournament's seed, so all start from the same positions.
+
+Results go to the league as a Parquet table (``<league>/tournaments/<id>.parquet``: both players,
+games, wins, draws, losses, score, seed), are printed as a table and drawn as a PNG in the style of
+figure 5 (score against the opponent's training step, with a moving average). Matches run in this
+process, or as Ray tasks over the cluster with ``--ray``; the results are the same.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import io
+import sys
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+from rich.console import Console
+from rich.progress import Progress
+from rich.table import Table
+
+from league.match import MatchResult, PlayerSpec, load_player, play_match
+from league.store import CheckpointError, LeagueStore
+
+RESULT_COLUMNS = ("tournament", "kind", "player_run", "player_step", "player_policy_index", "opponent_run",
+                  "opponent_step", "opponent_policy_index", "games", "wins", "draws", "losses", "score",
+                  "seed", "max_steps", "stochastic", "created_at")
+
+
+@dataclasses.dataclass
+class TournamentPlan:
+    """Which matches a tournament plays, and under what rules."""
+
+    tournament_id: str
+    kind: str
+    pairings: list[tuple[PlayerSpec, PlayerSpec]]
+    games: int = 30
+    max_steps: int = 5000
+    seed: int = 0
+    stochastic: bool = False
+
+
+class TournamentError(ValueError):
+    """A tournament that cannot be played as asked (unknown run, empty history, ...)."""
+
+
+def _steps(store: LeagueStore, run: str) -> list[int]:
+    if not store.has_run(run):
+        known = ", ".join(store.runs()) or "none"
+        raise TournamentError(f"unknown run {run!r} in the league {store.uri!r} (runs: {known})")
+    steps = [s.step for s in store.snapshots(run)]
+    if not steps:
+        raise TournamentError(f"run {run!r} has no snapshots yet")
+    return steps
+
+
+def plan_vs_history(store: LeagueStore, run: str, at: int | None = None, policy_index: int = 0, **rules) -> TournamentPlan:
+    steps = _steps(store, run)
+    final = steps[-1] if at is None else at
+    if final not in steps:
+        raise TournamentError(f"run {run!r} has no snapshot at step {final} (it has {steps})")
+    history = [s for s in steps if s < final]
+    if not history:
+        raise TournamentError(f"run {run!r} has no snapshot before step {final}: its history is empty")
+    player = PlayerSpec(run, final, policy_index)
+    pairings = [(player, PlayerSpec(run, s)) for s in history]
+    suffix = f"-pi{policy_index + 1}" if policy_index else ""
+    return TournamentPlan(f"vs-history_{run}_at{final}{suffix}_seed{rules.get('seed', 0)}", "vs_history",
+                          pairings, **rules)
+
+
+def plan_cross(store: LeagueStore, run_a: str, run_b: str, policy_index: int = 0, **rules) -> TournamentPlan:
+    steps_a, steps_b = _steps(store, run_a), set(_steps(store, run_b))
+    common = [s for s in steps_a if s in steps_b]
+    if not common:
+        raise TournamentError(f"runs {run_a!r} and {run_b!r} have no snapshot at the same step")
+    pairings = [(PlayerSpec(run_a, s, policy_index), PlayerSpec(run_b, s)) for s in common]
+    suffix = f"-pi{policy_index + 1}" if policy_index else ""
+    return TournamentPlan(f"cross_{run_a}_vs_{run_b}{suffix}_seed{rules.get('seed', 0)}", "cross", pairings, **rules)
+
+
+def plan_vs_reference(store: LeagueStore, run: str, opponent: str, policy_index: int = 0, **rules) -> TournamentPlan:
+    if opponent not in ("random", "still"):
+        raise TournamentError(f"--opponent must be random or still, got {opponent!r}")
+    pairings = [(PlayerSpec(run, s, policy_index), PlayerSpec(opponent)) for s in _steps(store, run)]
+    suffix = f"-pi{policy_index + 1}" if policy_index else ""
+    return TournamentPlan(f"vs-{opponent}_{run}{suffix}_seed{rules.get('seed', 0)}", f"vs_{opponent}", pairings,
+                          **rules)
+
+
+def run_match(store: LeagueStore, player: PlayerSpec, opponent: PlayerSpec, plan: TournamentPlan,
+              on_game_end=None) -> MatchResult:
+    return play_match(load_player(store, player, plan.stochastic), load_player(store, opponent, plan.stochastic),
+                      games=plan.games, max_steps=plan.max_steps, seed=plan.seed, player_spec=player,
+                      opponent_spec=opponent, on_game_end=on_game_end)
+
+
+def _match_task(store_uri: str, s3_endpoint: str, player: PlayerSpec, opponent: PlayerSpec,
+                plan: TournamentPlan) -> MatchResult:
+    return run_match(LeagueStore(store_uri, s3_endpoint), player, opponent, plan)
+
+
+def play_tournament(store: LeagueStore, plan: TournamentPlan, *, use_ray: bool = False, s3_endpoint: str = "",
+                    progress: bool = True, console: Console | None = None) -> list[MatchResult]:
+    """Every match of ``plan``, in this process or as Ray tasks, with a progress bar."""
+    console = console or Console(stderr=True)
+    results: list[MatchResult] = []
+    with Progress(console=console, disable=not progress) as bar:
+        if use_ray:
+            import ray
+
+            task = ray.remote(num_cpus=1)(_match_task)
+            refs = [task.remote(store.uri, s3_endpoint, a, b, plan) for a, b in plan.pairings]
+            job = bar.add_task(f"{plan.kind}: matches", total=len(refs))
+            order = {ref: i for i, ref in enumerate(refs)}
+            done = [None] * len(refs)
+            pending = list(refs)
+            while pending:
+                ready, pending = ray.wait(pending, num_returns=1)
+                done[order[ready[0]]] = ray.get(ready[0])
+                bar.advance(job)
+            results = done
+        else:
+            job = bar.add_task(f"{plan.kind}: games", total=len(plan.pairings) * plan.games)
+            for a, b in plan.pairings:
+                results.append(run_match(store, a, b, plan, on_game_end=lambda: bar.advance(job)))
+    return results
+
+
+# --- results -----------------------------------------------------------------------------------
+def results_table(plan: TournamentPlan, results: list[MatchResult]) -> pa.Table:
+    created = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    rows = {name: [] for name in RESULT_COLUMNS}
+    for r in results:
+        values = dict(tournament=plan.tournament_id, kind=plan.kind, player_run=r.player.run,
+                      player_step=r.player.step, player_policy_index=r.player.policy_index,
+                      opponent_run=r.opponent.run, opponent_step=r.opponent.step,
+                      opponent_policy_index=r.opponent.policy_index, games=r.games, wins=r.wins, draws=r.draws,
+                      losses=r.losses, score=r.score, seed=r.seed, max_steps=r.max_steps,
+                      stochastic=plan.stochastic, created_at=created)
+        for name in RESULT_COLUMNS:
+            rows[name].append(values[name])
+    return pa.table(rows)
+
+
+def tournament_path(store: LeagueStore, tournament_id: str, ext: str) -> str:
+    return f"{store.root}/tournaments/{tournament_id}.{ext}"
+
+
+def save_results(store: LeagueStore, table: pa.Table) -> str:
+    sink = pa.BufferOutputStream()
+    pq.write_table(table, sink)
+    path = tournament_path(store, table.column("tournament")[0].as_py(), "parquet")
+    store.write_bytes(path, sink.getvalue().to_pybytes())
+    return path
+
+
+def load_all_results(store: LeagueStore) -> pa.Table | None:
+    """Every stored tournament's rows in one table (None when there are none)."""
+    import pyarrow.fs as pafs
+
+    folder = f"{store.root}/tournaments"
+    if not store.exists(folder):
+        return None
+    tables = [pq.read_table(io.BytesIO(store.read_bytes(i.path)))
+              for i in store.fs.get_file_info(pafs.FileSelector(folder)) if i.path.endswith(".parquet")]
+    return pa.concat_tables(tables) if tables else None
+
+
+def print_results(plan: TournamentPlan, results: list[MatchResult], console: Console) -> None:
+    table = Table(title=f"{plan.tournament_id}: {plan.games} games a match, {plan.max_steps}-step limit")
+    for column in ("player", "opponent", "wins", "draws", "losses", "score"):
+        table.add_column(column, justify="right" if column in ("wins", "draws", "losses", "score") else "left")
+    for r in results:
+        table.add_row(r.player.label, r.opponent.label, str(r.wins), str(r.draws), str(r.losses), f"{r.score:.3f}")
+    console.print(table)
+
+
+def moving_average(values: np.ndarray, window: int) -> np.ndarray:
+    window = max(1, min(window, len(values)))
+    padded = np.pad(values, (window // 2, window - 1 - window // 2), mode="edge")
+    return np.convolve(padded, np.ones(window) / window, mode="valid")
+
+
+def plot_results(plan: TournamentPlan, results: list[MatchResult], window: int = 5) -> bytes:
+    """A PNG in the style of figure 5: score against the opponent's training step, and its moving average."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    x = np.array([r.opponent.step if not r.opponent.is_reference else r.player.step for r in results], dtype=float)
+    y = np.array([r.score for r in results])
+    fig, ax = plt.subplots(figsize=(7, 4), dpi=100)
+    ax.plot(x, y, "o", alpha=0.45, label="score of a match")
+    ax.plot(x, moving_average(y, window), "-", linewidth=2, label=f"moving average ({window})")
+    ax.axhline(0.5, color="grey", linewidth=0.8, linestyle="--")
+    ax.set_ylim(-0.05, 1.05)
+    first = results[0]
+    if plan.kind == "vs_history":
+        ax.set_xlabel("training step of the historical opponent")
+        ax.set_title(f"{first.player.label} against its history")
+    elif plan.kind == "cross":
+        ax.set_xlabel("training step (both runs)")
+        ax.set_title(f"{first.player.run} against {first.opponent.run} at equal steps")
+    else:
+        ax.set_xlabel("training step of the snapshot")
+        ax.set_title(f"{first.player.run} against {first.opponent.run}")
+    ax.set_ylabel("score (win 1, draw 0.5, loss 0)")
+    ax.legend(loc="lower left")
+    fig.tight_layout()
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png")
+    plt.close(fig)
+    return buffer.getvalue()
+
+
+def run_tournament(store: LeagueStore, plan: TournamentPlan, *, use_ray=False, s3_endpoint="", progress=True,
+                   console: Console | None = None) -> tuple[list[MatchResult], str, str]:
+    """Play, store the table and the plot; returns the results and both paths."""
+    results = play_tournament(store, plan, use_ray=use_ray, s3_endpoint=s3_endpoint, progress=progress,
+                              console=console)
+    table_path = save_results(store, results_table(plan, results))
+    plot_path = tournament_path(store, plan.tournament_id, "png")
+    store.write_bytes(plot_path, plot_results(plan, results))
+    return results, table_path, plot_path
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m league.tournament", description=__doc__.split("\n\n")[0])
+    kind = parser.add_mutually_exclusive_group(required=True)
+    kind.add_argument("--vs-history", action="store_true", help="the run's final snapshot against its history")
+    kind.add_argument("--cross", nargs=2, metavar=("RUN_A", "RUN_B"), help="A against B at equal steps")
+    kind.add_argument("--opponent", choices=("random", "still"), help="every snapshot of --run against a reference")
+    parser.add_argument("--run", help="the run under test (--vs-history, --opponent)")
+    parser.add_argument("--at", type=int, help="--vs-history: the snapshot step to test (default: the last)")
+    parser.add_argument("--league", default="runs", help="the store: folder, file:// or s3:// URI (default: runs)")
+    parser.add_argument("--s3-endpoint", default="", help="S3 endpoint for an S3-compatible server")
+    parser.add_argument("--games", type=int, default=30, help="games per match (default 30)")
+    parser.add_argument("--max-steps", type=int, default=5000, help="control steps before a draw (default 5000)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the games' starting positions")
+    parser.add_argument("--policy-index", type=int, default=0, help="policy of the cascade to play (0: visible)")
+    parser.add_argument("--stochastic", action="store_true", help="sample actions instead of playing the mean")
+    parser.add_argument("--ray", action="store_true", help="spread the matches over Ray (ray.init())")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    for name in ("games", "max_steps"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if args.policy_index < 0:
+        parser.error(f"--policy-index must be >= 0, got {args.policy_index}")
+    if (args.vs_history or args.opponent) and not args.run:
+        parser.error("--run RUN is needed with --vs-history and --opponent")
+    console = Console()
+    try:
+        store = LeagueStore(args.league, args.s3_endpoint)
+        rules = dict(games=args.games, max_steps=args.max_steps, seed=args.seed, stochastic=args.stochastic)
+        if args.vs_history:
+            plan = plan_vs_history(store, args.run, args.at, args.policy_index, **rules)
+        elif args.cross:
+            plan = plan_cross(store, *args.cross, args.policy_index, **rules)
+        else:
+            plan = plan_vs_reference(store, args.run, args.opponent, args.policy_index, **rules)
+        # Refuse a policy index the run's cascade does not have before any game is played.
+        load_player(store, plan.pairings[0][0])
+        if args.ray:
+            import ray
+
+            ray.init(log_to_driver=False)
+        results, table_path, plot_path = run_tournament(store, plan, use_ray=args.ray, s3_endpoint=args.s3_endpoint,
+                                                        progress=not args.quiet)
+    except (TournamentError, CheckpointError, ValueError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    print_results(plan, results, console)
+    console.print(f"results: {table_path}\nplot: {plot_path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

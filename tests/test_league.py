@@ -1,0 +1,174 @@
+"""Matches, tournaments, stored results, plots and ratings."""
+
+import io
+import math
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+import ray
+import torch
+
+from envs.game import GameConfig, SumoAntGames
+from league import tournament
+from league.match import MatchResult, PlayerSpec, RandomPlayer, StillPlayer, game_seed, load_player, play_match
+from league.ratings import fit_ratings
+from league.store import LeagueStore
+from selfplay.config import TrainConfig, preset
+from selfplay.learner import Learner
+
+RULES = dict(games=4, max_steps=40, seed=3)
+
+
+def make_run(store: LeagueStore, run: str, steps, seed: int, algo: str = "pc"):
+    """A run of snapshots with random networks (one per step), as the trainer would store them."""
+    config = TrainConfig(**preset(algo), run_id=run, seed=seed)
+    store.write_run_config(run, config.to_dict())
+    for i, step in enumerate(steps):
+        torch.manual_seed(seed * 100 + i)
+        learner = Learner(config, 120, 8)
+        for p in learner.cascade.parameters():  # bolder policies than the near-zero initial means
+            p.data.add_(0.3 * torch.randn_like(p))
+        store.save_snapshot(run, step, learner.weights(), dict(learner.model_metadata(), algo=algo,
+                                                               config=config.to_dict(), step=step))
+
+
+@pytest.fixture
+def league(tmp_path):
+    store = LeagueStore(str(tmp_path / "league"))
+    make_run(store, "pc-a", [100, 200, 300, 400], seed=1)
+    make_run(store, "clip-b", [100, 200, 400], seed=2, algo="clip")
+    return store
+
+
+def test_score_counts_wins_and_half_draws():
+    result = MatchResult(PlayerSpec("a", 1), PlayerSpec("b", 1), games=10, wins=3, draws=2, losses=5, steps=0,
+                         seed=0, max_steps=10)
+    assert result.score == pytest.approx(0.4)
+
+
+def test_seats_alternate_and_every_game_is_counted():
+    seen = []
+
+    class Recorder(StillPlayer):
+        def act(self, obs, generator):
+            if not seen:
+                seen.append(obs.copy())
+            return super().act(obs, generator)
+
+    result = play_match(Recorder(), RandomPlayer(), games=4, max_steps=20, seed=9)
+    core = SumoAntGames(4, GameConfig(max_cycles=20))
+    starts = [core.reset_game(g, np.random.default_rng(game_seed(9, g))) for g in range(4)]
+    expected = np.stack([starts[g][g % 2] for g in range(4)])  # seat 0 in even games, seat 1 in odd ones
+    assert np.array_equal(seen[0], expected)
+    assert result.wins + result.draws + result.losses == 4
+    assert result.steps <= 4 * 20
+
+
+def test_a_match_is_reproducible_and_the_draw_fires_at_max_steps():
+    a = play_match(StillPlayer(), StillPlayer(), games=3, max_steps=15, seed=1)
+    assert (a.wins, a.draws, a.losses, a.steps) == (0, 3, 0, 45)  # nobody moves: three draws at the limit
+    r1 = play_match(RandomPlayer(), StillPlayer(), games=6, max_steps=200, seed=4)
+    r2 = play_match(RandomPlayer(), StillPlayer(), games=6, max_steps=200, seed=4)
+    assert (r1.wins, r1.draws, r1.losses, r1.steps) == (r2.wins, r2.draws, r2.losses, r2.steps)
+    assert r1.losses > 0  # a random ant walks off the mat, the still one stays
+
+
+def test_vs_history_tournament_stores_results_and_plot(league):
+    plan = tournament.plan_vs_history(league, "pc-a", **RULES)
+    assert [(a.step, b.step) for a, b in plan.pairings] == [(400, 100), (400, 200), (400, 300)]
+    results, table_path, plot_path = tournament.run_tournament(league, plan, progress=False)
+    table = pq.read_table(io.BytesIO(league.read_bytes(table_path)))
+    assert table.column_names == list(tournament.RESULT_COLUMNS)
+    assert table.column("opponent_step").to_pylist() == [100, 200, 300]
+    for row, r in zip(table.to_pylist(), results):
+        assert row["wins"] + row["draws"] + row["losses"] == row["games"] == 4
+        assert row["score"] == pytest.approx((row["wins"] + 0.5 * row["draws"]) / 4)
+        assert row["seed"] == 3 and row["max_steps"] == 40 and row["player_step"] == 400
+    assert league.read_bytes(plot_path).startswith(b"\x89PNG")
+    again, _, _ = tournament.run_tournament(league, plan, progress=False)
+    assert [(r.wins, r.draws, r.losses) for r in again] == [(r.wins, r.draws, r.losses) for r in results]
+
+
+def test_cross_and_hidden_policy_and_reference_tournaments(league):
+    cross = tournament.plan_cross(league, "pc-a", "clip-b", **RULES)
+    assert [(a.step, b.step) for a, b in cross.pairings] == [(100, 100), (200, 200), (400, 400)]
+    hidden = tournament.plan_vs_history(league, "pc-a", at=300, policy_index=7, **RULES)
+    assert hidden.pairings[0][0].policy_index == 7 and len(hidden.pairings) == 2
+    results = tournament.play_tournament(league, hidden, progress=False)
+    assert len(results) == 2
+    still = tournament.plan_vs_reference(league, "clip-b", "still", **RULES)
+    assert [b.run for _, b in still.pairings] == ["still"] * 3
+    tournament.run_tournament(league, still, progress=False)
+
+
+def test_refusals(league):
+    with pytest.raises(tournament.TournamentError, match="unknown run 'nope'"):
+        tournament.plan_vs_history(league, "nope", **RULES)
+    with pytest.raises(tournament.TournamentError, match="history is empty"):
+        tournament.plan_vs_history(league, "pc-a", at=100, **RULES)
+    with pytest.raises(tournament.TournamentError, match="no snapshot at step 250"):
+        tournament.plan_vs_history(league, "pc-a", at=250, **RULES)
+    make_run(league, "late", [999], seed=3)
+    with pytest.raises(tournament.TournamentError, match="same step"):
+        tournament.plan_cross(league, "pc-a", "late", **RULES)
+    with pytest.raises(ValueError, match="--policy-index 1"):
+        load_player(league, PlayerSpec("clip-b", 100, 1))
+    assert tournament.main(["--vs-history", "--run", "nope", "--league", league.uri, "--quiet"]) == 2
+    assert tournament.main(["--vs-history", "--run", "clip-b", "--league", league.uri, "--policy-index", "3",
+                            "--quiet"]) == 2
+    with pytest.raises(SystemExit):
+        tournament.main(["--vs-history", "--league", league.uri])  # no --run
+    with pytest.raises(SystemExit):
+        tournament.main(["--vs-history", "--run", "pc-a", "--games", "0"])
+
+
+def test_command_line_prints_and_stores(league, capsys):
+    code = tournament.main(["--cross", "pc-a", "clip-b", "--league", league.uri, "--games", "2",
+                            "--max-steps", "30", "--quiet"])
+    assert code == 0
+    out = capsys.readouterr().out
+    assert "pc-a@100" in out and "clip-b@400" in out and "results:" in out and "plot:" in out
+    assert tournament.load_all_results(league).num_rows == 3
+    from league import ratings
+
+    assert ratings.main(["--league", league.uri]) == 0
+    out = capsys.readouterr().out
+    assert "pc-a" in out and "clip-b" in out and "rating" in out
+    assert league.read_bytes(f"{league.root}/ratings.png").startswith(b"\x89PNG")
+    empty = LeagueStore(league.root + "-empty")
+    assert ratings.main(["--league", empty.uri]) == 2
+
+
+def test_local_and_ray_give_the_same_results(league):
+    plan = tournament.plan_vs_history(league, "pc-a", **RULES)
+    local = tournament.play_tournament(league, plan, progress=False)
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        distributed = tournament.play_tournament(league, plan, use_ray=True, progress=False)
+    finally:
+        ray.shutdown()
+    assert [(r.wins, r.draws, r.losses, r.steps) for r in local] == \
+        [(r.wins, r.draws, r.losses, r.steps) for r in distributed]
+    assert [r.opponent.step for r in distributed] == [100, 200, 300]
+
+
+def test_ratings_order_players_as_their_true_strengths():
+    rng = np.random.default_rng(0)
+    strengths = {("run", s, 0): 0.6 * i for i, s in enumerate([100, 200, 300, 400, 500])}
+    players = list(strengths)
+    rows = []
+    for i, a in enumerate(players):
+        for b in players[i + 1:]:
+            p = 1 / (1 + math.exp(strengths[b] - strengths[a]))
+            wins = int(rng.binomial(60, p))
+            rows.append(dict(player_run=a[0], player_step=a[1], player_policy_index=0, opponent_run=b[0],
+                             opponent_step=b[1], opponent_policy_index=0, games=60, wins=wins, draws=0,
+                             losses=60 - wins))
+    ratings = fit_ratings(pa.Table.from_pylist(rows))
+    by_step = sorted(ratings, key=lambda r: r.step)
+    assert [r.step for r in sorted(ratings, key=lambda r: r.rating)] == [100, 200, 300, 400, 500]
+    gap = by_step[-1].rating - by_step[0].rating  # true gap: 2.4 nats = 417 Elo points
+    assert 300 < gap < 550
+    assert np.mean([r.rating for r in ratings]) == pytest.approx(1500)
