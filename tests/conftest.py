@@ -1,5 +1,61 @@
-"""Shared test set-up: headless rendering on the CPU unless the caller chose a backend."""
+"""Shared test set-up: headless rendering on the CPU, and a Ray head for the tests that need one."""
 
 import os
+import secrets
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+
+import pytest
 
 os.environ.setdefault("MUJOCO_GL", "osmesa")
+
+from servers import free_port, wait_for_http  # noqa: E402
+
+BIN = os.path.dirname(sys.executable)
+
+
+@pytest.fixture(scope="session")
+def head():
+    """A Ray head on 127.0.0.1 with token authentication, started and stopped (by its process id) here."""
+    port, dashboard = free_port(), free_port()
+    temp_dir = tempfile.mkdtemp(prefix="ray", dir="/tmp")
+    env = dict(os.environ, RAY_AUTH_TOKEN=secrets.token_hex(32), PATH=BIN + os.pathsep + os.environ["PATH"])
+    env.pop("RAY_ADDRESS", None)
+    process = subprocess.Popen(
+        [os.path.join(BIN, "ray"), "start", "--head", "--block", "--node-ip-address", "127.0.0.1",
+         "--port", str(port), "--dashboard-host", "127.0.0.1", "--dashboard-port", str(dashboard),
+         "--num-cpus", "4", "--temp-dir", temp_dir, "--disable-usage-stats"],
+        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        wait_for_http(f"http://127.0.0.1:{dashboard}/api/version", process, 120, "the Ray head")
+        yield {"address": f"127.0.0.1:{port}", "dashboard": f"http://127.0.0.1:{dashboard}", "env": env}
+    finally:
+        process.send_signal(signal.SIGTERM)
+        try:
+            process.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            process.kill()
+        shutil.rmtree(temp_dir, ignore_errors=True)
+
+
+@pytest.fixture
+def connected(head):
+    """This test process as a Ray driver on the head."""
+    token = os.environ.get("RAY_AUTH_TOKEN")
+    os.environ["RAY_AUTH_TOKEN"] = head["env"]["RAY_AUTH_TOKEN"]
+    import ray
+
+    ray.init(address=head["address"], log_to_driver=False, _node_ip_address="127.0.0.1")
+    try:
+        yield head
+    finally:
+        ray.shutdown()
+        if token is None:
+            os.environ.pop("RAY_AUTH_TOKEN", None)
+        else:
+            os.environ["RAY_AUTH_TOKEN"] = token
+
+

@@ -1,16 +1,13 @@
 """Self-play on a real local Ray: workers and learner as actors, ray job submit, faults survived.
 
-A Ray head is started by this module on 127.0.0.1 (``ray start --head --block``, token
-authentication with a token made here) and stopped by its own process id at the end.
+The Ray head comes from ``conftest.py``: started on 127.0.0.1 for the session, stopped by its
+own process id at the end.
 """
 
 import os
-import secrets
-import shutil
 import signal
 import subprocess
 import sys
-import tempfile
 import time
 
 import numpy as np
@@ -23,51 +20,10 @@ from selfplay.config import TrainConfig, preset
 from selfplay.distributed import RayLearner, RaySampler
 from selfplay.rollout import concatenate
 from selfplay.trainer import Trainer
-from servers import free_port, wait_for_http
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BIN = os.path.dirname(sys.executable)
 SMALL = dict(num_envs=4, num_workers=2, horizon=128, minibatches=4, epochs=2, save_every=1, quiet=True)
-
-
-@pytest.fixture(scope="module")
-def head():
-    """A Ray head on 127.0.0.1, started and stopped (by its process id) by this module."""
-    port, dashboard = free_port(), free_port()
-    temp_dir = tempfile.mkdtemp(prefix="ray", dir="/tmp")
-    env = dict(os.environ, RAY_AUTH_TOKEN=secrets.token_hex(32), PATH=BIN + os.pathsep + os.environ["PATH"])
-    env.pop("RAY_ADDRESS", None)
-    process = subprocess.Popen(
-        [os.path.join(BIN, "ray"), "start", "--head", "--block", "--node-ip-address", "127.0.0.1",
-         "--port", str(port), "--dashboard-host", "127.0.0.1", "--dashboard-port", str(dashboard),
-         "--num-cpus", "4", "--temp-dir", temp_dir, "--disable-usage-stats"],
-        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        wait_for_http(f"http://127.0.0.1:{dashboard}/api/version", process, 120, "the Ray head")
-        yield {"address": f"127.0.0.1:{port}", "dashboard": f"http://127.0.0.1:{dashboard}", "env": env}
-    finally:
-        process.send_signal(signal.SIGTERM)
-        try:
-            process.wait(timeout=60)
-        except subprocess.TimeoutExpired:
-            process.kill()
-        shutil.rmtree(temp_dir, ignore_errors=True)
-
-
-@pytest.fixture
-def connected(head):
-    """This test process as a Ray driver on the head."""
-    token = os.environ.get("RAY_AUTH_TOKEN")
-    os.environ["RAY_AUTH_TOKEN"] = head["env"]["RAY_AUTH_TOKEN"]
-    ray.init(address=head["address"], log_to_driver=False, _node_ip_address="127.0.0.1")
-    try:
-        yield head
-    finally:
-        ray.shutdown()
-        if token is None:
-            os.environ.pop("RAY_AUTH_TOKEN", None)
-        else:
-            os.environ["RAY_AUTH_TOKEN"] = token
 
 
 def small_config(tmp_path, **overrides) -> TrainConfig:

@@ -7,7 +7,6 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-import ray
 import torch
 
 from envs.game import GameConfig, SumoAntGames
@@ -141,14 +140,10 @@ def test_command_line_prints_and_stores(league, capsys):
     assert ratings.main(["--league", empty.uri]) == 2
 
 
-def test_local_and_ray_give_the_same_results(league):
+def test_local_and_ray_give_the_same_results(league, connected):
     plan = tournament.plan_vs_history(league, "pc-a", **RULES)
     local = tournament.play_tournament(league, plan, progress=False)
-    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
-    try:
-        distributed = tournament.play_tournament(league, plan, use_ray=True, progress=False)
-    finally:
-        ray.shutdown()
+    distributed = tournament.play_tournament(league, plan, use_ray=True, progress=False)
     assert [(r.wins, r.draws, r.losses, r.steps) for r in local] == \
         [(r.wins, r.draws, r.losses, r.steps) for r in distributed]
     assert [r.opponent.step for r in distributed] == [100, 200, 300]
