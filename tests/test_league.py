@@ -167,3 +167,31 @@ def test_ratings_order_players_as_their_true_strengths():
     gap = by_step[-1].rating - by_step[0].rating  # true gap: 2.4 nats = 417 Elo points
     assert 300 < gap < 550
     assert np.mean([r.rating for r in ratings]) == pytest.approx(1500)
+
+
+@pytest.mark.parametrize("extension", ["gif", "mp4"])
+def test_replay_renders_a_game_headless(league, tmp_path, extension, capsys):
+    from league import replay
+
+    out = tmp_path / f"game.{extension}"
+    code = replay.main(["--player", "pc-a@200", "--opponent", "still", "--out", str(out), "--league", league.uri,
+                        "--max-steps", "12", "--width", "160", "--height", "128"])
+    assert code == 0, capsys.readouterr().err
+    data = out.read_bytes()
+    if extension == "gif":
+        from PIL import Image
+
+        image = Image.open(out)
+        assert image.n_frames == 13 and image.size == (160, 128)
+    else:
+        assert data[4:8] == b"ftyp"  # an MP4 container
+        import imageio.v2 as imageio
+
+        frames = imageio.mimread(str(out))
+        assert len(frames) == 13 and frames[0].shape[:2] == (128, 160)
+        assert np.std(frames[0]) > 5
+    assert "frames" in capsys.readouterr().out
+    assert replay.main(["--player", "ghost", "--opponent", "still", "--out", str(out), "--league", league.uri]) == 2
+    assert replay.main(["--player", "pc-a@7", "--opponent", "still", "--out", str(out), "--league", league.uri]) == 2
+    with pytest.raises(SystemExit):
+        replay.main(["--player", "random", "--opponent", "still", "--out", str(tmp_path / "game.avi")])
