@@ -66,12 +66,22 @@ def _steps(store: LeagueStore, run: str) -> list[int]:
     return steps
 
 
-def plan_vs_history(store: LeagueStore, run: str, at: int | None = None, policy_index: int = 0, **rules) -> TournamentPlan:
+def sample_evenly(items: list, count: int | None) -> list:
+    """At most ``count`` of ``items``, spread evenly and always keeping the last one."""
+    if count is None or len(items) <= count:
+        return list(items)
+    picks = np.unique(np.linspace(len(items) - 1, 0, count).round().astype(int))
+    return [items[i] for i in picks]
+
+
+def plan_vs_history(store: LeagueStore, run: str, at: int | None = None, policy_index: int = 0,
+                    history_sample: int | None = None, **rules) -> TournamentPlan:
+    """``history_sample``: play only that many earlier snapshots, spread evenly (default: all of them)."""
     steps = _steps(store, run)
     final = steps[-1] if at is None else at
     if final not in steps:
         raise TournamentError(f"run {run!r} has no snapshot at step {final} (it has {steps})")
-    history = [s for s in steps if s < final]
+    history = sample_evenly([s for s in steps if s < final], history_sample)
     if not history:
         raise TournamentError(f"run {run!r} has no snapshot before step {final}: its history is empty")
     player = PlayerSpec(run, final, policy_index)

@@ -107,6 +107,8 @@ class TrainConfig:
     """Ray: collect the next batch with the previous weights while the learner updates."""
     learner_gpus: float = 0.0
     """Ray: GPUs for the learner actor (0: it runs on a CPU)."""
+    league_service: str = ""
+    """Ray: name of the league service actor to register each snapshot with (empty: none)."""
 
     def __post_init__(self):
         if not self.run_id:

@@ -74,6 +74,17 @@ def train(config: TrainConfig, backend: str = "local", console: Console | None =
     from selfplay.trainer import Trainer, default_logdir, report_scalars
 
     console = console or Console(soft_wrap=True)
+    service = None
+    if config.league_service and backend == "ray":
+        import ray
+
+        from services.league_service import NAMESPACE
+
+        try:
+            service = ray.get_actor(config.league_service, namespace=NAMESPACE)
+        except ValueError:
+            raise ValueError(f"--league-service: no actor named {config.league_service!r} on this Ray cluster "
+                             "(start it with python -m services.league_service)") from None
     trainer = Trainer(config, backend=backend)
     stop = StopRequest()
     stop.install()
@@ -93,6 +104,10 @@ def train(config: TrainConfig, backend: str = "local", console: Console | None =
                 writer.add_scalar(tag, value, report.steps)
             writer.flush()
             progress.update(task, completed=report.steps)
+            if snapshot_path and service is not None:
+                import ray
+
+                ray.get(service.register_snapshot.remote(config.run_id, report.steps))
             for note in report.notes:
                 progress.console.print(f"[yellow]  note: {note}[/]")
             if not config.quiet:

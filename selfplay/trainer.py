@@ -27,7 +27,7 @@ from selfplay.rollout import EpisodeStats, RolloutWorker
 
 # Fields that may differ when a run is resumed; every other field must match the stored run.
 RESUMABLE_CHANGES = ("total_steps", "resume", "quiet", "logdir", "torch_threads", "league", "s3_endpoint",
-                     "num_workers", "overlap", "learner_gpus")
+                     "num_workers", "overlap", "learner_gpus", "league_service")
 
 
 @dataclasses.dataclass
@@ -107,6 +107,8 @@ class Trainer:
             )
         if config.overlap and backend == "local":
             raise ValueError("--overlap needs Ray: one process cannot collect while it updates (drop --local)")
+        if config.league_service and backend == "local":
+            raise ValueError("--league-service needs Ray: the service is a Ray actor (drop --local)")
         if backend == "ray":
             from selfplay.distributed import RayLearner, RaySampler
 

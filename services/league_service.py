@@ -1,0 +1,431 @@
+"""The league service: one long-lived owner of a league for a cluster, with an HTTP API in front.
+
+    python -m services.league_service --league s3://bucket/league --name league --http 0.0.0.0:8000
+
+``LeagueIndex`` is the plain class: it keeps the index of runs, snapshots and tournament results
+of a ``LeagueStore``, takes snapshot registrations from training runs (``train.py
+--league-service NAME``), and schedules tournaments (as Ray tasks when Ray is running, else in
+this process), on demand and, with ``auto_tournaments``, whenever a run adds a snapshot: the
+newest snapshot against an even sample of its history. On Ray it runs as a named, detached actor
+(``LeagueIndex`` wrapped by ``ray.remote``), so every driver of the cluster finds it by name.
+
+The HTTP API (aiohttp), JSON unless said:
+
+| method and path | what |
+| --- | --- |
+| GET /api/runs | runs with their algorithm, snapshot count and latest step |
+| GET /api/runs/{run}/snapshots | the run's snapshot steps |
+| POST /api/runs/{run}/snapshots | register a snapshot: ``{"step": N}`` |
+| GET /api/tournaments | stored tournaments (id, kind, matches, mean score) and jobs |
+| POST /api/tournaments | start one: ``{"kind": "vs_history", "run": R}``, ``{"kind": "cross", "run": A, "run_b": B}``, ``{"kind": "vs_random" or "vs_still", "run": R}``; optional games, max_steps, seed, policy_index, at |
+| GET /api/tournaments/{job} | a job's state and, when done, its results |
+| GET /api/ratings | Bradley-Terry ratings of every player over all results |
+| GET / | HTML: standings, the latest payoff matrix, the plots |
+| GET /plots/{name}.png | a stored plot |
+
+A bad request gets a 4xx status with ``{"error": reason}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import html
+import json
+import sys
+import threading
+import uuid
+
+import numpy as np
+from aiohttp import web
+
+from league.match import PlayerSpec, load_player
+from league.ratings import fit_ratings, plot_ratings
+from league.store import CheckpointError, LeagueStore
+from league.tournament import (TournamentError, load_all_results, plan_cross, plan_vs_history, plan_vs_reference,
+                               run_tournament)
+
+KINDS = ("vs_history", "cross", "vs_random", "vs_still")
+NAMESPACE = "sumo-pc"
+"""Ray namespace of the league actor, so that every driver of the cluster finds it by name."""
+
+
+class RequestError(ValueError):
+    """A request the service refuses; ``status`` is the HTTP code to answer with."""
+
+    def __init__(self, message: str, status: int = 400):
+        super().__init__(message)
+        self.status = status
+
+
+class LeagueIndex:
+    """Runs, snapshots and results of one league, and the tournaments played on it."""
+
+    def __init__(self, uri: str, s3_endpoint: str = "", *, auto_tournaments: bool = False, history_sample: int = 8,
+                 auto_rules: dict | None = None):
+        self.store = LeagueStore(uri, s3_endpoint)
+        self.s3_endpoint = s3_endpoint
+        self.auto_tournaments = auto_tournaments
+        self.history_sample = history_sample
+        self.auto_rules = {"games": 30, "max_steps": 5000, "seed": 0, **(auto_rules or {})}
+        self._lock = threading.Lock()
+        self._snapshots: dict[str, set[int]] = {}
+        self._jobs: dict[str, dict] = {}
+        self.refresh()
+
+    # --- the index ------------------------------------------------------------------------
+    def refresh(self) -> None:
+        """Re-read every run's snapshots from the store (what was written without registering)."""
+        found = {run: {s.step for s in self.store.snapshots(run)} for run in self.store.runs()}
+        with self._lock:
+            for run, steps in found.items():
+                self._snapshots.setdefault(run, set()).update(steps)
+
+    def runs(self) -> list[dict]:
+        self.refresh()
+        with self._lock:
+            index = {run: sorted(steps) for run, steps in self._snapshots.items()}
+        rows = []
+        for run, steps in sorted(index.items()):
+            config = self.store.read_run_config(run)
+            rows.append({"run": run, "algo": config.get("algo"), "snapshots": len(steps),
+                         "latest_step": steps[-1] if steps else None})
+        return rows
+
+    def snapshots(self, run: str) -> list[int]:
+        self._check_run(run)
+        self.refresh()
+        with self._lock:
+            return sorted(self._snapshots.get(run, ()))
+
+    def _check_run(self, run: str) -> None:
+        try:
+            known = self.store.has_run(run)
+        except ValueError as error:
+            raise RequestError(str(error)) from None
+        if not known:
+            raise RequestError(f"unknown run {run!r}", status=404)
+
+    def register_snapshot(self, run: str, step: int) -> dict:
+        """A training run saved a snapshot: index it (and start the automatic tournament)."""
+        if isinstance(step, bool) or not isinstance(step, int) or step < 0:
+            raise RequestError(f"step must be a non-negative integer, got {step!r}")
+        self._check_run(run)
+        if not self.store.exists(self.store.snapshot_path(run, step)):
+            raise RequestError(f"run {run!r} has no snapshot file at step {step}", status=404)
+        with self._lock:
+            self._snapshots.setdefault(run, set()).add(step)
+            count = len(self._snapshots[run])
+        job = None
+        if self.auto_tournaments and count >= 2:
+            job = self.start_tournament({"kind": "vs_history", "run": run, "at": step,
+                                         "history_sample": self.history_sample, **self.auto_rules})["job"]
+        return {"run": run, "step": step, "snapshots": count, "job": job}
+
+    # --- tournaments --------------------------------------------------------------------
+    def plan(self, request: dict):
+        if not isinstance(request, dict):
+            raise RequestError("the request body must be a JSON object")
+        kind = request.get("kind")
+        if kind not in KINDS:
+            raise RequestError(f"kind must be one of {', '.join(KINDS)}, got {kind!r}")
+        rules = {}
+        for name, default, low in (("games", 30, 1), ("max_steps", 5000, 1), ("seed", 0, None),
+                                   ("policy_index", 0, 0)):
+            value = request.get(name, default)
+            if isinstance(value, bool) or not isinstance(value, int) or (low is not None and value < low):
+                raise RequestError(f"{name} must be an integer{f' >= {low}' if low is not None else ''}, got {value!r}")
+            rules[name] = value
+        policy_index = rules.pop("policy_index")
+        run = request.get("run")
+        if not isinstance(run, str):
+            raise RequestError("run (a run id) is required")
+        at = request.get("at")
+        if at is not None and (isinstance(at, bool) or not isinstance(at, int)):
+            raise RequestError(f"at must be a snapshot step, got {at!r}")
+        if kind == "cross" and not isinstance(request.get("run_b"), str):
+            raise RequestError("run_b is required for a cross tournament")
+        try:
+            if kind == "vs_history":
+                plan = plan_vs_history(self.store, run, at, policy_index, request.get("history_sample"), **rules)
+            elif kind == "cross":
+                plan = plan_cross(self.store, run, request["run_b"], policy_index, **rules)
+            else:
+                plan = plan_vs_reference(self.store, run, kind[len("vs_"):], policy_index, **rules)
+            load_player(self.store, plan.pairings[0][0])  # a policy index the cascade lacks is refused now
+            return plan
+        except TournamentError as error:
+            raise RequestError(str(error), status=404 if "unknown run" in str(error) else 400) from None
+        except ValueError as error:
+            raise RequestError(str(error)) from None
+
+    def start_tournament(self, request: dict) -> dict:
+        """Plan now (refusing a bad request at once), play in the background; returns the job id."""
+        plan = self.plan(request)
+        job = uuid.uuid4().hex[:12]
+        with self._lock:
+            self._jobs[job] = {"job": job, "tournament": plan.tournament_id, "kind": plan.kind, "state": "running",
+                               "matches": len(plan.pairings)}
+        threading.Thread(target=self._play, args=(job, plan), daemon=True).start()
+        return {"job": job, "tournament": plan.tournament_id, "matches": len(plan.pairings)}
+
+    def _play(self, job: str, plan) -> None:
+        try:
+            import ray
+
+            use_ray = ray.is_initialized()
+        except ImportError:
+            use_ray = False
+        try:
+            results, table_path, plot_path = run_tournament(self.store, plan, use_ray=use_ray,
+                                                            s3_endpoint=self.s3_endpoint, progress=False)
+            update = {"state": "done", "results": [
+                {"player": r.player.label, "opponent": r.opponent.label, "wins": r.wins, "draws": r.draws,
+                 "losses": r.losses, "score": r.score} for r in results], "table": table_path, "plot": plot_path}
+            self._plot_ratings()
+        except Exception as error:  # noqa: BLE001 - the job reports whatever stopped it
+            update = {"state": "failed", "error": f"{type(error).__name__}: {error}"}
+        with self._lock:
+            self._jobs[job].update(update)
+
+    def job(self, job: str) -> dict:
+        with self._lock:
+            if job not in self._jobs:
+                raise RequestError(f"unknown tournament job {job!r}", status=404)
+            return dict(self._jobs[job])
+
+    def wait(self, job: str, timeout: float = 600.0) -> dict:
+        """Block until the job is no longer running (for scripts and tests)."""
+        import time
+
+        deadline = time.monotonic() + timeout
+        while self.job(job)["state"] == "running":
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"tournament job {job} still running after {timeout} s")
+            time.sleep(0.1)
+        return self.job(job)
+
+    def tournaments(self) -> dict:
+        table = load_all_results(self.store)
+        stored = []
+        if table is not None:
+            rows = table.to_pylist()
+            for tid in sorted({r["tournament"] for r in rows}):
+                mine = [r for r in rows if r["tournament"] == tid]
+                stored.append({"tournament": tid, "kind": mine[0]["kind"], "matches": len(mine),
+                               "mean_score": float(np.mean([r["score"] for r in mine])),
+                               "created_at": mine[0]["created_at"]})
+        with self._lock:
+            jobs = [{k: v for k, v in j.items() if k != "results"} for j in self._jobs.values()]
+        return {"stored": stored, "jobs": jobs}
+
+    # --- ratings and the page -----------------------------------------------------------
+    def ratings(self) -> list[dict]:
+        table = load_all_results(self.store)
+        if table is None:
+            return []
+        return [{"run": r.run, "step": r.step, "policy_index": r.policy_index, "rating": r.rating, "games": r.games}
+                for r in fit_ratings(table)]
+
+    def _plot_ratings(self) -> None:
+        table = load_all_results(self.store)
+        if table is not None:
+            self.store.write_bytes(f"{self.store.root}/ratings.png", plot_ratings(fit_ratings(table)))
+
+    def plot(self, name: str) -> bytes:
+        if not name.replace("-", "").replace("_", "").replace(".", "").isalnum():
+            raise RequestError(f"bad plot name {name!r}")
+        path = f"{self.store.root}/ratings.png" if name == "ratings" else f"{self.store.root}/tournaments/{name}.png"
+        try:
+            return self.store.read_bytes(path)
+        except CheckpointError:
+            raise RequestError(f"no plot named {name!r}", status=404) from None
+
+    def page(self) -> str:
+        """The standings, the latest payoff matrix and the plots, as one HTML page."""
+        ratings = sorted(self.ratings(), key=lambda r: -r["rating"])
+        table = load_all_results(self.store)
+        parts = ["<!doctype html><html><head><meta charset='utf-8'><title>sumo-pc league</title>",
+                 "<style>body{font-family:sans-serif;margin:2em}td,th{padding:2px 8px;text-align:right}"
+                 "th:first-child,td:first-child{text-align:left}</style></head><body>",
+                 f"<h1>League {html.escape(self.store.uri)}</h1><h2>Standings</h2>"]
+        if ratings:
+            parts.append("<table><tr><th>player</th><th>step</th><th>rating</th><th>games</th></tr>")
+            for r in ratings:
+                name = PlayerSpec(r["run"], r["step"], r["policy_index"]).label
+                parts.append(f"<tr><td>{html.escape(name)}</td><td>{r['step']}</td><td>{r['rating']:.0f}</td>"
+                             f"<td>{r['games']}</td></tr>")
+            parts.append("</table><p><img src='/plots/ratings.png' alt='ratings'></p>")
+        else:
+            parts.append("<p>No results yet.</p>")
+        if table is not None and table.num_rows:
+            rows = table.to_pylist()
+            latest = max(rows, key=lambda r: r["created_at"])["tournament"]
+            mine = [r for r in rows if r["tournament"] == latest]
+            players = sorted({PlayerSpec(r["player_run"], r["player_step"], r["player_policy_index"]).label for r in mine})
+            opponents = sorted({PlayerSpec(r["opponent_run"], r["opponent_step"], r["opponent_policy_index"]).label
+                                for r in mine})
+            score = {(PlayerSpec(r["player_run"], r["player_step"], r["player_policy_index"]).label,
+                      PlayerSpec(r["opponent_run"], r["opponent_step"], r["opponent_policy_index"]).label): r["score"]
+                     for r in mine}
+            parts.append(f"<h2>Latest payoff matrix: {html.escape(latest)}</h2><table><tr><th>player \\ opponent</th>")
+            parts += [f"<th>{html.escape(o)}</th>" for o in opponents] + ["</tr>"]
+            for p in players:
+                cells = "".join(f"<td>{score[(p, o)]:.2f}</td>" if (p, o) in score else "<td></td>" for o in opponents)
+                parts.append(f"<tr><td>{html.escape(p)}</td>{cells}</tr>")
+            parts.append(f"</table><p><img src='/plots/{html.escape(latest)}.png' alt='{html.escape(latest)}'></p>")
+        parts.append("</body></html>")
+        return "".join(parts)
+
+
+# --- HTTP -----------------------------------------------------------------------------------------
+class _Direct:
+    """Calls a ``LeagueIndex`` in this process, off the event loop."""
+
+    def __init__(self, index: LeagueIndex):
+        self.index = index
+
+    async def __call__(self, method: str, *args):
+        return await asyncio.get_running_loop().run_in_executor(None, getattr(self.index, method), *args)
+
+
+class _Actor:
+    """Calls the ``LeagueIndex`` actor."""
+
+    def __init__(self, actor):
+        self.actor = actor
+
+    async def __call__(self, method: str, *args):
+        return await getattr(self.actor, method).remote(*args)
+
+
+def _request_error(error: Exception) -> RequestError | None:
+    """The ``RequestError`` behind an error, also when Ray wrapped it."""
+    if isinstance(error, RequestError):
+        return error
+    cause = getattr(error, "cause", None)
+    return cause if isinstance(cause, RequestError) else None
+
+
+def make_app(target) -> web.Application:
+    """The HTTP API over a ``LeagueIndex`` (in this process) or its Ray actor handle."""
+    call = _Direct(target) if isinstance(target, LeagueIndex) else _Actor(target)
+
+    async def answer(method: str, *args, kind="json"):
+        try:
+            value = await call(method, *args)
+        except Exception as error:  # noqa: BLE001
+            refused = _request_error(error)
+            if refused is None:
+                raise
+            return web.json_response({"error": str(refused)}, status=refused.status)
+        if kind == "html":
+            return web.Response(text=value, content_type="text/html")
+        if kind == "png":
+            return web.Response(body=value, content_type="image/png")
+        return web.json_response(value)
+
+    async def body(request: web.Request):
+        try:
+            return await request.json()
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            raise web.HTTPBadRequest(text=json.dumps({"error": "the body is not JSON"}),
+                                     content_type="application/json") from None
+
+    routes = web.RouteTableDef()
+
+    @routes.get("/")
+    async def index_page(request):
+        return await answer("page", kind="html")
+
+    @routes.get("/api/runs")
+    async def runs(request):
+        return await answer("runs")
+
+    @routes.get("/api/runs/{run}/snapshots")
+    async def snapshots(request):
+        return await answer("snapshots", request.match_info["run"])
+
+    @routes.post("/api/runs/{run}/snapshots")
+    async def register(request):
+        data = await body(request)
+        if not isinstance(data, dict) or "step" not in data:
+            return web.json_response({"error": "the body must be {\"step\": N}"}, status=400)
+        return await answer("register_snapshot", request.match_info["run"], data["step"])
+
+    @routes.get("/api/tournaments")
+    async def tournaments(request):
+        return await answer("tournaments")
+
+    @routes.post("/api/tournaments")
+    async def start(request):
+        response = await answer("start_tournament", await body(request))
+        if response.status == 200:
+            response.set_status(202)
+        return response
+
+    @routes.get("/api/tournaments/{job}")
+    async def job(request):
+        return await answer("job", request.match_info["job"])
+
+    @routes.get("/api/ratings")
+    async def ratings(request):
+        return await answer("ratings")
+
+    @routes.get("/plots/{name}.png")
+    async def plot(request):
+        return await answer("plot", request.match_info["name"], kind="png")
+
+    app = web.Application()
+    app.add_routes(routes)
+    return app
+
+
+def start_actor(name: str, uri: str, s3_endpoint: str = "", **options):
+    """The named league actor of the cluster (created if it does not exist yet)."""
+    import ray
+
+    actor = ray.remote(max_concurrency=16)(LeagueIndex)
+    return actor.options(name=name, namespace=NAMESPACE, lifetime="detached", get_if_exists=True,
+                         num_cpus=0).remote(uri, s3_endpoint, **options)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m services.league_service", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--league", default="runs", help="the store it owns (default: runs)")
+    parser.add_argument("--s3-endpoint", default="", help="S3 endpoint for an S3-compatible server")
+    parser.add_argument("--name", default="league", help="name of the Ray actor (train.py --league-service NAME)")
+    parser.add_argument("--http", default="127.0.0.1:8000", help="HOST:PORT of the HTTP API")
+    parser.add_argument("--auto-tournaments", action="store_true",
+                        help="on each registered snapshot, play it against a sample of its history")
+    parser.add_argument("--history-sample", type=int, default=8, help="snapshots of history per automatic tournament")
+    parser.add_argument("--games", type=int, default=30, help="games per match of automatic tournaments")
+    parser.add_argument("--max-steps", type=int, default=5000, help="step limit of automatic tournaments")
+    parser.add_argument("--no-ray", action="store_true", help="serve a league in this process, without Ray")
+    args = parser.parse_args(argv)
+    host, _, port = args.http.rpartition(":")
+    if not host or not port.isdigit():
+        parser.error(f"--http must be HOST:PORT, got {args.http!r}")
+    if args.history_sample < 1 or args.games < 1 or args.max_steps < 1:
+        parser.error("--history-sample, --games and --max-steps must be >= 1")
+    options = dict(auto_tournaments=args.auto_tournaments, history_sample=args.history_sample,
+                   auto_rules=dict(games=args.games, max_steps=args.max_steps))
+    try:
+        if args.no_ray:
+            target = LeagueIndex(args.league, args.s3_endpoint, **options)
+        else:
+            import ray
+
+            ray.init(log_to_driver=False)  # RAY_ADDRESS, or a local Ray
+            target = start_actor(args.name, args.league, args.s3_endpoint, **options)
+            ray.get(target.refresh.remote())
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    print(f"league service {args.name!r} on {args.league}: http://{host}:{port}/", flush=True)
+    web.run_app(make_app(target), host=host, port=int(port), print=None)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,178 @@
+"""The league service: its index, its HTTP API and refusals, concurrent writers, and the Ray actor."""
+
+import asyncio
+import os
+import subprocess
+import sys
+import threading
+
+import pytest
+import ray
+from aiohttp import web
+from aiohttp.test_utils import TestClient, TestServer
+
+from league.store import LeagueStore
+from selfplay.config import TrainConfig, preset
+from selfplay.learner import Learner
+from services.league_service import LeagueIndex, make_app, start_actor
+from servers import free_port, wait_for_http
+from test_league import make_run
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+QUICK = {"games": 2, "max_steps": 25}
+
+
+@pytest.fixture
+def index(tmp_path):
+    store = LeagueStore(str(tmp_path / "league"))
+    make_run(store, "pc-a", [100, 200, 300], seed=1)
+    make_run(store, "clip-b", [100, 200, 300], seed=2, algo="clip")
+    return LeagueIndex(store.uri)
+
+
+def call(app, steps):
+    """Run ``steps(client)`` against ``app`` in a test server; returns what it returns."""
+    async def go():
+        async with TestClient(TestServer(app)) as client:
+            return await steps(client)
+    return asyncio.run(go())
+
+
+def test_api_serves_the_league(index):
+    async def steps(client):
+        runs = await (await client.get("/api/runs")).json()
+        assert [(r["run"], r["algo"], r["snapshots"], r["latest_step"]) for r in runs] == \
+            [("clip-b", "clip", 3, 300), ("pc-a", "pc", 3, 300)]
+        assert await (await client.get("/api/runs/pc-a/snapshots")).json() == [100, 200, 300]
+        started = await client.post("/api/tournaments", json={"kind": "vs_history", "run": "pc-a", **QUICK})
+        assert started.status == 202
+        job = (await started.json())["job"]
+        await asyncio.get_running_loop().run_in_executor(None, index.wait, job)
+        done = await (await client.get(f"/api/tournaments/{job}")).json()
+        assert done["state"] == "done" and [r["opponent"] for r in done["results"]] == ["pc-a@100", "pc-a@200"]
+        cross = await client.post("/api/tournaments", json={"kind": "cross", "run": "pc-a", "run_b": "clip-b", **QUICK})
+        await asyncio.get_running_loop().run_in_executor(None, index.wait, (await cross.json())["job"])
+        listing = await (await client.get("/api/tournaments")).json()
+        assert {t["kind"] for t in listing["stored"]} == {"vs_history", "cross"}
+        ratings = await (await client.get("/api/ratings")).json()
+        assert {(r["run"], r["step"]) for r in ratings} >= {("pc-a", 300), ("clip-b", 100)}
+        page = await client.get("/")
+        text = await page.text()
+        assert page.content_type == "text/html" and "Standings" in text and "payoff matrix" in text
+        plot = await client.get("/plots/ratings.png")
+        assert plot.status == 200 and (await plot.read()).startswith(b"\x89PNG")
+        tid = done["tournament"]
+        assert (await client.get(f"/plots/{tid}.png")).status == 200
+    call(make_app(index), steps)
+
+
+@pytest.mark.parametrize("method, path, body, status, reason", [
+    ("get", "/api/runs/nope/snapshots", None, 404, "unknown run"),
+    ("post", "/api/runs/pc-a/snapshots", {"step": "ten"}, 400, "step must be"),
+    ("post", "/api/runs/pc-a/snapshots", {"steps": 3}, 400, "step"),
+    ("post", "/api/runs/pc-a/snapshots", {"step": 150}, 404, "no snapshot file"),
+    ("post", "/api/tournaments", {"kind": "royal-rumble", "run": "pc-a"}, 400, "kind must be"),
+    ("post", "/api/tournaments", {"kind": "vs_history", "run": "ghost"}, 404, "unknown run"),
+    ("post", "/api/tournaments", {"kind": "vs_history", "run": "pc-a", "at": 100}, 400, "history is empty"),
+    ("post", "/api/tournaments", {"kind": "cross", "run": "pc-a"}, 400, "run_b"),
+    ("post", "/api/tournaments", {"kind": "vs_still", "run": "pc-a", "games": 0}, 400, "games must be"),
+    ("post", "/api/tournaments", {"kind": "vs_still", "run": "clip-b", "policy_index": 5}, 400, "policy"),
+    ("post", "/api/tournaments", [1, 2], 400, "JSON object"),
+    ("get", "/api/tournaments/abc", None, 404, "unknown tournament job"),
+    ("get", "/plots/none.png", None, 404, "no plot"),
+])
+def test_bad_requests_get_4xx_with_a_reason(index, method, path, body, status, reason):
+    async def steps(client):
+        response = await getattr(client, method)(path, json=body) if body is not None else \
+            await getattr(client, method)(path)
+        assert response.status == status
+        assert reason in (await response.json())["error"]
+    call(make_app(index), steps)
+
+
+def test_a_body_that_is_not_json_is_refused(index):
+    async def steps(client):
+        response = await client.post("/api/tournaments", data=b"{not json")
+        assert response.status == 400 and "not JSON" in (await response.json())["error"]
+    call(make_app(index), steps)
+
+
+def serve_in_thread(app):
+    """The app on a free port of 127.0.0.1 in a background thread; returns (url, stop)."""
+    port = free_port()
+    loop = asyncio.new_event_loop()
+    runner = web.AppRunner(app)
+    loop.run_until_complete(runner.setup())
+    loop.run_until_complete(web.TCPSite(runner, "127.0.0.1", port).start())
+    thread = threading.Thread(target=loop.run_forever, daemon=True)
+    thread.start()
+
+    def stop():
+        asyncio.run_coroutine_threadsafe(runner.cleanup(), loop).result(timeout=10)
+        loop.call_soon_threadsafe(loop.stop)
+        thread.join(timeout=10)
+    return f"http://127.0.0.1:{port}", stop
+
+
+def test_two_writers_at_once_lose_nothing(index, tmp_path):
+    url, stop = serve_in_thread(make_app(index))
+    script = f"""
+import json, sys, urllib.request, torch
+sys.path.insert(0, {ROOT!r})
+from league.store import LeagueStore
+from selfplay.config import TrainConfig, preset
+from selfplay.learner import Learner
+run = sys.argv[1]
+store = LeagueStore({index.store.uri!r})
+config = TrainConfig(**preset("clip"), run_id=run)
+if not store.has_run(run):
+    store.write_run_config(run, config.to_dict())
+learner = Learner(config, 120, 8)
+for step in range(1, 26):
+    store.save_snapshot(run, step, learner.weights(), dict(learner.model_metadata(), algo="clip", step=step))
+    request = urllib.request.Request({url!r} + f"/api/runs/{{run}}/snapshots", data=json.dumps({{"step": step}}).encode(),
+                                     headers={{"Content-Type": "application/json"}}, method="POST")
+    assert urllib.request.urlopen(request).status == 200
+"""
+    try:
+        writers = [subprocess.Popen([sys.executable, "-c", script, run]) for run in ("writer-1", "writer-2")]
+        assert [w.wait(timeout=300) for w in writers] == [0, 0]
+        assert index.snapshots("writer-1") == index.snapshots("writer-2") == list(range(1, 26))
+        fresh = LeagueIndex(index.store.uri)  # and the store itself holds every one
+        assert fresh.snapshots("writer-1") == list(range(1, 26))
+    finally:
+        stop()
+
+
+def test_the_service_as_a_named_ray_actor_with_training_runs_registering(connected, tmp_path):
+    league = str(tmp_path / "league")
+    store = LeagueStore(league)
+    actor = start_actor("test-league", league, auto_tournaments=True, history_sample=2, auto_rules=QUICK)
+    try:
+        assert ray.get(actor.runs.remote()) == []
+        env = dict(connected["env"], RAY_ADDRESS=connected["address"])
+        command = [sys.executable, os.path.join(ROOT, "selfplay", "train.py"), "--algo", "clip", "--num-envs", "2",
+                   "--num-workers", "1", "--horizon", "64", "--minibatches", "2", "--epochs", "1",
+                   "--total-steps", "384", "--save-every", "1", "--league", league, "--run-id", "served",
+                   "--league-service", "test-league"]
+        done = subprocess.run(command, env=env, capture_output=True, text=True, timeout=300)
+        assert done.returncode == 0, done.stdout + done.stderr
+        assert ray.get(actor.snapshots.remote("served")) == [128, 256, 384]
+        jobs = ray.get(actor.tournaments.remote())["jobs"]
+        assert len(jobs) == 2  # one automatic vs-history per snapshot after the first
+        for job in jobs:
+            assert ray.get(actor.wait.remote(job["job"]))["state"] == "done"
+        same = ray.get_actor("test-league", namespace="sumo-pc")  # found by name from any driver
+        assert ray.get(same.runs.remote())[0]["snapshots"] == 3
+
+        async def steps(client):
+            assert (await (await client.get("/api/runs/served/snapshots")).json()) == [128, 256, 384]
+            refused = await client.get("/api/runs/ghost/snapshots")
+            assert refused.status == 404 and "unknown run" in (await refused.json())["error"]
+        call(make_app(actor), steps)
+        missing = subprocess.run(command[:-1] + ["no-such-service"], env=env, capture_output=True, text=True,
+                                 timeout=300)
+        assert missing.returncode == 2 and "no actor named" in missing.stderr
+        assert store.runs() == ["served"]
+    finally:
+        ray.kill(actor)
