@@ -140,13 +140,18 @@ def test_command_line_prints_and_stores(league, capsys):
     assert ratings.main(["--league", empty.uri]) == 2
 
 
-def test_local_and_ray_give_the_same_results(league, connected):
-    plan = tournament.plan_vs_history(league, "pc-a", **RULES)
+@pytest.mark.parametrize("kind", ["vs_history", "cross"])
+def test_local_and_ray_give_the_same_results(league, connected, kind):
+    if kind == "vs_history":
+        plan = tournament.plan_vs_history(league, "pc-a", **RULES)
+    else:
+        plan = tournament.plan_cross(league, "pc-a", "clip-b", **RULES)
     local = tournament.play_tournament(league, plan, progress=False)
     distributed = tournament.play_tournament(league, plan, use_ray=True, progress=False)
     assert [(r.wins, r.draws, r.losses, r.steps) for r in local] == \
         [(r.wins, r.draws, r.losses, r.steps) for r in distributed]
-    assert [r.opponent.step for r in distributed] == [100, 200, 300]
+    assert [(r.player.label, r.opponent.label) for r in distributed] == \
+        [(a.label, b.label) for a, b in plan.pairings]
 
 
 def test_ratings_order_players_as_their_true_strengths():
