@@ -1,0 +1,56 @@
+"""Each algorithm learns, through the trainer's own update code, on a task whose answer is known.
+
+A one-step continuous bandit: every episode is one action, rewarded -||a - a*||^2 for a fixed
+target a*, so the best policy's mean is a*. A wrong sign in a loss term, or a gradient that does
+not reach the policy, leaves the mean where it started (or sends it away). The sumo benchmark
+(bench/learning.py) does the rest.
+"""
+
+import numpy as np
+import pytest
+import torch
+
+from selfplay.config import TrainConfig, preset
+from selfplay.learner import Batch, Learner
+from selfplay.rollout import ActingModel
+
+OBS, ACT = 6, 3
+TARGET = np.array([0.6, -0.4, 0.3])
+
+
+def bandit_batch(model: ActingModel, generator: torch.Generator, rng: np.random.Generator, samples: int) -> Batch:
+    obs = rng.normal(size=(samples, OBS)).astype(np.float32)
+    action, log_prob, value = model.act(obs, generator)
+    action = action.numpy()
+    reward = -np.square(action - TARGET).sum(axis=1)
+    old_mean, old_log_std = model.all_distributions(obs)
+    one = lambda a: a.reshape((1, samples) + a.shape[1:])  # noqa: E731  one step of `samples` streams
+    return Batch(obs=one(obs), actions=one(action.astype(np.float32)), log_probs=one(log_prob.numpy()),
+                 values=one(value.numpy()), rewards=one(reward), main_rewards=one(reward),
+                 shaping_rewards=one(np.zeros(samples)), dones=np.ones((1, samples), dtype=bool),
+                 last_values=np.zeros(samples), old_mean=old_mean[:, None], old_log_std=old_log_std)
+
+
+@pytest.mark.parametrize("algo", ["pc", "fixed_kl", "adaptive_kl", "clip"])
+def test_every_algorithm_moves_its_policy_to_the_best_action(algo):
+    config = TrainConfig(**preset(algo), lr=3e-3, epochs=4, minibatches=4, num_envs=8, horizon=64,
+                         total_steps=512, seed=0).validate()
+    torch.manual_seed(0)
+    learner = Learner(config, OBS, ACT)
+    model = ActingModel(learner.cascade, learner.normaliser)
+    generator, rng = torch.Generator().manual_seed(0), np.random.default_rng(0)
+    probe = rng.normal(size=(256, OBS)).astype(np.float32)
+
+    def distance() -> float:
+        mean, _ = model.all_distributions(probe)
+        return float(np.linalg.norm(mean[0] - TARGET, axis=1).mean())
+
+    before = distance()
+    rewards = []
+    for _ in range(40):
+        batch = bandit_batch(model, generator, rng, 512)
+        rewards.append(batch.rewards.mean())
+        learner.update(batch)
+    after = distance()
+    assert after < 0.4 * before, f"{algo}: mean action {before:.3f} -> {after:.3f} from the best one"
+    assert np.mean(rewards[-5:]) > np.mean(rewards[:5]) + 0.3
