@@ -4,7 +4,7 @@ VENV := .venv
 VPY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: venv test train bench system-deps clean-venv
+.PHONY: venv test train bench bench-learning system-deps clean-venv
 
 venv: $(STAMP)
 
@@ -31,6 +31,12 @@ system-deps:
 bench: $(STAMP)
 	$(VPY) bench/env_throughput.py
 	$(VPY) bench/learner_update.py
+	$(VPY) bench/distributed_throughput.py
+	$(VPY) bench/tournament_throughput.py
+
+# Each algorithm trained for 2M steps and evaluated (about 40 minutes here).
+bench-learning: $(STAMP)
+	$(VPY) bench/learning.py --out bench-results/learning
 
 clean-venv:
 	rm -rf $(VENV)
