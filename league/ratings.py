@@ -23,7 +23,7 @@ import pyarrow as pa
 from rich.console import Console
 from rich.table import Table
 
-from league.store import LeagueStore
+from league.store import LeagueStore, add_store_arguments
 
 ELO_SCALE = 400.0 / math.log(10.0)
 
@@ -99,8 +99,7 @@ def main(argv=None) -> int:
     from league.tournament import load_all_results
 
     parser = argparse.ArgumentParser(prog="python -m league.ratings", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--league", default="runs", help="the store (default: runs)")
-    parser.add_argument("--s3-endpoint", default="", help="S3 endpoint for an S3-compatible server")
+    add_store_arguments(parser)
     args = parser.parse_args(argv)
     try:
         store = LeagueStore(args.league, args.s3_endpoint)

@@ -20,7 +20,7 @@ import torch
 
 from envs import sumo_ant_v0
 from league.match import PlayerSpec, load_player
-from league.store import CheckpointError, LeagueStore
+from league.store import CheckpointError, LeagueStore, add_store_arguments
 
 
 def parse_player(text: str, store: LeagueStore, policy_index: int = 0) -> PlayerSpec:
@@ -84,8 +84,7 @@ def main(argv=None) -> int:
     parser.add_argument("--player", required=True, help="RUN, RUN@STEP, random or still (ant_0)")
     parser.add_argument("--opponent", required=True, help="RUN, RUN@STEP, random or still (ant_1)")
     parser.add_argument("--out", required=True, help="the video: .mp4 or .gif")
-    parser.add_argument("--league", default="runs", help="the store (default: runs)")
-    parser.add_argument("--s3-endpoint", default="", help="S3 endpoint for an S3-compatible server")
+    add_store_arguments(parser)
     parser.add_argument("--max-steps", type=int, default=500, help="control steps before a draw (default 500)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the starting position")
     parser.add_argument("--policy-index", type=int, default=0, help="policy of the player's cascade (0: visible)")

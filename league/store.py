@@ -34,6 +34,13 @@ FORMAT = "sumo-pc-arrays/1"
 _SNAPSHOT_NAME = re.compile(r"step-(\d{12})\.arrow")
 
 
+def add_store_arguments(parser, default: str = "runs") -> None:
+    """The command-line flags that address a store: ``--league URI`` and ``--s3-endpoint``."""
+    parser.add_argument("--league", default=default,
+                        help=f"the store: a folder, file:// or s3:// URI (default: {default})")
+    parser.add_argument("--s3-endpoint", default="", help="S3 endpoint (host:port or URL) of an S3-compatible server")
+
+
 class CheckpointError(Exception):
     """A stored file that is missing, truncated, altered or not one of ours."""
 

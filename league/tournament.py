@@ -32,7 +32,7 @@ from rich.progress import Progress
 from rich.table import Table
 
 from league.match import MatchResult, PlayerSpec, load_player, play_match
-from league.store import CheckpointError, LeagueStore
+from league.store import CheckpointError, LeagueStore, add_store_arguments
 
 RESULT_COLUMNS = ("tournament", "kind", "player_run", "player_step", "player_policy_index", "opponent_run",
                   "opponent_step", "opponent_policy_index", "games", "wins", "draws", "losses", "score",
@@ -256,8 +256,7 @@ def build_parser() -> argparse.ArgumentParser:
     kind.add_argument("--opponent", choices=("random", "still"), help="every snapshot of --run against a reference")
     parser.add_argument("--run", help="the run under test (--vs-history, --opponent)")
     parser.add_argument("--at", type=int, help="--vs-history: the snapshot step to test (default: the last)")
-    parser.add_argument("--league", default="runs", help="the store: folder, file:// or s3:// URI (default: runs)")
-    parser.add_argument("--s3-endpoint", default="", help="S3 endpoint for an S3-compatible server")
+    add_store_arguments(parser)
     parser.add_argument("--games", type=int, default=30, help="games per match (default 30)")
     parser.add_argument("--max-steps", type=int, default=5000, help="control steps before a draw (default 5000)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the games' starting positions")

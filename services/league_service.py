@@ -41,7 +41,7 @@ from aiohttp import web
 
 from league.match import PlayerSpec, load_player
 from league.ratings import fit_ratings, plot_ratings
-from league.store import CheckpointError, LeagueStore
+from league.store import CheckpointError, LeagueStore, add_store_arguments
 from league.tournament import (TournamentError, load_all_results, plan_cross, plan_vs_history, plan_vs_reference,
                                run_tournament)
 
@@ -392,8 +392,7 @@ def start_actor(name: str, uri: str, s3_endpoint: str = "", **options):
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m services.league_service", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--league", default="runs", help="the store it owns (default: runs)")
-    parser.add_argument("--s3-endpoint", default="", help="S3 endpoint for an S3-compatible server")
+    add_store_arguments(parser)
     parser.add_argument("--name", default="league", help="name of the Ray actor (train.py --league-service NAME)")
     parser.add_argument("--http", default="127.0.0.1:8000", help="HOST:PORT of the HTTP API")
     parser.add_argument("--auto-tournaments", action="store_true",

@@ -26,3 +26,15 @@ def wait_for_http(url: str, process: subprocess.Popen, timeout: float, what: str
             if time.monotonic() > deadline or process.poll() is not None:
                 raise RuntimeError(f"{what} did not start")
             time.sleep(0.3)
+
+
+def run_ray_job(command: list[str], env: dict, timeout: float) -> subprocess.CompletedProcess:
+    """``ray job submit ...``, tried again while the head's job agent is still starting."""
+    deadline = time.monotonic() + 120
+    while True:
+        done = subprocess.run(command, env=env, capture_output=True, text=True, timeout=timeout)
+        if done.returncode == 0 or "No available agent" not in done.stdout + done.stderr:
+            return done
+        if time.monotonic() > deadline:
+            return done
+        time.sleep(2)

@@ -24,7 +24,7 @@ import pytest
 import yaml
 
 from league.store import LeagueStore
-from servers import free_port, wait_for_http
+from servers import free_port, run_ray_job, wait_for_http
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BIN = os.path.dirname(sys.executable)
@@ -109,8 +109,9 @@ def test_compose_commands_run_a_cluster_that_trains_and_plays(tmp_path):
         head = start("ray-head", head_argv, head_env)
         dashboard = f"http://127.0.0.1:{variables['RAY_DASHBOARD_PORT']}"
         wait_for_http(f"{dashboard}/api/version", head, 120, "the Ray head")
-        start("ray-worker", command(compose["ray-worker"], variables),
-              dict(environment(compose["ray-worker"], variables), RAY_TMPDIR=worker_temp_dir))
+        # Two nodes on one machine need their own temp dirs (containers have theirs).
+        start("ray-worker", command(compose["ray-worker"], variables) + ["--temp-dir", worker_temp_dir],
+              environment(compose["ray-worker"], variables))
         league_env = environment(compose["league"], variables)
         league = start("league", command(compose["league"], variables), league_env)
         api = f"http://127.0.0.1:{variables['LEAGUE_PORT']}"
@@ -122,7 +123,7 @@ def test_compose_commands_run_a_cluster_that_trains_and_plays(tmp_path):
                "python", "selfplay/train.py", "--algo", "clip", "--num-envs", "2", "--num-workers", "2",
                "--horizon", "64", "--minibatches", "2", "--epochs", "1", "--total-steps", "384", "--save-every", "1",
                "--run-id", "compose-run", "--league-service", "league", "--logdir", str(tmp_path / "tb"), *s3]
-        done = subprocess.run(job, env=dict(base, **head_env), capture_output=True, text=True, timeout=600)
+        done = run_ray_job(job, dict(base, **head_env), timeout=600)
         assert done.returncode == 0, done.stdout + done.stderr
         assert http_json(f"{api}/api/runs/compose-run/snapshots") == [128, 256, 384]
         # A tournament through the service's API, played on the cluster.

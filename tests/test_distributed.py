@@ -20,6 +20,7 @@ from selfplay.config import TrainConfig, preset
 from selfplay.distributed import RayLearner, RaySampler
 from selfplay.rollout import concatenate
 from selfplay.trainer import Trainer
+from servers import run_ray_job
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BIN = os.path.dirname(sys.executable)
@@ -151,7 +152,7 @@ def test_ray_job_submit_end_to_end(head, tmp_path):
                "--", "python", "selfplay/train.py", "--num-envs", "4", "--num-workers", "2", "--horizon", "128",
                "--minibatches", "4", "--epochs", "1", "--total-steps", "1024", "--league", str(league),
                "--run-id", "job-run"]
-    done = subprocess.run(command, env=head["env"], capture_output=True, text=True, timeout=600)
+    done = run_ray_job(command, head["env"], timeout=600)
     assert done.returncode == 0, done.stdout + done.stderr
     assert "succeeded" in (done.stdout + done.stderr).lower()
     assert [s.step for s in LeagueStore(str(league)).snapshots("job-run")] == [1024]
