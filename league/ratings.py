@@ -18,7 +18,6 @@ import math
 import sys
 
 import choix
-import numpy as np
 import pyarrow as pa
 from rich.console import Console
 from rich.table import Table

@@ -177,11 +177,16 @@ class LeagueStore:
         self.fs.create_dir(parent, recursive=True)
         if self.is_local:
             temporary = f"{parent}/.tmp-{uuid.uuid4().hex}"
-            with self.fs.open_output_stream(temporary) as stream:
-                stream.write(data)
-            with open(temporary, "rb+") as handle:  # durable before it becomes visible
-                os.fsync(handle.fileno())
-            self.fs.move(temporary, path)
+            try:
+                with open(temporary, "wb") as handle:
+                    handle.write(data)
+                    handle.flush()
+                    os.fsync(handle.fileno())  # durable before it becomes visible
+                os.replace(temporary, path)
+            except BaseException:
+                if os.path.exists(temporary):
+                    os.remove(temporary)  # a failed write leaves neither a new file nor debris
+                raise
         else:
             with self.fs.open_output_stream(path) as stream:
                 stream.write(data)

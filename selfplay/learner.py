@@ -165,7 +165,7 @@ class Learner:
         old_mean = tensor(batch.old_mean.reshape(batch.old_mean.shape[0], n, -1))
         old_log_std = tensor(batch.old_log_std)
         size = n // c.minibatches
-        sums: dict[str, float] = {}
+        sums: dict[str, torch.Tensor] = {}
         kl_sums = None
         steps = 0
         for _ in range(c.epochs):
@@ -182,10 +182,10 @@ class Learner:
                     optimiser.step()
                 steps += 1
                 for name in ("loss", "policy_loss", "kl_penalty", "value_loss", "entropy", "clip_fraction"):
-                    sums[name] = sums.get(name, 0.0) + float(terms[name].detach())
+                    sums[name] = sums.get(name, 0.0) + terms[name].detach()  # no device sync per minibatch
                 kl = torch.stack([terms["kl"].self_kl, terms["kl"].to_deeper, terms["kl"].to_shallower]).detach()
                 kl_sums = kl if kl_sums is None else kl_sums + kl
-        metrics = {name: total / steps for name, total in sums.items()}
+        metrics = {name: float(total) / steps for name, total in sums.items()}
         kl_means = (kl_sums / steps).cpu().numpy()
         metrics["kl_self"] = kl_means[0]
         metrics["kl_to_deeper"] = kl_means[1]

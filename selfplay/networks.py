@@ -30,6 +30,8 @@ class RunningNormaliser:
         self.count = 0.0
         self.clip = float(clip)
         self.eps = float(eps)
+        self._tensors: dict = {}
+        """(mean, std) as tensors per (dtype, device): the rollout loop normalises every step."""
 
     def update(self, batch: np.ndarray) -> None:
         batch = np.asarray(batch, dtype=np.float64).reshape(-1, self.mean.shape[0])
@@ -43,10 +45,14 @@ class RunningNormaliser:
         self.mean = self.mean + delta * n / total
         self.var = m2 / total
         self.count = total
+        self._tensors.clear()
 
     def normalise(self, obs: torch.Tensor) -> torch.Tensor:
-        mean = torch.as_tensor(self.mean, dtype=obs.dtype, device=obs.device)
-        std = torch.as_tensor(np.sqrt(self.var + self.eps), dtype=obs.dtype, device=obs.device)
+        key = (obs.dtype, obs.device)
+        if key not in self._tensors:
+            self._tensors[key] = (torch.as_tensor(self.mean, dtype=obs.dtype, device=obs.device),
+                                  torch.as_tensor(np.sqrt(self.var + self.eps), dtype=obs.dtype, device=obs.device))
+        mean, std = self._tensors[key]
         return torch.clamp((obs - mean) / std, -self.clip, self.clip)
 
     def state_dict(self) -> dict[str, np.ndarray]:
@@ -61,6 +67,7 @@ class RunningNormaliser:
         self.count = float(state["count"])
         self.clip = float(state["clip"])
         self.eps = float(state["eps"])
+        self._tensors.clear()
 
 
 def _init_linear(layer: nn.Linear, gain: float) -> nn.Linear:

@@ -262,12 +262,9 @@ class LeagueIndex:
             rows = table.to_pylist()
             latest = max(rows, key=lambda r: r["created_at"])["tournament"]
             mine = [r for r in rows if r["tournament"] == latest]
-            players = sorted({PlayerSpec(r["player_run"], r["player_step"], r["player_policy_index"]).label for r in mine})
-            opponents = sorted({PlayerSpec(r["opponent_run"], r["opponent_step"], r["opponent_policy_index"]).label
-                                for r in mine})
-            score = {(PlayerSpec(r["player_run"], r["player_step"], r["player_policy_index"]).label,
-                      PlayerSpec(r["opponent_run"], r["opponent_step"], r["opponent_policy_index"]).label): r["score"]
-                     for r in mine}
+            score = {(_spec(r, "player").label, _spec(r, "opponent").label): r["score"] for r in mine}
+            players = sorted({p for p, _ in score})
+            opponents = sorted({o for _, o in score})
             parts.append(f"<h2>Latest payoff matrix: {html.escape(latest)}</h2><table><tr><th>player \\ opponent</th>")
             parts += [f"<th>{html.escape(o)}</th>" for o in opponents] + ["</tr>"]
             for p in players:
@@ -276,6 +273,11 @@ class LeagueIndex:
             parts.append(f"</table><p><img src='/plots/{html.escape(latest)}.png' alt='{html.escape(latest)}'></p>")
         parts.append("</body></html>")
         return "".join(parts)
+
+
+def _spec(row: dict, side: str) -> PlayerSpec:
+    """The player (``side`` "player" or "opponent") of a stored results row."""
+    return PlayerSpec(row[f"{side}_run"], row[f"{side}_step"], row[f"{side}_policy_index"])
 
 
 # --- HTTP -----------------------------------------------------------------------------------------

@@ -1,10 +1,12 @@
 """The league service: its index, its HTTP API and refusals, concurrent writers, and the Ray actor."""
 
 import asyncio
+import json
 import os
 import subprocess
 import sys
 import threading
+import urllib.request
 
 import pytest
 import ray
@@ -12,8 +14,6 @@ from aiohttp import web
 from aiohttp.test_utils import TestClient, TestServer
 
 from league.store import LeagueStore
-from selfplay.config import TrainConfig, preset
-from selfplay.learner import Learner
 from services.league_service import LeagueIndex, make_app, start_actor
 from servers import free_port, wait_for_http
 from test_league import make_run
@@ -176,3 +176,17 @@ def test_the_service_as_a_named_ray_actor_with_training_runs_registering(connect
         assert store.runs() == ["served"]
     finally:
         ray.kill(actor)
+
+
+def test_the_command_serves_a_league_without_ray(index):
+    port = free_port()
+    process = subprocess.Popen([sys.executable, "-m", "services.league_service", "--no-ray", "--league",
+                                index.store.uri, "--http", f"127.0.0.1:{port}"], cwd=ROOT,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        wait_for_http(f"http://127.0.0.1:{port}/api/runs", process, 60, "the league service")
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/runs", timeout=10) as response:
+            assert [r["run"] for r in json.loads(response.read())] == ["clip-b", "pc-a"]
+    finally:
+        process.terminate()
+        process.wait(timeout=30)

@@ -114,6 +114,22 @@ def test_file_uri_and_atomic_writes(tmp_path):
     assert leftovers == []
 
 
+def test_a_write_that_fails_midway_keeps_the_old_file_and_leaves_no_debris(tmp_path, monkeypatch):
+    store = LeagueStore(str(tmp_path))
+    path = store.save_snapshot("run", 1, ARRAYS, {"v": 1})
+    real_fsync = os.fsync
+
+    def disk_full(fd):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(os, "fsync", disk_full)
+    with pytest.raises(OSError, match="No space"):
+        store.save_snapshot("run", 1, ARRAYS, {"v": 2})
+    monkeypatch.setattr(os, "fsync", real_fsync)
+    assert store.load_snapshot("run", 1)[1]["v"] == 1
+    assert sorted(os.listdir(os.path.dirname(path))) == ["step-000000000001.arrow"]
+
+
 @pytest.fixture(scope="module")
 def s3_server():
     """moto's S3-compatible server on 127.0.0.1, started and stopped by this test."""
