@@ -36,7 +36,7 @@ bench: $(STAMP)
 
 # Each algorithm trained for 2M steps and evaluated (about 40 minutes here).
 bench-learning: $(STAMP)
-	$(VPY) bench/learning.py --out bench-results/learning
+	$(VPY) bench/learning.py --out bench-results/learning $(ARGS)
 
 clean-venv:
 	rm -rf $(VENV)

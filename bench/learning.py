@@ -5,14 +5,16 @@
 For each algorithm (the paper's self-play preset, on Ray with ``--num-workers`` workers, or
 ``--local``): train for ``--total-steps`` with ``--seed``; play every snapshot against ``random``
 and ``still`` (``--games`` games, ``--max-steps`` 500), the final one in each ``--eval-actions``
-mode; run the vs-history tournament of the final snapshot. Writes into ``--out``: ``report.md``
+mode, noting how close it came to ``still`` (the mean closest approach of the torsos, 2.3 at the
+start); run the vs-history tournament of the final snapshot. Writes into ``--out``: ``report.md``
 (the table of figures, budget and wall time), PNG plots (learning curves of the main return and
 of win/draw rates against steps; score against random and still over the snapshots; the
 vs-history curve), the curves as JSON, and the league holding runs and results. It ends by
 printing one line per algorithm: ``ALGO vs_random=X.XX vs_still=Y.YY`` (the first eval mode).
 
 A run already complete in the league is not trained again (delete it, or pass another --seed).
-``--set KEY=VALUE`` overrides any training field (e.g. ``--set horizon=2048``) for investigations.
+``--settings small-budget`` applies ``SMALL_BUDGET`` on top of every preset (what learnt best in
+2M steps here); ``--set KEY=VALUE`` overrides any training field (e.g. ``--set horizon=2048``).
 """
 
 from __future__ import annotations
@@ -32,6 +34,15 @@ from league.store import LeagueStore  # noqa: E402
 from league.tournament import plan_vs_history, plan_vs_reference, play_tournament, run_tournament  # noqa: E402
 from selfplay.config import ALGORITHMS, TrainConfig, preset  # noqa: E402
 from selfplay.trainer import Trainer  # noqa: E402
+
+
+SMALL_BUDGET = dict(horizon=512, lr=3e-4, normalise_rewards=True, shaping_fraction=0.5, init_log_std=-0.5)
+"""Overrides of the paper's presets for a budget of a few million steps (measured in the README):
+245 updates of 8,192 steps instead of 16 of 131,072, a 3x step size, rewards scaled by the std of
+the return (the value loss shares pi_1's trunk and gradient clip), alpha falling over half the run
+instead of 15 %, and an initial action std of 0.61 instead of 1. The environment's rules are the paper's."""
+
+SETTINGS = {"paper": {}, "small-budget": SMALL_BUDGET}
 
 
 def parse_overrides(pairs: list[str]) -> dict:
@@ -97,18 +108,20 @@ def evaluate(config: TrainConfig, store: LeagueStore, args) -> dict:
     """Scores of every snapshot against random and still, the final one in each mode, and vs-history."""
     rules = dict(games=args.games, max_steps=args.max_steps, seed=args.seed)
     use_ray = not args.local
-    out = {"curves": {}, "final": {}}
+    out = {"curves": {}, "final": {}, "approach": {}}
     for opponent in ("random", "still"):
         plan = plan_vs_reference(store, config.run_id, opponent, stochastic=args.modes[0] == "stochastic", **rules)
         results, _, _ = run_tournament(store, plan, use_ray=use_ray, progress=False)
         out["curves"][opponent] = [(r.player.step, r.score) for r in results]
         for mode in args.modes:
             if mode == args.modes[0]:
-                out["final"][(opponent, mode)] = results[-1].score
-                continue
-            final = plan_vs_reference(store, config.run_id, opponent, stochastic=mode == "stochastic", **rules)
-            final.pairings = final.pairings[-1:]
-            out["final"][(opponent, mode)] = play_tournament(store, final, use_ray=use_ray, progress=False)[0].score
+                last = results[-1]
+            else:
+                final = plan_vs_reference(store, config.run_id, opponent, stochastic=mode == "stochastic", **rules)
+                final.pairings = final.pairings[-1:]
+                last = play_tournament(store, final, use_ray=use_ray, progress=False)[0]
+            out["final"][(opponent, mode)] = last.score
+            out["approach"][(opponent, mode)] = last.closest_approach
     history = plan_vs_history(store, config.run_id, stochastic=args.modes[0] == "stochastic", **rules)
     results, _, _ = run_tournament(store, history, use_ray=use_ray, progress=False)
     out["history"] = [(r.opponent.step, r.score) for r in results]
@@ -135,20 +148,30 @@ def plot(path: str, title: str, xlabel: str, ylabel: str, series: dict, ylim=Non
     plt.close(fig)
 
 
+def settings_note(args) -> str:
+    overrides = dict(SETTINGS[args.settings], **parse_overrides(args.set))
+    if not overrides:
+        return ""
+    return " with " + ", ".join(f"`{k}={v}`" for k, v in overrides.items() if k != "torch_threads")
+
+
 def write_report(args, rows: list[dict]) -> None:
     lines = [f"# Learning benchmark: {args.total_steps:,} steps, seed {args.seed}", "",
-             f"Paper self-play presets, {'one process' if args.local else f'Ray with {args.num_workers} workers'}; "
+             f"Paper self-play presets{settings_note(args)}, "
+             f"{'one process' if args.local else f'Ray with {args.num_workers} workers'}; "
              f"evaluation: {args.games} games a match, {args.max_steps}-step limit.", "",
              "| algo | steps | train wall | vs random (" + ", ".join(args.modes) + ") | vs still (" + ", ".join(args.modes)
-             + ") | vs own history (mean) | last episode length | last draw rate |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+             + ") | closest approach to still (" + ", ".join(args.modes) + ") | vs own history (mean) | last episode length "
+             "| last draw rate |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for row in rows:
         f = row["eval"]["final"]
         rand = " / ".join(f"{f[('random', m)]:.2f}" for m in args.modes)
         still = " / ".join(f"{f[('still', m)]:.2f}" for m in args.modes)
+        approach = " / ".join(f"{row['eval']['approach'][('still', m)]:.2f}" for m in args.modes)
         history = np.mean([s for _, s in row["eval"]["history"]]) if row["eval"]["history"] else float("nan")
         last = row["points"][-1]
-        lines.append(f"| {row['algo']} | {row['steps']:,} | {row['seconds'] / 60:.1f} min | {rand} | {still} | "
+        lines.append(f"| {row['algo']} | {row['steps']:,} | {row['seconds'] / 60:.1f} min | {rand} | {still} | {approach} | "
                      f"{history:.2f} | {last['episode_length']:.0f} | {last['draw_rate']:.2f} |")
     lines += ["", "![main return](learning-curves.png)", "![win and draw rates](game-rates.png)",
               "![score vs references](vs-references.png)", "![vs history](vs-history.png)", ""]
@@ -185,6 +208,8 @@ def main() -> int:
     parser.add_argument("--games", type=int, default=30)
     parser.add_argument("--max-steps", type=int, default=500)
     parser.add_argument("--out", default="bench-results/learning", help="folder of the report, plots and league")
+    parser.add_argument("--settings", choices=sorted(SETTINGS), default="paper",
+                        help="paper: the presets as they are; small-budget: SMALL_BUDGET on top of them")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a training field")
     args = parser.parse_args()
     algos = [a for a in args.algos.split(",") if a]
@@ -195,7 +220,7 @@ def main() -> int:
     if not args.modes or any(m not in ("deterministic", "stochastic") for m in args.modes):
         parser.error(f"--eval-actions must be deterministic and/or stochastic, got {args.eval_actions!r}")
     try:
-        overrides = parse_overrides(args.set)
+        overrides = dict(SETTINGS[args.settings], **parse_overrides(args.set))
     except ValueError as error:
         parser.error(str(error))
     os.makedirs(args.out, exist_ok=True)

@@ -19,6 +19,10 @@ import numpy as np
 from envs import scene
 
 OBS_SIZE = 120
+OWN_XY = slice(0, 2)
+"""Where an observation holds the agent's own torso x, y."""
+OPPONENT_XY = slice(107, 109)
+"""Where an observation holds the opponent's torso x, y."""
 ACTION_SIZE = scene.ANT_NU
 NUM_AGENTS = 2
 

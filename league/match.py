@@ -19,7 +19,7 @@ import dataclasses
 import numpy as np
 import torch
 
-from envs.game import ACTION_SIZE, GameConfig, Outcome, SumoAntGames
+from envs.game import ACTION_SIZE, OPPONENT_XY, OWN_XY, GameConfig, Outcome, SumoAntGames
 from league.store import LeagueStore
 
 REFERENCE_PLAYERS = ("random", "still")
@@ -101,6 +101,9 @@ class MatchResult:
     """Control steps played over all games."""
     seed: int
     max_steps: int
+    closest_approach: float = float("nan")
+    """Mean over the games of the smallest distance between the two torsos (x, y) in the game:
+    about 2.3 (the start) when nobody walks to the other, under ~0.6 when the ants touch."""
 
     @property
     def score(self) -> float:
@@ -121,6 +124,7 @@ def play_match(player, opponent, *, games: int = 30, max_steps: int = 5000, seed
     active = np.ones(games, dtype=bool)
     generator = torch.Generator().manual_seed(seed)
     actions = np.zeros((games, 2, ACTION_SIZE))
+    closest = torso_distance(obs)
     wins = draws = losses = steps = 0
     while active.any():
         idx = np.flatnonzero(active)
@@ -129,6 +133,7 @@ def play_match(player, opponent, *, games: int = 30, max_steps: int = 5000, seed
         actions[idx, 1 - seat] = opponent.act(obs[idx, 1 - seat], generator)
         result = core.step(actions, active)
         obs[idx] = result.obs[idx]
+        closest[idx] = np.minimum(closest[idx], torso_distance(obs[idx]))
         steps += len(idx)
         for g in idx[result.terminated[idx]]:
             outcome = result.outcome[g, player_seat[g]]
@@ -139,4 +144,9 @@ def play_match(player, opponent, *, games: int = 30, max_steps: int = 5000, seed
             if on_game_end is not None:
                 on_game_end()
     return MatchResult(player_spec or PlayerSpec("?"), opponent_spec or PlayerSpec("?"), games, wins, draws,
-                       losses, steps, seed, max_steps)
+                       losses, steps, seed, max_steps, float(closest.mean()))
+
+
+def torso_distance(obs: np.ndarray) -> np.ndarray:
+    """(M,) distance in x, y between the torsos, from seat 0's observation (own and opponent's x, y)."""
+    return np.linalg.norm(obs[:, 0, OWN_XY] - obs[:, 0, OPPONENT_XY], axis=-1)

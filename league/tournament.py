@@ -11,9 +11,10 @@ policy K of the cascade (0 the visible one; the paper's section 4.3.1) for the r
 Every match uses the tournament's seed, so all start from the same positions.
 
 Results go to the league as a Parquet table (``<league>/tournaments/<id>.parquet``: both players,
-games, wins, draws, losses, score, seed), are printed as a table and drawn as a PNG in the style of
-figure 5 (score against the opponent's training step, with a moving average). Matches run in this
-process, or as Ray tasks over the cluster with ``--ray``; the results are the same.
+games, wins, draws, losses, score, closest approach, seed), are printed as a table and drawn as a
+PNG in the style of figure 5 (score against the opponent's training step, with a moving average).
+Matches run in this process, or as Ray tasks over the cluster with ``--ray``; the results are the
+same.
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ from league.store import CheckpointError, LeagueStore, add_store_arguments
 
 RESULT_COLUMNS = ("tournament", "kind", "player_run", "player_step", "player_policy_index", "opponent_run",
                   "opponent_step", "opponent_policy_index", "games", "wins", "draws", "losses", "score",
-                  "seed", "max_steps", "stochastic", "created_at")
+                  "closest_approach", "seed", "max_steps", "stochastic", "created_at")
 
 
 @dataclasses.dataclass
@@ -158,7 +159,8 @@ def results_table(plan: TournamentPlan, results: list[MatchResult]) -> pa.Table:
                       player_step=r.player.step, player_policy_index=r.player.policy_index,
                       opponent_run=r.opponent.run, opponent_step=r.opponent.step,
                       opponent_policy_index=r.opponent.policy_index, games=r.games, wins=r.wins, draws=r.draws,
-                      losses=r.losses, score=r.score, seed=r.seed, max_steps=r.max_steps,
+                      losses=r.losses, score=r.score, closest_approach=r.closest_approach, seed=r.seed,
+                      max_steps=r.max_steps,
                       stochastic=plan.stochastic, created_at=created)
         for name in RESULT_COLUMNS:
             rows[name].append(values[name])

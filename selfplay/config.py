@@ -61,6 +61,10 @@ class TrainConfig:
     """Minibatches per epoch."""
     hidden: int = 64
     """Width of both hidden layers of every policy."""
+    init_log_std: float = 0.0
+    """Initial log standard deviation of every policy's actions (0: std 1, as in the paper's code)."""
+    normalise_rewards: bool = False
+    """Divide rewards by the running std of the discounted return before GAE (baselines' VecNormalize; the paper: off)."""
     obs_clip: float = 10.0
     """Normalised observations are clipped to [-obs_clip, obs_clip]."""
 
@@ -150,6 +154,8 @@ class TrainConfig:
             bad("learner_gpus", "must be >= 0")
         if self.algo != "pc" and self.num_policies != 1:
             bad("num_policies", f"must be 1 for {self.algo} (only pc has a cascade)")
+        if not math.isfinite(self.init_log_std):
+            bad("init_log_std", "must be finite")
         for name in ("beta", "lr", "adam_eps", "max_grad_norm", "clip_coef", "d_targ", "obs_clip"):
             if not getattr(self, name) > 0 or not math.isfinite(getattr(self, name)):
                 bad(name, "must be a positive number")

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from selfplay.config import TrainConfig
-from selfplay.networks import Cascade, RunningNormaliser
+from selfplay.networks import Cascade, ReturnNormaliser, RunningNormaliser
 from selfplay.pc import CascadeKL, cascade_kl_terms, gaussian_kl, penalty_from_terms
 from selfplay.policy import load_model_into, model_arrays, model_metadata
 
@@ -102,8 +102,12 @@ class Learner:
         """Networks initialised from torch's global generator (seed it first); minibatches from ``config.seed``."""
         self.config = config
         self.device = torch.device(device)
-        self.cascade = Cascade(config.num_policies, obs_size, action_size, config.hidden).to(self.device)
+        self.cascade = Cascade(config.num_policies, obs_size, action_size, config.hidden,
+                               init_log_std=config.init_log_std).to(self.device)
         self.normaliser = RunningNormaliser(obs_size, clip=config.obs_clip)
+        self.reward_normaliser = (ReturnNormaliser(config.num_envs * config.seats_learnt, config.gamma)
+                                  if config.normalise_rewards else None)
+        """Scales the rewards of each batch (``--normalise-rewards``); None: rewards as collected."""
         self.optimisers = [
             torch.optim.Adam(policy.parameters(), lr=self.learning_rate(k), eps=config.adam_eps)
             for k, policy in enumerate(self.cascade.policies)
@@ -152,7 +156,10 @@ class Learner:
         c = self.config
         begin = time.perf_counter()
         generator = self.generator
-        advantages, returns = compute_gae(batch.rewards, batch.values, batch.dones, batch.last_values,
+        rewards = batch.rewards
+        if self.reward_normaliser is not None:
+            rewards = self.reward_normaliser(batch.rewards, batch.dones)
+        advantages, returns = compute_gae(rewards, batch.values, batch.dones, batch.last_values,
                                           gamma=c.gamma, lam=c.gae_lambda)
         n = batch.num_samples
         obs_size = batch.obs.shape[-1]
@@ -192,6 +199,8 @@ class Learner:
         metrics["kl_to_shallower"] = kl_means[2]
         metrics["beta"] = self.beta
         metrics["samples"] = n
+        if self.reward_normaliser is not None:
+            metrics["reward_scale"] = self.reward_normaliser.scale
         if c.algo == "adaptive_kl":
             metrics["kl_after_update"] = self.adapt_beta(obs, old_mean[:1], old_log_std[:1])
         metrics["explained_variance"] = explained_variance(batch.values.reshape(n), returns.reshape(n))
@@ -236,6 +245,9 @@ class Learner:
                     arrays[f"optim/{k}/{pid}/{key}"] = torch.as_tensor(value).cpu().numpy().copy()
             groups.append(state["param_groups"])
         arrays["learner/generator"] = self.generator.get_state().numpy()
+        if self.reward_normaliser is not None:
+            for key, value in self.reward_normaliser.state_dict().items():
+                arrays[f"learner/reward_normaliser/{key}"] = value
         return arrays, {"optimiser_groups": groups, "beta": self.beta}
 
     def load_training_state(self, arrays: dict[str, np.ndarray], metadata: dict) -> None:
@@ -251,6 +263,10 @@ class Learner:
             optimiser.load_state_dict({"state": state, "param_groups": metadata["optimiser_groups"][k]})
         self.beta = float(metadata["beta"])
         self.generator.set_state(torch.from_numpy(np.array(arrays["learner/generator"])))
+        if self.reward_normaliser is not None:
+            prefix = "learner/reward_normaliser/"
+            self.reward_normaliser.load_state_dict({name[len(prefix):]: value for name, value in arrays.items()
+                                                    if name.startswith(prefix)})
 
 
 def explained_variance(predicted: np.ndarray, target: np.ndarray) -> float:

@@ -70,6 +70,52 @@ class RunningNormaliser:
         self._tensors.clear()
 
 
+class ReturnNormaliser:
+    """Divides rewards by the running standard deviation of the discounted return (no centring).
+
+    The reward scaling of OpenAI baselines' ``VecNormalize``: each learnt-from stream keeps its
+    running discounted return ``ret = gamma * ret + r`` (reset when its game ends); every ``ret``
+    seen feeds one running variance; rewards are divided by ``sqrt(var + eps)`` and clipped to
+    [-clip, clip]. With main rewards of +-2000 this keeps the value targets, hence the value
+    loss that shares pi_1's trunk and gradient clip, near unit scale.
+    """
+
+    def __init__(self, streams: int, gamma: float, clip: float = 10.0, eps: float = 1e-8):
+        self.returns = np.zeros(streams)
+        self.stats = RunningNormaliser(1, clip=math.inf, eps=eps)
+        self.gamma = float(gamma)
+        self.clip = float(clip)
+
+    def __call__(self, rewards: np.ndarray, dones: np.ndarray) -> np.ndarray:
+        """Update the statistics with a (T, S) batch, in time order; return its rewards scaled."""
+        rewards = np.asarray(rewards, dtype=np.float64)
+        if rewards.shape[1:] != self.returns.shape:
+            raise ValueError(f"rewards of {rewards.shape[1:]} streams do not fit {self.returns.shape[0]} streams")
+        seen = np.empty_like(rewards)
+        for t in range(rewards.shape[0]):
+            self.returns = self.gamma * self.returns + rewards[t]
+            seen[t] = self.returns
+            self.returns = np.where(dones[t], 0.0, self.returns)
+        self.stats.update(seen.reshape(-1, 1))
+        return np.clip(rewards / self.scale, -self.clip, self.clip)
+
+    @property
+    def scale(self) -> float:
+        return float(np.sqrt(self.stats.var[0] + self.stats.eps))
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        return {"returns": self.returns.copy(), "mean": self.stats.mean.copy(), "var": self.stats.var.copy(),
+                "count": np.array(self.stats.count)}
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        if np.shape(state["returns"]) != self.returns.shape:
+            raise ValueError(f"return normaliser of {np.shape(state['returns'])} streams does not fit {self.returns.shape}")
+        self.returns = np.array(state["returns"], dtype=np.float64)
+        self.stats.mean = np.array(state["mean"], dtype=np.float64)
+        self.stats.var = np.array(state["var"], dtype=np.float64)
+        self.stats.count = float(state["count"])
+
+
 def _init_linear(layer: nn.Linear, gain: float) -> nn.Linear:
     nn.init.orthogonal_(layer.weight, gain)
     nn.init.zeros_(layer.bias)
@@ -82,12 +128,13 @@ class GaussianPolicy(nn.Module):
     Only the visible policy carries the value head, on the same trunk.
     """
 
-    def __init__(self, obs_size: int, action_size: int, hidden: int = 64, with_value: bool = False):
+    def __init__(self, obs_size: int, action_size: int, hidden: int = 64, with_value: bool = False,
+                 init_log_std: float = 0.0):
         super().__init__()
         self.layer1 = _init_linear(nn.Linear(obs_size, hidden), math.sqrt(2))
         self.layer2 = _init_linear(nn.Linear(hidden, hidden), math.sqrt(2))
         self.mean_head = _init_linear(nn.Linear(hidden, action_size), 0.01)
-        self.log_std = nn.Parameter(torch.zeros(action_size))
+        self.log_std = nn.Parameter(torch.full((action_size,), float(init_log_std)))
         self.value_head = _init_linear(nn.Linear(hidden, 1), 1.0) if with_value else None
 
     def trunk(self, obs: torch.Tensor) -> torch.Tensor:
@@ -110,11 +157,12 @@ class Cascade(nn.Module):
     Hidden policies start as exact copies of the visible one.
     """
 
-    def __init__(self, num_policies: int, obs_size: int, action_size: int, hidden: int = 64):
+    def __init__(self, num_policies: int, obs_size: int, action_size: int, hidden: int = 64,
+                 init_log_std: float = 0.0):
         super().__init__()
         if num_policies < 1:
             raise ValueError(f"a cascade needs at least one policy, got {num_policies}")
-        visible = GaussianPolicy(obs_size, action_size, hidden, with_value=True)
+        visible = GaussianPolicy(obs_size, action_size, hidden, with_value=True, init_log_std=init_log_std)
         hidden_policies = []
         for _ in range(num_policies - 1):
             policy = GaussianPolicy(obs_size, action_size, hidden, with_value=False)

@@ -245,8 +245,9 @@ def report_scalars(report: UpdateReport, batch_steps: int) -> dict[str, float]:
         scalars[f"games/{name}"] = float(value)
     for name in ("loss", "policy_loss", "kl_penalty", "value_loss", "entropy", "clip_fraction", "explained_variance"):
         scalars[f"losses/{name}"] = float(report.learner[name])
-    if "kl_after_update" in report.learner:
-        scalars["charts/kl_after_update"] = float(report.learner["kl_after_update"])
+    for name in ("kl_after_update", "reward_scale"):
+        if name in report.learner:
+            scalars[f"charts/{name}"] = float(report.learner[name])
     for kind in ("kl_self", "kl_to_deeper", "kl_to_shallower"):
         for level, value in enumerate(np.atleast_1d(report.learner[kind]), start=1):
             scalars[f"{kind}/pi_{level}"] = float(value)

@@ -68,6 +68,7 @@ def test_seats_alternate_and_every_game_is_counted():
 def test_a_match_is_reproducible_and_the_draw_fires_at_max_steps():
     a = play_match(StillPlayer(), StillPlayer(), games=3, max_steps=15, seed=1)
     assert (a.wins, a.draws, a.losses, a.steps) == (0, 3, 0, 45)  # nobody moves: three draws at the limit
+    assert abs(a.closest_approach - 2 * 1.15) < 0.25  # they start 2.3 apart and stay there
     r1 = play_match(RandomPlayer(), StillPlayer(), games=6, max_steps=200, seed=4)
     r2 = play_match(RandomPlayer(), StillPlayer(), games=6, max_steps=200, seed=4)
     assert (r1.wins, r1.draws, r1.losses, r1.steps) == (r2.wins, r2.draws, r2.losses, r2.steps)

@@ -1,11 +1,11 @@
-"""GAE, the alpha schedule and the observation normaliser against hand-computed values."""
+"""GAE, the alpha schedule, the observation normaliser and the reward scaling against hand-computed values."""
 
 import numpy as np
 import pytest
 import torch
 
 from selfplay.learner import compute_gae
-from selfplay.networks import RunningNormaliser
+from selfplay.networks import ReturnNormaliser, RunningNormaliser
 from selfplay.rollout import shaping_alpha
 
 
@@ -76,3 +76,34 @@ def test_normaliser_state_round_trip():
     assert other.count == norm.count
     with pytest.raises(ValueError, match="size"):
         RunningNormaliser(4).load_state_dict(norm.state_dict())
+
+
+def test_reward_scaling_divides_by_the_std_of_the_discounted_returns_seen():
+    gamma = 0.9
+    rewards = np.array([[1.0, -2.0], [3.0, 0.5], [-1.0, 4.0], [2.0, 1.0]])
+    dones = np.array([[0, 0], [1, 0], [0, 0], [0, 1]], dtype=bool)
+    # discounted returns by hand, reset after each game's last transition
+    returns = np.array([[1.0, -2.0], [3.9, -1.3], [-1.0, 2.83], [1.1, 3.547]])
+    scaling = ReturnNormaliser(2, gamma)
+    scaled = scaling(rewards, dones)
+    np.testing.assert_allclose(scaling.scale, np.sqrt(returns.var() + 1e-8), rtol=1e-12)
+    np.testing.assert_allclose(scaled, rewards / np.sqrt(returns.var() + 1e-8), rtol=1e-12)
+    np.testing.assert_allclose(scaling.returns, [1.1, 0.0])  # carried into the next batch
+
+
+def test_reward_scaling_in_two_batches_equals_one_and_survives_a_round_trip():
+    rng = np.random.default_rng(1)
+    rewards = rng.normal(0, 500, size=(40, 3))
+    dones = rng.random((40, 3)) < 0.1
+    whole = ReturnNormaliser(3, 0.99)
+    whole(rewards, dones)
+    first = ReturnNormaliser(3, 0.99)
+    first(rewards[:25], dones[:25])
+    second = ReturnNormaliser(3, 0.99)
+    second.load_state_dict(first.state_dict())
+    second(rewards[25:], dones[25:])
+    np.testing.assert_allclose(second.returns, whole.returns, rtol=1e-12)
+    np.testing.assert_allclose(second.scale, whole.scale, rtol=1e-9)
+    assert 0.5 < second.scale / whole.scale < 2.0 and whole.scale > 100  # rewards of ~500 scaled to ~1
+    with pytest.raises(ValueError, match="streams"):
+        whole(rewards[:, :2], dones[:, :2])

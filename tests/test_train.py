@@ -59,12 +59,23 @@ def test_presets_reproduce_the_papers_self_play_column():
     (["--total-steps", "100"], "--total-steps"),
     (["--lr", "-1"], "--lr"),
     (["--horizon", "many"], "--horizon"),
+    (["--init-log-std", "nan"], "--init-log-std"),
 ])
 def test_bad_flags_are_refused_with_a_message_naming_them(argv, named, capsys):
     with pytest.raises(SystemExit) as exit_info:
         parse_args(["--local"] + argv)
     assert exit_info.value.code == 2
     assert named in capsys.readouterr().err
+
+
+def test_initial_log_std_and_reward_scaling_are_set_from_the_flags():
+    config, _ = parse_args(["--local", "--init-log-std", "-0.5", "--normalise-rewards"])
+    learner = Learner(config, sumo_ant_v0.OBS_SIZE, sumo_ant_v0.ACTION_SIZE)
+    for policy in learner.cascade.policies:
+        assert torch.all(policy.log_std == -0.5)
+    assert learner.reward_normaliser is not None and learner.reward_normaliser.returns.shape == (16,)
+    plain, _ = parse_args(["--local"])
+    assert Learner(plain, sumo_ant_v0.OBS_SIZE, sumo_ant_v0.ACTION_SIZE).reward_normaliser is None
 
 
 def test_rewards_are_mixed_by_alpha_and_both_seats_can_be_learnt():
@@ -123,9 +134,10 @@ def test_seeded_runs_are_reproducible(tmp_path):
     assert not all(torch.equal(wa[k], wc[k]) for k in wa)
 
 
-@pytest.mark.parametrize("algo, first", [("pc", 2), ("adaptive_kl", 1)])
-def test_resume_continues_exactly(tmp_path, algo, first):
-    overrides = dict(preset(algo))
+@pytest.mark.parametrize("algo, first, options", [("pc", 2, {}), ("adaptive_kl", 1, {}),
+                                                  ("clip", 1, dict(normalise_rewards=True, init_log_std=-0.5))])
+def test_resume_continues_exactly(tmp_path, algo, first, options):
+    overrides = dict(preset(algo), **options)
     straight = Trainer(tiny_config(tmp_path / "straight", **overrides))
     straight.run()
     split = Trainer(tiny_config(tmp_path / "split", **overrides))
@@ -139,6 +151,9 @@ def test_resume_continues_exactly(tmp_path, algo, first):
     assert all(torch.equal(ws[k], wr[k]) for k in ws)
     assert np.array_equal(straight.learner.normaliser.mean, resumed.learner.normaliser.mean)
     assert straight.learner.beta == resumed.learner.beta
+    if options:
+        assert straight.learner.reward_normaliser.scale == resumed.learner.reward_normaliser.scale
+        assert np.array_equal(straight.learner.reward_normaliser.returns, resumed.learner.reward_normaliser.returns)
     a, b = LeagueStore(str(tmp_path / "straight")), LeagueStore(str(tmp_path / "split"))
     arrays_a, _ = a.load_snapshot(straight.config.run_id)
     arrays_b, _ = b.load_snapshot(straight.config.run_id)
