@@ -103,7 +103,7 @@ class MatchResult:
     max_steps: int
     closest_approach: float = float("nan")
     """Mean over the games of the smallest distance between the two torsos (x, y) in the game:
-    about 2.3 (the start) when nobody walks to the other, under ~0.6 when the ants touch."""
+    about 2.3 (the start) when nobody walks to the other, 0.5 when the torso spheres touch."""
 
     @property
     def score(self) -> float:

@@ -15,11 +15,12 @@
 from __future__ import annotations
 
 import os
+import time
 
 import numpy as np
 import ray
 import torch
-from ray.exceptions import RayActorError
+from ray.exceptions import ActorUnavailableError, RayActorError
 
 from envs.game import ACTION_SIZE, OBS_SIZE
 from selfplay.config import TrainConfig
@@ -53,6 +54,8 @@ class RaySampler:
     """Collects each batch with ``num_workers`` rollout actors."""
 
     MAX_ATTEMPTS = 5
+    RESTART_SECONDS = 120.0
+    """How long a dead worker may take to come back before the update fails."""
 
     def __init__(self, config: TrainConfig):
         self.config = config
@@ -81,15 +84,26 @@ class RaySampler:
                 except RayActorError as error:
                     if attempt == self.MAX_ATTEMPTS:
                         raise RuntimeError(f"rollout worker {w} died {attempt} times in one update") from error
-                    self.generations[w] += 1
                     self.notes.append(f"rollout worker {w} died ({type(error).__name__}); Ray restarted it, "
                                       f"its fragment is collected again with new games")
-                    worker = self.workers[w]
-                    ray.get(worker.restart_games.remote(self.generations[w], self.shares[w][0]))
-                    batch_ref, stats_ref = worker.collect.options(num_returns=2).remote(
-                        pending["weights"], pending["start_step"])
+                    batch_ref, stats_ref = self.collect_again(w, pending)
             batch_refs.append(batch_ref)
         return batch_refs, stats
+
+    def collect_again(self, w: int, pending: dict) -> tuple:
+        """Once Ray has brought worker ``w`` back, give it new games and submit its fragment again."""
+        self.generations[w] += 1
+        worker = self.workers[w]
+        deadline = time.monotonic() + self.RESTART_SECONDS
+        while True:
+            try:
+                ray.get(worker.restart_games.remote(self.generations[w], self.shares[w][0]))
+                break
+            except ActorUnavailableError:  # still restarting
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.5)
+        return worker.collect.options(num_returns=2).remote(pending["weights"], pending["start_step"])
 
     def get_state(self) -> list[tuple[dict, dict]]:
         return ray.get([w.get_state.remote() for w in self.workers])
