@@ -149,7 +149,7 @@ def plot(path: str, title: str, xlabel: str, ylabel: str, series: dict, ylim=Non
 
 
 def settings_note(args) -> str:
-    overrides = dict(SETTINGS[args.settings], **parse_overrides(args.set))
+    overrides = args.overrides
     if not overrides:
         return ""
     return " with " + ", ".join(f"`{k}={v}`" for k, v in overrides.items() if k != "torch_threads")
@@ -220,7 +220,7 @@ def main() -> int:
     if not args.modes or any(m not in ("deterministic", "stochastic") for m in args.modes):
         parser.error(f"--eval-actions must be deterministic and/or stochastic, got {args.eval_actions!r}")
     try:
-        overrides = dict(SETTINGS[args.settings], **parse_overrides(args.set))
+        args.overrides = dict(SETTINGS[args.settings], **parse_overrides(args.set))
     except ValueError as error:
         parser.error(str(error))
     os.makedirs(args.out, exist_ok=True)
@@ -231,7 +231,7 @@ def main() -> int:
         ray.init(log_to_driver=False)
     rows = []
     for algo in algos:
-        config, points, seconds = train(algo, args, store, overrides)
+        config, points, seconds = train(algo, args, store, args.overrides)
         evaluation = evaluate(config, store, args)
         rows.append({"algo": algo, "steps": config.num_updates * config.batch_steps, "seconds": seconds,
                      "points": points, "eval": evaluation})

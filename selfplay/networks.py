@@ -104,16 +104,15 @@ class ReturnNormaliser:
         return float(np.sqrt(self.stats.var[0] + self.stats.eps))
 
     def state_dict(self) -> dict[str, np.ndarray]:
-        return {"returns": self.returns.copy(), "mean": self.stats.mean.copy(), "var": self.stats.var.copy(),
-                "count": np.array(self.stats.count)}
+        state = {f"stats/{name}": value for name, value in self.stats.state_dict().items()}
+        return dict(state, returns=self.returns.copy())
 
     def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
         if np.shape(state["returns"]) != self.returns.shape:
             raise ValueError(f"return normaliser of {np.shape(state['returns'])} streams does not fit {self.returns.shape}")
+        self.stats.load_state_dict({name[len("stats/"):]: value for name, value in state.items()
+                                    if name.startswith("stats/")})
         self.returns = np.array(state["returns"], dtype=np.float64)
-        self.stats.mean = np.array(state["mean"], dtype=np.float64)
-        self.stats.var = np.array(state["var"], dtype=np.float64)
-        self.stats.count = float(state["count"])
 
 
 def _init_linear(layer: nn.Linear, gain: float) -> nn.Linear:

@@ -105,8 +105,6 @@ def train(config: TrainConfig, backend: str = "local", console: Console | None =
             writer.flush()
             progress.update(task, completed=report.steps)
             if snapshot_path and service is not None:
-                import ray
-
                 ray.get(service.register_snapshot.remote(config.run_id, report.steps))
             for note in report.notes:
                 progress.console.print(f"[yellow]  note: {note}[/]")
