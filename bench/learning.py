@@ -13,8 +13,13 @@ vs-history curve), the curves as JSON, and the league holding runs and results. 
 printing one line per algorithm: ``ALGO vs_random=X.XX vs_still=Y.YY`` (the first eval mode).
 
 A run already complete in the league is not trained again (delete it, or pass another --seed).
-``--settings small-budget`` applies ``SMALL_BUDGET`` on top of every preset (what learnt best in
-2M steps here); ``--set KEY=VALUE`` overrides any training field (e.g. ``--set horizon=2048``).
+``--settings NAME`` applies one of ``selfplay.config.SETTINGS`` on top of every preset (``fast``:
+the recipe that learns within 10M steps; ``small-budget``: what learnt best in 2M steps with the
+paper's rules and shaping); ``--set KEY=VALUE`` overrides any training field (e.g. ``--set
+horizon=2048``). Matches are played under the fall rule each run trained with.
+
+``--ablate KNOB,...`` also trains the settings with each knob reverted to the paper's value in turn
+(``ABLATION_KNOBS`` names the fields of each knob) and adds a table of the final scores.
 """
 
 from __future__ import annotations
@@ -31,18 +36,27 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from league.store import LeagueStore  # noqa: E402
-from league.tournament import plan_vs_history, plan_vs_reference, play_tournament, run_tournament  # noqa: E402
-from selfplay.config import ALGORITHMS, TrainConfig, preset  # noqa: E402
+from league.tournament import plan_cross, plan_vs_history, plan_vs_reference, play_tournament, run_tournament  # noqa: E402
+from selfplay.config import ALGORITHMS, OPPONENT_KINDS, SETTINGS, TrainConfig, preset  # noqa: E402
 from selfplay.trainer import Trainer  # noqa: E402
 
 
-SMALL_BUDGET = dict(horizon=512, lr=3e-4, normalise_rewards=True, shaping_fraction=0.5, init_log_std=-0.5)
-"""Overrides of the paper's presets for a budget of a few million steps (measured in the README):
-245 updates of 8,192 steps instead of 16 of 131,072, a 3x step size, rewards scaled by the std of
-the return (the value loss shares pi_1's trunk and gradient clip), alpha falling over half the run
-instead of 15 %, and an initial action std of 0.61 instead of 1. The environment's rules are the paper's."""
+ABLATION_KNOBS = {
+    "fall_rule": ("fall_z_offset",),
+    "shaping": ("shaping",),
+    "opponents": ("opponents",),
+    "features": ("features",),
+    "batch": ("horizon",),
+    "lr": ("lr",),
+    "reward_scaling": ("normalise_rewards",),
+    "shaping_fraction": ("shaping_fraction",),
+    "init_log_std": ("init_log_std",),
+}
+"""Each knob of the ablation and the training fields it reverts to the paper's values together."""
 
-SETTINGS = {"paper": {}, "small-budget": SMALL_BUDGET}
+
+def paper_value(algo: str, field: str):
+    return dict(dataclasses.asdict(TrainConfig()), **preset(algo))[field]
 
 
 def parse_overrides(pairs: list[str]) -> dict:
@@ -58,12 +72,16 @@ def parse_overrides(pairs: list[str]) -> dict:
     return values
 
 
-def train(algo: str, args, store: LeagueStore, overrides: dict) -> tuple[TrainConfig, list[dict], float]:
-    """Train one algorithm (or reuse its complete run); its config, curve points and wall seconds."""
-    values = dict(preset(algo), total_steps=args.total_steps, seed=args.seed, league=store.uri,
-                  run_id=f"{algo}-seed{args.seed}", num_workers=args.num_workers, quiet=True,
-                  logdir=os.path.join(args.out, "tensorboard", f"{algo}-seed{args.seed}"))
+def train(algo: str, args, store: LeagueStore, overrides: dict, variant: str = "") -> tuple[TrainConfig, list[dict], float]:
+    """Train one algorithm (or reuse its complete run); its config, curve points and wall seconds.
+
+    ``variant`` names a run of the ablation (the knob reverted); empty for the settings as they are."""
+    run_id = f"{algo}-seed{args.seed}" + (f"-{variant}" if variant else "")
+    values = dict(preset(algo), total_steps=2_000_000, seed=args.seed, league=store.uri, run_id=run_id,
+                  num_workers=args.num_workers, quiet=True, logdir=os.path.join(args.out, "tensorboard", run_id))
     values.update(overrides)
+    if args.total_steps:
+        values["total_steps"] = args.total_steps
     config = TrainConfig(**values).validate()
     if config.save_every == 10:  # the preset: aim at about ten snapshots for the curves
         config.save_every = max(1, config.num_updates // 10)
@@ -71,7 +89,7 @@ def train(algo: str, args, store: LeagueStore, overrides: dict) -> tuple[TrainCo
     if store.has_run(config.run_id) and os.path.exists(curve_path):
         saved = json.load(open(curve_path))
         if saved["steps"] >= config.num_updates * config.batch_steps:
-            print(f"{algo}: reusing the complete run {config.run_id}", flush=True)
+            print(f"{config.run_id}: reusing the complete run", flush=True)
             return config, saved["points"], saved["seconds"]
     from torch.utils.tensorboard import SummaryWriter
 
@@ -87,11 +105,13 @@ def train(algo: str, args, store: LeagueStore, overrides: dict) -> tuple[TrainCo
         points.append({"steps": report.steps, "main_return": g["main_return"], "win_rate": g["win_rate"],
                        "draw_rate": g["draw_rate"], "loss_rate": g["loss_rate"], "episode_length": g["episode_length"],
                        "alpha": g["alpha"], "entropy": m["entropy"], "value_loss": m["value_loss"],
-                       "policy_loss": m["policy_loss"], "kl_self_1": float(np.atleast_1d(m["kl_self"])[0])})
+                       "policy_loss": m["policy_loss"], "kl_self_1": float(np.atleast_1d(m["kl_self"])[0]),
+                       **{k: v for k, v in g.items() if k.startswith("vs_")}})
         for tag, value in report_scalars(report, config.batch_steps).items():
             writer.add_scalar(tag, value, report.steps)
-        print(f"{algo}: update {report.update}/{config.num_updates} steps {report.steps:,} "
-              f"len {g['episode_length']:.0f} draw {g['draw_rate']:.2f} ent {m['entropy']:.2f} "
+        scores = "".join(f" vs_{k} {g[f'vs_{k}_score']:.2f}" for k in OPPONENT_KINDS if f"vs_{k}_score" in g)
+        print(f"{config.run_id}: update {report.update}/{config.num_updates} steps {report.steps:,} "
+              f"len {g['episode_length']:.0f} draw {g['draw_rate']:.2f}{scores} ent {m['entropy']:.2f} "
               f"vf {m['value_loss']:.3g} ({time.perf_counter() - begin:.0f} s)", flush=True)
 
     try:
@@ -106,7 +126,7 @@ def train(algo: str, args, store: LeagueStore, overrides: dict) -> tuple[TrainCo
 
 def evaluate(config: TrainConfig, store: LeagueStore, args) -> dict:
     """Scores of every snapshot against random and still, the final one in each mode, and vs-history."""
-    rules = dict(games=args.games, max_steps=args.max_steps, seed=args.seed)
+    rules = dict(games=args.games, max_steps=args.max_steps, seed=args.seed)  # fall rule: the run's own
     use_ray = not args.local
     out = {"curves": {}, "final": {}, "approach": {}}
     for opponent in ("random", "still"):
@@ -122,10 +142,21 @@ def evaluate(config: TrainConfig, store: LeagueStore, args) -> dict:
                 last = play_tournament(store, final, use_ray=use_ray, progress=False)[0]
             out["final"][(opponent, mode)] = last.score
             out["approach"][(opponent, mode)] = last.closest_approach
-    history = plan_vs_history(store, config.run_id, stochastic=args.modes[0] == "stochastic", **rules)
-    results, _, _ = run_tournament(store, history, use_ray=use_ray, progress=False)
-    out["history"] = [(r.opponent.step, r.score) for r in results]
+    out["history"] = []
+    if args.history_max_steps and len(store.snapshots(config.run_id)) > 1:
+        history = plan_vs_history(store, config.run_id, stochastic=args.modes[0] == "stochastic",
+                                  history_sample=args.history_sample,
+                                  **dict(rules, max_steps=args.history_max_steps))
+        results, _, _ = run_tournament(store, history, use_ray=use_ray, progress=False)
+        out["history"] = [(r.opponent.step, r.score) for r in results]
     return out
+
+
+def self_play_draw_rate(points: list[dict]) -> float:
+    """Draw rate of the games against the current policy over the last tenth of the updates."""
+    last = points[-max(1, len(points) // 10):]
+    key = "vs_latest_draw_rate" if "vs_latest_draw_rate" in last[-1] else "draw_rate"
+    return float(np.mean([p[key] for p in last if key in p]))
 
 
 def plot(path: str, title: str, xlabel: str, ylabel: str, series: dict, ylim=None) -> None:
@@ -151,66 +182,105 @@ def plot(path: str, title: str, xlabel: str, ylabel: str, series: dict, ylim=Non
 def settings_note(args) -> str:
     overrides = args.overrides
     if not overrides:
-        return ""
-    return " with " + ", ".join(f"`{k}={v}`" for k, v in overrides.items() if k != "torch_threads")
+        return "the paper's self-play presets"
+    return f"`--settings {args.settings}`: " + ", ".join(f"`{k}={v}`" for k, v in overrides.items()
+                                                         if k != "torch_threads")
 
 
-def write_report(args, rows: list[dict]) -> None:
-    lines = [f"# Learning benchmark: {args.total_steps:,} steps, seed {args.seed}", "",
-             f"Paper self-play presets{settings_note(args)}, "
-             f"{'one process' if args.local else f'Ray with {args.num_workers} workers'}; "
-             f"evaluation: {args.games} games a match, {args.max_steps}-step limit.", "",
-             "| algo | steps | train wall | vs random (" + ", ".join(args.modes) + ") | vs still (" + ", ".join(args.modes)
-             + ") | closest approach to still (" + ", ".join(args.modes) + ") | vs own history (mean) | last episode length "
-             "| last draw rate |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
-    for row in rows:
-        f = row["eval"]["final"]
-        rand = " / ".join(f"{f[('random', m)]:.2f}" for m in args.modes)
-        still = " / ".join(f"{f[('still', m)]:.2f}" for m in args.modes)
-        approach = " / ".join(f"{row['eval']['approach'][('still', m)]:.2f}" for m in args.modes)
-        history = np.mean([s for _, s in row["eval"]["history"]]) if row["eval"]["history"] else float("nan")
-        last = row["points"][-1]
-        lines.append(f"| {row['algo']} | {row['steps']:,} | {row['seconds'] / 60:.1f} min | {rand} | {still} | {approach} | "
-                     f"{history:.2f} | {last['episode_length']:.0f} | {last['draw_rate']:.2f} |")
+def row_line(row: dict, modes: list[str]) -> str:
+    f, e = row["eval"]["final"], row["eval"]
+    rand = " / ".join(f"{f[('random', m)]:.2f}" for m in modes)
+    still = " / ".join(f"{f[('still', m)]:.2f}" for m in modes)
+    approach = " / ".join(f"{e['approach'][('still', m)]:.2f}" for m in modes)
+    history = np.mean([s for _, s in e["history"]]) if e["history"] else float("nan")
+    last = row["points"][-1]
+    return (f"| {row['label']} | {row['steps']:,} | {row['seconds'] / 60:.1f} min | {rand} | {still} | {approach} | "
+            f"{history:.2f} | {last['episode_length']:.0f} | {self_play_draw_rate(row['points']):.2f} |")
+
+
+def write_report(args, rows: list[dict], ablation: list[dict], cross: list | None) -> None:
+    modes = ", ".join(args.modes)
+    header = (f"| run | steps | train wall | vs random ({modes}) | vs still ({modes}) | closest approach to still "
+              f"({modes}) | vs own history (mean) | last episode length | self-play draw rate (last 10 %) |")
+    lines = [f"# Learning benchmark: seed {args.seed}", "",
+             f"Settings: {settings_note(args)}; {'one process' if args.local else f'Ray with {args.num_workers} workers'}; "
+             f"evaluation: {args.games} games a match, {args.max_steps}-step limit against the references, "
+             f"{args.history_max_steps}-step limit against the history, under the fall rule each run trained with.",
+             "", header, "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines += [row_line(row, args.modes) for row in rows]
+    if ablation:
+        lines += ["", "## Ablation: each knob reverted to the paper's value", "", header,
+                  "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+        lines += [row_line(row, args.modes) for row in ablation]
+    if cross:
+        lines += ["", "## Cross-play at equal stages", "",
+                  "| step | " + cross[0]["label"] + " score |", "| --- | --- |"]
+        lines += [f"| {step:,} | {score:.2f} |" for step, score in cross[0]["points"]]
+        lines += ["", "![cross-play](cross-play.png)"]
     lines += ["", "![main return](learning-curves.png)", "![win and draw rates](game-rates.png)",
               "![score vs references](vs-references.png)", "![vs history](vs-history.png)", ""]
     open(os.path.join(args.out, "report.md"), "w").write("\n".join(lines))
+    everything = rows + ablation
     plot(os.path.join(args.out, "learning-curves.png"), "seat 0's main return per finished game", "env steps",
-         "main return", {r["algo"]: ([p["steps"] for p in r["points"]], [p["main_return"] for p in r["points"]])
-                         for r in rows})
+         "main return", {r["label"]: ([p["steps"] for p in r["points"]], [p["main_return"] for p in r["points"]])
+                         for r in everything})
     series = {}
     for r in rows:
-        series[f"{r['algo']} win"] = ([p["steps"] for p in r["points"]], [p["win_rate"] for p in r["points"]])
-        series[f"{r['algo']} draw"] = ([p["steps"] for p in r["points"]], [p["draw_rate"] for p in r["points"]])
-    plot(os.path.join(args.out, "game-rates.png"), "self-play games (seat 0)", "env steps", "rate", series, (-0.05, 1.05))
+        for kind in ("latest", "still", "random", "history"):
+            key = f"vs_{kind}_score"
+            if any(key in p for p in r["points"]):
+                points = [p for p in r["points"] if key in p]
+                series[f"{r['label']} vs {kind}"] = ([p["steps"] for p in points], [p[key] for p in points])
+        series[f"{r['label']} draw"] = ([p["steps"] for p in r["points"]], [p["draw_rate"] for p in r["points"]])
+    plot(os.path.join(args.out, "game-rates.png"), "training games (seat 0): score by opponent, draw rate", "env steps",
+         "rate", series, (-0.05, 1.05))
     series = {}
-    for r in rows:
+    for r in everything:
         for opponent in ("random", "still"):
             points = r["eval"]["curves"][opponent]
-            series[f"{r['algo']} vs {opponent}"] = ([s for s, _ in points], [v for _, v in points])
+            series[f"{r['label']} vs {opponent}"] = ([s for s, _ in points], [v for _, v in points])
     plot(os.path.join(args.out, "vs-references.png"), f"snapshots against references ({args.modes[0]} actions)",
          "training step of the snapshot", "score", series, (-0.05, 1.05))
     plot(os.path.join(args.out, "vs-history.png"), "final snapshot against its history", "step of the opponent",
-         "score", {r["algo"]: ([s for s, _ in r["eval"]["history"]], [v for _, v in r["eval"]["history"]])
-                   for r in rows}, (-0.05, 1.05))
+         "score", {r["label"]: ([s for s, _ in r["eval"]["history"]], [v for _, v in r["eval"]["history"]])
+                   for r in everything}, (-0.05, 1.05))
+    if cross:
+        plot(os.path.join(args.out, "cross-play.png"), cross[0]["label"], "training step (both runs)", "score",
+             {cross[0]["label"]: ([s for s, _ in cross[0]["points"]], [v for _, v in cross[0]["points"]])}, (-0.05, 1.05))
+
+
+def headline(row: dict, modes: list[str]) -> str:
+    f, e = row["eval"]["final"], row["eval"]
+    history = np.mean([s for _, s in e["history"]]) if e["history"] else float("nan")
+    return (f"{row['label']} vs_random={f[('random', modes[0])]:.2f} vs_still={f[('still', modes[0])]:.2f} "
+            f"approach={e['approach'][('still', modes[0])]:.2f} vs_history={history:.2f} "
+            f"self_play_draws={self_play_draw_rate(row['points']):.2f}")
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--algos", default=",".join(ALGORITHMS), help="comma-separated algorithms")
-    parser.add_argument("--total-steps", type=int, default=2_000_000)
+    parser.add_argument("--total-steps", type=int, default=None,
+                        help="steps of each run (default: the settings' budget; paper and small-budget: 2M)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--local", action="store_true", help="train and play in this process (no Ray)")
     parser.add_argument("--num-workers", type=int, default=2)
     parser.add_argument("--eval-actions", default="deterministic,stochastic",
                         help="deterministic, stochastic, or both (comma-separated; the first is the headline)")
     parser.add_argument("--games", type=int, default=30)
-    parser.add_argument("--max-steps", type=int, default=500)
+    parser.add_argument("--max-steps", type=int, default=500, help="step limit of the games against the references")
+    parser.add_argument("--history-max-steps", type=int, default=5000,
+                        help="step limit of the vs-history tournament (the paper's tests: 5000; 0: no tournament)")
+    parser.add_argument("--history-sample", type=int, default=20,
+                        help="earlier snapshots the final one meets, spread evenly (default 20)")
     parser.add_argument("--out", default="bench-results/learning", help="folder of the report, plots and league")
     parser.add_argument("--settings", choices=sorted(SETTINGS), default="paper",
-                        help="paper: the presets as they are; small-budget: SMALL_BUDGET on top of them")
+                        help="named settings on top of every preset (selfplay.config.SETTINGS)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a training field")
+    parser.add_argument("--ablate", default="", help=f"comma-separated knobs among {', '.join(ABLATION_KNOBS)}: "
+                        "also train with each reverted to the paper's value (first algorithm only)")
+    parser.add_argument("--cross", action="store_true",
+                        help="cross-play the first two algorithms at equal stages (figure 5b) after training")
     args = parser.parse_args()
     algos = [a for a in args.algos.split(",") if a]
     bad = [a for a in algos if a not in ALGORITHMS]
@@ -219,8 +289,18 @@ def main() -> int:
     args.modes = [m for m in args.eval_actions.split(",") if m]
     if not args.modes or any(m not in ("deterministic", "stochastic") for m in args.modes):
         parser.error(f"--eval-actions must be deterministic and/or stochastic, got {args.eval_actions!r}")
+    knobs = [k for k in args.ablate.split(",") if k]
+    if any(k not in ABLATION_KNOBS for k in knobs):
+        parser.error(f"--ablate must name knobs among {', '.join(ABLATION_KNOBS)}, got {args.ablate!r}")
+    if args.cross and len(algos) < 2:
+        parser.error("--cross needs two algorithms in --algos")
+    for name in ("games", "max_steps", "history_sample"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     try:
         args.overrides = dict(SETTINGS[args.settings], **parse_overrides(args.set))
+        for algo in algos:  # every run's configuration is checked before the first one starts
+            TrainConfig(**dict(preset(algo), **args.overrides)).validate()
     except ValueError as error:
         parser.error(str(error))
     os.makedirs(args.out, exist_ok=True)
@@ -229,19 +309,33 @@ def main() -> int:
         import ray
 
         ray.init(log_to_driver=False)
-    rows = []
-    for algo in algos:
-        config, points, seconds = train(algo, args, store, args.overrides)
+    rows, ablation, cross = [], [], None
+
+    def run(algo: str, overrides: dict, variant: str, into: list) -> None:
+        config, points, seconds = train(algo, args, store, overrides, variant)
         evaluation = evaluate(config, store, args)
-        rows.append({"algo": algo, "steps": config.num_updates * config.batch_steps, "seconds": seconds,
-                     "points": points, "eval": evaluation})
-        write_report(args, rows)  # after each algorithm, so a long run shows what it has
-        f = evaluation["final"]
-        print(f"{algo}: vs_random={f[('random', args.modes[0])]:.2f} vs_still={f[('still', args.modes[0])]:.2f} "
-              f"(report: {os.path.join(args.out, 'report.md')})", flush=True)
-    for row in rows:
-        f = row["eval"]["final"]
-        print(f"{row['algo']} vs_random={f[('random', args.modes[0])]:.2f} vs_still={f[('still', args.modes[0])]:.2f}")
+        into.append({"label": config.run_id, "algo": algo, "steps": config.num_updates * config.batch_steps,
+                     "seconds": seconds, "points": points, "eval": evaluation})
+        write_report(args, rows, ablation, cross)  # after each run, so a long bench shows what it has
+        print(headline(into[-1], args.modes) + f" (report: {os.path.join(args.out, 'report.md')})", flush=True)
+
+    for algo in algos:
+        run(algo, args.overrides, "", rows)
+    for knob in knobs:
+        reverted = {field: paper_value(algos[0], field) for field in ABLATION_KNOBS[knob]}
+        run(algos[0], dict(args.overrides, **reverted), f"no-{knob.replace('_', '-')}", ablation)
+    if args.cross:
+        plan = plan_cross(store, rows[0]["label"], rows[1]["label"], games=args.games, seed=args.seed,
+                          max_steps=args.history_max_steps or args.max_steps,
+                          stochastic=args.modes[0] == "stochastic")
+        results, _, _ = run_tournament(store, plan, use_ray=not args.local, progress=False)
+        cross = [{"label": f"{rows[0]['label']} against {rows[1]['label']} at equal steps",
+                  "points": [(r.player.step, r.score) for r in results]}]
+        write_report(args, rows, ablation, cross)
+        print(f"cross-play {rows[0]['label']} vs {rows[1]['label']}: mean score "
+              f"{np.mean([r.score for r in results]):.2f} over {len(results)} stages")
+    for row in rows + ablation:
+        print(headline(row, args.modes))
     return 0
 
 

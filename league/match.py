@@ -112,13 +112,16 @@ class MatchResult:
 
 def play_match(player, opponent, *, games: int = 30, max_steps: int = 5000, seed: int = 0,
                player_spec: PlayerSpec | None = None, opponent_spec: PlayerSpec | None = None,
-               on_game_end=None) -> MatchResult:
-    """``games`` games of ``player`` against ``opponent``, seats alternated; see the module docstring."""
+               on_game_end=None, fall_z_offset: float = 0.0) -> MatchResult:
+    """``games`` games of ``player`` against ``opponent``, seats alternated; see the module docstring.
+
+    ``fall_z_offset``: the fall rule (``envs.game.GameConfig``), which should be the one the
+    players trained with."""
     if games < 1:
         raise ValueError(f"--games must be >= 1, got {games}")
     if max_steps < 1:
         raise ValueError(f"--max-steps must be >= 1, got {max_steps}")
-    core = SumoAntGames(games, GameConfig(max_cycles=max_steps))
+    core = SumoAntGames(games, GameConfig(max_cycles=max_steps, fall_z_offset=fall_z_offset))
     obs = np.stack([core.reset_game(g, np.random.default_rng(game_seed(seed, g))) for g in range(games)])
     player_seat = np.arange(games) % 2
     active = np.ones(games, dtype=bool)

@@ -20,6 +20,7 @@ import torch
 from envs import sumo_ant_v0
 from league.match import PlayerSpec, load_player
 from league.store import CheckpointError, LeagueStore, add_store_arguments
+from league.tournament import training_fall_z_offset
 
 
 def parse_player(text: str, store: LeagueStore, policy_index: int = 0) -> PlayerSpec:
@@ -40,10 +41,10 @@ def parse_player(text: str, store: LeagueStore, policy_index: int = 0) -> Player
 
 
 def record_game(player, opponent, *, max_steps: int = 500, seed: int = 0, width: int = 640, height: int = 480,
-                every: int = 1):
+                every: int = 1, fall_z_offset: float = 0.0):
     """Frames (H, W, 3) of one game, and how it ended for the player."""
     env = sumo_ant_v0.parallel_env(max_cycles=max_steps, render_mode="rgb_array", render_width=width,
-                                   render_height=height)
+                                   render_height=height, fall_z_offset=fall_z_offset)
     observations, _ = env.reset(seed=seed)
     generator = torch.Generator().manual_seed(seed)
     frames = [env.render()]
@@ -91,6 +92,8 @@ def main(argv=None) -> int:
     parser.add_argument("--width", type=int, default=640)
     parser.add_argument("--height", type=int, default=480)
     parser.add_argument("--every", type=int, default=1, help="keep one frame in this many control steps")
+    parser.add_argument("--fall-z-offset", type=float, default=None,
+                        help="the fall rule (default: the one the player's run trained with; 0 for references)")
     args = parser.parse_args(argv)
     for name in ("max_steps", "width", "height", "every"):
         if getattr(args, name) < 1:
@@ -100,12 +103,18 @@ def main(argv=None) -> int:
     try:
         store = LeagueStore(args.league, args.s3_endpoint)
         player = load_player(store, parse_player(args.player, store, args.policy_index), args.stochastic)
-        opponent = load_player(store, parse_player(args.opponent, store), args.stochastic)
+        opponent_spec = parse_player(args.opponent, store)
+        opponent = load_player(store, opponent_spec, args.stochastic)
+        fall_z_offset = args.fall_z_offset
+        if fall_z_offset is None:
+            runs = [s.run for s in (parse_player(args.player, store), opponent_spec) if not s.is_reference]
+            fall_z_offset = training_fall_z_offset(store, runs) if runs else 0.0
     except (ValueError, CheckpointError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     frames, outcome, steps = record_game(player, opponent, max_steps=args.max_steps, seed=args.seed,
-                                         width=args.width, height=args.height, every=args.every)
+                                         width=args.width, height=args.height, every=args.every,
+                                         fall_z_offset=fall_z_offset)
     fps = sumo_ant_v0.SumoAntParallelEnv.metadata["render_fps"] / args.every
     write_video(frames, args.out, fps)
     print(f"{args.out}: {len(frames)} frames, {steps} steps; the player's {outcome}")

@@ -37,7 +37,7 @@ from league.store import CheckpointError, LeagueStore, add_store_arguments
 
 RESULT_COLUMNS = ("tournament", "kind", "player_run", "player_step", "player_policy_index", "opponent_run",
                   "opponent_step", "opponent_policy_index", "games", "wins", "draws", "losses", "score",
-                  "closest_approach", "seed", "max_steps", "stochastic", "created_at")
+                  "closest_approach", "seed", "max_steps", "stochastic", "fall_z_offset", "created_at")
 
 
 @dataclasses.dataclass
@@ -51,6 +51,8 @@ class TournamentPlan:
     max_steps: int = 5000
     seed: int = 0
     stochastic: bool = False
+    fall_z_offset: float = 0.0
+    """The fall rule of every game (``envs.game.GameConfig``): by default the one the runs trained with."""
 
 
 class TournamentError(ValueError):
@@ -65,6 +67,28 @@ def _steps(store: LeagueStore, run: str) -> list[int]:
     if not steps:
         raise TournamentError(f"run {run!r} has no snapshots yet")
     return steps
+
+
+def training_fall_z_offset(store: LeagueStore, runs: list[str]) -> float:
+    """The fall rule the runs trained with (their stored configuration; runs made before it existed: 0)."""
+    offsets = {}
+    for run in runs:
+        try:
+            offsets[run] = float(store.read_run_config(run).get("fall_z_offset", 0.0))
+        except FileNotFoundError:  # a run written by hand, without run.json
+            offsets[run] = 0.0
+    if len(set(offsets.values())) > 1:
+        raise TournamentError(f"the runs trained under different fall rules ({offsets}): choose one with "
+                              "--fall-z-offset")
+    return next(iter(offsets.values()))
+
+
+def _rules(store: LeagueStore, runs: list[str], rules: dict) -> dict:
+    """The match rules asked for, with the fall rule of the runs when none was asked for."""
+    rules = dict(rules)
+    if rules.get("fall_z_offset") is None:
+        rules["fall_z_offset"] = training_fall_z_offset(store, runs)
+    return rules
 
 
 def sample_evenly(items: list, count: int | None) -> list:
@@ -89,7 +113,7 @@ def plan_vs_history(store: LeagueStore, run: str, at: int | None = None, policy_
     pairings = [(player, PlayerSpec(run, s)) for s in history]
     suffix = f"-pi{policy_index + 1}" if policy_index else ""
     return TournamentPlan(f"vs-history_{run}_at{final}{suffix}_seed{rules.get('seed', 0)}", "vs_history",
-                          pairings, **rules)
+                          pairings, **_rules(store, [run], rules))
 
 
 def plan_cross(store: LeagueStore, run_a: str, run_b: str, policy_index: int = 0, **rules) -> TournamentPlan:
@@ -99,7 +123,8 @@ def plan_cross(store: LeagueStore, run_a: str, run_b: str, policy_index: int = 0
         raise TournamentError(f"runs {run_a!r} and {run_b!r} have no snapshot at the same step")
     pairings = [(PlayerSpec(run_a, s, policy_index), PlayerSpec(run_b, s)) for s in common]
     suffix = f"-pi{policy_index + 1}" if policy_index else ""
-    return TournamentPlan(f"cross_{run_a}_vs_{run_b}{suffix}_seed{rules.get('seed', 0)}", "cross", pairings, **rules)
+    return TournamentPlan(f"cross_{run_a}_vs_{run_b}{suffix}_seed{rules.get('seed', 0)}", "cross", pairings,
+                          **_rules(store, [run_a, run_b], rules))
 
 
 def plan_vs_reference(store: LeagueStore, run: str, opponent: str, policy_index: int = 0, **rules) -> TournamentPlan:
@@ -108,14 +133,14 @@ def plan_vs_reference(store: LeagueStore, run: str, opponent: str, policy_index:
     pairings = [(PlayerSpec(run, s, policy_index), PlayerSpec(opponent)) for s in _steps(store, run)]
     suffix = f"-pi{policy_index + 1}" if policy_index else ""
     return TournamentPlan(f"vs-{opponent}_{run}{suffix}_seed{rules.get('seed', 0)}", f"vs_{opponent}", pairings,
-                          **rules)
+                          **_rules(store, [run], rules))
 
 
 def run_match(store: LeagueStore, player: PlayerSpec, opponent: PlayerSpec, plan: TournamentPlan,
               on_game_end=None) -> MatchResult:
     return play_match(load_player(store, player, plan.stochastic), load_player(store, opponent, plan.stochastic),
                       games=plan.games, max_steps=plan.max_steps, seed=plan.seed, player_spec=player,
-                      opponent_spec=opponent, on_game_end=on_game_end)
+                      opponent_spec=opponent, on_game_end=on_game_end, fall_z_offset=plan.fall_z_offset)
 
 
 def _match_task(store_uri: str, s3_endpoint: str, player: PlayerSpec, opponent: PlayerSpec,
@@ -161,7 +186,7 @@ def results_table(plan: TournamentPlan, results: list[MatchResult]) -> pa.Table:
                       opponent_policy_index=r.opponent.policy_index, games=r.games, wins=r.wins, draws=r.draws,
                       losses=r.losses, score=r.score, closest_approach=r.closest_approach, seed=r.seed,
                       max_steps=r.max_steps,
-                      stochastic=plan.stochastic, created_at=created)
+                      stochastic=plan.stochastic, fall_z_offset=plan.fall_z_offset, created_at=created)
         for name in RESULT_COLUMNS:
             rows[name].append(values[name])
     return pa.table(rows)
@@ -188,7 +213,8 @@ def load_all_results(store: LeagueStore) -> pa.Table | None:
         return None
     tables = [pq.read_table(io.BytesIO(store.read_bytes(i.path)))
               for i in store.fs.get_file_info(pafs.FileSelector(folder)) if i.path.endswith(".parquet")]
-    return pa.concat_tables(tables) if tables else None
+    # promote: tables written before a column existed get nulls in it
+    return pa.concat_tables(tables, promote_options="default") if tables else None
 
 
 def print_results(plan: TournamentPlan, results: list[MatchResult], console: Console) -> None:
@@ -264,6 +290,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, default=0, help="seed of the games' starting positions")
     parser.add_argument("--policy-index", type=int, default=0, help="policy of the cascade to play (0: visible)")
     parser.add_argument("--stochastic", action="store_true", help="sample actions instead of playing the mean")
+    parser.add_argument("--fall-z-offset", type=float, default=None,
+                        help="the fall rule of the games (default: the one the runs trained with)")
     parser.add_argument("--ray", action="store_true", help="spread the matches over Ray (ray.init())")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
@@ -282,7 +310,8 @@ def main(argv=None) -> int:
     console = Console()
     try:
         store = LeagueStore(args.league, args.s3_endpoint)
-        rules = dict(games=args.games, max_steps=args.max_steps, seed=args.seed, stochastic=args.stochastic)
+        rules = dict(games=args.games, max_steps=args.max_steps, seed=args.seed, stochastic=args.stochastic,
+                     fall_z_offset=args.fall_z_offset)
         if args.vs_history:
             plan = plan_vs_history(store, args.run, args.at, args.policy_index, **rules)
         elif args.cross:

@@ -17,7 +17,32 @@ import re
 import textwrap
 
 ALGORITHMS = ("pc", "fixed_kl", "adaptive_kl", "clip")
+SHAPINGS = ("robosumo", "dense")
+FEATURES = ("raw", "egocentric")
+OPPONENT_KINDS = ("latest", "history", "still", "random")
 PAPER_BATCH = 16 * 8192
+
+
+def parse_opponents(text: str) -> dict[str, float]:
+    """``kind=weight,...`` as {kind: probability} (weights normalised to sum 1, zero weights dropped)."""
+    weights: dict[str, float] = {}
+    for part in text.split(","):
+        kind, sep, value = part.strip().partition("=")
+        if not sep or kind not in OPPONENT_KINDS:
+            raise ValueError(f"must be KIND=WEIGHT,... with KIND among {', '.join(OPPONENT_KINDS)}, got {text!r}")
+        if kind in weights:
+            raise ValueError(f"names {kind} twice in {text!r}")
+        try:
+            weight = float(value)
+        except ValueError:
+            raise ValueError(f"weight of {kind} is not a number in {text!r}") from None
+        if not (math.isfinite(weight) and weight >= 0):
+            raise ValueError(f"weight of {kind} must be a finite number >= 0 in {text!r}")
+        weights[kind] = weight
+    total = sum(weights.values())
+    if total <= 0:
+        raise ValueError(f"needs a positive weight, got {text!r}")
+    return {kind: w / total for kind, w in weights.items() if w > 0}
 
 
 @dataclasses.dataclass
@@ -83,6 +108,26 @@ class TrainConfig:
     """Control steps after which a training game is a draw."""
     draw_reward: float = -2000.0
     """Main reward of a draw (the paper's training counts a draw as a loss)."""
+    fall_z_offset: float = 0.0
+    """Training games' fall rule: added to the torso z before the fall test (RoboSumo's demos: -0.5, so a flipped ant on the mat loses); matches of the run's snapshots use the same value."""
+
+    # --- learning recipe (what the learner is paid and whom it meets; defaults: the paper) ---
+    shaping: str = "robosumo"
+    """Dense reward mixed in by alpha: robosumo (the environment's terms) or dense (the *_coef terms below, see selfplay/shaping.py)."""
+    approach_coef: float = 20.0
+    """dense: paid per metre the agent's torso moves towards the opponent (negative when it moves away)."""
+    push_coef: float = 20.0
+    """dense: paid per metre the opponent's torso moves towards the edge (max(|x|, |y|) grows)."""
+    alive_bonus: float = 1.0
+    """dense: paid per control step the agent has not lost; a game won early also pays the steps left to the limit."""
+    ctrl_coef: float = 0.1
+    """dense: cost per unit of the squared action clamped to [-1, 1], summed over the motors."""
+    centre_coef: float = 0.0
+    """dense: cost per metre of the agent's own max(|x|, |y|), per step (stay near the centre)."""
+    opponents: str = "latest=1"
+    """Who plays seat 1 of each training game, drawn when a game starts: a mixture of latest (the current policy), history (a uniform draw from this run's snapshots), still, random, e.g. latest=0.5,history=0.2,still=0.2,random=0.1."""
+    features: str = "raw"
+    """Policy input: raw (the 120 observed numbers) or egocentric (plus the opponent, the centre and the own velocity in the torso's frame, and distances to the edge: selfplay/features.py)."""
 
     # --- run ---
     seed: int = 0
@@ -142,6 +187,21 @@ class TrainConfig:
             bad("kl_direction", "must be reverse or forward")
         if self.learn_from not in ("seat0", "both"):
             bad("learn_from", "must be seat0 or both")
+        if self.shaping not in SHAPINGS:
+            bad("shaping", f"must be one of {', '.join(SHAPINGS)}")
+        if self.features not in FEATURES:
+            bad("features", f"must be one of {', '.join(FEATURES)}")
+        try:
+            mixture = parse_opponents(self.opponents)
+        except ValueError as error:
+            raise ValueError(f"--opponents {error}") from None
+        if self.learn_from == "both" and mixture != {"latest": 1.0}:
+            bad("learn_from", "must be seat0 when --opponents holds others than latest (seat 1 is then not the learner)")
+        for name in ("approach_coef", "push_coef", "alive_bonus", "ctrl_coef", "centre_coef"):
+            if not math.isfinite(getattr(self, name)):
+                bad(name, "must be finite")
+        if not math.isfinite(self.fall_z_offset):
+            bad("fall_z_offset", "must be finite")
         for name in ("num_policies", "epochs", "minibatches", "hidden", "num_envs", "horizon",
                      "total_steps", "max_cycles", "save_every"):
             if getattr(self, name) < 1:
@@ -207,6 +267,22 @@ def preset(algo: str) -> dict:
     return dict(algo=algo, **presets[algo])
 
 
+SMALL_BUDGET = dict(horizon=512, lr=3e-4, normalise_rewards=True, shaping_fraction=0.5, init_log_std=-0.5)
+"""For a budget of a few million steps: 245 updates of 8,192 steps instead of 16 of 131,072 in 2M steps,
+a 3x step size, rewards scaled by the std of the return (the value loss shares pi_1's trunk and gradient
+clip), alpha falling over half the run instead of 15 %, and an initial action std of 0.61 instead of 1."""
+
+FAST = dict(SMALL_BUDGET, total_steps=10_000_000, save_every=20, fall_z_offset=-0.5, shaping="dense",
+            opponents="latest=0.4,history=0.2,still=0.3,random=0.1", features="egocentric")
+"""The recipe that learns to approach and push within 10M steps on a laptop (docs/learning.md): the
+small-budget optimisation, a flipped ant loses (fall offset -0.5), the dense shaping (approach, push,
+survival, clamped control cost), a mixture of opponents (the still one makes walking up and pushing a
+single-agent task; history keeps old strategies beaten) and egocentric inputs."""
+
+SETTINGS = {"paper": {}, "small-budget": SMALL_BUDGET, "fast": FAST}
+"""Named presets applied on top of the algorithm's paper preset; flags given on the command line win."""
+
+
 def field_docs(cls) -> dict[str, str]:
     """The docstring written under each field of a dataclass, by field name."""
     tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
@@ -225,6 +301,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="Self-play training of sumo ants with policy consolidation or a PPO baseline.",
     )
     parser.add_argument("--local", action="store_true", help="run in this one process (no Ray)")
+    parser.add_argument("--settings", choices=sorted(SETTINGS), default="paper",
+                        help="named preset on top of --algo's paper preset: paper (none), small-budget, or fast "
+                             "(the recipe that learns within 10M steps; see docs/learning.md) (default: paper)")
     docs = field_docs(TrainConfig)
     for field in dataclasses.fields(TrainConfig):
         flag = "--" + field.name.replace("_", "-")
@@ -242,6 +321,7 @@ def parse_args(argv=None) -> tuple[TrainConfig, argparse.Namespace]:
     parser = build_parser()
     args = parser.parse_args(argv)
     values = preset(args.algo or "pc") if (args.algo or "pc") in ALGORITHMS else {"algo": args.algo}
+    values.update(SETTINGS[args.settings])
     for field in dataclasses.fields(TrainConfig):
         given = getattr(args, field.name)
         if given is not None:

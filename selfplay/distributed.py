@@ -22,8 +22,9 @@ import ray
 import torch
 from ray.exceptions import ActorUnavailableError, RayActorError
 
-from envs.game import ACTION_SIZE, OBS_SIZE
+from envs.game import ACTION_SIZE
 from selfplay.config import TrainConfig
+from selfplay.features import input_size
 from selfplay.learner import Batch, Learner
 from selfplay.rollout import EpisodeStats, RolloutWorker, concatenate, game_seed
 from selfplay.trainer import split_games
@@ -63,6 +64,8 @@ class RaySampler:
         self.shares = split_games(config.num_envs, config.num_workers)
         self.workers = [actor.remote(config, w, first, count) for w, (first, count) in enumerate(self.shares)]
         self.generations = [0] * len(self.workers)
+        self.opponent_refs: list = []
+        """The history opponents' pool, one object per snapshot (sent again to a restarted worker)."""
         self.notes: list[str] = []
         """What happened since the trainer last read them (worker restarts)."""
 
@@ -90,6 +93,12 @@ class RaySampler:
             batch_refs.append(batch_ref)
         return batch_refs, stats
 
+    def add_opponent(self, weights: dict[str, np.ndarray]) -> None:
+        """Every worker's pool of history opponents gains this snapshot (before its next collection)."""
+        ref = ray.put(weights)
+        self.opponent_refs.append(ref)
+        ray.get([w.add_opponent.remote(ref) for w in self.workers])
+
     def collect_again(self, w: int, pending: dict) -> tuple:
         """Once Ray has brought worker ``w`` back, give it new games and submit its fragment again."""
         self.generations[w] += 1
@@ -97,6 +106,7 @@ class RaySampler:
         deadline = time.monotonic() + self.RESTART_SECONDS
         while True:
             try:
+                ray.get(worker.set_opponent_pool.remote(*self.opponent_refs))  # the pool before the games' draws
                 ray.get(worker.restart_games.remote(self.generations[w], self.shares[w][0]))
                 break
             except ActorUnavailableError:  # still restarting
@@ -133,7 +143,7 @@ class LearnerActor:
         set_torch_threads(config, max(1, cores - config.num_workers) if config.overlap else cores)
         torch.manual_seed(config.seed)  # the same initial networks as a local run
         device = "cuda" if config.learner_gpus > 0 and torch.cuda.is_available() else "cpu"
-        self.learner = Learner(config, OBS_SIZE, ACTION_SIZE, device=device)
+        self.learner = Learner(config, input_size(config.features), ACTION_SIZE, device=device)
 
     def update(self, *fragments: Batch) -> dict:
         return self.learner.update(concatenate(list(fragments)))

@@ -231,7 +231,7 @@ class Learner:
         return model_arrays(self.cascade, self.normaliser)
 
     def model_metadata(self) -> dict:
-        return model_metadata(self.cascade)
+        return model_metadata(self.cascade, self.config.features)
 
     # --- saving -----------------------------------------------------------------------------
     def training_state(self) -> tuple[dict[str, np.ndarray], dict]:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from selfplay.features import policy_input
 from selfplay.networks import Cascade, RunningNormaliser
 
 
@@ -20,9 +21,11 @@ def model_arrays(cascade: Cascade, normaliser: RunningNormaliser) -> dict[str, n
     return arrays
 
 
-def model_metadata(cascade: Cascade) -> dict:
+def model_metadata(cascade: Cascade, features: str = "raw") -> dict:
+    """What rebuilds the model: the cascade's shape, and the features its input is made of
+    (``obs_size`` is the size of that input)."""
     return {"num_policies": cascade.num_policies, "obs_size": cascade.obs_size,
-            "action_size": cascade.action_size, "hidden": cascade.hidden}
+            "action_size": cascade.action_size, "hidden": cascade.hidden, "features": features}
 
 
 def load_model_into(cascade: Cascade, normaliser: RunningNormaliser, arrays: dict[str, np.ndarray]) -> None:
@@ -63,13 +66,19 @@ class SnapshotPolicy:
     def algo(self) -> str:
         return self.metadata["algo"]
 
+    @property
+    def features(self) -> str:
+        return self.metadata.get("features", "raw")  # snapshots written before features existed: raw
+
     @torch.no_grad()
     def act(self, obs, *, deterministic: bool = True, policy_index: int = 0,
             generator: torch.Generator | None = None) -> np.ndarray:
-        """Actions for raw observations (..., 120): the mean, or a sample when not deterministic."""
+        """Actions for raw observations (..., 120): the mean, or a sample when not deterministic.
+
+        The policy's input is made from them as it was in training (its ``features``)."""
         if not 0 <= policy_index < self.cascade.num_policies:
             raise ValueError(f"policy_index must be in [0, {self.cascade.num_policies}), got {policy_index}")
-        obs = np.asarray(obs, dtype=np.float32)
+        obs = policy_input(obs, self.features)
         x = self.normaliser.normalise(torch.from_numpy(obs.reshape(-1, obs.shape[-1])))
         mean, log_std, _ = self.cascade.policies[policy_index](x)
         if not deterministic:

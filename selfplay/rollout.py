@@ -20,12 +20,14 @@ import time
 import numpy as np
 import torch
 
-from envs.game import ACTION_SIZE, OBS_SIZE, Outcome
+from envs.game import ACTION_SIZE, Outcome
 from envs.vector import SumoAntVectorEnv
-from selfplay.config import TrainConfig
+from selfplay.config import OPPONENT_KINDS, TrainConfig, parse_opponents
+from selfplay.features import input_size, policy_input
 from selfplay.learner import Batch, gaussian_log_prob
 from selfplay.networks import Cascade, RunningNormaliser
 from selfplay.policy import load_model_into
+from selfplay.shaping import DENSE_TERMS, DenseWeights, dense_terms
 
 
 def shaping_alpha(step: int, total_steps: int, fraction: float) -> float:
@@ -45,6 +47,11 @@ def worker_seed(run_seed: int, worker: int) -> int:
     return int(np.random.SeedSequence([run_seed, 1, worker]).generate_state(1)[0])
 
 
+def opponent_seed(run_seed: int, worker: int) -> np.random.SeedSequence:
+    """Seed of worker ``worker``'s draws of opponents and of the random opponent's actions."""
+    return np.random.SeedSequence([run_seed, 2, worker])
+
+
 @dataclasses.dataclass
 class EpisodeStats:
     """Seat 0's games that ended during one collection."""
@@ -60,16 +67,31 @@ class EpisodeStats:
     """Shaping weight at the last step of the collection."""
     seconds: float = 0.0
     """Wall time of the collection inside the worker (the slowest worker's, once merged)."""
+    by_opponent: dict = dataclasses.field(default_factory=dict)
+    """Seat 0's finished games by the kind of opponent in seat 1: {kind: [games, wins, draws, losses]}."""
+    term_sums: dict = dataclasses.field(default_factory=dict)
+    """Each shaping term summed over the learnt-from steps of the collection, by name."""
+    samples: int = 0
+    """Learnt-from steps of the collection (the term sums' count)."""
 
     def merge(self, other: "EpisodeStats") -> "EpisodeStats":
-        summed = {f.name: getattr(self, f.name) + getattr(other, f.name) for f in dataclasses.fields(self)}
-        summed["alpha"] = other.alpha
-        summed["seconds"] = max(self.seconds, other.seconds)
-        return EpisodeStats(**summed)
+        merged = {}
+        for f in dataclasses.fields(self):
+            mine, theirs = getattr(self, f.name), getattr(other, f.name)
+            if f.name == "by_opponent":
+                merged[f.name] = {k: [a + b for a, b in zip(mine.get(k, [0] * 4), theirs.get(k, [0] * 4))]
+                                  for k in OPPONENT_KINDS if k in mine or k in theirs}
+            elif f.name == "term_sums":
+                merged[f.name] = {k: mine.get(k, 0.0) + theirs.get(k, 0.0) for k in {**mine, **theirs}}
+            else:
+                merged[f.name] = mine + theirs
+        merged["alpha"] = other.alpha
+        merged["seconds"] = max(self.seconds, other.seconds)
+        return EpisodeStats(**merged)
 
     def summary(self) -> dict[str, float]:
         n = max(self.games, 1)
-        return {
+        summary = {
             "games": self.games,
             "win_rate": self.wins / n,
             "draw_rate": self.draws / n,
@@ -79,6 +101,13 @@ class EpisodeStats:
             "shaping_return": self.total_shaping_return / n,
             "alpha": self.alpha,
         }
+        for kind, (games, wins, draws, _) in self.by_opponent.items():
+            summary[f"vs_{kind}_games"] = games
+            summary[f"vs_{kind}_score"] = (wins + 0.5 * draws) / max(games, 1)
+            summary[f"vs_{kind}_draw_rate"] = draws / max(games, 1)
+        for name, total in self.term_sums.items():
+            summary[f"shaping_{name}"] = total / max(self.samples, 1)
+        return summary
 
 
 def concatenate(fragments: list[Batch]) -> Batch:
@@ -100,7 +129,10 @@ def concatenate(fragments: list[Batch]) -> Batch:
 
 
 class ActingModel:
-    """The policy as the rollout side holds it: a cascade and the normaliser, on the CPU."""
+    """The policy as the rollout side holds it: a cascade and the normaliser, on the CPU.
+
+    It acts on policy inputs (``selfplay.features.policy_input`` of the raw observations).
+    """
 
     def __init__(self, cascade: Cascade, normaliser: RunningNormaliser):
         self.cascade = cascade
@@ -108,7 +140,7 @@ class ActingModel:
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, generator: torch.Generator):
-        """Stochastic actions of pi_1 for (B, obs) raw observations: actions, log-probs, values."""
+        """Stochastic actions of pi_1 for (B, input) policy inputs: actions, log-probs, values."""
         x = self.normaliser.normalise(torch.as_tensor(obs, dtype=torch.float32))
         mean, log_std, value = self.cascade.visible(x)
         action = mean + torch.exp(log_std) * torch.randn(mean.shape, generator=generator)
@@ -121,17 +153,64 @@ class ActingModel:
 
     @torch.no_grad()
     def all_distributions(self, obs: np.ndarray):
-        """Every cascade level's mean (N, B, A) and log-std (N, 1, A) on raw observations (B, obs)."""
+        """Every cascade level's mean (N, B, A) and log-std (N, 1, A) on policy inputs (B, input)."""
         x = self.normaliser.normalise(torch.as_tensor(obs, dtype=torch.float32))
         mean, log_std, _ = self.cascade(x)
         return mean.numpy(), log_std.numpy()
 
 
+class OpponentDraw:
+    """Who plays seat 1 of each game: a kind of ``OPPONENT_KINDS`` per game, drawn when the game starts.
+
+    ``history`` picks one of ``pool_size`` stored snapshots uniformly; while the pool is empty it
+    falls back to ``latest``. Draws come from this object's own generator, so a run with only
+    ``latest`` opponents consumes no randomness here and plays as it always did.
+    """
+
+    def __init__(self, mixture: dict[str, float], num_games: int, seed):
+        self.kinds = np.array([OPPONENT_KINDS.index(k) for k in mixture])
+        self.probabilities = np.array(list(mixture.values()))
+        self.latest_only = list(mixture) == ["latest"]
+        self.rng = np.random.default_rng(seed)
+        self.kind = np.zeros(num_games, dtype=np.int64)
+        """Index into OPPONENT_KINDS of each game's opponent."""
+        self.index = np.full(num_games, -1, dtype=np.int64)
+        """For history opponents: the snapshot's place in the pool; else -1."""
+
+    def draw(self, games, pool_size: int) -> None:
+        if self.latest_only:
+            return
+        for m in np.atleast_1d(games):
+            kind = int(self.kinds[self.rng.choice(len(self.kinds), p=self.probabilities)])
+            index = -1
+            if OPPONENT_KINDS[kind] == "history":
+                if pool_size:
+                    index = int(self.rng.integers(pool_size))
+                else:
+                    kind = OPPONENT_KINDS.index("latest")
+            self.kind[m], self.index[m] = kind, index
+
+    def get_state(self) -> tuple[dict[str, np.ndarray], dict]:
+        return {"opponent_kind": self.kind.copy(), "opponent_index": self.index.copy()}, self.rng.bit_generator.state
+
+    def set_state(self, arrays: dict[str, np.ndarray], rng_state: dict) -> None:
+        self.kind[:] = arrays["opponent_kind"]
+        self.index[:] = arrays["opponent_index"]
+        self.rng.bit_generator.state = rng_state
+
+
 class RolloutCollector:
-    """Plays self-play games and gathers the batch of one update."""
+    """Plays self-play games and gathers the batch of one update.
+
+    Seat 0 is played by the current policy; seat 1 by the current policy too (the paper), or by
+    the opponent each game drew (``opponents``). The shaping paid is the environment's
+    (``robosumo``) or ``selfplay.shaping.dense_terms`` (``dense``).
+    """
 
     def __init__(self, env: SumoAntVectorEnv, *, horizon: int, learn_from: str, total_steps: int,
-                 shaping_fraction: float, run_games: int | None = None):
+                 shaping_fraction: float, run_games: int | None = None, shaping: str = "robosumo",
+                 dense_weights: DenseWeights | None = None, features: str = "raw",
+                 opponents: dict[str, float] | None = None, opponent_seed=0):
         self.env = env
         self.horizon = horizon
         self.seats = [0, 1] if learn_from == "both" else [0]
@@ -139,6 +218,12 @@ class RolloutCollector:
         self.shaping_fraction = shaping_fraction
         self.run_games = run_games or env.num_games
         """Games of the whole run (all workers): a control step advances the run by this many steps."""
+        self.shaping = shaping
+        self.dense_weights = dense_weights or DenseWeights()
+        self.features = features
+        self.opponents = OpponentDraw(opponents or {"latest": 1.0}, env.num_games, opponent_seed)
+        self.pool: list[ActingModel] = []
+        """Stored snapshots that history opponents are drawn from, oldest first."""
         self.obs: np.ndarray | None = None
         self.main_return = np.zeros(env.num_games)
         self.shaping_return = np.zeros(env.num_games)
@@ -147,6 +232,19 @@ class RolloutCollector:
         self.obs = self.env.reset(seed=seed)
         self.main_return[:] = 0.0
         self.shaping_return[:] = 0.0
+        self.opponents.draw(range(self.env.num_games), len(self.pool))
+
+    def opponent_actions(self, action: np.ndarray, inputs: np.ndarray, generator: torch.Generator) -> None:
+        """Replace seat 1's actions (M, 2, A) of the games whose opponent is not the current policy."""
+        kind, index = self.opponents.kind, self.opponents.index
+        action[kind == OPPONENT_KINDS.index("still"), 1] = 0.0
+        random_games = np.flatnonzero(kind == OPPONENT_KINDS.index("random"))
+        if len(random_games):
+            action[random_games, 1] = self.opponents.rng.uniform(-1.0, 1.0, (len(random_games), action.shape[-1]))
+        history = kind == OPPONENT_KINDS.index("history")
+        for snapshot in np.unique(index[history]):
+            games = np.flatnonzero(history & (index == snapshot))
+            action[games, 1] = self.pool[snapshot].act(inputs[games, 1], generator)[0].numpy()
 
     def collect(self, model: ActingModel, start_step: int, generator: torch.Generator) -> tuple[Batch, EpisodeStats]:
         """``horizon`` control steps of every game, from env step ``start_step`` of the run."""
@@ -155,8 +253,8 @@ class RolloutCollector:
         begin = time.perf_counter()
         env, seats, T = self.env, self.seats, self.horizon
         M, S = env.num_games, len(self.seats)
-        obs_size, action_size = self.obs.shape[-1], env.single_action_space.shape[0]
-        obs_buf = np.zeros((T, M, S, obs_size), dtype=np.float32)
+        in_size, action_size = input_size(self.features), env.single_action_space.shape[0]
+        obs_buf = np.zeros((T, M, S, in_size), dtype=np.float32)
         act_buf = np.zeros((T, M, S, action_size), dtype=np.float32)
         logp_buf = np.zeros((T, M, S), dtype=np.float32)
         value_buf = np.zeros((T, M, S), dtype=np.float32)
@@ -164,22 +262,36 @@ class RolloutCollector:
         shaping_buf = np.zeros((T, M, S))
         done_buf = np.zeros((T, M, S), dtype=bool)
         alpha = np.zeros(T)
-        stats = EpisodeStats()
+        stats = EpisodeStats(by_opponent={}, term_sums={})
+        max_cycles = env.config.max_cycles
         for t in range(T):
             alpha[t] = shaping_alpha(start_step + t * self.run_games, self.total_steps, self.shaping_fraction)
-            action, logp, value = model.act(self.obs.reshape(M * 2, obs_size), generator)
+            inputs = policy_input(self.obs, self.features)
+            action, logp, value = model.act(inputs.reshape(M * 2, in_size), generator)
             action = action.numpy().reshape(M, 2, action_size)
+            if not self.opponents.latest_only:
+                self.opponent_actions(action, inputs, generator)
             step = env.step(action)
-            obs_buf[t] = self.obs[:, seats]
+            if self.shaping == "dense":
+                terms = dense_terms(self.dense_weights, self.obs, step.final_obs, action, step.outcome,
+                                    step.episode_length, max_cycles)
+                shaping = sum(terms[name] for name in DENSE_TERMS)
+            else:
+                terms, shaping = step.shaping_terms, step.shaping_reward
+            obs_buf[t] = inputs[:, seats]
             act_buf[t] = action[:, seats]
             logp_buf[t] = logp.numpy().reshape(M, 2)[:, seats]
             value_buf[t] = value.numpy().reshape(M, 2)[:, seats]
             main_buf[t] = step.main_reward[:, seats]
-            shaping_buf[t] = step.shaping_reward[:, seats]
+            shaping_buf[t] = shaping[:, seats]
             done_buf[t] = step.terminated[:, None]
+            for name, term in terms.items():
+                stats.term_sums[name] = stats.term_sums.get(name, 0.0) + float(term[:, seats].sum())
+            stats.samples += M * S
             self.main_return += step.main_reward[:, 0]
-            self.shaping_return += step.shaping_reward[:, 0]
-            for m in np.flatnonzero(step.terminated):
+            self.shaping_return += shaping[:, 0]
+            ended = np.flatnonzero(step.terminated)
+            for m in ended:
                 outcome = step.outcome[m, 0]
                 stats.games += 1
                 stats.wins += int(outcome == Outcome.WIN)
@@ -188,12 +300,17 @@ class RolloutCollector:
                 stats.total_length += int(step.episode_length[m])
                 stats.total_main_return += float(self.main_return[m])
                 stats.total_shaping_return += float(self.shaping_return[m])
+                counts = stats.by_opponent.setdefault(OPPONENT_KINDS[self.opponents.kind[m]], [0, 0, 0, 0])
+                for i, hit in enumerate((True, outcome == Outcome.WIN, outcome == Outcome.DRAW, outcome == Outcome.LOSS)):
+                    counts[i] += int(hit)
                 self.main_return[m] = 0.0
                 self.shaping_return[m] = 0.0
+            if len(ended):
+                self.opponents.draw(ended, len(self.pool))
             self.obs = step.obs
         stats.alpha = float(alpha[-1])
-        last_value = model.values(self.obs.reshape(M * 2, obs_size))
-        old_mean, old_log_std = model.all_distributions(obs_buf.reshape(T * M * S, obs_size))
+        last_value = model.values(policy_input(self.obs, self.features).reshape(M * 2, in_size))
+        old_mean, old_log_std = model.all_distributions(obs_buf.reshape(T * M * S, in_size))
         rewards = alpha[:, None, None] * shaping_buf + (1.0 - alpha[:, None, None]) * main_buf
         flat = lambda a: a.reshape((T, M * S) + a.shape[3:])  # noqa: E731  (T, games x seats, ...)
         batch = Batch(
@@ -206,37 +323,62 @@ class RolloutCollector:
         return batch, stats
 
     def get_state(self) -> dict:
+        opponent_arrays, opponent_rng = self.opponents.get_state()
         return {"env": self.env.get_state(), "main_return": self.main_return.copy(),
-                "shaping_return": self.shaping_return.copy()}
+                "shaping_return": self.shaping_return.copy(), "opponents": opponent_arrays,
+                "opponent_rng": opponent_rng}
 
     def set_state(self, state: dict) -> None:
         self.env.set_state(state["env"])
         self.obs = None if state["env"]["obs"] is None else np.array(state["env"]["obs"])
         self.main_return[:] = state["main_return"]
         self.shaping_return[:] = state["shaping_return"]
+        if state.get("opponent_rng") is not None:  # states saved before opponents existed hold none
+            self.opponents.set_state(state["opponents"], state["opponent_rng"])
 
 
 class RolloutWorker:
     """Games ``first_game .. first_game + num_games - 1`` of a run and a copy of its policy.
 
     ``collect(weights, start_step)`` loads the weights (arrays of ``selfplay.policy.model_arrays``)
-    and returns this worker's fragment of the batch and its finished games.
+    and returns this worker's fragment of the batch and its finished games. ``add_opponent``
+    adds a stored snapshot to the pool that history opponents are drawn from.
     """
 
     def __init__(self, config: TrainConfig, worker_index: int, first_game: int, num_games: int):
         self.config = config
         self.worker_index = worker_index
-        self.env = SumoAntVectorEnv(num_games, max_cycles=config.max_cycles, draw_reward=config.draw_reward)
+        self.env = SumoAntVectorEnv(num_games, max_cycles=config.max_cycles, draw_reward=config.draw_reward,
+                                    fall_z_offset=config.fall_z_offset)
         self.collector = RolloutCollector(self.env, horizon=config.horizon, learn_from=config.learn_from,
                                           total_steps=config.total_steps, shaping_fraction=config.shaping_fraction,
-                                          run_games=config.num_envs)
+                                          run_games=config.num_envs, shaping=config.shaping,
+                                          dense_weights=DenseWeights.from_config(config), features=config.features,
+                                          opponents=parse_opponents(config.opponents),
+                                          opponent_seed=opponent_seed(config.seed, worker_index))
         self.collector.reset(seed=[game_seed(config.seed, first_game + m) for m in range(num_games)])
-        self.model = ActingModel(Cascade(config.num_policies, OBS_SIZE, ACTION_SIZE, config.hidden),
-                                 RunningNormaliser(OBS_SIZE, clip=config.obs_clip))
+        self.model = self.new_model()
         self.generator = torch.Generator().manual_seed(worker_seed(config.seed, worker_index))
+
+    def new_model(self) -> ActingModel:
+        c = self.config
+        return ActingModel(Cascade(c.num_policies, input_size(c.features), ACTION_SIZE, c.hidden),
+                           RunningNormaliser(input_size(c.features), clip=c.obs_clip))
 
     def set_weights(self, weights: dict[str, np.ndarray]) -> None:
         load_model_into(self.model.cascade, self.model.normaliser, weights)
+
+    def add_opponent(self, weights: dict[str, np.ndarray]) -> None:
+        """A snapshot's weights (``model_arrays``) join the history opponents' pool."""
+        model = self.new_model()
+        load_model_into(model.cascade, model.normaliser, weights)
+        self.collector.pool.append(model)
+
+    def set_opponent_pool(self, *pool: dict[str, np.ndarray]) -> None:
+        """The whole pool at once (after a restart)."""
+        self.collector.pool = []
+        for weights in pool:
+            self.add_opponent(weights)
 
     def collect(self, weights: dict[str, np.ndarray] | None, start_step: int) -> tuple[Batch, EpisodeStats]:
         if weights is not None:
@@ -249,13 +391,15 @@ class RolloutWorker:
         env = state["env"]
         arrays = {"physics": env["games"]["physics"], "steps": env["games"]["steps"], "xy": env["games"]["xy"],
                   "obs": env["obs"], "main_return": state["main_return"], "shaping_return": state["shaping_return"],
-                  "generator": self.generator.get_state().numpy()}
-        return arrays, {"rngs": env["rngs"]}
+                  "generator": self.generator.get_state().numpy(), **state["opponents"]}
+        return arrays, {"rngs": env["rngs"], "opponent_rng": state["opponent_rng"]}
 
     def set_state(self, arrays: dict[str, np.ndarray], metadata: dict) -> None:
         self.collector.set_state({
             "env": {"games": {"physics": arrays["physics"], "steps": arrays["steps"], "xy": arrays["xy"]},
                     "rngs": metadata["rngs"], "obs": arrays["obs"]},
             "main_return": arrays["main_return"], "shaping_return": arrays["shaping_return"],
+            "opponents": {k: arrays[k] for k in ("opponent_kind", "opponent_index") if k in arrays},
+            "opponent_rng": metadata.get("opponent_rng"),
         })
         self.generator.set_state(torch.from_numpy(np.array(arrays["generator"])))

@@ -44,6 +44,13 @@ def progress_line(report, config: TrainConfig) -> str:
     )
     if config.num_policies > 1:
         line += f"  to_deeper {format_levels(m['kl_to_deeper'])}  to_shallower {format_levels(m['kl_to_shallower'])}"
+    kinds = [k for k in ("latest", "history", "still", "random") if f"vs_{k}_games" in g]
+    if kinds != ["latest"] and kinds:
+        line = line.replace("\n", "\n  opponents: " + "  ".join(
+            f"{k} {g[f'vs_{k}_score']:.2f} (draw {g[f'vs_{k}_draw_rate']:.2f}, {g[f'vs_{k}_games']})" for k in kinds) + "\n", 1)
+    terms = {k[len("shaping_"):]: v for k, v in g.items() if k.startswith("shaping_") and k != "shaping_return"}
+    if terms and config.shaping == "dense":
+        line += "\n  shaping per step: " + "  ".join(f"{k} {v:.3g}" for k, v in terms.items())
     return line
 
 

@@ -19,9 +19,10 @@ import time
 import numpy as np
 import torch
 
-from envs.game import ACTION_SIZE, OBS_SIZE
+from envs.game import ACTION_SIZE
 from league.store import CheckpointError, LeagueStore
-from selfplay.config import TrainConfig
+from selfplay.config import TrainConfig, parse_opponents
+from selfplay.features import input_size
 from selfplay.learner import Batch, Learner
 from selfplay.rollout import EpisodeStats, RolloutWorker
 
@@ -59,6 +60,9 @@ class LocalSampler:
 
     def gather(self, pending: tuple[Batch, EpisodeStats]) -> tuple[Batch, EpisodeStats]:
         return pending
+
+    def add_opponent(self, weights: dict[str, np.ndarray]) -> None:
+        self.worker.add_opponent(weights)
 
     def get_state(self) -> list[tuple[dict, dict]]:
         return [self.worker.get_state()]
@@ -116,12 +120,14 @@ class Trainer:
             self.sampler = RaySampler(config)
         else:
             torch.manual_seed(config.seed)  # network initialisation
-            self.learner = Learner(config, OBS_SIZE, ACTION_SIZE)
+            self.learner = Learner(config, input_size(config.features), ACTION_SIZE)
             self.sampler = LocalSampler(config)
         self.steps = 0
         self.updates = 0
         self._pending = None
         """With ``overlap``: the collection under way for the next update."""
+        self.uses_history = "history" in parse_opponents(config.opponents)
+        """Whether each snapshot joins the pool of history opponents of the rollout workers."""
         if config.resume:
             self._load_training_state()
         else:
@@ -186,9 +192,11 @@ class Trainer:
 
     def save(self) -> str:
         """A snapshot at the current step, and the training state beside it."""
-        path = self.store.save_snapshot(self.config.run_id, self.steps, self.learner.weights(),
-                                        self.snapshot_metadata())
+        weights = self.learner.weights()
+        path = self.store.save_snapshot(self.config.run_id, self.steps, weights, self.snapshot_metadata())
         self.save_training_state()
+        if self.uses_history:
+            self.sampler.add_opponent(weights)
         return path
 
     def save_training_state(self) -> str:
@@ -216,6 +224,10 @@ class Trainer:
             self.sampler.set_state(states)
         self.steps = int(metadata["step"])
         self.updates = int(metadata["updates"])
+        if self.uses_history:  # the pool as it was: every snapshot saved up to this step, in order
+            for info in self.store.snapshots(self.config.run_id):
+                if info.step <= self.steps:
+                    self.sampler.add_opponent(self.store.load_snapshot(self.config.run_id, info.step)[0])
 
     def close(self) -> None:
         """Stop the workers (a collection still under way is dropped)."""
@@ -242,7 +254,12 @@ def report_scalars(report: UpdateReport, batch_steps: int) -> dict[str, float]:
         "charts/beta": float(report.learner["beta"]),
     }
     for name, value in report.games.items():
-        scalars[f"games/{name}"] = float(value)
+        if name.startswith("vs_"):
+            scalars[f"opponents/{name[3:]}"] = float(value)
+        elif name.startswith("shaping_") and name != "shaping_return":
+            scalars[f"shaping/{name[len('shaping_'):]}"] = float(value)
+        else:
+            scalars[f"games/{name}"] = float(value)
     for name in ("loss", "policy_loss", "kl_penalty", "value_loss", "entropy", "clip_fraction", "explained_variance"):
         scalars[f"losses/{name}"] = float(report.learner[name])
     for name in ("kl_after_update", "reward_scale"):

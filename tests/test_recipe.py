@@ -1,0 +1,255 @@
+"""The learning recipe's options: opponent sampling, dense shaping, egocentric features, the fall rule.
+
+Each option changes what the learner is paid, whom it meets or what it sees; the defaults stay
+the paper's, and a run with the options resumes exactly.
+"""
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+import torch
+
+from envs.game import OPPONENT_XY, OWN_XY, Outcome
+from envs.scene import OUT_OF_BOUNDS
+from envs.vector import SumoAntVectorEnv
+from league.match import PlayerSpec, SnapshotPlayer, play_match
+from league.store import LeagueStore
+from league.tournament import plan_vs_history, plan_vs_reference, results_table
+from selfplay.config import FAST, OPPONENT_KINDS, SETTINGS, TrainConfig, parse_args, parse_opponents, preset
+from selfplay.features import egocentric, input_size, policy_input, to_body_frame
+from selfplay.rollout import OpponentDraw, RolloutWorker
+from selfplay.shaping import DENSE_TERMS, DenseWeights, dense_terms
+from selfplay.trainer import Trainer
+
+from test_train import cascade_arrays
+
+RECIPE = dict(shaping="dense", features="egocentric", fall_z_offset=-0.5,
+              opponents="latest=0.4,history=0.2,still=0.2,random=0.2")
+
+
+def small_config(tmp_path, **overrides) -> TrainConfig:
+    values = dict(preset("pc"), num_envs=4, horizon=64, minibatches=4, epochs=1, save_every=1, quiet=True,
+                  total_steps=4 * 256, max_cycles=40, league=str(tmp_path), seed=5, **RECIPE)
+    values.update(overrides)
+    return TrainConfig(**values).validate()
+
+
+# --- configuration ------------------------------------------------------------------------------
+def test_opponent_mixtures_are_parsed_and_normalised():
+    assert parse_opponents("latest=1") == {"latest": 1.0}
+    assert parse_opponents("latest=3, still=1,random=0") == {"latest": 0.75, "still": 0.25}
+    for bad in ("latest", "best=1", "latest=1,latest=2", "still=-1", "still=0", "random=x", "still=inf"):
+        with pytest.raises(ValueError):
+            parse_opponents(bad)
+
+
+@pytest.mark.parametrize("argv, named", [
+    (["--opponents", "champion=1"], "--opponents"),
+    (["--shaping", "sparse"], "--shaping"),
+    (["--features", "pixels"], "--features"),
+    (["--opponents", "still=1", "--learn-from", "both"], "--learn-from"),
+    (["--approach-coef", "inf"], "--approach-coef"),
+    (["--fall-z-offset", "nan"], "--fall-z-offset"),
+    (["--settings", "fastest"], "--settings"),
+])
+def test_bad_recipe_flags_are_refused_with_a_message_naming_them(argv, named, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        parse_args(["--local"] + argv)
+    assert exit_info.value.code == 2
+    assert named in capsys.readouterr().err
+
+
+def test_defaults_are_the_papers_and_the_fast_preset_applies_under_flags():
+    paper, _ = parse_args(["--local"])
+    assert (paper.shaping, paper.opponents, paper.features, paper.fall_z_offset) == ("robosumo", "latest=1", "raw", 0.0)
+    fast, _ = parse_args(["--local", "--settings", "fast", "--algo", "clip", "--horizon", "256"])
+    assert fast.algo == "clip" and fast.num_policies == 1 and fast.horizon == 256  # the flag wins
+    for key, value in FAST.items():
+        if key != "horizon":
+            assert getattr(fast, key) == value, key
+    assert set(SETTINGS) == {"paper", "small-budget", "fast"}
+
+
+# --- opponents ----------------------------------------------------------------------------------
+def test_opponents_are_drawn_by_their_weights_and_history_needs_a_pool():
+    mixture = {"latest": 0.4, "history": 0.3, "still": 0.2, "random": 0.1}
+    draw = OpponentDraw(mixture, 8000, seed=1)
+    draw.draw(range(8000), pool_size=3)
+    counts = np.bincount(draw.kind, minlength=4) / 8000
+    for kind, p in mixture.items():
+        assert abs(counts[OPPONENT_KINDS.index(kind)] - p) < 0.02, kind
+    history = draw.kind == OPPONENT_KINDS.index("history")
+    assert set(np.unique(draw.index[history])) == {0, 1, 2} and np.all(draw.index[~history] == -1)
+    empty = OpponentDraw({"history": 1.0}, 10, seed=1)
+    empty.draw(range(10), pool_size=0)
+    assert np.all(empty.kind == OPPONENT_KINDS.index("latest"))  # nothing stored yet: the current policy
+    only_latest = OpponentDraw({"latest": 1.0}, 4, seed=1)
+    state = only_latest.rng.bit_generator.state
+    only_latest.draw(range(4), pool_size=5)
+    assert only_latest.rng.bit_generator.state == state  # the paper's setting consumes no randomness
+
+
+def test_each_kind_of_opponent_plays_seat_1(tmp_path):
+    config = small_config(tmp_path)
+    worker = RolloutWorker(config, 0, 0, 4)
+    other = RolloutWorker(small_config(tmp_path, seed=9), 0, 0, 4)
+    worker.add_opponent({f"cascade/{k}": v.numpy() for k, v in other.model.cascade.state_dict().items()}
+                        | {f"normaliser/{k}": v for k, v in other.model.normaliser.state_dict().items()})
+    collector = worker.collector
+    collector.opponents.kind[:] = [OPPONENT_KINDS.index(k) for k in OPPONENT_KINDS]
+    collector.opponents.index[:] = [-1, 0, -1, -1]
+    inputs = policy_input(collector.obs, config.features)
+    latest = np.full((4, 2, 8), 0.3)
+    action = latest.copy()
+    generator = torch.Generator().manual_seed(0)
+    collector.opponent_actions(action, inputs, generator)
+    np.testing.assert_array_equal(action[:, 0], latest[:, 0])  # seat 0 is always the learner
+    np.testing.assert_array_equal(action[0, 1], latest[0, 1])  # latest: the current policy's action
+    expected = collector.pool[0].act(inputs[[1], 1], torch.Generator().manual_seed(0))[0].numpy()[0]
+    np.testing.assert_array_equal(action[1, 1], expected)  # history: the stored policy, sampled
+    assert np.all(action[2, 1] == 0.0)  # still
+    assert np.all(np.abs(action[3, 1]) <= 1.0) and not np.allclose(action[3, 1], 0.3)  # random
+
+
+def test_a_collection_meets_every_kind_and_reports_scores_per_kind(tmp_path):
+    config = small_config(tmp_path, max_cycles=10, opponents="latest=1,history=1,still=1,random=1")
+    worker = RolloutWorker(config, 0, 0, 4)
+    worker.add_opponent({f"cascade/{k}": v.numpy() for k, v in worker.model.cascade.state_dict().items()}
+                        | {f"normaliser/{k}": v for k, v in worker.model.normaliser.state_dict().items()})
+    batch, stats = worker.collect(None, 0)
+    assert set(stats.by_opponent) == set(OPPONENT_KINDS)
+    assert sum(c[0] for c in stats.by_opponent.values()) == stats.games
+    for games, wins, draws, losses in stats.by_opponent.values():
+        assert games == wins + draws + losses
+    summary = stats.summary()
+    for kind in OPPONENT_KINDS:
+        assert 0 <= summary[f"vs_{kind}_score"] <= 1 and summary[f"vs_{kind}_games"] > 0
+    for name in DENSE_TERMS:
+        assert f"shaping_{name}" in summary
+    assert batch.obs.shape == (64, 4, input_size("egocentric"))
+
+
+# --- dense shaping ------------------------------------------------------------------------------
+def test_dense_terms_match_their_formulas_on_a_constructed_step():
+    w = DenseWeights(approach=20.0, push=10.0, alive=1.0, ctrl=0.1, centre=2.0)
+    before = np.zeros((1, 2, 120))
+    after = np.zeros((1, 2, 120))
+    before[0, 0, OWN_XY], before[0, 0, OPPONENT_XY] = (0.0, 0.0), (1.0, 0.0)
+    after[0, 0, OWN_XY], after[0, 0, OPPONENT_XY] = (0.1, 0.05), (1.2, 0.0)
+    before[0, 1, OWN_XY], before[0, 1, OPPONENT_XY] = (1.0, 0.0), (0.0, 0.0)
+    after[0, 1, OWN_XY], after[0, 1, OPPONENT_XY] = (1.2, 0.0), (0.1, 0.05)
+    actions = np.zeros((1, 2, 8))
+    actions[0, 0, 0], actions[0, 0, 1] = 2.0, -0.5  # clamped to 1 before the cost
+    outcome = np.array([[Outcome.WIN, Outcome.LOSS]])
+    terms = dense_terms(w, before, after, actions, outcome, np.array([100]), 500)
+    assert terms["approach"][0, 0] == pytest.approx(20.0 * 0.1)
+    assert terms["approach"][0, 1] == pytest.approx(20.0 * -0.2)  # seat 1 was pushed away from seat 0
+    assert terms["push"][0, 0] == pytest.approx(10.0 * 0.2)
+    assert terms["push"][0, 1] == pytest.approx(10.0 * 0.1)  # its opponent moved from the centre to 0.1
+    assert terms["alive"][0, 0] == pytest.approx(1.0 + 400.0) and terms["alive"][0, 1] == 0.0
+    assert terms["ctrl"][0, 0] == pytest.approx(-0.1 * (1.0 + 0.25)) and terms["ctrl"][0, 1] == 0.0
+    assert terms["centre"][0, 0] == pytest.approx(-2.0 * 0.1) and terms["centre"][0, 1] == pytest.approx(-2.0 * 1.2)
+
+
+def test_dense_terms_match_their_formulas_on_recorded_states():
+    """Recorded random games, each term recomputed game by game with scalar arithmetic."""
+    w = DenseWeights(approach=3.0, push=5.0, alive=0.5, ctrl=0.2, centre=0.7)
+    env = SumoAntVectorEnv(3, max_cycles=30, fall_z_offset=-0.5)
+    obs = env.reset(seed=11)
+    rng = np.random.default_rng(0)
+    for _ in range(60):
+        actions = rng.normal(0, 1.5, (3, 2, 8))
+        step = env.step(actions)
+        terms = dense_terms(w, obs, step.final_obs, actions, step.outcome, step.episode_length, 30)
+        for m in range(3):
+            for seat in range(2):
+                b, a = obs[m, seat], step.final_obs[m, seat]
+                dx, dy = b[107] - b[0], b[108] - b[1]
+                norm = math.hypot(dx, dy)
+                approach = w.approach * ((a[0] - b[0]) * dx + (a[1] - b[1]) * dy) / norm
+                push = w.push * (max(abs(a[107]), abs(a[108])) - max(abs(b[107]), abs(b[108])))
+                outcome = step.outcome[m, seat]
+                alive = 0.0 if outcome == Outcome.LOSS else w.alive * (
+                    1 + (30 - step.episode_length[m] if outcome == Outcome.WIN else 0))
+                ctrl = -w.ctrl * sum(min(1.0, max(-1.0, x)) ** 2 for x in actions[m, seat])
+                centre = -w.centre * max(abs(a[0]), abs(a[1]))
+                for name, value in dict(approach=approach, push=push, alive=alive, ctrl=ctrl, centre=centre).items():
+                    assert terms[name][m, seat] == pytest.approx(value, abs=1e-9), name
+        obs = step.obs
+
+
+def test_a_dense_batch_pays_the_sum_of_the_dense_terms(tmp_path):
+    config = small_config(tmp_path, opponents="latest=1", shaping_fraction=1.0, total_steps=100_000)
+    batch, stats = RolloutWorker(config, 0, 0, 4).collect(None, 0)
+    total = sum(stats.term_sums[name] for name in DENSE_TERMS)
+    assert batch.shaping_rewards.sum() == pytest.approx(total)
+    robosumo = small_config(tmp_path, opponents="latest=1", shaping="robosumo", run_id="r")
+    _, plain = RolloutWorker(robosumo, 0, 0, 4).collect(None, 0)
+    assert set(plain.term_sums) == {"ctrl_reward", "push_opp_reward", "move_to_opp_reward"}
+
+
+# --- features -----------------------------------------------------------------------------------
+def test_body_frame_rotation_agrees_with_mujoco():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        quat = rng.normal(size=4)
+        quat /= np.linalg.norm(quat)
+        vector = rng.normal(size=3)
+        inverse, expected = np.zeros(4), np.zeros(3)
+        mujoco.mju_negQuat(inverse, quat)
+        mujoco.mju_rotVecQuat(expected, vector, inverse)
+        np.testing.assert_allclose(to_body_frame(quat, vector), expected, atol=1e-12)
+
+
+def test_egocentric_features_of_a_turned_ant():
+    obs = np.zeros(120)
+    obs[0:3] = (1.0, 0.5, 0.9)  # own torso
+    yaw = math.pi / 2  # facing +y: the world's +x is on its right (body -y)
+    obs[3:7] = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
+    obs[15:18] = (0.0, 2.0, 0.0)  # moving along +y: forwards
+    obs[107:110] = (2.0, 0.5, 0.9)  # opponent 1 m along world +x
+    features = egocentric(obs)
+    np.testing.assert_allclose(features[0:3], (0.0, -1.0, 0.0), atol=1e-12)
+    np.testing.assert_allclose(features[3:6], (-0.5, 1.0, 0.0), atol=1e-12)
+    np.testing.assert_allclose(features[6:9], (2.0, 0.0, 0.0), atol=1e-12)
+    np.testing.assert_allclose(features[9:], (1.0, OUT_OF_BOUNDS - 1.0, OUT_OF_BOUNDS - 2.0), atol=1e-12)
+    assert policy_input(np.zeros((3, 2, 120)), "egocentric").shape == (3, 2, 132)
+    with pytest.raises(ValueError, match="120"):
+        policy_input(np.zeros((3, 100)), "raw")
+
+
+# --- runs, resume, evaluation under the run's rules ----------------------------------------------
+def test_resume_continues_exactly_with_opponents_and_dense_shaping(tmp_path):
+    straight = Trainer(small_config(tmp_path / "straight"))
+    straight.run()
+    split = Trainer(small_config(tmp_path / "split"))
+    split.run(stop_after=2)
+    assert len(split.sampler.worker.collector.pool) == 2
+    del split
+    resumed = Trainer(small_config(tmp_path / "split", resume=True))
+    assert len(resumed.sampler.worker.collector.pool) == 2  # the pool rebuilt from the stored snapshots
+    resumed.run()
+    ws, wr = cascade_arrays(straight), cascade_arrays(resumed)
+    assert all(torch.equal(ws[k], wr[k]) for k in ws)
+    a = straight.sampler.worker.collector.opponents
+    b = resumed.sampler.worker.collector.opponents
+    assert np.array_equal(a.kind, b.kind) and a.rng.bit_generator.state == b.rng.bit_generator.state
+    assert len(resumed.sampler.worker.collector.pool) == 4
+
+
+def test_snapshots_play_under_the_fall_rule_they_trained_with(tmp_path):
+    config = small_config(tmp_path, total_steps=2 * 256)
+    Trainer(config).run()
+    store = LeagueStore(str(tmp_path))
+    policy = store.load_policy(config.run_id)
+    assert policy.features == "egocentric" and policy.cascade.obs_size == 132
+    assert policy.act(np.zeros((5, 120))).shape == (5, 8)  # acts on raw observations
+    plan = plan_vs_reference(store, config.run_id, "still", games=2, max_steps=20)
+    assert plan.fall_z_offset == -0.5
+    assert plan_vs_history(store, config.run_id, games=2, max_steps=20).fall_z_offset == -0.5
+    assert plan_vs_reference(store, config.run_id, "still", games=2, max_steps=20, fall_z_offset=0.0).fall_z_offset == 0.0
+    table = results_table(plan, [play_match(SnapshotPlayer(policy), SnapshotPlayer(policy), games=2, max_steps=20, player_spec=PlayerSpec("a", 1),
+                                            opponent_spec=PlayerSpec("b", 1), fall_z_offset=plan.fall_z_offset)])
+    assert table.column("fall_z_offset").to_pylist() == [-0.5]
