@@ -301,6 +301,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="Self-play training of sumo ants with policy consolidation or a PPO baseline.",
     )
     parser.add_argument("--local", action="store_true", help="run in this one process (no Ray)")
+    parser.add_argument("--final-eval", action="store_true",
+                        help="after training: the final snapshot against still and random (30 games, 500 steps) "
+                             "and a GIF of a game against still")
     parser.add_argument("--settings", choices=sorted(SETTINGS), default="paper",
                         help="named preset on top of --algo's paper preset: paper (none), small-budget, or fast "
                              "(the recipe that learns within 10M steps; see docs/learning.md) (default: paper)")

@@ -74,6 +74,35 @@ class StopRequest:
         signal.signal(signal.SIGINT, self)
 
 
+def final_evaluation(config: TrainConfig, console: Console, games: int = 30, max_steps: int = 500) -> None:
+    """The final snapshot against still and random (deterministic actions, the run's fall rule), and a GIF
+    of one game against still beside the run's snapshots."""
+    from league.replay import record_game, write_video
+    from league.match import PlayerSpec, load_player
+    from league.store import LeagueStore
+    from league.tournament import plan_vs_reference, play_tournament
+
+    store = LeagueStore(config.league, config.s3_endpoint)
+    for opponent in ("still", "random"):
+        plan = plan_vs_reference(store, config.run_id, opponent, games=games, max_steps=max_steps, seed=config.seed)
+        plan.pairings = plan.pairings[-1:]
+        result = play_tournament(store, plan, progress=False)[0]
+        console.print(f"final snapshot {result.player.label} vs {opponent}: score {result.score:.2f} "
+                      f"({result.wins} wins, {result.draws} draws, {result.losses} losses of {games}; "
+                      f"closest approach {result.closest_approach:.2f})")
+    final = store.snapshots(config.run_id)[-1]
+    path = os.path.join(config.league, config.run_id, "final-vs-still.gif") if store.is_local else "final-vs-still.gif"
+    try:
+        frames, outcome, steps = record_game(load_player(store, PlayerSpec(config.run_id, final.step)),
+                                             load_player(store, PlayerSpec("still")), max_steps=max_steps,
+                                             seed=config.seed, width=320, height=240, every=2,
+                                             fall_z_offset=config.fall_z_offset)
+        write_video(frames, path, fps=25)
+        console.print(f"replay of the final policy against still ({outcome} in {steps} steps): {path}")
+    except Exception as error:  # rendering needs an OpenGL library; the scores above stand without it
+        console.print(f"[yellow]no replay: rendering failed ({type(error).__name__}: {error})[/]")
+
+
 def train(config: TrainConfig, backend: str = "local", console: Console | None = None) -> None:
     """Run ``config`` (in this process, or on Ray), with progress on the console and in TensorBoard."""
     from torch.utils.tensorboard import SummaryWriter
@@ -141,6 +170,8 @@ def main(argv=None) -> int:
         ray.init(log_to_driver=False)
     try:
         train(config, backend)
+        if args.final_eval:
+            final_evaluation(config, Console(soft_wrap=True))
     except (FileExistsError, FileNotFoundError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2

@@ -253,3 +253,19 @@ def test_snapshots_play_under_the_fall_rule_they_trained_with(tmp_path):
     table = results_table(plan, [play_match(SnapshotPlayer(policy), SnapshotPlayer(policy), games=2, max_steps=20, player_spec=PlayerSpec("a", 1),
                                             opponent_spec=PlayerSpec("b", 1), fall_z_offset=plan.fall_z_offset)])
     assert table.column("fall_z_offset").to_pylist() == [-0.5]
+
+
+def test_train_command_ends_with_the_final_scores_and_a_replay(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    command = [sys.executable, os.path.join(root, "selfplay", "train.py"), "--local", "--settings", "fast",
+               "--num-envs", "2", "--horizon", "64", "--minibatches", "2", "--epochs", "1", "--total-steps", "128",
+               "--league", str(tmp_path), "--run-id", "fast-cli", "--final-eval", "--quiet"]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    assert "fast-cli@128 vs still: score" in done.stdout and "fast-cli@128 vs random: score" in done.stdout
+    gif = tmp_path / "fast-cli" / "final-vs-still.gif"
+    assert "replay of the final policy against still" in done.stdout and gif.stat().st_size > 1000
