@@ -31,6 +31,8 @@ FORCE_CLIP = 100.0
 FALL_Z = 0.29
 """An ant loses when its torso z + fall_z_offset < FALL_Z."""
 START_RADIUS = 1.15
+MIN_START_RADIUS = 0.6
+"""Closest start allowed: torsos 1.2 apart, so the legs at rest do not interpenetrate."""
 START_HEIGHT = 1.25
 QPOS_NOISE = 0.1
 """Reset noise: qpos += U(-QPOS_NOISE, QPOS_NOISE)."""
@@ -77,18 +79,22 @@ class GameConfig:
     """Main reward of both agents on a draw (the paper's training counts a draw as a loss: -2000)."""
     fall_z_offset: float = 0.0
     """Added to the torso z before the fall test and in the observation (the original's demos: -0.5)."""
+    start_radius: float = START_RADIUS
+    """Distance of each torso from the centre at a reset (the rules: 1.15; trainers may start games closer)."""
 
     def __post_init__(self):
         if isinstance(self.max_cycles, bool) or not isinstance(self.max_cycles, (int, np.integer)):
             raise TypeError(f"max_cycles must be an integer, got {self.max_cycles!r}")
         if self.max_cycles < 1:
             raise ValueError(f"max_cycles must be >= 1, got {self.max_cycles}")
-        for name in ("win_reward", "lose_reward", "draw_reward", "fall_z_offset"):
+        for name in ("win_reward", "lose_reward", "draw_reward", "fall_z_offset", "start_radius"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
                 raise TypeError(f"{name} must be a number, got {value!r}")
             if not math.isfinite(value):
                 raise ValueError(f"{name} must be finite, got {value}")
+        if not MIN_START_RADIUS <= self.start_radius <= START_RADIUS:
+            raise ValueError(f"start_radius must be in [{MIN_START_RADIUS}, {START_RADIUS}], got {self.start_radius}")
 
 
 @dataclasses.dataclass
@@ -170,6 +176,8 @@ class SumoAntGames:
         self._xy = np.zeros((num_games, NUM_AGENTS, 2))
         self.steps = np.zeros(num_games, dtype=np.int64)
         """Control steps played in each game since its reset."""
+        self.start_radius = float(self.config.start_radius)
+        """Distance of the torsos from the centre at the next resets (a trainer's curriculum may change it)."""
 
     # --- physics ---------------------------------------------------------------------------
     def _read(self, game: int) -> None:
@@ -192,7 +200,7 @@ class SumoAntGames:
         qpos = model.qpos0.copy()
         for i, adr in enumerate(self._torso_qpos):
             angle = phi + i * np.pi
-            qpos[adr:adr + 3] = (START_RADIUS * np.cos(angle), START_RADIUS * np.sin(angle), START_HEIGHT)
+            qpos[adr:adr + 3] = (self.start_radius * np.cos(angle), self.start_radius * np.sin(angle), START_HEIGHT)
         qpos += rng.uniform(-QPOS_NOISE, QPOS_NOISE, size=model.nq)
         qvel = QVEL_NOISE * rng.standard_normal(model.nv)
         for adr in self._torso_qpos:  # the original leaves the noisy quaternion unnormalised

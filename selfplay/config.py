@@ -124,6 +124,8 @@ class TrainConfig:
     """dense: cost per unit of the squared action clamped to [-1, 1], summed over the motors."""
     centre_coef: float = 0.0
     """dense: cost per metre of the agent's own max(|x|, |y|), per step (stay near the centre)."""
+    close_start_radius: float = 1.15
+    """Training games start with the torsos this far from the centre while alpha is 1, moving out to the rules' 1.15 as alpha falls to 0: contact, hence pushing, happens early (1.15: the rules throughout; at least 0.6)."""
     opponents: str = "latest=1"
     """Who plays seat 1 of each training game, drawn when a game starts: a mixture of latest (the current policy), history (a uniform draw from this run's snapshots), still, random, e.g. latest=0.5,history=0.2,still=0.2,random=0.1."""
     features: str = "raw"
@@ -202,6 +204,8 @@ class TrainConfig:
                 bad(name, "must be finite")
         if not math.isfinite(self.fall_z_offset):
             bad("fall_z_offset", "must be finite")
+        if not 0.6 <= self.close_start_radius <= 1.15:
+            bad("close_start_radius", "must be in [0.6, 1.15] (1.15: the rules' start)")
         for name in ("num_policies", "epochs", "minibatches", "hidden", "num_envs", "horizon",
                      "total_steps", "max_cycles", "save_every"):
             if getattr(self, name) < 1:

@@ -20,7 +20,7 @@ import time
 import numpy as np
 import torch
 
-from envs.game import ACTION_SIZE, Outcome
+from envs.game import ACTION_SIZE, START_RADIUS, Outcome
 from envs.vector import SumoAntVectorEnv
 from selfplay.config import OPPONENT_KINDS, TrainConfig, parse_opponents
 from selfplay.features import input_size, policy_input
@@ -210,7 +210,7 @@ class RolloutCollector:
     def __init__(self, env: SumoAntVectorEnv, *, horizon: int, learn_from: str, total_steps: int,
                  shaping_fraction: float, run_games: int | None = None, shaping: str = "robosumo",
                  dense_weights: DenseWeights | None = None, features: str = "raw",
-                 opponents: dict[str, float] | None = None, opponent_seed=0):
+                 opponents: dict[str, float] | None = None, opponent_seed=0, close_start_radius: float = START_RADIUS):
         self.env = env
         self.horizon = horizon
         self.seats = [0, 1] if learn_from == "both" else [0]
@@ -222,13 +222,19 @@ class RolloutCollector:
         self.dense_weights = dense_weights or DenseWeights()
         self.features = features
         self.opponents = OpponentDraw(opponents or {"latest": 1.0}, env.num_games, opponent_seed)
+        self.close_start_radius = close_start_radius
+        """Start radius of games reset while alpha is 1; it moves out to the rules' as alpha falls."""
         self.pool: list[ActingModel] = []
         """Stored snapshots that history opponents are drawn from, oldest first."""
         self.obs: np.ndarray | None = None
         self.main_return = np.zeros(env.num_games)
         self.shaping_return = np.zeros(env.num_games)
 
-    def reset(self, seed) -> None:
+    def start_radius(self, alpha: float) -> float:
+        return START_RADIUS - alpha * (START_RADIUS - self.close_start_radius)
+
+    def reset(self, seed, alpha: float = 1.0) -> None:
+        self.env.games.start_radius = self.start_radius(alpha)
         self.obs = self.env.reset(seed=seed)
         self.main_return[:] = 0.0
         self.shaping_return[:] = 0.0
@@ -266,6 +272,7 @@ class RolloutCollector:
         max_cycles = env.config.max_cycles
         for t in range(T):
             alpha[t] = shaping_alpha(start_step + t * self.run_games, self.total_steps, self.shaping_fraction)
+            self.env.games.start_radius = self.start_radius(alpha[t])  # for the games that end at this step
             inputs = policy_input(self.obs, self.features)
             action, logp, value = model.act(inputs.reshape(M * 2, in_size), generator)
             action = action.numpy().reshape(M, 2, action_size)
@@ -355,7 +362,8 @@ class RolloutWorker:
                                           run_games=config.num_envs, shaping=config.shaping,
                                           dense_weights=DenseWeights.from_config(config), features=config.features,
                                           opponents=parse_opponents(config.opponents),
-                                          opponent_seed=opponent_seed(config.seed, worker_index))
+                                          opponent_seed=opponent_seed(config.seed, worker_index),
+                                          close_start_radius=config.close_start_radius)
         self.collector.reset(seed=[game_seed(config.seed, first_game + m) for m in range(num_games)])
         self.model = self.new_model()
         self.generator = torch.Generator().manual_seed(worker_seed(config.seed, worker_index))

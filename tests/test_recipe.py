@@ -269,3 +269,20 @@ def test_train_command_ends_with_the_final_scores_and_a_replay(tmp_path):
     assert "fast-cli@128 vs still: score" in done.stdout and "fast-cli@128 vs random: score" in done.stdout
     gif = tmp_path / "fast-cli" / "final-vs-still.gif"
     assert "replay of the final policy against still" in done.stdout and gif.stat().st_size > 1000
+
+
+def test_close_starts_move_out_to_the_rules_start_as_alpha_falls(tmp_path):
+    from envs.game import GameConfig
+
+    config = small_config(tmp_path, close_start_radius=0.7, max_cycles=5, opponents="latest=1")
+    worker = RolloutWorker(config, 0, 0, 4)
+    distance = lambda obs: np.linalg.norm(obs[:, 0, OWN_XY] - obs[:, 0, OPPONENT_XY], axis=-1)  # noqa: E731
+    assert np.all(np.abs(distance(worker.collector.obs) - 1.4) < 0.3)  # alpha 1 at the start: 0.7 each
+    collector = worker.collector
+    assert collector.start_radius(1.0) == pytest.approx(0.7) and collector.start_radius(0.0) == pytest.approx(1.15)
+    collector.reset(seed=0, alpha=0.0)
+    assert np.all(np.abs(distance(collector.obs) - 2.3) < 0.3)
+    with pytest.raises(ValueError, match="start_radius"):
+        GameConfig(start_radius=0.2)
+    with pytest.raises(SystemExit):
+        parse_args(["--local", "--close-start-radius", "0.3"])
