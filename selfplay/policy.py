@@ -7,6 +7,8 @@ name and configuration, and the step count.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 
@@ -34,8 +36,45 @@ def load_model_into(cascade: Cascade, normaliser: RunningNormaliser, arrays: dic
                                 if name.startswith("normaliser/")})
 
 
+MODEL_LIMITS = {"num_policies": 64, "obs_size": 10_000, "action_size": 1_000, "hidden": 4_096}
+"""The largest value of each ``model_metadata`` entry a stored model may declare."""
+MAX_PARAMETERS = 50_000_000
+"""The most parameters a stored cascade may have (the paper's: 8 policies of about 13,000)."""
+
+
+def check_model(arrays: dict[str, np.ndarray], metadata: dict) -> None:
+    """Refuse (``ValueError`` naming it) metadata beyond ``MODEL_LIMITS`` or arrays that do not fit it.
+
+    The network is built from the metadata, so a crafted file could declare a huge one; this
+    compares the declared shapes with the arrays present, without allocating (torch's meta device).
+    """
+    for name, limit in MODEL_LIMITS.items():
+        value = metadata.get(name)
+        if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= limit:
+            raise ValueError(f"{name} must be an integer in [1, {limit}], got {str(value)[:40]!r}")
+    with torch.device("meta"):
+        shapes = {f"cascade/{name}": tuple(t.shape) for name, t in Cascade(
+            metadata["num_policies"], metadata["obs_size"], metadata["action_size"], metadata["hidden"]).state_dict().items()}
+    if sum(math.prod(shape) for shape in shapes.values()) > MAX_PARAMETERS:
+        raise ValueError(f"the declared cascade has more than {MAX_PARAMETERS} parameters")
+    shapes.update({f"normaliser/{name}": (metadata["obs_size"],) for name in ("mean", "var")})
+    shapes.update({f"normaliser/{name}": () for name in ("count", "clip", "eps")})
+    for name, shape in shapes.items():
+        if name not in arrays:
+            raise ValueError(f"array {name} is missing")
+        if arrays[name].shape != shape or arrays[name].dtype.kind not in "fiu":
+            raise ValueError(f"array {name} has shape {arrays[name].shape} and dtype {arrays[name].dtype}; "
+                             f"the metadata declares shape {shape} of numbers")
+        if not np.isfinite(arrays[name]).all():
+            raise ValueError(f"array {name} holds non-finite numbers")
+    unknown = sorted(n for n in arrays if n.startswith(("cascade/", "normaliser/")) and n not in shapes)
+    if unknown:
+        raise ValueError(f"arrays the declared model does not have: {', '.join(unknown[:5])}")
+
+
 def load_model(arrays: dict[str, np.ndarray], metadata: dict) -> tuple[Cascade, RunningNormaliser]:
-    """A cascade and normaliser rebuilt from ``model_arrays`` output and ``model_metadata``."""
+    """A cascade and normaliser rebuilt from ``model_arrays`` output and ``model_metadata`` (checked first)."""
+    check_model(arrays, metadata)
     cascade = Cascade(metadata["num_policies"], metadata["obs_size"], metadata["action_size"], metadata["hidden"])
     normaliser = RunningNormaliser(metadata["obs_size"])
     load_model_into(cascade, normaliser, arrays)

@@ -1,15 +1,20 @@
 """The checkpoint store: the Arrow file format, its refusals, local and S3 filesystems."""
 
+import json
 import os
+import socket
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pyarrow as pa
 import pytest
 
-from league.store import CheckpointError, LeagueStore, decode_arrays, encode_arrays
+from league.store import CheckpointError, LeagueStore, RunBusyError, decode_arrays, encode_arrays
 from servers import free_port, wait_for_http
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 ARRAYS = {
     "weights": np.arange(12, dtype=np.float32).reshape(3, 4),
@@ -173,3 +178,180 @@ def test_s3_store_against_a_real_server(s3_server):
     again.write_bytes(path, bytes(data))
     with pytest.raises(CheckpointError):
         again.load_snapshot("pc-seed0", 100)
+
+
+# --- hostile files ------------------------------------------------------------------------------
+FLIP_CHILD = """
+import sys
+from league.store import CheckpointError, decode_arrays
+from selfplay.policy import SnapshotPolicy
+path, offsets = sys.argv[1], [int(o) for o in sys.argv[2].split(",")]
+data = open(path, "rb").read()
+for offset in offsets:
+    flipped = bytearray(data)
+    flipped[offset] ^= 0xFF
+    try:
+        SnapshotPolicy.from_arrays(*decode_arrays(bytes(flipped), where=path, kind="snapshot"))
+        outcome = "accepted"
+    except CheckpointError:
+        outcome = "refused"
+    except BaseException as error:
+        outcome = type(error).__name__
+    print(offset, outcome, flush=True)
+"""
+
+
+def policy_snapshot(store, run="victim", step=100, **metadata):
+    """A real (clip, one policy) snapshot saved in ``store``; returns its path."""
+    import torch
+
+    from selfplay.config import TrainConfig, preset
+    from selfplay.learner import Learner
+
+    config = TrainConfig(**preset("clip"), run_id=run)
+    store.write_run_config(run, config.to_dict())
+    torch.manual_seed(0)
+    learner = Learner(config, 120, 8)
+    return store.save_snapshot(run, step, learner.weights(), dict(learner.model_metadata(), algo="clip",
+                                                                  config=config.to_dict(), **metadata))
+
+
+def test_every_flipped_byte_is_refused_and_nothing_crashes(tmp_path):
+    """Each byte of the first and last 2 KB (and a sample between) flipped, in subprocesses: all refused."""
+    path = policy_snapshot(LeagueStore(str(tmp_path)))
+    size = os.path.getsize(path)
+    middle = np.random.default_rng(0).choice(np.arange(2048, size - 2048), 256, replace=False)
+    offsets = sorted(set(range(2048)) | set(range(size - 2048, size)) | set(middle.tolist()))
+    halves = [offsets[:len(offsets) // 2], offsets[len(offsets) // 2:]]
+    children = [subprocess.Popen([sys.executable, "-c", FLIP_CHILD, path, ",".join(map(str, half))],
+                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
+                for half in halves]
+    outcomes = {}
+    for child in children:
+        out, _ = child.communicate(timeout=300)
+        assert child.returncode == 0, f"a reader crashed (exit {child.returncode}) after: {out[-300:]}"
+        outcomes.update(line.split() for line in out.splitlines())
+    assert len(outcomes) == len(offsets) == 4096 + 256
+    not_refused = {int(o): r for o, r in outcomes.items() if r != "refused"}
+    assert not_refused == {}
+
+
+def test_a_compressed_file_is_refused_before_it_inflates():
+    import pyarrow.ipc  # noqa: F401
+
+    from league import store as format_
+
+    zeros = np.zeros(20_000_000, np.uint8)
+    names, dtypes, shapes, blobs = ["weights"], [zeros.dtype.str], [list(zeros.shape)], [zeros.tobytes()]
+    schema = format_._COLUMNS.with_metadata({
+        "format": format_.FORMAT, "kind": "snapshot", "metadata": "{}",
+        "sha256": format_._checksum("snapshot", "{}", names, dtypes, shapes, blobs)})
+    bomb = format_.seal_ipc_file(pa.table([names, dtypes, shapes, blobs], schema=schema),
+                                 pa.ipc.IpcWriteOptions(compression="zstd"))
+    assert len(bomb) < 100_000  # 20 MB of zeros in a few kB: a valid file in every other respect
+    with pytest.raises(CheckpointError, match="compressed"):
+        decode_arrays(bomb, where="bomb.arrow", kind="snapshot")
+
+
+def test_a_declared_network_is_checked_against_its_arrays_before_it_is_built(tmp_path):
+    import time
+
+    store = LeagueStore(str(tmp_path))
+    policy_snapshot(store, step=1, hidden=2000)  # the metadata claims 2000 units, the arrays hold 64
+    begin = time.perf_counter()
+    with pytest.raises(CheckpointError, match=r"step-000000000001\.arrow.*cascade/policies\.0\..*shape"):
+        store.load_policy("victim", 1)
+    assert time.perf_counter() - begin < 5  # refused before anything of that size is allocated
+    policy_snapshot(store, step=2, num_policies=10**6)
+    with pytest.raises(CheckpointError, match=r"num_policies must be an integer in \[1, 64\], got '1000000'"):
+        store.load_policy("victim", 2)
+    policy_snapshot(store, step=3, hidden="64")
+    with pytest.raises(CheckpointError, match="hidden must be an integer"):
+        store.load_policy("victim", 3)
+
+
+def test_a_snapshot_copied_into_another_run_is_refused(tmp_path):
+    store = LeagueStore(str(tmp_path))
+    source = policy_snapshot(store, run="strong", step=500)
+    policy_snapshot(store, run="weak", step=100)
+    copy = store.snapshot_path("weak", 500)
+    store.write_bytes(copy, open(source, "rb").read())
+    with pytest.raises(CheckpointError, match="holds run 'strong' at step 500, not run 'weak'"):
+        store.load_policy("weak", 500)
+    renamed = store.snapshot_path("strong", 900)
+    store.write_bytes(renamed, open(source, "rb").read())
+    with pytest.raises(CheckpointError, match="at step 500, not run 'strong' at step 900"):
+        store.load_snapshot("strong", 900)
+    assert store.load_policy("strong", 500).step == 500
+
+
+def test_damaged_metadata_json_and_bad_dtypes_are_refused():
+    data = encode_arrays({"x": np.ones(2)}, {"deep": 1}, kind="snapshot")
+    with pytest.raises(TypeError, match="dtype"):
+        encode_arrays({"x": np.array(["text"])}, {}, kind="snapshot")
+    nested = json.loads("[" * 50 + "]" * 50)
+    deep = encode_arrays({}, {"deep": nested}, kind="snapshot")
+    assert decode_arrays(deep)[1]["deep"] == nested and decode_arrays(data)[1] == {"deep": 1}
+
+
+def test_bad_entries_in_the_store_are_skipped_and_reported(tmp_path):
+    store = LeagueStore(str(tmp_path))
+    store.write_run_config("good", {"algo": "pc"})
+    os.makedirs(tmp_path / "bad name!")
+    (tmp_path / "bad name!" / "run.json").write_text("{}")
+    problems = []
+    assert store.runs(problems) == ["good"]
+    assert len(problems) == 1 and "bad name!" in problems[0] and "not a run id" in problems[0]
+    (tmp_path / "good" / "run.json").write_text("{not json")
+    with pytest.raises(CheckpointError, match="run.json: not valid JSON"):
+        store.read_run_config("good")
+    with pytest.raises(ValueError, match=r"bad run id 'aaaa.*\(300 characters\)"):
+        store.snapshots("a" * 300)
+    with pytest.raises(ValueError, match="is a file, not a folder"):
+        LeagueStore(str(tmp_path / "good" / "run.json"))
+
+
+# --- one writer per run -----------------------------------------------------------------------
+def test_a_run_has_one_writer_at_a_time(tmp_path):
+    first = LeagueStore(str(tmp_path))
+    lease = first.lease_run("run")
+    second = LeagueStore(str(tmp_path))
+    with pytest.raises(RunBusyError, match=r"run 'run' is being trained by another trainer \(process \d+"):
+        second.lease_run("run")
+    first.write_run_config("run", {"v": 1})
+    # Another trainer takes the run over (the first one hung past its lease): the first one's next write is refused.
+    owner = tmp_path / "run" / "owner.json"
+    owner.write_text(json.dumps({"token": "theirs", "host": "elsewhere", "pid": 1, "renewed": time.time()}))
+    with pytest.raises(RunBusyError, match="taken over by another trainer"):
+        first.write_run_config("run", {"v": 2})
+    assert json.loads((tmp_path / "run" / "run.json").read_text()) == {"v": 1}
+    lease.release()  # no longer its lease: the owner file stays
+    assert json.loads(owner.read_text())["token"] == "theirs"
+    owner.unlink()
+    second.lease_run("run").release()
+    assert not owner.exists()
+
+
+def test_the_lease_of_a_dead_process_lapses_at_once_and_debris_is_cleared(tmp_path):
+    store = LeagueStore(str(tmp_path))
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    pid = int(dead.stdout)
+    os.makedirs(tmp_path / "run" / "snapshots")
+    (tmp_path / "run" / "owner.json").write_text(json.dumps(
+        {"token": "theirs", "host": socket.gethostname(), "pid": pid, "renewed": time.time()}))
+    (tmp_path / "run" / "snapshots" / ".tmp-0123").write_bytes(b"half a file")
+    lease = store.lease_run("run")
+    assert not (tmp_path / "run" / "snapshots" / ".tmp-0123").exists()
+    lease.release()
+
+
+def test_the_run_lease_on_s3(s3_server):
+    first = LeagueStore("s3://league-bucket/leases", s3_endpoint=s3_server)
+    lease = first.lease_run("pc-seed0")
+    second = LeagueStore("s3://league-bucket/leases", s3_endpoint=s3_server)
+    with pytest.raises(RunBusyError, match="being trained by another trainer"):
+        second.lease_run("pc-seed0")
+    first.write_run_config("pc-seed0", {"algo": "pc"})
+    lease.release()
+    second.lease_run("pc-seed0").release()
+    assert not second.exists(f"{second.run_path('pc-seed0')}/owner.json")
