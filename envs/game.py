@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import logging
 import math
 
 import mujoco
@@ -37,6 +38,14 @@ QPOS_NOISE = 0.1
 QVEL_NOISE = 0.1
 """Reset noise: qvel += QVEL_NOISE * N(0, 1)."""
 
+MAX_ACTION = 1000.0
+"""Actions beyond +-MAX_ACTION are refused: the motors clamp to [-1, 1], and the control cost, taken
+on the raw action (RoboSumo's rule, kept for in-range values), would otherwise reach -inf."""
+_INSTABILITY_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
+                         mujoco.mjtWarning.mjWARN_BADQACC)
+"""MuJoCo's warnings of a simulation it found unstable and reset to the model's initial state."""
+_log = logging.getLogger(__name__)
+
 CTRL_COST = 0.1
 PUSH_COEF = 10.0
 MOVE_COEF = 0.1
@@ -57,6 +66,8 @@ class Outcome(enum.IntEnum):
     WIN = 1
     LOSS = 2
     DRAW = 3
+    UNSTABLE = 4
+    """MuJoCo found the simulation unstable and reset it: the game ends with no result for anyone."""
 
     @property
     def label(self) -> str:
@@ -165,7 +176,7 @@ class SumoAntGames:
         self._obs_offset = np.zeros(OBS_SIZE)
         self._obs_offset[[2, 109]] = self.config.fall_z_offset  # own and opponent torso z
         c = self.config
-        self._main_by_outcome = np.array([0.0, c.win_reward, c.lose_reward, c.draw_reward])
+        self._main_by_outcome = np.array([0.0, c.win_reward, c.lose_reward, c.draw_reward, 0.0])
         self._state = np.zeros((num_games, _STATE_SIZE))
         self._xy = np.zeros((num_games, NUM_AGENTS, 2))
         self.steps = np.zeros(num_games, dtype=np.int64)
@@ -208,7 +219,7 @@ class SumoAntGames:
         return self._observe([game])[0]
 
     def check_actions(self, actions) -> np.ndarray:
-        """Actions as a float64 (M, 2, 8) array; refuses a wrong shape or a non-finite value."""
+        """Actions as a float64 (M, 2, 8) array; refuses a wrong shape, a non-finite value or one beyond MAX_ACTION."""
         actions = np.asarray(actions, dtype=np.float64)
         expected = (self.num_games, NUM_AGENTS, ACTION_SIZE)
         if actions.shape != expected:
@@ -218,6 +229,13 @@ class SumoAntGames:
             raise ValueError(
                 f"action of agent {agent} in game {game} is not finite: motor {motor} = "
                 f"{actions[game, agent, motor]} (actions must be finite; out-of-range values are clamped)"
+            )
+        if np.abs(actions).max(initial=0.0) > MAX_ACTION:
+            game, agent, motor = np.argwhere(np.abs(actions) > MAX_ACTION)[0]
+            raise ValueError(
+                f"action of agent {agent} in game {game} is not physical: motor {motor} = "
+                f"{actions[game, agent, motor]:.3g} (the control range is [-1, 1]; values beyond +-{MAX_ACTION:g} "
+                "are refused, as their control cost would overflow)"
             )
         return actions
 
@@ -232,12 +250,18 @@ class SumoAntGames:
         model = self.model
         xy_before = self._xy.copy()
         playing = range(self.num_games) if active is None else np.flatnonzero(active)
+        unstable = np.zeros(self.num_games, dtype=bool)
         for game in playing:
             data = self.datas[game]
             data.ctrl[:] = actions[game].reshape(-1)
             mujoco.mj_step(model, data, nstep=scene.FRAME_SKIP)
             mujoco.mj_rnePostConstraint(model, data)
             self._read(game)
+            # A game's warnings start at zero (mj_resetData), and it ends at its first instability.
+            unstable[game] = any(data.warning[w].number > 0 for w in _INSTABILITY_WARNINGS)
+            if unstable[game]:
+                _log.warning("game %d: MuJoCo found the simulation unstable at step %d and reset it; the game "
+                             "ends with outcome 'unstable' (no result)", game, self.steps[game] + 1)
         if active is None:
             self.steps += 1
         else:
@@ -256,6 +280,7 @@ class SumoAntGames:
         direction = opp_xy - xy_before
         direction /= np.maximum(np.linalg.norm(direction, axis=-1, keepdims=True), 1e-12)
         move = MOVE_COEF * np.maximum((velocity * direction).sum(axis=-1), 0.0)
+        ctrl, push, move = (np.where(unstable[:, None], 0.0, term) for term in (ctrl, push, move))  # no result
         shaping = ctrl + push + move
 
         # The end of a game: out of bounds or fallen loses; both at once, or the step limit, draws.
@@ -265,7 +290,8 @@ class SumoAntGames:
         timeout = (self.steps >= self.config.max_cycles)[:, None]
         outcome = np.where(lost, Outcome.LOSS, Outcome.WIN)
         outcome = np.where(both_lost | (~one_lost & timeout), Outcome.DRAW, outcome)
-        outcome = np.where(one_lost | timeout, outcome, Outcome.NONE).astype(np.int8)
+        outcome = np.where(one_lost | timeout, outcome, Outcome.NONE)
+        outcome = np.where(unstable[:, None], Outcome.UNSTABLE, outcome).astype(np.int8)
         main = self._main_by_outcome[outcome]
         return StepResult(
             obs=obs,

@@ -35,8 +35,8 @@ under the prefixes ``ant0/`` and ``ant1/``. ``env.model`` and ``env.data`` are p
 
 Agents ``"ant_0"`` (ant ``ant0/``) and ``"ant_1"``. Each action is ``Box(-1, 1, (8,), float32)``,
 written to that ant's motors. Out-of-range values are clamped by MuJoCo; the control cost is
-taken on the action as given. A NaN or infinite action raises ``ValueError`` before anything
-moves.
+taken on the action as given. A NaN or infinite action, or one beyond +-1000 (whose control cost
+would overflow), raises ``ValueError`` before anything moves.
 
 ## Observation: ``Box(-inf, inf, (120,), float64)`` per agent
 
@@ -79,7 +79,10 @@ An ant **loses** when max(abs(x), abs(y)) of its torso >= 2.1, or when its torso
 game nobody has lost after ``max_cycles`` control steps. Every end is a *termination* for both
 agents (the step limit is a rule of this game with its own payoff, not an outside time limit;
 truncations are always False); ``infos[agent]["outcome"]`` is ``"win"``, ``"loss"`` or ``"draw"``
-and ``env.agents`` becomes empty.
+and ``env.agents`` becomes empty. When MuJoCo finds the simulation unstable (bad positions,
+velocities or accelerations: it warns in ``env.data.warning`` and resets the scene), the game ends
+at once with the outcome ``"unstable"`` for both, no main or shaping reward, and a logged warning:
+no result, rather than the draw the reset scene would look like.
 
 ## Infos, every step, per agent
 

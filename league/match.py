@@ -25,6 +25,10 @@ from league.store import LeagueStore
 REFERENCE_PLAYERS = ("random", "still")
 
 
+class MatchCancelled(Exception):
+    """``should_stop()`` said to stop: the match was abandoned, with no result."""
+
+
 @dataclasses.dataclass(frozen=True)
 class PlayerSpec:
     """Who plays: a run's snapshot at ``step`` (policy ``policy_index`` of its cascade), or a reference."""
@@ -104,16 +108,23 @@ class MatchResult:
     closest_approach: float = float("nan")
     """Mean over the games of the smallest distance between the two torsos (x, y) in the game:
     about 2.3 (the start) when nobody walks to the other, 0.5 when the torso spheres touch."""
+    unstable: int = 0
+    """Games MuJoCo found unstable and reset: no result, not in the score."""
 
     @property
     def score(self) -> float:
-        return (self.wins + 0.5 * self.draws) / self.games
+        """Over the games with a result: (wins + draws / 2) / (wins + draws + losses); NaN if none had one."""
+        decided = self.wins + self.draws + self.losses
+        return (self.wins + 0.5 * self.draws) / decided if decided else float("nan")
 
 
 def play_match(player, opponent, *, games: int = 30, max_steps: int = 5000, seed: int = 0,
                player_spec: PlayerSpec | None = None, opponent_spec: PlayerSpec | None = None,
-               on_game_end=None) -> MatchResult:
-    """``games`` games of ``player`` against ``opponent``, seats alternated; see the module docstring."""
+               on_game_end=None, should_stop=None) -> MatchResult:
+    """``games`` games of ``player`` against ``opponent``, seats alternated; see the module docstring.
+
+    ``should_stop()``, when given, is asked before every control step; True raises ``MatchCancelled``.
+    """
     if games < 1:
         raise ValueError(f"--games must be >= 1, got {games}")
     if max_steps < 1:
@@ -125,8 +136,10 @@ def play_match(player, opponent, *, games: int = 30, max_steps: int = 5000, seed
     generator = torch.Generator().manual_seed(seed)
     actions = np.zeros((games, 2, ACTION_SIZE))
     closest = torso_distance(obs)
-    wins = draws = losses = steps = 0
+    wins = draws = losses = unstable = steps = 0
     while active.any():
+        if should_stop is not None and should_stop():
+            raise MatchCancelled(f"match cancelled after {steps} game steps")
         idx = np.flatnonzero(active)
         seat = player_seat[idx]
         actions[idx, seat] = player.act(obs[idx, seat], generator)
@@ -140,11 +153,12 @@ def play_match(player, opponent, *, games: int = 30, max_steps: int = 5000, seed
             wins += int(outcome == Outcome.WIN)
             draws += int(outcome == Outcome.DRAW)
             losses += int(outcome == Outcome.LOSS)
+            unstable += int(outcome == Outcome.UNSTABLE)
             active[g] = False
             if on_game_end is not None:
                 on_game_end()
     return MatchResult(player_spec or PlayerSpec("?"), opponent_spec or PlayerSpec("?"), games, wins, draws,
-                       losses, steps, seed, max_steps, float(closest.mean()))
+                       losses, steps, seed, max_steps, float(closest.mean()), unstable)
 
 
 def torso_distance(obs: np.ndarray) -> np.ndarray:

@@ -58,6 +58,8 @@ class EpisodeStats:
     total_shaping_return: float = 0.0
     alpha: float = 0.0
     """Shaping weight at the last step of the collection."""
+    unstable: int = 0
+    """Games MuJoCo reset as unstable (counted in ``games``, not as a win, draw or loss)."""
     seconds: float = 0.0
     """Wall time of the collection inside the worker (the slowest worker's, once merged)."""
 
@@ -185,6 +187,7 @@ class RolloutCollector:
                 stats.wins += int(outcome == Outcome.WIN)
                 stats.draws += int(outcome == Outcome.DRAW)
                 stats.losses += int(outcome == Outcome.LOSS)
+                stats.unstable += int(outcome == Outcome.UNSTABLE)
                 stats.total_length += int(step.episode_length[m])
                 stats.total_main_return += float(self.main_return[m])
                 stats.total_shaping_return += float(self.shaping_return[m])

@@ -92,6 +92,19 @@ def test_non_finite_actions_raise_before_anything_moves(bad):
     assert env.data.time == before[2] and env.num_steps == before[3]
 
 
+def test_non_physical_action_magnitudes_are_refused_before_anything_moves():
+    env = sumo_ant_v0.parallel_env()
+    env.reset(seed=0)
+    before = env.data.qpos.copy(), env.num_steps
+    action = np.zeros(8)
+    action[5] = 1e200  # its control cost would be -inf
+    with pytest.raises(ValueError, match=r"agent 1 in game 0 is not physical: motor 5 = 1e\+200"):
+        env.step({"ant_0": np.zeros(8), "ant_1": action})
+    assert np.array_equal(env.data.qpos, before[0]) and env.num_steps == before[1]
+    *_, infos = env.step({"ant_0": np.full(8, 1000.0), "ant_1": np.zeros(8)})  # the bound itself is allowed
+    assert np.isfinite(infos["ant_0"]["ctrl_reward"])
+
+
 def test_out_of_range_actions_are_clamped_but_cost_as_given():
     clamped, raw = sumo_ant_v0.parallel_env(), sumo_ant_v0.parallel_env()
     clamped.reset(seed=5)

@@ -288,6 +288,24 @@ def test_draw_at_the_step_limit():
     assert env.agents == []
 
 
+def test_a_simulation_mujoco_resets_as_unstable_ends_with_no_result(caplog, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # MuJoCo writes its own warning to MUJOCO_LOG.TXT there
+    env = sumo_ant_v0.parallel_env()
+    env.reset(seed=0)
+    env.data.qvel[:] = 1e12  # MuJoCo finds the velocities bad, warns and resets the whole scene
+    *_, infos = env.step(ZERO)
+    assert env.data.warning[mujoco.mjtWarning.mjWARN_BADQVEL].number == 1
+    assert infos["ant_0"]["outcome"] == infos["ant_1"]["outcome"] == "unstable"  # not the draw it looked like
+    assert infos["ant_0"]["main_reward"] == infos["ant_1"]["main_reward"] == 0.0
+    assert infos["ant_0"]["shaping_reward"] == 0.0 and env.agents == []
+    assert "unstable" in caplog.text
+    from league.match import MatchResult, PlayerSpec
+
+    result = MatchResult(PlayerSpec("a", 1), PlayerSpec("b", 1), games=4, wins=1, draws=1, losses=1, steps=0,
+                         seed=0, max_steps=10, unstable=1)
+    assert result.score == pytest.approx(0.5)  # over the three games with a result
+
+
 def test_simultaneous_fall_is_a_draw():
     env = sumo_ant_v0.parallel_env()
     env.reset(seed=0)
