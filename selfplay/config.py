@@ -17,6 +17,9 @@ import re
 import textwrap
 
 ALGORITHMS = ("pc", "fixed_kl", "adaptive_kl", "clip")
+MAX_TORCH_THREADS = 1024
+"""More threads than this are refused (torch crashes creating 100,000)."""
+FLOAT32_MAX = 3.4028234663852886e38
 PAPER_BATCH = 16 * 8192
 
 
@@ -146,8 +149,10 @@ class TrainConfig:
                      "total_steps", "max_cycles", "save_every"):
             if getattr(self, name) < 1:
                 bad(name, "must be >= 1")
-        if self.torch_threads < 0:
-            bad("torch_threads", "must be >= 0")
+        if not 0 <= self.torch_threads <= MAX_TORCH_THREADS:
+            bad("torch_threads", f"must be between 0 and {MAX_TORCH_THREADS}")
+        if self.seed < 0:
+            bad("seed", "must be >= 0")
         if not 1 <= self.num_workers <= self.num_envs:
             bad("num_workers", f"must be between 1 and --num-envs ({self.num_envs})")
         if not self.learner_gpus >= 0:
@@ -164,6 +169,12 @@ class TrainConfig:
                 bad(name, "must be >= 0")
         if not self.omega >= 1 or not math.isfinite(self.omega):
             bad("omega", "must be >= 1")
+        # The loss's coefficients live in float32 tensors: beyond its range they cannot even be built.
+        if self.omega_12 > FLOAT32_MAX:
+            bad("omega_12", f"must be at most {FLOAT32_MAX:.3g} (float32)")
+        if math.log(self.beta) + (self.num_policies - 1) * math.log(self.omega) > math.log(FLOAT32_MAX):
+            bad("omega", f"gives beta * omega^(num_policies - 1) beyond {FLOAT32_MAX:.3g} (float32) "
+                         f"with --beta {self.beta} and --num-policies {self.num_policies}")
         for name in ("gamma", "gae_lambda"):
             if not 0 <= getattr(self, name) <= 1:
                 bad(name, "must be in [0, 1]")
@@ -178,6 +189,8 @@ class TrainConfig:
             bad("total_steps", f"must hold at least one batch ({self.batch_steps} steps)")
         if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", self.run_id):
             bad("run_id", "must be letters, digits, '.', '_' or '-'")
+        if len(self.run_id) > 100:
+            raise ValueError(f"--run-id must be at most 100 characters, got {len(self.run_id)}")
         if not self.league:
             bad("league", "must be a folder or a URI")
         return self

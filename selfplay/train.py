@@ -50,25 +50,34 @@ def progress_line(report, config: TrainConfig) -> str:
 class StopRequest:
     """Set by SIGTERM or SIGINT: the trainer saves after the update under way and exits cleanly.
 
-    A second signal stops at once (the default behaviour comes back).
+    A second signal stops at once: it raises ``SystemExit`` (exit status 128 + the signal's
+    number) where the program is, so that a file being written is removed rather than left half
+    written (the store's atomic write cleans up on any exception; a killed process could not).
     """
 
     def __init__(self):
         self.requested = False
+        self.signum = 0
 
     def __call__(self, signum, frame):
+        if self.requested:
+            raise SystemExit(128 + signum)
         self.requested = True
+        self.signum = signum
         print(f"\n{signal.Signals(signum).name}: saving after this update, then stopping "
               "(send it again to stop at once)", file=sys.stderr, flush=True)
-        signal.signal(signum, signal.SIG_DFL)
 
     def install(self) -> None:
         signal.signal(signal.SIGTERM, self)
         signal.signal(signal.SIGINT, self)
 
 
-def train(config: TrainConfig, backend: str = "local", console: Console | None = None) -> None:
-    """Run ``config`` (in this process, or on Ray), with progress on the console and in TensorBoard."""
+def train(config: TrainConfig, backend: str = "local", console: Console | None = None) -> int:
+    """Run ``config`` (in this process, or on Ray), with progress on the console and in TensorBoard.
+
+    Returns the exit status: 0 when the run reached its budget, 128 + the signal's number when a
+    signal stopped it early (its state saved): a run that is not finished does not report success.
+    """
     from torch.utils.tensorboard import SummaryWriter
 
     from selfplay.trainer import Trainer, default_logdir, report_scalars
@@ -122,6 +131,7 @@ def train(config: TrainConfig, backend: str = "local", console: Console | None =
     snapshots = trainer.store.snapshots(config.run_id)
     console.print(f"done: {trainer.steps:,} steps; {len(snapshots)} snapshots of run {config.run_id} in "
                   f"{trainer.store.uri} (latest: {snapshots[-1].path if snapshots else 'none'})")
+    return 128 + stop.signum if stop.requested else 0
 
 
 def main(argv=None) -> int:
@@ -132,18 +142,23 @@ def main(argv=None) -> int:
 
         # Joins the cluster of RAY_ADDRESS (set by `ray job submit`), else starts Ray on this machine.
         ray.init(log_to_driver=False)
+    from league.store import CheckpointError, RunBusyError
+    from selfplay.trainer import TrainingDiverged
+
     try:
-        train(config, backend)
-    except (FileExistsError, FileNotFoundError, ValueError) as error:
+        return train(config, backend)
+    except (FileExistsError, FileNotFoundError, ValueError, CheckpointError, RunBusyError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
+    except TrainingDiverged as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
     except Exception as error:  # the learner actor or the cluster died: say how to continue
         if backend == "ray" and type(error).__module__.startswith("ray"):
             print(f"error: Ray failed ({type(error).__name__}: {error}); the run can continue from its last saved "
                   f"state with --run-id {config.run_id} --resume", file=sys.stderr)
             return 1
         raise
-    return 0
 
 
 if __name__ == "__main__":

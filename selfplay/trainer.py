@@ -46,6 +46,10 @@ class UpdateReport:
     """Events worth a line in the log (a worker restarted, a fragment collected again)."""
 
 
+class TrainingDiverged(RuntimeError):
+    """An update gave a non-finite loss: training stops, and nothing of that update is saved."""
+
+
 class LocalSampler:
     """Collects batches in this process with one worker that holds every game of the run."""
 
@@ -96,19 +100,28 @@ class Trainer:
         self.store = store if store is not None else LeagueStore(config.league, config.s3_endpoint)
         if config.torch_threads:
             torch.set_num_threads(config.torch_threads)
+        saved_state = self.store.exists(self.store.training_state_path(config.run_id))
         if config.resume:
             if not self.store.has_run(config.run_id):
                 raise FileNotFoundError(f"--resume: run {config.run_id!r} is not in the league {config.league!r}")
             self._check_resumable(self.store.read_run_config(config.run_id))
+            if not saved_state and self.store.snapshots(config.run_id):
+                raise CheckpointError(f"--resume: run {config.run_id!r} has snapshots but no training state "
+                                      f"({self.store.training_state_path(config.run_id)} is missing): remove the folder "
+                                      f"{self.store.run_path(config.run_id)} to start it again, or choose another --run-id")
         elif self.store.has_run(config.run_id):
+            saved_nothing = "" if saved_state or self.store.snapshots(config.run_id) else (
+                " (it stopped before its first save: --resume starts it from the beginning)")
             raise FileExistsError(
-                f"run {config.run_id!r} already exists in the league {config.league!r}: "
+                f"run {config.run_id!r} already exists in the league {config.league!r}{saved_nothing}: "
                 "pass --resume to continue it, or choose another --run-id"
             )
         if config.overlap and backend == "local":
             raise ValueError("--overlap needs Ray: one process cannot collect while it updates (drop --local)")
         if config.league_service and backend == "local":
             raise ValueError("--league-service needs Ray: the service is a Ray actor (drop --local)")
+        self.lease = self.store.lease_run(config.run_id)
+        """This trainer's right to write the run (``RunBusyError`` here if another trainer holds it)."""
         if backend == "ray":
             from selfplay.distributed import RayLearner, RaySampler
 
@@ -122,9 +135,15 @@ class Trainer:
         self.updates = 0
         self._pending = None
         """With ``overlap``: the collection under way for the next update."""
-        if config.resume:
-            self._load_training_state()
-        else:
+        if config.resume and saved_state:
+            try:
+                self._load_training_state()
+            except (CheckpointError, KeyError, TypeError, ValueError, RuntimeError) as error:
+                self.lease.release()
+                path = self.store.training_state_path(config.run_id)
+                raise CheckpointError(error if isinstance(error, CheckpointError) else
+                                      f"{path}: not a training state this run can continue from: {error!r}") from None
+        else:  # a new run, or one resumed that had saved nothing yet: it starts from the beginning
             self.store.write_run_config(config.run_id, config.to_dict())
 
     def _check_resumable(self, stored: dict) -> None:
@@ -150,10 +169,13 @@ class Trainer:
         if self.config.overlap and self.updates + 1 < self.config.num_updates:
             self._pending = self.sampler.submit(self.learner, self.steps + self.config.batch_steps)
         metrics = self.learner.update(batch)
+        self._check_finite(metrics)
         done = time.perf_counter()
         self.steps += self.config.batch_steps
         self.updates += 1
         notes, self.sampler.notes = list(self.sampler.notes), []
+        if stats.unstable:
+            notes.append(f"{stats.unstable} games ended as MuJoCo found them unstable (no result; see the log)")
         return UpdateReport(self.updates, self.steps, collected - begin, done - collected, stats.summary(), metrics,
                             stats.seconds, notes)
 
@@ -177,6 +199,17 @@ class Trainer:
                 on_update(report, path)
             if stopping:
                 break
+
+    def _check_finite(self, metrics: dict) -> None:
+        """Stop (``TrainingDiverged``) on a non-finite loss, before anything of this update is saved."""
+        bad = {name: metrics[name] for name in ("loss", "policy_loss", "kl_penalty", "value_loss")
+               if not np.isfinite(metrics[name])}
+        if bad:
+            snapshots = self.store.snapshots(self.config.run_id)
+            raise TrainingDiverged(
+                f"update {self.updates + 1} of run {self.config.run_id!r} gave a non-finite loss "
+                f"({', '.join(f'{k} {v}' for k, v in bad.items())}): training stopped and nothing of it was saved; "
+                f"the last good snapshot is {snapshots[-1].path if snapshots else 'none (none was saved yet)'}")
 
     # --- saving ----------------------------------------------------------------------------
     def snapshot_metadata(self) -> dict:
@@ -218,9 +251,10 @@ class Trainer:
         self.updates = int(metadata["updates"])
 
     def close(self) -> None:
-        """Stop the workers (a collection still under way is dropped)."""
+        """Stop the workers (a collection still under way is dropped) and give the run's lease back."""
         self._pending = None
         self.sampler.close()
+        self.lease.release()
 
 
 def default_logdir(config: TrainConfig, store: LeagueStore) -> str:

@@ -124,7 +124,7 @@ def test_killed_driver_resumes_and_sigterm_saves_cleanly(head, tmp_path):
     first.wait(timeout=60)
     saved = LeagueStore(str(tmp_path / "league")).load_training_state("ray-run")[1]["step"]
     assert saved >= 512
-    # Resumed, then stopped by SIGTERM: it saves and exits cleanly.
+    # Resumed, then stopped by SIGTERM: it saves and exits with 128 + SIGTERM (stopped, not finished).
     second = driver(head, tmp_path, "--total-steps", str(40 * 512), "--resume")
     deadline = time.monotonic() + 180
     store = LeagueStore(str(tmp_path / "league"))
@@ -133,7 +133,7 @@ def test_killed_driver_resumes_and_sigterm_saves_cleanly(head, tmp_path):
         time.sleep(0.2)
     second.send_signal(signal.SIGTERM)
     out, _ = second.communicate(timeout=180)
-    assert second.returncode == 0, out
+    assert second.returncode == 128 + signal.SIGTERM, out
     assert "resumed at step" in out and "training state saved" in out
     stopped = store.load_training_state("ray-run")[1]["step"]
     assert saved < stopped < 40 * 512

@@ -2,8 +2,10 @@
 
 import glob
 import os
+import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -15,7 +17,7 @@ from league.store import LeagueStore
 from selfplay.config import TrainConfig, parse_args, preset
 from selfplay.learner import Learner
 from selfplay.rollout import ActingModel, RolloutCollector, shaping_alpha
-from selfplay.trainer import Trainer
+from selfplay.trainer import Trainer, TrainingDiverged
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = dict(num_envs=2, horizon=256, minibatches=4, epochs=2, save_every=2, quiet=True)
@@ -60,6 +62,11 @@ def test_presets_reproduce_the_papers_self_play_column():
     (["--lr", "-1"], "--lr"),
     (["--horizon", "many"], "--horizon"),
     (["--init-log-std", "nan"], "--init-log-std"),
+    (["--torch-threads", "100000"], "--torch-threads"),
+    (["--omega-12", "1e308"], "--omega-12"),
+    (["--omega", "1e40"], "--omega"),
+    (["--run-id", "a" * 300], "--run-id"),
+    (["--seed", "-1"], "--seed"),
 ])
 def test_bad_flags_are_refused_with_a_message_naming_them(argv, named, capsys):
     with pytest.raises(SystemExit) as exit_info:
@@ -100,6 +107,7 @@ def test_short_seeded_run_saves_snapshots_that_load_and_act(tmp_path):
     config = tiny_config(tmp_path)
     trainer = Trainer(config)
     trainer.run()
+    trainer.close()
     store = LeagueStore(str(tmp_path))
     assert store.runs() == [config.run_id]
     assert [s.step for s in store.snapshots(config.run_id)] == [1024, 2048]
@@ -142,7 +150,7 @@ def test_resume_continues_exactly(tmp_path, algo, first, options):
     straight.run()
     split = Trainer(tiny_config(tmp_path / "split", **overrides))
     split.run(stop_after=first)
-    del split
+    split.close()
     resumed = Trainer(tiny_config(tmp_path / "split", resume=True, **overrides))
     assert resumed.updates == first
     resumed.run()
@@ -161,7 +169,9 @@ def test_resume_continues_exactly(tmp_path, algo, first, options):
 
 
 def test_runs_are_never_overwritten_and_resume_checks_settings(tmp_path):
-    Trainer(tiny_config(tmp_path, total_steps=512)).run()
+    first = Trainer(tiny_config(tmp_path, total_steps=512))
+    first.run()
+    first.close()
     with pytest.raises(FileExistsError, match="--resume"):
         Trainer(tiny_config(tmp_path, total_steps=512))
     with pytest.raises(ValueError, match="gamma"):
@@ -170,7 +180,120 @@ def test_runs_are_never_overwritten_and_resume_checks_settings(tmp_path):
         Trainer(tiny_config(tmp_path, run_id="other-run", resume=True))
     more = Trainer(tiny_config(tmp_path, total_steps=1024, resume=True))  # a longer budget is fine
     more.run()
+    more.close()
     assert more.steps == 1024
+
+
+def test_a_run_that_died_before_its_first_save_resumes_from_the_beginning(tmp_path):
+    dead = Trainer(tiny_config(tmp_path, total_steps=1024))  # wrote run.json, then stopped before saving
+    dead.close()
+    with pytest.raises(FileExistsError, match="stopped before its first save: --resume starts it"):
+        Trainer(tiny_config(tmp_path, total_steps=1024))
+    resumed = Trainer(tiny_config(tmp_path, total_steps=1024, resume=True))
+    assert resumed.steps == 0
+    resumed.run()
+    resumed.close()
+    assert [s.step for s in LeagueStore(str(tmp_path)).snapshots(resumed.config.run_id)] == [1024]
+
+
+def test_a_non_finite_loss_stops_training_and_keeps_the_last_good_snapshot(tmp_path):
+    trainer = Trainer(tiny_config(tmp_path, save_every=1))
+    real_update, calls = trainer.learner.update, []
+
+    def update(batch):
+        metrics = real_update(batch)
+        calls.append(1)
+        return dict(metrics, value_loss=float("nan")) if len(calls) == 2 else metrics
+
+    trainer.learner.update = update
+    with pytest.raises(TrainingDiverged, match=r"update 2 .*non-finite loss \(value_loss nan\).*step-000000000512"):
+        trainer.run()
+    trainer.close()
+    store = LeagueStore(str(tmp_path))
+    assert [s.step for s in store.snapshots(trainer.config.run_id)] == [512]
+    assert store.load_training_state(trainer.config.run_id)[1]["step"] == 512
+
+
+def test_non_finite_rewards_stop_the_command_with_nothing_saved(tmp_path):
+    league = tmp_path / "league"
+    command = [sys.executable, os.path.join(ROOT, "selfplay", "train.py"), "--local", "--algo", "clip",
+               "--num-envs", "2", "--horizon", "64", "--minibatches", "2", "--epochs", "1", "--total-steps", "256",
+               "--save-every", "1", "--max-cycles", "5", "--shaping-fraction", "0", "--draw-reward", "1e308",
+               "--league", str(league), "--run-id", "huge", "--quiet"]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert done.returncode == 1, done.stdout + done.stderr
+    assert "non-finite loss" in done.stderr and "none (none was saved yet)" in done.stderr
+    assert LeagueStore(str(league)).snapshots("huge") == []
+
+
+def test_a_bad_league_is_refused_before_anything_starts(tmp_path, capsys):
+    from selfplay import train as command
+
+    assert command.main(["--local", "--league", "/etc/passwd", "--run-id", "x"]) == 2
+    assert "is a file, not a folder" in capsys.readouterr().err
+
+
+def test_a_second_trainer_of_a_run_is_refused_and_a_stopped_run_exits_non_zero(tmp_path):
+    """Two processes with the same --run-id: the second is refused while the first trains; SIGTERM exits 143.
+
+    (Without the lease, the second, resuming, trained the same run at the same time and both exited 0.)
+    """
+    league = tmp_path / "league"
+
+    def trainer(*flags):
+        command = [sys.executable, os.path.join(ROOT, "selfplay", "train.py"), "--local", "--algo", "clip",
+                   "--num-envs", "2", "--horizon", "128", "--minibatches", "2", "--epochs", "1",
+                   "--total-steps", str(200 * 256), "--save-every", "1", "--league", str(league),
+                   "--run-id", "shared", "--seed", "1", "--quiet", *flags]
+        return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+
+    first = trainer()
+    deadline = time.monotonic() + 180
+    while not (league / "shared" / "snapshots").exists():  # it holds the lease and has saved
+        assert first.poll() is None and time.monotonic() < deadline, first.communicate()
+        time.sleep(0.2)
+    second = trainer("--resume")
+    out, err = second.communicate(timeout=300)
+    assert second.returncode == 2 and "being trained by another trainer" in err, out + err
+    first.send_signal(signal.SIGTERM)
+    out, err = first.communicate(timeout=300)
+    assert first.returncode == 128 + signal.SIGTERM, out + err
+    assert "training state saved" in out
+    store = LeagueStore(str(league))
+    steps = [s.step for s in store.snapshots("shared")]
+    assert steps == list(range(256, steps[-1] + 1, 256))  # one writer: every update once, in order
+    assert store.load_training_state("shared")[1]["step"] == steps[-1]
+    assert not (league / "shared" / "owner.json").exists()  # the first gave its lease back
+
+
+SECOND_SIGNAL = """
+import os, signal, sys
+from league.store import LeagueStore
+from selfplay.train import StopRequest
+store = LeagueStore(sys.argv[1])
+path = store.root + "/run/state.arrow"
+store.write_bytes(path, b"old")
+StopRequest().install()
+real_fsync = os.fsync
+
+def interrupted(fd):
+    os.kill(os.getpid(), signal.SIGTERM)  # the first: save after this update, then stop
+    os.kill(os.getpid(), signal.SIGTERM)  # the second, in the middle of the save: stop at once
+    real_fsync(fd)
+
+os.fsync = interrupted
+store.write_bytes(path, b"new" * 1000)
+print("the write went on")
+"""
+
+
+def test_a_second_signal_during_a_save_leaves_no_debris(tmp_path):
+    done = subprocess.run([sys.executable, "-c", SECOND_SIGNAL, str(tmp_path)], capture_output=True, text=True,
+                          timeout=120, cwd=ROOT)
+    assert done.returncode == 128 + signal.SIGTERM, done.stdout + done.stderr
+    assert "the write went on" not in done.stdout
+    assert os.listdir(tmp_path / "run") == ["state.arrow"]  # no .tmp-* file
+    assert (tmp_path / "run" / "state.arrow").read_bytes() == b"old"
 
 
 def test_command_line_trains_and_writes_tensorboard(tmp_path):
