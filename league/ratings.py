@@ -105,7 +105,10 @@ def main(argv=None) -> int:
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    results = load_all_results(store)
+    problems: list[str] = []
+    results = load_all_results(store, problems)
+    for problem in problems:
+        print(f"warning: {problem}", file=sys.stderr)
     if results is None or results.num_rows == 0:
         print(f"error: no tournament results in the league {args.league!r}: run python -m league.tournament first",
               file=sys.stderr)

@@ -21,6 +21,10 @@ from envs import sumo_ant_v0
 from league.match import PlayerSpec, load_player
 from league.store import CheckpointError, LeagueStore, add_store_arguments
 
+MAX_SIZE = 4096
+"""The largest frame side (every frame is kept in memory until the video is written)."""
+MAX_STEPS = 100_000
+
 
 def parse_player(text: str, store: LeagueStore, policy_index: int = 0) -> PlayerSpec:
     """``random``, ``still``, ``RUN`` (its latest snapshot) or ``RUN@STEP``."""
@@ -92,11 +96,14 @@ def main(argv=None) -> int:
     parser.add_argument("--height", type=int, default=480)
     parser.add_argument("--every", type=int, default=1, help="keep one frame in this many control steps")
     args = parser.parse_args(argv)
-    for name in ("max_steps", "width", "height", "every"):
-        if getattr(args, name) < 1:
-            parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    for name, high in (("max_steps", MAX_STEPS), ("width", MAX_SIZE), ("height", MAX_SIZE), ("every", MAX_STEPS)):
+        if not 1 <= getattr(args, name) <= high:
+            parser.error(f"--{name.replace('_', '-')} must be between 1 and {high}, got {getattr(args, name)}")
     if os.path.splitext(args.out)[1].lower() not in (".mp4", ".gif"):
         parser.error(f"--out must end in .mp4 or .gif, got {args.out!r}")
+    folder = os.path.dirname(os.path.abspath(args.out))
+    if not os.path.isdir(folder) or not os.access(folder, os.W_OK):
+        parser.error(f"--out {args.out!r}: the folder {folder} does not exist or cannot be written")
     try:
         store = LeagueStore(args.league, args.s3_endpoint)
         player = load_player(store, parse_player(args.player, store, args.policy_index), args.stochastic)

@@ -32,12 +32,17 @@ from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
 
-from league.match import MatchResult, PlayerSpec, load_player, play_match
+from league.match import MatchCancelled, MatchResult, PlayerSpec, load_player, play_match
 from league.store import CheckpointError, LeagueStore, add_store_arguments
 
 RESULT_COLUMNS = ("tournament", "kind", "player_run", "player_step", "player_policy_index", "opponent_run",
                   "opponent_step", "opponent_policy_index", "games", "wins", "draws", "losses", "score",
-                  "closest_approach", "seed", "max_steps", "stochastic", "created_at")
+                  "closest_approach", "seed", "max_steps", "stochastic", "created_at", "unstable")
+_RESULT_TYPES = {"score": pa.float64(), "closest_approach": pa.float64(), "stochastic": pa.bool_(),
+                 **{name: pa.string() for name in ("tournament", "kind", "player_run", "opponent_run", "created_at")}}
+"""Types of the result columns that are not int64."""
+_RESULT_DEFAULTS = {"closest_approach": float("nan"), "unstable": 0}
+"""Columns a table stored by an earlier version may lack, and their value there."""
 
 
 @dataclasses.dataclass
@@ -112,10 +117,10 @@ def plan_vs_reference(store: LeagueStore, run: str, opponent: str, policy_index:
 
 
 def run_match(store: LeagueStore, player: PlayerSpec, opponent: PlayerSpec, plan: TournamentPlan,
-              on_game_end=None) -> MatchResult:
+              on_game_end=None, should_stop=None) -> MatchResult:
     return play_match(load_player(store, player, plan.stochastic), load_player(store, opponent, plan.stochastic),
                       games=plan.games, max_steps=plan.max_steps, seed=plan.seed, player_spec=player,
-                      opponent_spec=opponent, on_game_end=on_game_end)
+                      opponent_spec=opponent, on_game_end=on_game_end, should_stop=should_stop)
 
 
 def _match_task(store_uri: str, s3_endpoint: str, player: PlayerSpec, opponent: PlayerSpec,
@@ -124,8 +129,12 @@ def _match_task(store_uri: str, s3_endpoint: str, player: PlayerSpec, opponent: 
 
 
 def play_tournament(store: LeagueStore, plan: TournamentPlan, *, use_ray: bool = False, s3_endpoint: str = "",
-                    progress: bool = True, console: Console | None = None) -> list[MatchResult]:
-    """Every match of ``plan``, in this process or as Ray tasks, with a progress bar."""
+                    progress: bool = True, console: Console | None = None, should_stop=None) -> list[MatchResult]:
+    """Every match of ``plan``, in this process or as Ray tasks, with a progress bar.
+
+    ``should_stop()`` True (asked every control step here, every second on Ray) abandons the
+    tournament with ``MatchCancelled``; its Ray tasks are cancelled.
+    """
     console = console or Console(stderr=True)
     results: list[MatchResult] = []
     with Progress(console=console, disable=not progress) as bar:
@@ -139,14 +148,20 @@ def play_tournament(store: LeagueStore, plan: TournamentPlan, *, use_ray: bool =
             done = [None] * len(refs)
             pending = list(refs)
             while pending:
-                ready, pending = ray.wait(pending, num_returns=1)
-                done[order[ready[0]]] = ray.get(ready[0])
-                bar.advance(job)
+                if should_stop is not None and should_stop():
+                    for ref in pending:
+                        ray.cancel(ref, force=True)
+                    raise MatchCancelled(f"tournament cancelled with {len(pending)} matches unplayed")
+                ready, pending = ray.wait(pending, num_returns=1, timeout=1.0)
+                for ref in ready:
+                    done[order[ref]] = ray.get(ref)
+                    bar.advance(job)
             results = done
         else:
             job = bar.add_task(f"{plan.kind}: games", total=len(plan.pairings) * plan.games)
             for a, b in plan.pairings:
-                results.append(run_match(store, a, b, plan, on_game_end=lambda: bar.advance(job)))
+                results.append(run_match(store, a, b, plan, on_game_end=lambda: bar.advance(job),
+                                         should_stop=should_stop))
     return results
 
 
@@ -161,7 +176,7 @@ def results_table(plan: TournamentPlan, results: list[MatchResult]) -> pa.Table:
                       opponent_policy_index=r.opponent.policy_index, games=r.games, wins=r.wins, draws=r.draws,
                       losses=r.losses, score=r.score, closest_approach=r.closest_approach, seed=r.seed,
                       max_steps=r.max_steps,
-                      stochastic=plan.stochastic, created_at=created)
+                      stochastic=plan.stochastic, created_at=created, unstable=r.unstable)
         for name in RESULT_COLUMNS:
             rows[name].append(values[name])
     return pa.table(rows)
@@ -179,15 +194,38 @@ def save_results(store: LeagueStore, table: pa.Table) -> str:
     return path
 
 
-def load_all_results(store: LeagueStore) -> pa.Table | None:
-    """Every stored tournament's rows in one table (None when there are none)."""
+def checked_results(table: pa.Table) -> pa.Table:
+    """``table`` with the result columns in order and of their types (``ValueError`` if it cannot be)."""
+    for name, value in _RESULT_DEFAULTS.items():
+        if name not in table.column_names:
+            table = table.append_column(name, pa.array([value] * table.num_rows, _RESULT_TYPES.get(name, pa.int64())))
+    missing = [name for name in RESULT_COLUMNS if name not in table.column_names]
+    if missing:
+        raise ValueError(f"no column {', '.join(missing)}")
+    schema = pa.schema([(name, _RESULT_TYPES.get(name, pa.int64())) for name in RESULT_COLUMNS])
+    return table.select(list(RESULT_COLUMNS)).cast(schema)
+
+
+def load_all_results(store: LeagueStore, problems: list[str] | None = None) -> pa.Table | None:
+    """Every stored tournament's rows in one table (None when there are none).
+
+    A file that is not a results table (junk, a missing column, a wrong type) is skipped, and
+    said in ``problems`` when given: one bad file must not hide the others.
+    """
     import pyarrow.fs as pafs
 
     folder = f"{store.root}/tournaments"
     if not store.exists(folder):
         return None
-    tables = [pq.read_table(io.BytesIO(store.read_bytes(i.path)))
-              for i in store.fs.get_file_info(pafs.FileSelector(folder)) if i.path.endswith(".parquet")]
+    tables = []
+    for info in sorted(store.fs.get_file_info(pafs.FileSelector(folder)), key=lambda i: i.path):
+        if not info.path.endswith(".parquet"):
+            continue
+        try:
+            tables.append(checked_results(pq.read_table(io.BytesIO(store.read_bytes(info.path)))))
+        except (CheckpointError, pa.ArrowException, ValueError, OSError) as error:
+            if problems is not None:
+                problems.append(f"{info.path}: skipped, not a table of results ({str(error)[:200]})")
     return pa.concat_tables(tables) if tables else None
 
 
@@ -240,10 +278,10 @@ def plot_results(plan: TournamentPlan, results: list[MatchResult], window: int =
 
 
 def run_tournament(store: LeagueStore, plan: TournamentPlan, *, use_ray=False, s3_endpoint="", progress=True,
-                   console: Console | None = None) -> tuple[list[MatchResult], str, str]:
-    """Play, store the table and the plot; returns the results and both paths."""
+                   console: Console | None = None, should_stop=None) -> tuple[list[MatchResult], str, str]:
+    """Play, store the table and the plot; returns the results and both paths (nothing stored if cancelled)."""
     results = play_tournament(store, plan, use_ray=use_ray, s3_endpoint=s3_endpoint, progress=progress,
-                              console=console)
+                              console=console, should_stop=should_stop)
     table_path = save_results(store, results_table(plan, results))
     plot_path = tournament_path(store, plan.tournament_id, "png")
     store.write_bytes(plot_path, plot_results(plan, results))
@@ -289,8 +327,9 @@ def main(argv=None) -> int:
             plan = plan_cross(store, *args.cross, args.policy_index, **rules)
         else:
             plan = plan_vs_reference(store, args.run, args.opponent, args.policy_index, **rules)
-        # Refuse a policy index the run's cascade does not have before any game is played.
-        load_player(store, plan.pairings[0][0])
+        # Refuse a damaged snapshot, or a policy index the run's cascade does not have, before any game is played.
+        for player in {p for pairing in plan.pairings for p in pairing}:
+            load_player(store, player)
         if args.ray:
             import ray
 

@@ -201,3 +201,32 @@ def test_replay_renders_a_game_headless(league, tmp_path, extension, capsys):
     assert replay.main(["--player", "pc-a@7", "--opponent", "still", "--out", str(out), "--league", league.uri]) == 2
     with pytest.raises(SystemExit):
         replay.main(["--player", "random", "--opponent", "still", "--out", str(tmp_path / "game.avi")])
+
+
+@pytest.mark.parametrize("flags, named", [
+    (["--out", "/no/such/folder/game.gif"], "does not exist"),
+    (["--out", "game.gif", "--width", "100000"], "--width must be between 1 and 4096"),
+    (["--out", "game.gif", "--max-steps", "0"], "--max-steps must be between 1"),
+])
+def test_replay_refuses_bad_arguments_before_rendering(tmp_path, monkeypatch, capsys, flags, named):
+    from league import replay
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(replay, "record_game", lambda *a, **k: pytest.fail("rendered before refusing"))
+    with pytest.raises(SystemExit) as exit_info:
+        replay.main(["--player", "random", "--opponent", "still", *flags])
+    assert exit_info.value.code == 2 and named in capsys.readouterr().err
+
+
+def test_junk_results_files_are_skipped_and_reported(league):
+    plan = tournament.plan_vs_reference(league, "clip-b", "still", **RULES)
+    tournament.run_tournament(league, plan, progress=False)
+    league.write_bytes(tournament.tournament_path(league, "junk", "parquet"), b"not a parquet file")
+    old = pa.table({"tournament": ["old"], "wins": [1]})  # a table of something else
+    sink = io.BytesIO()
+    pq.write_table(old, sink)
+    league.write_bytes(tournament.tournament_path(league, "other", "parquet"), sink.getvalue())
+    problems = []
+    table = tournament.load_all_results(league, problems)
+    assert table.num_rows == 3 and set(table.column("tournament").to_pylist()) == {plan.tournament_id}
+    assert len(problems) == 2 and "junk.parquet" in problems[0] and "no column" in problems[1]
