@@ -2,6 +2,8 @@
 # MinIO (S3-compatible) holding the league, all on the image of ./Dockerfile.
 #
 #   export RAY_AUTH_TOKEN=$(openssl rand -hex 32)     # Ray >= 2.61 authenticates by token
+#   export LEAGUE_TOKEN=$(openssl rand -hex 32)       # the league API's POST and DELETE requests
+#   export MINIO_USER=sumo MINIO_PASSWORD=$(openssl rand -hex 24)
 #   docker compose up --build -d --scale ray-worker=4
 #   docker compose exec ray-head ray job submit -- \
 #       python selfplay/train.py --num-workers 4 --league s3://league/league --s3-endpoint minio:9000 \
@@ -11,6 +13,8 @@
 # The image holds the project in its WORKDIR, so a job needs no --working-dir (pass one to run code
 # changed since the image was built). Every setting below is a variable with a default, so the same
 # commands run elsewhere: tests/test_compose.py runs them on 127.0.0.1 with moto in MinIO's place.
+# Secrets have no defaults: compose refuses to start without them. Published ports listen on this
+# machine only (BIND_ADDRESS, default 127.0.0.1); set BIND_ADDRESS=0.0.0.0 only behind a firewall.
 
 x-sumo: &sumo
   image: sumo-pc:latest
@@ -18,8 +22,8 @@ x-sumo: &sumo
   shm_size: 4gb          # Ray's object store lives in /dev/shm
   environment: &sumo-env
     RAY_AUTH_TOKEN: ${RAY_AUTH_TOKEN:?set RAY_AUTH_TOKEN to a secret, e.g. from openssl rand -hex 32}
-    AWS_ACCESS_KEY_ID: ${MINIO_USER:-sumo}
-    AWS_SECRET_ACCESS_KEY: ${MINIO_PASSWORD:-sumo-secret-key}
+    AWS_ACCESS_KEY_ID: ${MINIO_USER:?set MINIO_USER to MinIO's user name}
+    AWS_SECRET_ACCESS_KEY: ${MINIO_PASSWORD:?set MINIO_PASSWORD to a secret, e.g. from openssl rand -hex 24}
     AWS_DEFAULT_REGION: us-east-1
     MUJOCO_GL: osmesa
 
@@ -28,9 +32,9 @@ services:
     image: minio/minio:latest
     command: server /data --address :${MINIO_PORT:-9000} --console-address :9001
     environment:
-      MINIO_ROOT_USER: ${MINIO_USER:-sumo}
-      MINIO_ROOT_PASSWORD: ${MINIO_PASSWORD:-sumo-secret-key}
-    ports: ["${MINIO_PORT:-9000}:${MINIO_PORT:-9000}", "9001:9001"]
+      MINIO_ROOT_USER: ${MINIO_USER:?set MINIO_USER to MinIO's user name}
+      MINIO_ROOT_PASSWORD: ${MINIO_PASSWORD:?set MINIO_PASSWORD to a secret, e.g. from openssl rand -hex 24}
+    ports: ["${BIND_ADDRESS:-127.0.0.1}:${MINIO_PORT:-9000}:${MINIO_PORT:-9000}", "${BIND_ADDRESS:-127.0.0.1}:9001:9001"]
     volumes: [minio-data:/data]
 
   ray-head:
@@ -39,7 +43,7 @@ services:
       ray start --head --block --port ${RAY_PORT:-6379}
       --dashboard-host ${RAY_DASHBOARD_HOST:-0.0.0.0} --dashboard-port ${RAY_DASHBOARD_PORT:-8265}
       --num-cpus ${HEAD_CPUS:-2} --disable-usage-stats
-    ports: ["${RAY_DASHBOARD_PORT:-8265}:${RAY_DASHBOARD_PORT:-8265}"]
+    ports: ["${BIND_ADDRESS:-127.0.0.1}:${RAY_DASHBOARD_PORT:-8265}:${RAY_DASHBOARD_PORT:-8265}"]
 
   ray-worker:
     <<: *sumo
@@ -60,8 +64,9 @@ services:
     environment:
       <<: *sumo-env
       RAY_ADDRESS: ${RAY_HEAD_HOST:-ray-head}:${RAY_PORT:-6379}
+      LEAGUE_TOKEN: ${LEAGUE_TOKEN:?set LEAGUE_TOKEN to a secret, e.g. from openssl rand -hex 32}
     depends_on: [ray-head, minio]
-    ports: ["${LEAGUE_PORT:-8000}:${LEAGUE_PORT:-8000}"]
+    ports: ["${BIND_ADDRESS:-127.0.0.1}:${LEAGUE_PORT:-8000}:${LEAGUE_PORT:-8000}"]
 
 volumes:
   minio-data: {}

@@ -15,23 +15,37 @@ The HTTP API (aiohttp), JSON unless said:
 | --- | --- |
 | GET /api/runs | runs with their algorithm, snapshot count and latest step |
 | GET /api/runs/{run}/snapshots | the run's snapshot steps |
-| POST /api/runs/{run}/snapshots | register a snapshot: ``{"step": N}`` |
+| POST /api/runs/{run}/snapshots | register a snapshot: ``{"step": N}`` (again: nothing new happens) |
 | GET /api/tournaments | stored tournaments (id, kind, matches, mean score) and jobs |
-| POST /api/tournaments | start one: ``{"kind": "vs_history", "run": R}``, ``{"kind": "cross", "run": A, "run_b": B}``, ``{"kind": "vs_random" or "vs_still", "run": R}``; optional games, max_steps, seed, policy_index, at |
+| POST /api/tournaments | start one: ``{"kind": "vs_history", "run": R}``, ``{"kind": "cross", "run": A, "run_b": B}``, ``{"kind": "vs_random" or "vs_still", "run": R}``; optional games, max_steps, seed, policy_index, at, history_sample |
 | GET /api/tournaments/{job} | a job's state and, when done, its results |
+| DELETE /api/tournaments/{job} | cancel a running job |
 | GET /api/ratings | Bradley-Terry ratings of every player over all results |
-| GET / | HTML: standings, the latest payoff matrix, the plots |
+| GET /api/problems | entries of the store that were skipped (bad run names, unreadable files) |
+| GET / | HTML: standings, the latest payoff matrix, the plots, skipped entries |
 | GET /plots/{name}.png | a stored plot |
 
-A bad request gets a 4xx status with ``{"error": reason}``.
+Every POST and DELETE needs the header ``Authorization: Bearer TOKEN`` (the token from the
+environment variable ``LEAGUE_TOKEN``, or made at start and printed) and, with a body, the content
+type ``application/json``: a web page cannot send those to another origin without the token and
+a CORS preflight this server never grants. The GET endpoints and the page are open (read only).
+Work is bounded: games per match, control steps per game, history sampled and tournaments
+running at once are capped (``Limits``, flags ``--limit-*``). A bad request gets a 4xx status
+with ``{"error": reason}``.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import dataclasses
+import hmac
 import html
 import json
+import logging
+import os
+import secrets
+import socket
 import sys
 import threading
 import uuid
@@ -39,15 +53,41 @@ import uuid
 import numpy as np
 from aiohttp import web
 
-from league.match import PlayerSpec, load_player
+from league.match import MatchCancelled, PlayerSpec, load_player
 from league.ratings import fit_ratings, plot_ratings
-from league.store import CheckpointError, LeagueStore, add_store_arguments
+from league.store import CheckpointError, LeagueStore, add_store_arguments, short
 from league.tournament import (TournamentError, load_all_results, plan_cross, plan_vs_history, plan_vs_reference,
-                               run_tournament)
+                               run_tournament, tournament_path)
 
 KINDS = ("vs_history", "cross", "vs_random", "vs_still")
 NAMESPACE = "sumo-pc"
 """Ray namespace of the league actor, so that every driver of the cluster finds it by name."""
+TOKEN_VARIABLE = "LEAGUE_TOKEN"
+"""The environment variable that holds the token of mutating requests."""
+REQUEST_KEYS = {"kind", "run", "run_b", "games", "max_steps", "seed", "policy_index", "at", "history_sample"}
+MAX_FINISHED_JOBS = 1000
+"""Finished jobs kept for GET /api/tournaments/{job}; older ones are forgotten."""
+_log = logging.getLogger("league_service")
+
+
+@dataclasses.dataclass(frozen=True)
+class Limits:
+    """Bounds on the work one request may start (each a flag ``--limit-*`` of the command)."""
+
+    games: int = 200
+    """Games per match (the paper's tests: 30; each game holds a MuJoCo model in memory)."""
+    max_steps: int = 20_000
+    """Control steps per game (the paper's tests: 5000)."""
+    history_sample: int = 64
+    """Snapshots of history a vs-history tournament plays."""
+    jobs: int = 2
+    """Tournaments running at once; more are refused (429) until one ends or is cancelled."""
+
+    def __post_init__(self):
+        for field in dataclasses.fields(self):
+            value = getattr(self, field.name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"--limit-{field.name.replace('_', '-')} must be an integer >= 1, got {value!r}")
 
 
 class RequestError(ValueError):
@@ -62,21 +102,45 @@ class LeagueIndex:
     """Runs, snapshots and results of one league, and the tournaments played on it."""
 
     def __init__(self, uri: str, s3_endpoint: str = "", *, auto_tournaments: bool = False, history_sample: int = 8,
-                 auto_rules: dict | None = None):
+                 auto_rules: dict | None = None, limits: Limits | None = None):
         self.store = LeagueStore(uri, s3_endpoint)
         self.s3_endpoint = s3_endpoint
         self.auto_tournaments = auto_tournaments
         self.history_sample = history_sample
         self.auto_rules = {"games": 30, "max_steps": 5000, "seed": 0, **(auto_rules or {})}
+        self.limits = limits or Limits()
         self._lock = threading.Lock()
         self._snapshots: dict[str, set[int]] = {}
+        self._registered: dict[str, set[int]] = {}
+        """Steps registered by training runs (a second registration of one starts nothing)."""
         self._jobs: dict[str, dict] = {}
+        self._cancel: dict[str, threading.Event] = {}
+        self._problems: dict[str, None] = {}
+        """Entries of the store that were skipped, in the order found (each logged once)."""
         self.refresh()
 
     # --- the index ------------------------------------------------------------------------
+    def _report(self, problems: list[str]) -> None:
+        """Keep and log (once each) the entries of the store that were skipped."""
+        with self._lock:
+            new = [p for p in problems if p not in self._problems]
+            self._problems.update(dict.fromkeys(new))
+        for problem in new:
+            _log.warning("skipped: %s", problem)
+
+    def problems(self) -> list[str]:
+        """Every entry of the store skipped so far: a bad entry is reported, never fatal."""
+        self.refresh()
+        load_all_results(self.store, problems := [])
+        self._report(problems)
+        with self._lock:
+            return list(self._problems)
+
     def refresh(self) -> None:
         """Re-read every run's snapshots from the store (what was written without registering)."""
-        found = {run: {s.step for s in self.store.snapshots(run)} for run in self.store.runs()}
+        problems: list[str] = []
+        found = {run: {s.step for s in self.store.snapshots(run)} for run in self.store.runs(problems)}
+        self._report(problems)
         with self._lock:
             for run, steps in found.items():
                 self._snapshots.setdefault(run, set()).update(steps)
@@ -85,11 +149,16 @@ class LeagueIndex:
         self.refresh()
         with self._lock:
             index = {run: sorted(steps) for run, steps in self._snapshots.items()}
-        rows = []
+        rows, problems = [], []
         for run, steps in sorted(index.items()):
-            config = self.store.read_run_config(run)
+            try:
+                config = self.store.read_run_config(run)
+            except CheckpointError as error:
+                problems.append(f"run {run!r} skipped: {error}")
+                continue
             rows.append({"run": run, "algo": config.get("algo"), "snapshots": len(steps),
                          "latest_step": steps[-1] if steps else None})
+        self._report(problems)
         return rows
 
     def snapshots(self, run: str) -> list[int]:
@@ -107,55 +176,75 @@ class LeagueIndex:
             raise RequestError(f"unknown run {run!r}", status=404)
 
     def register_snapshot(self, run: str, step: int) -> dict:
-        """A training run saved a snapshot: index it (and start the automatic tournament)."""
-        if isinstance(step, bool) or not isinstance(step, int) or step < 0:
-            raise RequestError(f"step must be a non-negative integer, got {step!r}")
+        """A training run saved a snapshot: index it (and start the automatic tournament).
+
+        Idempotent: registering a step again (a retry, a replayed request) starts no new
+        tournament, and neither does a step whose automatic tournament is stored already.
+        """
+        if isinstance(step, bool) or not isinstance(step, int) or not 0 <= step < 2**63:
+            raise RequestError(f"step must be a non-negative integer, got {short(step)}")
         self._check_run(run)
         if not self.store.exists(self.store.snapshot_path(run, step)):
             raise RequestError(f"run {run!r} has no snapshot file at step {step}", status=404)
         with self._lock:
             self._snapshots.setdefault(run, set()).add(step)
             count = len(self._snapshots[run])
+            again = step in self._registered.setdefault(run, set())
+            self._registered[run].add(step)
         job = None
-        if self.auto_tournaments and count >= 2:
-            job = self.start_tournament({"kind": "vs_history", "run": run, "at": step,
-                                         "history_sample": self.history_sample, **self.auto_rules})["job"]
-        return {"run": run, "step": step, "snapshots": count, "job": job}
+        if self.auto_tournaments and count >= 2 and not again:
+            request = {"kind": "vs_history", "run": run, "at": step, "history_sample": self.history_sample,
+                       **self.auto_rules}
+            plan = self.plan(request)
+            if not self.store.exists(tournament_path(self.store, plan.tournament_id, "parquet")):
+                job = self.start_tournament(request)["job"]
+        return {"run": run, "step": step, "snapshots": count, "job": job, "registered_before": again}
 
     # --- tournaments --------------------------------------------------------------------
     def plan(self, request: dict):
         if not isinstance(request, dict):
             raise RequestError("the request body must be a JSON object")
+        unknown = sorted(str(key) for key in request if key not in REQUEST_KEYS)
+        if unknown:
+            raise RequestError(f"unknown field {short(unknown[0])} (the fields: {', '.join(sorted(REQUEST_KEYS))})")
         kind = request.get("kind")
         if kind not in KINDS:
-            raise RequestError(f"kind must be one of {', '.join(KINDS)}, got {kind!r}")
+            raise RequestError(f"kind must be one of {', '.join(KINDS)}, got {short(kind)}")
+        limits = self.limits
         rules = {}
-        for name, default, low in (("games", 30, 1), ("max_steps", 5000, 1), ("seed", 0, None),
-                                   ("policy_index", 0, 0)):
+        for name, default, low, high in (("games", 30, 1, limits.games), ("max_steps", 5000, 1, limits.max_steps),
+                                         ("seed", 0, 0, 2**63 - 1), ("policy_index", 0, 0, 63),
+                                         ("history_sample", None, 1, limits.history_sample)):
             value = request.get(name, default)
-            if isinstance(value, bool) or not isinstance(value, int) or (low is not None and value < low):
-                raise RequestError(f"{name} must be an integer{f' >= {low}' if low is not None else ''}, got {value!r}")
+            if value is None and default is None:
+                continue
+            if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
+                raise RequestError(f"{name} must be an integer in [{low}, {high}], got {short(value)}")
             rules[name] = value
         policy_index = rules.pop("policy_index")
+        history_sample = rules.pop("history_sample", limits.history_sample)
         run = request.get("run")
         if not isinstance(run, str):
             raise RequestError("run (a run id) is required")
         at = request.get("at")
         if at is not None and (isinstance(at, bool) or not isinstance(at, int)):
-            raise RequestError(f"at must be a snapshot step, got {at!r}")
+            raise RequestError(f"at must be a snapshot step, got {short(at)}")
         if kind == "cross" and not isinstance(request.get("run_b"), str):
             raise RequestError("run_b is required for a cross tournament")
         try:
             if kind == "vs_history":
-                plan = plan_vs_history(self.store, run, at, policy_index, request.get("history_sample"), **rules)
+                plan = plan_vs_history(self.store, run, at, policy_index, history_sample, **rules)
             elif kind == "cross":
                 plan = plan_cross(self.store, run, request["run_b"], policy_index, **rules)
             else:
                 plan = plan_vs_reference(self.store, run, kind[len("vs_"):], policy_index, **rules)
-            load_player(self.store, plan.pairings[0][0])  # a policy index the cascade lacks is refused now
+            for player in sorted({p for pairing in plan.pairings for p in pairing}, key=lambda p: p.label):
+                load_player(self.store, player)  # a damaged snapshot or a policy index it lacks is refused now
             return plan
         except TournamentError as error:
             raise RequestError(str(error), status=404 if "unknown run" in str(error) else 400) from None
+        except CheckpointError as error:  # a damaged or foreign snapshot: named, and nothing is played
+            raise RequestError(str(error), status=422) from None
         except ValueError as error:
             raise RequestError(str(error)) from None
 
@@ -164,10 +253,28 @@ class LeagueIndex:
         plan = self.plan(request)
         job = uuid.uuid4().hex[:12]
         with self._lock:
+            running = sum(j["state"] == "running" for j in self._jobs.values())
+            if running >= self.limits.jobs:
+                raise RequestError(f"{running} tournaments are running, the most at once (--limit-jobs "
+                                   f"{self.limits.jobs}): wait for one to end, or cancel one", status=429)
+            finished = [j for j, entry in self._jobs.items() if entry["state"] != "running"]
+            for old in finished[:max(0, len(finished) - MAX_FINISHED_JOBS)]:
+                del self._jobs[old]
             self._jobs[job] = {"job": job, "tournament": plan.tournament_id, "kind": plan.kind, "state": "running",
                                "matches": len(plan.pairings)}
+            self._cancel[job] = threading.Event()
         threading.Thread(target=self._play, args=(job, plan), daemon=True).start()
         return {"job": job, "tournament": plan.tournament_id, "matches": len(plan.pairings)}
+
+    def cancel(self, job: str) -> dict:
+        """Stop a running job (its matches are abandoned, nothing of it is stored); returns its state."""
+        with self._lock:
+            if job not in self._jobs:
+                raise RequestError(f"unknown tournament job {short(job)}", status=404)
+            if self._jobs[job]["state"] != "running":
+                raise RequestError(f"tournament job {job} is {self._jobs[job]['state']}, not running", status=409)
+            self._cancel[job].set()
+        return self.wait(job, timeout=60.0)
 
     def _play(self, job: str, plan) -> None:
         try:
@@ -178,11 +285,15 @@ class LeagueIndex:
             use_ray = False
         try:
             results, table_path, plot_path = run_tournament(self.store, plan, use_ray=use_ray,
-                                                            s3_endpoint=self.s3_endpoint, progress=False)
+                                                            s3_endpoint=self.s3_endpoint, progress=False,
+                                                            should_stop=self._cancel[job].is_set)
             update = {"state": "done", "results": [
                 {"player": r.player.label, "opponent": r.opponent.label, "wins": r.wins, "draws": r.draws,
-                 "losses": r.losses, "score": r.score} for r in results], "table": table_path, "plot": plot_path}
+                 "losses": r.losses, "unstable": r.unstable, "score": r.score} for r in results],
+                "table": table_path, "plot": plot_path}
             self._plot_ratings()
+        except MatchCancelled as error:
+            update = {"state": "cancelled", "error": str(error)}
         except Exception as error:  # noqa: BLE001 - the job reports whatever stopped it
             update = {"state": "failed", "error": f"{type(error).__name__}: {error}"}
         with self._lock:
@@ -191,7 +302,7 @@ class LeagueIndex:
     def job(self, job: str) -> dict:
         with self._lock:
             if job not in self._jobs:
-                raise RequestError(f"unknown tournament job {job!r}", status=404)
+                raise RequestError(f"unknown tournament job {short(job)}", status=404)
             return dict(self._jobs[job])
 
     def wait(self, job: str, timeout: float = 600.0) -> dict:
@@ -205,15 +316,22 @@ class LeagueIndex:
             time.sleep(0.1)
         return self.job(job)
 
+    def _results(self):
+        """Every stored result (skipping, and reporting, files that are not results tables)."""
+        problems: list[str] = []
+        table = load_all_results(self.store, problems)
+        self._report(problems)
+        return table
+
     def tournaments(self) -> dict:
-        table = load_all_results(self.store)
+        table = self._results()
         stored = []
         if table is not None:
             rows = table.to_pylist()
             for tid in sorted({r["tournament"] for r in rows}):
                 mine = [r for r in rows if r["tournament"] == tid]
                 stored.append({"tournament": tid, "kind": mine[0]["kind"], "matches": len(mine),
-                               "mean_score": float(np.mean([r["score"] for r in mine])),
+                               "mean_score": _mean([r["score"] for r in mine]),
                                "created_at": mine[0]["created_at"]})
         with self._lock:
             jobs = [{k: v for k, v in j.items() if k != "results"} for j in self._jobs.values()]
@@ -221,20 +339,20 @@ class LeagueIndex:
 
     # --- ratings and the page -----------------------------------------------------------
     def ratings(self) -> list[dict]:
-        table = load_all_results(self.store)
+        table = self._results()
         if table is None:
             return []
         return [{"run": r.run, "step": r.step, "policy_index": r.policy_index, "rating": r.rating, "games": r.games}
                 for r in fit_ratings(table)]
 
     def _plot_ratings(self) -> None:
-        table = load_all_results(self.store)
+        table = self._results()
         if table is not None:
             self.store.write_bytes(f"{self.store.root}/ratings.png", plot_ratings(fit_ratings(table)))
 
     def plot(self, name: str) -> bytes:
-        if not name.replace("-", "").replace("_", "").replace(".", "").isalnum():
-            raise RequestError(f"bad plot name {name!r}")
+        if len(name) > 250 or not name.replace("-", "").replace("_", "").replace(".", "").isalnum():
+            raise RequestError(f"bad plot name {short(name)}")
         path = f"{self.store.root}/ratings.png" if name == "ratings" else f"{self.store.root}/tournaments/{name}.png"
         try:
             return self.store.read_bytes(path)
@@ -244,7 +362,7 @@ class LeagueIndex:
     def page(self) -> str:
         """The standings, the latest payoff matrix and the plots, as one HTML page."""
         ratings = sorted(self.ratings(), key=lambda r: -r["rating"])
-        table = load_all_results(self.store)
+        table = self._results()
         parts = ["<!doctype html><html><head><meta charset='utf-8'><title>sumo-pc league</title>",
                  "<style>body{font-family:sans-serif;margin:2em}td,th{padding:2px 8px;text-align:right}"
                  "th:first-child,td:first-child{text-align:left}</style></head><body>",
@@ -271,8 +389,18 @@ class LeagueIndex:
                 cells = "".join(f"<td>{score[(p, o)]:.2f}</td>" if (p, o) in score else "<td></td>" for o in opponents)
                 parts.append(f"<tr><td>{html.escape(p)}</td>{cells}</tr>")
             parts.append(f"</table><p><img src='/plots/{html.escape(latest)}.png' alt='{html.escape(latest)}'></p>")
+        problems = self.problems()
+        if problems:
+            parts.append("<h2>Skipped entries</h2><p>These entries of the store could not be read and are left out:"
+                         "</p><ul>" + "".join(f"<li>{html.escape(p)}</li>" for p in problems) + "</ul>")
         parts.append("</body></html>")
         return "".join(parts)
+
+
+def _mean(values) -> float | None:
+    """The mean of the numbers that are not NaN (a match whose every game was unstable has none); None if none."""
+    numbers = [v for v in values if v == v]
+    return float(np.mean(numbers)) if numbers else None
 
 
 def _spec(row: dict, side: str) -> PlayerSpec:
@@ -309,9 +437,32 @@ def _request_error(error: Exception) -> RequestError | None:
     return cause if isinstance(cause, RequestError) else None
 
 
-def make_app(target) -> web.Application:
-    """The HTTP API over a ``LeagueIndex`` (in this process) or its Ray actor handle."""
+def _json_error(status: int, reason: str, **headers) -> web.Response:
+    return web.json_response({"error": reason}, status=status, headers=headers)
+
+
+def make_app(target, token: str) -> web.Application:
+    """The HTTP API over a ``LeagueIndex`` (in this process) or its Ray actor handle.
+
+    ``token``: what every POST and DELETE must send as ``Authorization: Bearer TOKEN``.
+    """
+    if not isinstance(token, str) or len(token) < 16:
+        raise ValueError("the service needs a token of at least 16 characters for its mutating requests")
     call = _Direct(target) if isinstance(target, LeagueIndex) else _Actor(target)
+    expected = f"Bearer {token}".encode()
+
+    @web.middleware
+    async def guard(request: web.Request, handler):
+        """Mutating requests: the token first, then a JSON body (a form or text/plain is refused)."""
+        if request.method not in ("GET", "HEAD", "OPTIONS"):
+            given = request.headers.get("Authorization", "").encode()
+            if not hmac.compare_digest(given, expected):
+                return _json_error(401, "this request needs the header Authorization: Bearer TOKEN "
+                                        f"(the service's token, ${TOKEN_VARIABLE})", **{"WWW-Authenticate": "Bearer"})
+            if request.method == "POST" and request.content_type != "application/json":
+                return _json_error(415, f"the body must be JSON with Content-Type: application/json, "
+                                        f"got {short(request.content_type)}")
+        return await handler(request)
 
     async def answer(method: str, *args, kind="json"):
         try:
@@ -320,7 +471,7 @@ def make_app(target) -> web.Application:
             refused = _request_error(error)
             if refused is None:
                 raise
-            return web.json_response({"error": str(refused)}, status=refused.status)
+            return _json_error(refused.status, str(refused))
         if kind == "html":
             return web.Response(text=value, content_type="text/html")
         if kind == "png":
@@ -332,6 +483,9 @@ def make_app(target) -> web.Application:
             return await request.json()
         except (json.JSONDecodeError, UnicodeDecodeError):
             raise web.HTTPBadRequest(text=json.dumps({"error": "the body is not JSON"}),
+                                     content_type="application/json") from None
+        except RecursionError:
+            raise web.HTTPBadRequest(text=json.dumps({"error": "the body is nested too deeply"}),
                                      content_type="application/json") from None
 
     routes = web.RouteTableDef()
@@ -351,8 +505,8 @@ def make_app(target) -> web.Application:
     @routes.post("/api/runs/{run}/snapshots")
     async def register(request):
         data = await body(request)
-        if not isinstance(data, dict) or "step" not in data:
-            return web.json_response({"error": "the body must be {\"step\": N}"}, status=400)
+        if not isinstance(data, dict) or set(data) != {"step"}:
+            return _json_error(400, "the body must be {\"step\": N}")
         return await answer("register_snapshot", request.match_info["run"], data["step"])
 
     @routes.get("/api/tournaments")
@@ -370,15 +524,23 @@ def make_app(target) -> web.Application:
     async def job(request):
         return await answer("job", request.match_info["job"])
 
+    @routes.delete("/api/tournaments/{job}")
+    async def cancel(request):
+        return await answer("cancel", request.match_info["job"])
+
     @routes.get("/api/ratings")
     async def ratings(request):
         return await answer("ratings")
+
+    @routes.get("/api/problems")
+    async def problems(request):
+        return await answer("problems")
 
     @routes.get("/plots/{name}.png")
     async def plot(request):
         return await answer("plot", request.match_info["name"], kind="png")
 
-    app = web.Application()
+    app = web.Application(middlewares=[guard])
     app.add_routes(routes)
     return app
 
@@ -392,25 +554,57 @@ def start_actor(name: str, uri: str, s3_endpoint: str = "", **options):
                          num_cpus=0).remote(uri, s3_endpoint, **options)
 
 
+def listen(host: str, port: int) -> socket.socket:
+    """The server's listening socket, bound now: a port in use is an error before any work starts."""
+    family = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0][0]
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((host, port))
+    except OSError:
+        sock.close()
+        raise
+    return sock
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m services.league_service", description=__doc__.split("\n\n")[0])
     add_store_arguments(parser)
     parser.add_argument("--name", default="league", help="name of the Ray actor (train.py --league-service NAME)")
-    parser.add_argument("--http", default="127.0.0.1:8000", help="HOST:PORT of the HTTP API")
+    parser.add_argument("--http", default="127.0.0.1:8000", help="HOST:PORT of the HTTP API (default: this machine only)")
     parser.add_argument("--auto-tournaments", action="store_true",
                         help="on each registered snapshot, play it against a sample of its history")
     parser.add_argument("--history-sample", type=int, default=8, help="snapshots of history per automatic tournament")
     parser.add_argument("--games", type=int, default=30, help="games per match of automatic tournaments")
     parser.add_argument("--max-steps", type=int, default=5000, help="step limit of automatic tournaments")
+    defaults = Limits()
+    for field in dataclasses.fields(Limits):
+        parser.add_argument(f"--limit-{field.name.replace('_', '-')}", type=int, default=getattr(defaults, field.name),
+                            dest=f"limit_{field.name}", help=f"the most {field.name.replace('_', ' ')} a request may "
+                            f"ask for (default: %(default)s)")
     parser.add_argument("--no-ray", action="store_true", help="serve a league in this process, without Ray")
     args = parser.parse_args(argv)
     host, _, port = args.http.rpartition(":")
-    if not host or not port.isdigit():
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
         parser.error(f"--http must be HOST:PORT, got {args.http!r}")
-    if args.history_sample < 1 or args.games < 1 or args.max_steps < 1:
-        parser.error("--history-sample, --games and --max-steps must be >= 1")
+    try:
+        limits = Limits(**{f.name: getattr(args, f"limit_{f.name}") for f in dataclasses.fields(Limits)})
+    except ValueError as error:
+        parser.error(str(error))
+    for name, limit in (("history_sample", limits.history_sample), ("games", limits.games),
+                        ("max_steps", limits.max_steps)):
+        if not 1 <= getattr(args, name) <= limit:
+            parser.error(f"--{name.replace('_', '-')} must be between 1 and --limit-{name.replace('_', '-')} "
+                         f"({limit}), got {getattr(args, name)}")
+    token = os.environ.get(TOKEN_VARIABLE, "")
+    if token and len(token) < 16:
+        parser.error(f"${TOKEN_VARIABLE} must be at least 16 characters (e.g. from openssl rand -hex 32)")
+    try:
+        sock = listen(host, int(port))
+    except OSError as error:
+        parser.error(f"--http {args.http}: cannot listen there: {error.strerror or error}")
     options = dict(auto_tournaments=args.auto_tournaments, history_sample=args.history_sample,
-                   auto_rules=dict(games=args.games, max_steps=args.max_steps))
+                   auto_rules=dict(games=args.games, max_steps=args.max_steps), limits=limits)
     try:
         if args.no_ray:
             target = LeagueIndex(args.league, args.s3_endpoint, **options)
@@ -424,7 +618,14 @@ def main(argv=None) -> int:
         print(f"error: {error}", file=sys.stderr)
         return 2
     print(f"league service {args.name!r} on {args.league}: http://{host}:{port}/", flush=True)
-    web.run_app(make_app(target), host=host, port=int(port), print=None)
+    if token:
+        print(f"POST and DELETE requests need the header Authorization: Bearer ${TOKEN_VARIABLE}", flush=True)
+    else:
+        token = secrets.token_hex(32)
+        print(f"POST and DELETE requests need the header Authorization: Bearer {token}\n"
+              f"(a token made for this start; set ${TOKEN_VARIABLE} to choose one)", flush=True)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    web.run_app(make_app(target, token), sock=sock, print=None)
     return 0
 
 

@@ -51,6 +51,17 @@ def test_compose_file_declares_the_services_on_one_image():
         assert services[name]["image"] == "sumo-pc:latest" and services[name]["build"] == "."
         assert services[name]["shm_size"] == "4gb"
     assert "8265" in interpolate(services["ray-head"]["ports"][0], {})
+    for name, service in services.items():  # published on this machine only, unless BIND_ADDRESS says otherwise
+        for mapping in service.get("ports", []):
+            assert interpolate(mapping, {}).startswith("127.0.0.1:"), (name, mapping)
+            assert interpolate(mapping, {"BIND_ADDRESS": "0.0.0.0"}).startswith("0.0.0.0:")
+    secrets_needed = {"minio": ("MINIO_USER", "MINIO_PASSWORD"), "league": ("LEAGUE_TOKEN", "MINIO_PASSWORD")}
+    for name, variables in secrets_needed.items():  # no default credentials: compose refuses without them
+        for variable in variables:
+            given = {v: "x" * 32 for v in ("RAY_AUTH_TOKEN", "MINIO_USER", "MINIO_PASSWORD", "LEAGUE_TOKEN")}
+            del given[variable]
+            with pytest.raises(KeyError, match=variable):
+                [interpolate(str(v), given) for v in services[name]["environment"].values()]
     assert services["ray-worker"]["deploy"]["replicas"] >= 1
     dockerfile = open(os.path.join(ROOT, "Dockerfile")).read()
     pinned = re.search(r'"ray\[default\]==([\d.]+)"', open(os.path.join(ROOT, "pyproject.toml")).read()).group(1)
@@ -70,9 +81,10 @@ def environment(service: dict, env: dict) -> dict:
     return {k: interpolate(str(v), env) for k, v in service.get("environment", {}).items()}
 
 
-def http_json(url: str, body=None):
+def http_json(url: str, body=None, token: str = ""):
     data = None if body is None else json.dumps(body).encode()
-    request = urllib.request.Request(url, data=data, headers={"Content-Type": "application/json"},
+    request = urllib.request.Request(url, data=data, headers={"Content-Type": "application/json",
+                                                              "Authorization": f"Bearer {token}"},
                                      method="GET" if body is None else "POST")
     with urllib.request.urlopen(request, timeout=30) as response:
         return json.loads(response.read())
@@ -87,6 +99,7 @@ def test_compose_commands_run_a_cluster_that_trains_and_plays(tmp_path):
         "RAY_DASHBOARD_HOST": "127.0.0.1", "RAY_DASHBOARD_PORT": str(free_port()), "MINIO_HOST": "127.0.0.1",
         "MINIO_PORT": str(free_port()), "LEAGUE_HOST": "127.0.0.1", "LEAGUE_PORT": str(free_port()),
         "HEAD_CPUS": "2", "WORKER_CPUS": "1", "AUTO_GAMES": "2", "AUTO_MAX_STEPS": "30",
+        "LEAGUE_TOKEN": secrets.token_hex(32), "MINIO_USER": "sumo-test", "MINIO_PASSWORD": secrets.token_hex(24),
     }
     base = dict(os.environ, PATH=BIN + os.pathsep + os.environ["PATH"])
     base.pop("RAY_ADDRESS", None)
@@ -128,7 +141,7 @@ def test_compose_commands_run_a_cluster_that_trains_and_plays(tmp_path):
         assert http_json(f"{api}/api/runs/compose-run/snapshots") == [128, 256, 384]
         # A tournament through the service's API, played on the cluster.
         job_id = http_json(f"{api}/api/tournaments", {"kind": "vs_history", "run": "compose-run", "games": 2,
-                                                      "max_steps": 30})["job"]
+                                                      "max_steps": 30}, token=variables["LEAGUE_TOKEN"])["job"]
         deadline = time.monotonic() + 300
         while (state := http_json(f"{api}/api/tournaments/{job_id}"))["state"] == "running":
             assert time.monotonic() < deadline

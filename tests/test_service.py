@@ -6,6 +6,7 @@ import os
 import subprocess
 import sys
 import threading
+import urllib.error
 import urllib.request
 
 import pytest
@@ -20,6 +21,8 @@ from test_league import make_run
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 QUICK = {"games": 2, "max_steps": 25}
+TOKEN = "test-token-0123456789abcdef"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
 
 
 @pytest.fixture
@@ -44,13 +47,15 @@ def test_api_serves_the_league(index):
         assert [(r["run"], r["algo"], r["snapshots"], r["latest_step"]) for r in runs] == \
             [("clip-b", "clip", 3, 300), ("pc-a", "pc", 3, 300)]
         assert await (await client.get("/api/runs/pc-a/snapshots")).json() == [100, 200, 300]
-        started = await client.post("/api/tournaments", json={"kind": "vs_history", "run": "pc-a", **QUICK})
+        started = await client.post("/api/tournaments", json={"kind": "vs_history", "run": "pc-a", **QUICK},
+                                    headers=AUTH)
         assert started.status == 202
         job = (await started.json())["job"]
         await asyncio.get_running_loop().run_in_executor(None, index.wait, job)
         done = await (await client.get(f"/api/tournaments/{job}")).json()
         assert done["state"] == "done" and [r["opponent"] for r in done["results"]] == ["pc-a@100", "pc-a@200"]
-        cross = await client.post("/api/tournaments", json={"kind": "cross", "run": "pc-a", "run_b": "clip-b", **QUICK})
+        cross = await client.post("/api/tournaments", json={"kind": "cross", "run": "pc-a", "run_b": "clip-b", **QUICK},
+                                  headers=AUTH)
         await asyncio.get_running_loop().run_in_executor(None, index.wait, (await cross.json())["job"])
         listing = await (await client.get("/api/tournaments")).json()
         assert {t["kind"] for t in listing["stored"]} == {"vs_history", "cross"}
@@ -63,7 +68,7 @@ def test_api_serves_the_league(index):
         assert plot.status == 200 and (await plot.read()).startswith(b"\x89PNG")
         tid = done["tournament"]
         assert (await client.get(f"/plots/{tid}.png")).status == 200
-    call(make_app(index), steps)
+    call(make_app(index, TOKEN), steps)
 
 
 @pytest.mark.parametrize("method, path, body, status, reason", [
@@ -83,18 +88,19 @@ def test_api_serves_the_league(index):
 ])
 def test_bad_requests_get_4xx_with_a_reason(index, method, path, body, status, reason):
     async def steps(client):
-        response = await getattr(client, method)(path, json=body) if body is not None else \
-            await getattr(client, method)(path)
+        response = await getattr(client, method)(path, json=body, headers=AUTH) if body is not None else \
+            await getattr(client, method)(path, headers=AUTH)
         assert response.status == status
         assert reason in (await response.json())["error"]
-    call(make_app(index), steps)
+    call(make_app(index, TOKEN), steps)
 
 
 def test_a_body_that_is_not_json_is_refused(index):
     async def steps(client):
-        response = await client.post("/api/tournaments", data=b"{not json")
+        response = await client.post("/api/tournaments", data=b"{not json",
+                                     headers=dict(AUTH, **{"Content-Type": "application/json"}))
         assert response.status == 400 and "not JSON" in (await response.json())["error"]
-    call(make_app(index), steps)
+    call(make_app(index, TOKEN), steps)
 
 
 def serve_in_thread(app):
@@ -115,7 +121,7 @@ def serve_in_thread(app):
 
 
 def test_two_writers_at_once_lose_nothing(index, tmp_path):
-    url, stop = serve_in_thread(make_app(index))
+    url, stop = serve_in_thread(make_app(index, TOKEN))
     script = f"""
 import json, sys, urllib.request, torch
 sys.path.insert(0, {ROOT!r})
@@ -131,7 +137,7 @@ learner = Learner(config, 120, 8)
 for step in range(1, 26):
     store.save_snapshot(run, step, learner.weights(), dict(learner.model_metadata(), algo="clip", step=step))
     request = urllib.request.Request({url!r} + f"/api/runs/{{run}}/snapshots", data=json.dumps({{"step": step}}).encode(),
-                                     headers={{"Content-Type": "application/json"}}, method="POST")
+                                     headers={{"Content-Type": "application/json", **{AUTH!r}}}, method="POST")
     assert urllib.request.urlopen(request).status == 200
 """
     try:
@@ -169,7 +175,7 @@ def test_the_service_as_a_named_ray_actor_with_training_runs_registering(connect
             assert (await (await client.get("/api/runs/served/snapshots")).json()) == [128, 256, 384]
             refused = await client.get("/api/runs/ghost/snapshots")
             assert refused.status == 404 and "unknown run" in (await refused.json())["error"]
-        call(make_app(actor), steps)
+        call(make_app(actor, TOKEN), steps)
         missing = subprocess.run(command[:-1] + ["no-such-service"], env=env, capture_output=True, text=True,
                                  timeout=300)
         assert missing.returncode == 2 and "no actor named" in missing.stderr
@@ -180,13 +186,176 @@ def test_the_service_as_a_named_ray_actor_with_training_runs_registering(connect
 
 def test_the_command_serves_a_league_without_ray(index):
     port = free_port()
+    env = {k: v for k, v in os.environ.items() if k != "LEAGUE_TOKEN"}
     process = subprocess.Popen([sys.executable, "-m", "services.league_service", "--no-ray", "--league",
-                                index.store.uri, "--http", f"127.0.0.1:{port}"], cwd=ROOT,
-                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                                index.store.uri, "--http", f"127.0.0.1:{port}"], cwd=ROOT, env=env,
+                               stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     try:
         wait_for_http(f"http://127.0.0.1:{port}/api/runs", process, 60, "the league service")
         with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/runs", timeout=10) as response:
             assert [r["run"] for r in json.loads(response.read())] == ["clip-b", "pc-a"]
+        process.stdout.readline()
+        token = process.stdout.readline().split("Authorization: Bearer ")[1].strip()  # made at start, printed
+        register = f"http://127.0.0.1:{port}/api/runs/pc-a/snapshots"
+        for headers, status in (({}, 401), ({"Authorization": f"Bearer {token}"}, 200)):
+            request = urllib.request.Request(register, data=b'{"step": 100}', method="POST",
+                                             headers={"Content-Type": "application/json", **headers})
+            try:
+                answer = urllib.request.urlopen(request, timeout=10).status
+            except urllib.error.HTTPError as error:
+                answer = error.code
+            assert answer == status
     finally:
         process.terminate()
         process.wait(timeout=30)
+
+
+# --- hostile requests and entries ---------------------------------------------------------------
+def test_mutating_requests_need_the_token_and_a_json_body(index):
+    request = {"kind": "vs_still", "run": "pc-a", **QUICK}
+
+    async def steps(client):
+        for headers in ({}, {"Authorization": "Bearer wrong-token-0123456789"}, {"Authorization": TOKEN}):
+            refused = await client.post("/api/tournaments", json=request, headers=headers)
+            assert refused.status == 401 and "Authorization: Bearer" in (await refused.json())["error"]
+            assert refused.headers["WWW-Authenticate"] == "Bearer"
+        assert (await client.delete("/api/tournaments/abc")).status == 401
+        for content_type in ("text/plain", "application/x-www-form-urlencoded", None):
+            headers = dict(AUTH, **({"Content-Type": content_type} if content_type else {}))
+            refused = await client.post("/api/tournaments", data=json.dumps(request).encode(), headers=headers)
+            assert refused.status == 415 and "application/json" in (await refused.json())["error"]
+        assert index.tournaments()["jobs"] == []  # nothing of those started
+        assert (await client.get("/api/runs")).status == 200  # reading needs no token
+        started = await client.post("/api/tournaments", json=request, headers=AUTH)
+        assert started.status == 202
+        await asyncio.get_running_loop().run_in_executor(None, index.wait, (await started.json())["job"])
+    call(make_app(index, TOKEN), steps)
+    with pytest.raises(ValueError, match="token"):
+        make_app(index, "")
+
+
+@pytest.mark.parametrize("body, reason", [
+    ({"kind": "vs_still", "run": "pc-a", "games": 3000}, "games must be an integer in [1, 200], got 3000"),
+    ({"kind": "vs_still", "run": "pc-a", "max_steps": 10**12}, "max_steps must be an integer in [1, 20000]"),
+    ({"kind": "vs_history", "run": "pc-a", "history_sample": "abc"}, "history_sample must be an integer"),
+    ({"kind": "vs_history", "run": "pc-a", "history_sample": 10**6}, "history_sample must be an integer in [1, 64]"),
+    ({"kind": "vs_still", "run": "pc-a", "seed": -1}, "seed must be an integer in [0,"),
+    ({"kind": "vs_still", "run": "x" * 5000}, "bad run id 'xxxx"),
+    ({"kind": "vs_still", "run": "pc-a", "game": 3}, "unknown field 'game'"),
+])
+def test_requests_beyond_the_limits_are_refused(index, body, reason):
+    async def steps(client):
+        response = await client.post("/api/tournaments", json=body, headers=AUTH)
+        assert response.status == 400
+        error = (await response.json())["error"]
+        assert reason in error and len(error) < 400
+    call(make_app(index, TOKEN), steps)
+
+
+def test_deep_json_and_long_names_get_4xx(index):
+    async def steps(client):
+        deep = await client.post("/api/tournaments", data=b"[" * 100_000 + b"]" * 100_000,
+                                 headers=dict(AUTH, **{"Content-Type": "application/json"}))
+        assert deep.status == 400 and "nested" in (await deep.json())["error"]
+        assert (await client.get("/api/runs/" + "r" * 5000 + "/snapshots")).status == 400
+        assert (await client.get("/plots/" + "p" * 5000 + ".png")).status == 400
+    call(make_app(index, TOKEN), steps)
+
+
+def test_running_jobs_are_capped_and_can_be_cancelled(tmp_path):
+    from services.league_service import Limits
+
+    store = LeagueStore(str(tmp_path / "league"))
+    make_run(store, "pc-a", [100], seed=1)
+    index = LeagueIndex(store.uri, limits=Limits(jobs=1))
+    endless = {"kind": "vs_still", "run": "pc-a", "games": 2, "max_steps": 20_000}  # still players: every game to the limit
+
+    async def steps(client):
+        job = (await (await client.post("/api/tournaments", json=endless, headers=AUTH)).json())["job"]
+        second = await client.post("/api/tournaments", json=endless, headers=AUTH)
+        assert second.status == 429 and "--limit-jobs 1" in (await second.json())["error"]
+        cancelled = await client.delete(f"/api/tournaments/{job}", headers=AUTH)
+        assert cancelled.status == 200 and (await cancelled.json())["state"] == "cancelled"
+        again = await client.delete(f"/api/tournaments/{job}", headers=AUTH)
+        assert again.status == 409 and "cancelled, not running" in (await again.json())["error"]
+        assert (await client.delete("/api/tournaments/nope", headers=AUTH)).status == 404
+        assert not store.exists(f"{store.root}/tournaments")  # nothing of the cancelled job was stored
+        short = await client.post("/api/tournaments", json=dict(endless, max_steps=20), headers=AUTH)
+        assert short.status == 202  # the slot is free again
+        await asyncio.get_running_loop().run_in_executor(None, index.wait, (await short.json())["job"])
+    call(make_app(index, TOKEN), steps)
+
+
+def test_registering_a_snapshot_again_starts_nothing_new(tmp_path):
+    store = LeagueStore(str(tmp_path / "league"))
+    make_run(store, "pc-a", [100, 200], seed=1)
+    index = LeagueIndex(store.uri, auto_tournaments=True, history_sample=2, auto_rules=QUICK)
+    first = index.register_snapshot("pc-a", 200)
+    assert first["job"] is not None and index.wait(first["job"])["state"] == "done"
+    again = index.register_snapshot("pc-a", 200)
+    assert again["job"] is None and again["registered_before"]
+    restarted = LeagueIndex(store.uri, auto_tournaments=True, history_sample=2, auto_rules=QUICK)
+    assert restarted.register_snapshot("pc-a", 200)["job"] is None  # its tournament is stored already
+    assert len(index.tournaments()["jobs"]) == 1 and restarted.tournaments()["jobs"] == []
+
+
+def test_bad_entries_are_skipped_and_reported_not_fatal(tmp_path):
+    store = LeagueStore(str(tmp_path / "league"))
+    make_run(store, "pc-a", [100, 200], seed=1)
+    make_run(store, "broken", [100], seed=2)
+    root = tmp_path / "league"
+    os.makedirs(root / "bad name")
+    (root / "bad name" / "run.json").write_text("{}")
+    (root / "broken" / "run.json").write_text("{not json")
+    os.makedirs(root / "tournaments")
+    (root / "tournaments" / "junk.parquet").write_bytes(b"not parquet at all")
+    index = LeagueIndex(store.uri)  # starts despite them
+    index.plan({"kind": "vs_history", "run": "pc-a", **QUICK})
+    index.wait(index.start_tournament({"kind": "vs_history", "run": "pc-a", **QUICK})["job"])
+
+    async def steps(client):
+        runs = await client.get("/api/runs")
+        assert runs.status == 200 and [r["run"] for r in await runs.json()] == ["pc-a"]
+        for path in ("/api/ratings", "/api/tournaments", "/"):
+            assert (await client.get(path)).status == 200, path
+        problems = await (await client.get("/api/problems")).json()
+        assert len(problems) == 3
+        assert any("bad name" in p for p in problems) and any("junk.parquet" in p for p in problems)
+        assert any("broken" in p and "not valid JSON" in p for p in problems)
+        page = await (await client.get("/")).text()
+        assert "Skipped entries" in page and "junk.parquet" in page and "Standings" in page
+    call(make_app(index, TOKEN), steps)
+    from league import ratings
+
+    assert ratings.main(["--league", store.uri]) == 0
+
+
+def test_a_damaged_snapshot_is_refused_by_name_and_the_service_lives_on(index):
+    path = index.store.snapshot_path("pc-a", 300)
+    data = bytearray(open(path, "rb").read())
+    data[len(data) // 2] ^= 0xFF
+    open(path, "wb").write(bytes(data))
+
+    async def steps(client):
+        refused = await client.post("/api/tournaments", json={"kind": "vs_still", "run": "pc-a", **QUICK},
+                                    headers=AUTH)
+        assert refused.status == 422 and "step-000000000300.arrow" in (await refused.json())["error"]
+        assert (await client.get("/api/runs")).status == 200
+    call(make_app(index, TOKEN), steps)
+    done = subprocess.run([sys.executable, "-m", "league.tournament", "--opponent", "still", "--run", "pc-a",
+                           "--league", index.store.uri, "--quiet", "--games", "2", "--max-steps", "5"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 2 and "step-000000000300.arrow" in done.stderr, done.stderr
+
+
+def test_a_port_in_use_is_refused_before_any_work(index):
+    import socket
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        done = subprocess.run([sys.executable, "-m", "services.league_service", "--no-ray", "--league",
+                               index.store.uri, "--http", f"127.0.0.1:{port}"], cwd=ROOT, capture_output=True,
+                              text=True, timeout=120)
+    assert done.returncode == 2 and "cannot listen there" in done.stderr and "Traceback" not in done.stderr
