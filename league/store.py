@@ -16,8 +16,9 @@ content, and the footer's metadata a SHA-256 of every byte of the file. Nothing 
 so loading a file cannot run code. Reading checks everything before using it (``decode_arrays``):
 a truncated, altered, foreign or crafted file is refused with ``CheckpointError`` naming it, and
 one flipped byte anywhere is caught by the whole-file digest. Files are written atomically: on a
-local disk to a temporary name then renamed; on S3 an object appears only once its upload is
-complete. One trainer at a time writes a run (``RunLease``).
+local disk to a temporary name then renamed; on S3 to a temporary key then copied server-side
+(an upload cut short would otherwise still complete, partial). One trainer at a time writes a run
+(``RunLease``), and removes the temporary files a killed writer left in it.
 """
 
 from __future__ import annotations
@@ -520,8 +521,19 @@ class LeagueStore:
                     os.remove(temporary)  # a failed write leaves neither a new file nor debris
                 raise
         else:
-            with self.fs.open_output_stream(path) as stream:
-                stream.write(data)
+            # An S3 upload cut short is still completed when its stream is closed (an empty or partial
+            # object): so it goes to a temporary key, then a server-side copy makes the object appear whole.
+            temporary = f"{parent}/.tmp-{uuid.uuid4().hex}"
+            try:
+                with self.fs.open_output_stream(temporary) as stream:
+                    stream.write(data)
+                self.fs.move(temporary, path)
+            except BaseException:
+                try:
+                    self.fs.delete_file(temporary)
+                except OSError:
+                    pass
+                raise
 
     def read_bytes(self, path: str) -> bytes:
         """The file's bytes; ``CheckpointError`` when it is missing or larger than ``MAX_FILE_BYTES``."""
@@ -540,13 +552,12 @@ class LeagueStore:
     def remove_debris(self, run_id: str) -> list[str]:
         """Delete the temporary files a killed writer left in a run's folders (call with the run's lease held)."""
         removed = []
-        if self.is_local:
-            for folder in (self.run_path(run_id), f"{self.run_path(run_id)}/snapshots"):
-                if os.path.isdir(folder):
-                    for name in os.listdir(folder):
-                        if name.startswith(".tmp-"):
-                            os.remove(os.path.join(folder, name))
-                            removed.append(os.path.join(folder, name))
+        for folder in (self.run_path(run_id), f"{self.run_path(run_id)}/snapshots"):
+            if self.exists(folder):
+                for info in self.fs.get_file_info(pafs.FileSelector(folder)):
+                    if info.base_name.startswith(".tmp-") and info.type == pafs.FileType.File:
+                        self.fs.delete_file(info.path)
+                        removed.append(info.path)
         return removed
 
     # --- runs

@@ -191,14 +191,19 @@ class LeagueIndex:
             count = len(self._snapshots[run])
             again = step in self._registered.setdefault(run, set())
             self._registered[run].add(step)
-        job = None
+        job = skipped = None
         if self.auto_tournaments and count >= 2 and not again:
             request = {"kind": "vs_history", "run": run, "at": step, "history_sample": self.history_sample,
                        **self.auto_rules}
-            plan = self.plan(request)
-            if not self.store.exists(tournament_path(self.store, plan.tournament_id, "parquet")):
-                job = self.start_tournament(request)["job"]
-        return {"run": run, "step": step, "snapshots": count, "job": job, "registered_before": again}
+            try:
+                plan = self.plan(request)
+                if not self.store.exists(tournament_path(self.store, plan.tournament_id, "parquet")):
+                    job = self.start_tournament(request)["job"]
+            except RequestError as error:  # the league is busy, or a snapshot is damaged: training goes on
+                skipped = str(error)
+                _log.warning("no automatic tournament for %s at step %d: %s", run, step, error)
+        return {"run": run, "step": step, "snapshots": count, "job": job, "registered_before": again,
+                "tournament_skipped": skipped}
 
     # --- tournaments --------------------------------------------------------------------
     def plan(self, request: dict):

@@ -297,6 +297,16 @@ def test_registering_a_snapshot_again_starts_nothing_new(tmp_path):
     restarted = LeagueIndex(store.uri, auto_tournaments=True, history_sample=2, auto_rules=QUICK)
     assert restarted.register_snapshot("pc-a", 200)["job"] is None  # its tournament is stored already
     assert len(index.tournaments()["jobs"]) == 1 and restarted.tournaments()["jobs"] == []
+    make_run(store, "pc-a", [300], seed=1)
+    from services.league_service import Limits
+
+    busy = LeagueIndex(store.uri, auto_tournaments=True, history_sample=2, limits=Limits(jobs=1),
+                       auto_rules={"games": 2, "max_steps": 20_000})
+    busy.start_tournament({"kind": "vs_still", "run": "pc-a", "games": 2, "max_steps": 20_000})
+    registered = busy.register_snapshot("pc-a", 300)  # the league is busy: the training run is not refused
+    assert registered["job"] is None and "--limit-jobs 1" in registered["tournament_skipped"]
+    for job in busy.tournaments()["jobs"]:
+        busy.cancel(job["job"])
 
 
 def test_bad_entries_are_skipped_and_reported_not_fatal(tmp_path):

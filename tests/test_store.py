@@ -9,6 +9,7 @@ import time
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.fs as pafs
 import pytest
 
 from league.store import CheckpointError, LeagueStore, RunBusyError, decode_arrays, encode_arrays
@@ -353,5 +354,25 @@ def test_the_run_lease_on_s3(s3_server):
         second.lease_run("pc-seed0")
     first.write_run_config("pc-seed0", {"algo": "pc"})
     lease.release()
+    debris = f"{second.run_path('pc-seed0')}/snapshots/.tmp-0123"  # what a killed upload left
+    second.put_bytes(debris, b"half")
     second.lease_run("pc-seed0").release()
-    assert not second.exists(f"{second.run_path('pc-seed0')}/owner.json")
+    assert not second.exists(f"{second.run_path('pc-seed0')}/owner.json") and not second.exists(debris)
+    listing = second.fs.get_file_info(pafs.FileSelector(second.run_path("pc-seed0"), recursive=True))
+    assert [i.base_name for i in listing if i.type == pafs.FileType.File] == ["run.json"]  # no temporary left
+
+
+def test_files_of_the_first_format_are_still_read():
+    """Files written before the whole-file digest (format /1) are checked by their content checksum."""
+    from league import store as format_
+
+    names, dtypes, shapes, blobs = ["x"], ["<f8"], [[3]], [np.arange(3.0).tobytes()]
+    old = "sumo-pc-arrays/1"
+    schema = format_._COLUMNS.with_metadata({"format": old, "kind": "snapshot", "metadata": '{"step": 5}',
+                                             "sha256": format_._checksum("snapshot", '{"step": 5}', names, dtypes,
+                                                                         shapes, blobs, fmt=old)})
+    sink = pa.BufferOutputStream()
+    with pa.ipc.new_file(sink, schema) as writer:
+        writer.write_table(pa.table([names, dtypes, shapes, blobs], schema=schema))
+    arrays, metadata = decode_arrays(sink.getvalue().to_pybytes(), kind="snapshot")
+    assert metadata == {"step": 5} and np.array_equal(arrays["x"], np.arange(3.0))
