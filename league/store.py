@@ -61,8 +61,9 @@ FORMATS_READ = ("sumo-pc-arrays/1", FORMAT)
 """Formats this code reads: /1 files (before the whole-file digest) are checked by their content checksum alone."""
 FILE_DIGEST_KEY = b"file_sha256"
 """Key, in the file footer's metadata, of the SHA-256 of every byte of the file (the digest itself read as zeros)."""
-MAX_FILE_BYTES = 256 * 2**20
-"""The largest file the store reads (a paper-sized snapshot is ~0.4 MB, a training state a few MB)."""
+MAX_FILE_BYTES = 2**30
+"""The largest file the store writes or reads (a paper-sized snapshot is ~0.4 MB, its training state
+a few MB; the largest networks ``selfplay.config`` allows make training states of ~0.9 GB)."""
 MAX_ARRAYS = 10_000
 """The most arrays one file may hold."""
 _COLUMNS = pa.schema([("name", pa.string()), ("dtype", pa.string()), ("shape", pa.list_(pa.int64())),
@@ -139,6 +140,9 @@ def encode_arrays(arrays: dict[str, np.ndarray], metadata: dict, kind: str) -> b
         "layout": "one row per array: raw little-endian bytes of `data`, numpy dtype string `dtype`, `shape`; "
                   "the footer's file_sha256: SHA-256 of the whole file with those 64 bytes read as '0'",
     })
+    size = sum(len(blob) for blob in blobs)
+    if size > MAX_FILE_BYTES:
+        raise ValueError(f"{size} bytes of arrays: more than the {MAX_FILE_BYTES} a file may hold")
     return seal_ipc_file(pa.table([names, dtypes, shapes, blobs], schema=schema))
 
 

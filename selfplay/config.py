@@ -20,6 +20,10 @@ ALGORITHMS = ("pc", "fixed_kl", "adaptive_kl", "clip")
 MAX_TORCH_THREADS = 1024
 """More threads than this are refused (torch crashes creating 100,000)."""
 FLOAT32_MAX = 3.4028234663852886e38
+MAX_HIDDEN = 1024
+MAX_POLICIES = 64
+"""The largest networks a run may have: every snapshot and training state of one stays loadable
+(under the store's file size limit; ``selfplay.policy.MODEL_LIMITS`` refuses larger ones)."""
 PAPER_BATCH = 16 * 8192
 
 
@@ -153,6 +157,9 @@ class TrainConfig:
             bad("torch_threads", f"must be between 0 and {MAX_TORCH_THREADS}")
         if self.seed < 0:
             bad("seed", "must be >= 0")
+        if self.hidden > MAX_HIDDEN or self.num_policies > MAX_POLICIES:
+            bad("hidden" if self.hidden > MAX_HIDDEN else "num_policies",
+                f"must be at most {MAX_HIDDEN if self.hidden > MAX_HIDDEN else MAX_POLICIES}")
         if not 1 <= self.num_workers <= self.num_envs:
             bad("num_workers", f"must be between 1 and --num-envs ({self.num_envs})")
         if not self.learner_gpus >= 0:

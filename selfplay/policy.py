@@ -7,11 +7,10 @@ name and configuration, and the step count.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import torch
 
+from selfplay.config import MAX_HIDDEN, MAX_POLICIES
 from selfplay.networks import Cascade, RunningNormaliser
 
 
@@ -36,10 +35,8 @@ def load_model_into(cascade: Cascade, normaliser: RunningNormaliser, arrays: dic
                                 if name.startswith("normaliser/")})
 
 
-MODEL_LIMITS = {"num_policies": 64, "obs_size": 10_000, "action_size": 1_000, "hidden": 4_096}
+MODEL_LIMITS = {"num_policies": MAX_POLICIES, "obs_size": 10_000, "action_size": 1_000, "hidden": MAX_HIDDEN}
 """The largest value of each ``model_metadata`` entry a stored model may declare."""
-MAX_PARAMETERS = 50_000_000
-"""The most parameters a stored cascade may have (the paper's: 8 policies of about 13,000)."""
 
 
 def check_model(arrays: dict[str, np.ndarray], metadata: dict) -> None:
@@ -52,11 +49,7 @@ def check_model(arrays: dict[str, np.ndarray], metadata: dict) -> None:
         value = metadata.get(name)
         if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= limit:
             raise ValueError(f"{name} must be an integer in [1, {limit}], got {str(value)[:40]!r}")
-    with torch.device("meta"):
-        shapes = {f"cascade/{name}": tuple(t.shape) for name, t in Cascade(
-            metadata["num_policies"], metadata["obs_size"], metadata["action_size"], metadata["hidden"]).state_dict().items()}
-    if sum(math.prod(shape) for shape in shapes.values()) > MAX_PARAMETERS:
-        raise ValueError(f"the declared cascade has more than {MAX_PARAMETERS} parameters")
+    shapes = {f"cascade/{name}": tuple(t.shape) for name, t in _empty_cascade(metadata).state_dict().items()}
     shapes.update({f"normaliser/{name}": (metadata["obs_size"],) for name in ("mean", "var")})
     shapes.update({f"normaliser/{name}": () for name in ("count", "clip", "eps")})
     for name, shape in shapes.items():
@@ -72,10 +65,20 @@ def check_model(arrays: dict[str, np.ndarray], metadata: dict) -> None:
         raise ValueError(f"arrays the declared model does not have: {', '.join(unknown[:5])}")
 
 
+def _empty_cascade(metadata: dict) -> Cascade:
+    """The declared cascade on torch's meta device: shapes only, nothing allocated or initialised."""
+    with torch.device("meta"):
+        return Cascade(metadata["num_policies"], metadata["obs_size"], metadata["action_size"], metadata["hidden"])
+
+
 def load_model(arrays: dict[str, np.ndarray], metadata: dict) -> tuple[Cascade, RunningNormaliser]:
-    """A cascade and normaliser rebuilt from ``model_arrays`` output and ``model_metadata`` (checked first)."""
+    """A cascade and normaliser rebuilt from ``model_arrays`` output and ``model_metadata`` (checked first).
+
+    The cascade is allocated empty and filled from the arrays: no time is spent initialising
+    weights that are overwritten, and it takes no more memory than the arrays already do.
+    """
     check_model(arrays, metadata)
-    cascade = Cascade(metadata["num_policies"], metadata["obs_size"], metadata["action_size"], metadata["hidden"])
+    cascade = _empty_cascade(metadata).to_empty(device="cpu")
     normaliser = RunningNormaliser(metadata["obs_size"])
     load_model_into(cascade, normaliser, arrays)
     return cascade, normaliser

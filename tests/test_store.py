@@ -258,7 +258,7 @@ def test_a_declared_network_is_checked_against_its_arrays_before_it_is_built(tmp
     import time
 
     store = LeagueStore(str(tmp_path))
-    policy_snapshot(store, step=1, hidden=2000)  # the metadata claims 2000 units, the arrays hold 64
+    policy_snapshot(store, step=1, hidden=1000)  # the metadata claims 1000 units, the arrays hold 64
     begin = time.perf_counter()
     with pytest.raises(CheckpointError, match=r"step-000000000001\.arrow.*cascade/policies\.0\..*shape"):
         store.load_policy("victim", 1)
@@ -266,6 +266,9 @@ def test_a_declared_network_is_checked_against_its_arrays_before_it_is_built(tmp
     policy_snapshot(store, step=2, num_policies=10**6)
     with pytest.raises(CheckpointError, match=r"num_policies must be an integer in \[1, 64\], got '1000000'"):
         store.load_policy("victim", 2)
+    policy_snapshot(store, step=4, hidden=2000)
+    with pytest.raises(CheckpointError, match=r"hidden must be an integer in \[1, 1024\]"):
+        store.load_policy("victim", 4)
     policy_snapshot(store, step=3, hidden="64")
     with pytest.raises(CheckpointError, match="hidden must be an integer"):
         store.load_policy("victim", 3)

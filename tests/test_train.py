@@ -67,6 +67,7 @@ def test_presets_reproduce_the_papers_self_play_column():
     (["--omega", "1e40"], "--omega"),
     (["--run-id", "a" * 300], "--run-id"),
     (["--seed", "-1"], "--seed"),
+    (["--hidden", "5000"], "--hidden"),
 ])
 def test_bad_flags_are_refused_with_a_message_naming_them(argv, named, capsys):
     with pytest.raises(SystemExit) as exit_info:
