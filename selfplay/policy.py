@@ -11,6 +11,7 @@ import numpy as np
 import torch
 
 from selfplay.features import policy_input
+from selfplay.config import MAX_HIDDEN, MAX_POLICIES
 from selfplay.networks import Cascade, RunningNormaliser
 
 
@@ -37,9 +38,50 @@ def load_model_into(cascade: Cascade, normaliser: RunningNormaliser, arrays: dic
                                 if name.startswith("normaliser/")})
 
 
+MODEL_LIMITS = {"num_policies": MAX_POLICIES, "obs_size": 10_000, "action_size": 1_000, "hidden": MAX_HIDDEN}
+"""The largest value of each ``model_metadata`` entry a stored model may declare."""
+
+
+def check_model(arrays: dict[str, np.ndarray], metadata: dict) -> None:
+    """Refuse (``ValueError`` naming it) metadata beyond ``MODEL_LIMITS`` or arrays that do not fit it.
+
+    The network is built from the metadata, so a crafted file could declare a huge one; this
+    compares the declared shapes with the arrays present, without allocating (torch's meta device).
+    """
+    for name, limit in MODEL_LIMITS.items():
+        value = metadata.get(name)
+        if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= limit:
+            raise ValueError(f"{name} must be an integer in [1, {limit}], got {str(value)[:40]!r}")
+    shapes = {f"cascade/{name}": tuple(t.shape) for name, t in _empty_cascade(metadata).state_dict().items()}
+    shapes.update({f"normaliser/{name}": (metadata["obs_size"],) for name in ("mean", "var")})
+    shapes.update({f"normaliser/{name}": () for name in ("count", "clip", "eps")})
+    for name, shape in shapes.items():
+        if name not in arrays:
+            raise ValueError(f"array {name} is missing")
+        if arrays[name].shape != shape or arrays[name].dtype.kind not in "fiu":
+            raise ValueError(f"array {name} has shape {arrays[name].shape} and dtype {arrays[name].dtype}; "
+                             f"the metadata declares shape {shape} of numbers")
+        if not np.isfinite(arrays[name]).all():
+            raise ValueError(f"array {name} holds non-finite numbers")
+    unknown = sorted(n for n in arrays if n.startswith(("cascade/", "normaliser/")) and n not in shapes)
+    if unknown:
+        raise ValueError(f"arrays the declared model does not have: {', '.join(unknown[:5])}")
+
+
+def _empty_cascade(metadata: dict) -> Cascade:
+    """The declared cascade on torch's meta device: shapes only, nothing allocated or initialised."""
+    with torch.device("meta"):
+        return Cascade(metadata["num_policies"], metadata["obs_size"], metadata["action_size"], metadata["hidden"])
+
+
 def load_model(arrays: dict[str, np.ndarray], metadata: dict) -> tuple[Cascade, RunningNormaliser]:
-    """A cascade and normaliser rebuilt from ``model_arrays`` output and ``model_metadata``."""
-    cascade = Cascade(metadata["num_policies"], metadata["obs_size"], metadata["action_size"], metadata["hidden"])
+    """A cascade and normaliser rebuilt from ``model_arrays`` output and ``model_metadata`` (checked first).
+
+    The cascade is allocated empty and filled from the arrays: no time is spent initialising
+    weights that are overwritten, and it takes no more memory than the arrays already do.
+    """
+    check_model(arrays, metadata)
+    cascade = _empty_cascade(metadata).to_empty(device="cpu")
     normaliser = RunningNormaliser(metadata["obs_size"])
     load_model_into(cascade, normaliser, arrays)
     return cascade, normaliser
