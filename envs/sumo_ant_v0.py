@@ -95,7 +95,7 @@ and ``env.agents`` becomes empty.
 | ``lose_reward`` | -2000.0 | main reward of the loser |
 | ``draw_reward`` | -1000.0 | main reward of both on a draw (the paper's training: -2000) |
 | ``fall_z_offset`` | 0.0 | added to torso z in the fall test and the observation (the original's demos: -0.5) |
-| ``render_mode`` | None | ``"rgb_array"``: ``render()`` returns an (H, W, 3) uint8 frame (``mujoco.Renderer``; headless with ``MUJOCO_GL=osmesa`` or ``egl``) |
+| ``render_mode`` | None | ``"rgb_array"``: ``render()`` returns an (H, W, 3) uint8 frame, drawn offscreen (``envs.render``: ``MUJOCO_GL`` if set, else EGL, else OSMesa) |
 | ``render_width``, ``render_height`` | 640, 480 | frame size |
 
 A bad value raises ``TypeError`` or ``ValueError`` naming it, before any model is built.
@@ -127,6 +127,7 @@ from pettingzoo.utils.conversions import parallel_to_aec
 
 from envs import scene
 from envs.game import ACTION_SIZE, NUM_AGENTS, OBS_SIZE, SHAPING_TERMS, GameConfig, Outcome, SumoAntGames
+from envs.render import OffscreenRenderer
 
 AGENTS = ("ant_0", "ant_1")
 
@@ -155,7 +156,7 @@ class SumoAntRenderer:
     def __init__(self, model: mujoco.MjModel, width: int, height: int):
         model.vis.global_.offwidth = max(int(model.vis.global_.offwidth), width)
         model.vis.global_.offheight = max(int(model.vis.global_.offheight), height)
-        self._renderer = mujoco.Renderer(model, height=height, width=width)
+        self._renderer = OffscreenRenderer(model, width, height)
         self._torsos = [model.body(prefix + "torso").id for prefix in scene.ANT_PREFIXES]
         self.camera = mujoco.MjvCamera()
         self.camera.type = mujoco.mjtCamera.mjCAMERA_FREE
@@ -166,8 +167,7 @@ class SumoAntRenderer:
     def render(self, data: mujoco.MjData) -> np.ndarray:
         lookat = data.xpos[self._torsos].mean(axis=0)
         self.camera.lookat[:] = (lookat[0], lookat[1], scene.MAT_TOP_Z)
-        self._renderer.update_scene(data, camera=self.camera)
-        return self._renderer.render()
+        return self._renderer.render(data, self.camera)
 
     def close(self) -> None:
         self._renderer.close()

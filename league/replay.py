@@ -3,8 +3,8 @@
     python -m league.replay --player RUN[@STEP] --opponent RUN[@STEP]|random|still --out game.mp4
     python -m league.replay --player pc-seed0 --opponent still --out game.gif --max-steps 500
 
-The frames come from MuJoCo's offscreen renderer (``MUJOCO_GL=osmesa`` on a CPU, ``egl`` on a GPU)
-with the environment's tracking camera, which follows the midpoint of the two ants. MP4 is written
+The frames are drawn offscreen (``envs.render``: the ``MUJOCO_GL`` backend if set, else EGL where it
+works, else OSMesa) with the environment's tracking camera, which follows the midpoint of the two ants. MP4 is written
 with imageio's ffmpeg (shipped by ``imageio-ffmpeg``), GIF with Pillow. The player is ant_0 (red),
 the opponent ant_1 (teal); ``--policy-index`` picks a hidden policy of the player's cascade.
 """
