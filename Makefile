@@ -4,7 +4,14 @@ VENV := .venv
 VPY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: venv test train bench bench-learning system-deps clean-venv
+.PHONY: venv test test-fast train bench bench-learning system-deps render-deps clean-venv
+
+# The tests draw frames with MUJOCO_GL=osmesa (on the CPU, the same on every machine) unless the user
+# chose another backend. FAST: every test but the Ray, compose and multi-process ones.
+TEST_GL := $(or $(MUJOCO_GL),osmesa)
+FAST := not ray and not compose and not multiprocess
+# Exit status 0 when the OSMesa library is missing (PyOpenGL looks it up the same way).
+OSMESA_MISSING := $(PYTHON) -c "import ctypes.util, sys; sys.exit(ctypes.util.find_library('OSMesa') is not None)"
 
 venv: $(STAMP)
 
@@ -14,8 +21,13 @@ $(STAMP): pyproject.toml
 	$(VPY) -m pip install -e '.[test]'
 	touch $(STAMP)
 
-test: $(STAMP)
-	MUJOCO_GL=$${MUJOCO_GL:-osmesa} $(VPY) -m pytest -q
+# Everything (about 6 minutes here); installs OSMesa first when it is missing.
+test: $(STAMP) render-deps
+	MUJOCO_GL=$(TEST_GL) $(VPY) -m pytest -q
+
+# The edit loop: no Ray, no compose, no other processes (about a minute here).
+test-fast: $(STAMP) render-deps
+	MUJOCO_GL=$(TEST_GL) $(VPY) -m pytest -q -m "$(FAST)"
 
 # The self-play trainer on its defaults (the paper's PC preset, 10 updates: about 10 minutes here).
 # Extra flags: make train ARGS="--algo clip --run-id clip-try"
@@ -24,8 +36,15 @@ train: $(STAMP)
 
 # Debian's OSMesa, for headless rendering on the CPU (MUJOCO_GL=osmesa); needs root.
 system-deps:
-	@if ! ldconfig -p | grep -q libOSMesa; then \
+	@if $(OSMESA_MISSING); then \
 		apt-get update && apt-get install -y --no-install-recommends libosmesa6; \
+	fi
+
+# What the render tests need: OSMesa when they use it, installed here as root, else named.
+render-deps:
+	@if [ "$(TEST_GL)" = osmesa ] && $(OSMESA_MISSING); then \
+		if [ "$$(id -u)" = 0 ]; then $(MAKE) --no-print-directory system-deps; \
+		else echo "the render tests need Debian's libosmesa6: run 'sudo make system-deps' (or set MUJOCO_GL=egl where EGL works)"; exit 1; fi; \
 	fi
 
 bench: $(STAMP)

@@ -1,4 +1,8 @@
-"""Shared test set-up: headless rendering on the CPU, and a Ray head for the tests that need one."""
+"""Shared test set-up: a Ray head for the tests that need one, and the check that those are marked ``ray``.
+
+Rendering needs nothing here: ``make test`` sets ``MUJOCO_GL=osmesa`` (after installing OSMesa when
+it is missing); run bare, pytest lets ``envs.render`` choose the backend.
+"""
 
 import os
 import secrets
@@ -10,11 +14,18 @@ import tempfile
 
 import pytest
 
-os.environ.setdefault("MUJOCO_GL", "osmesa")
-
-from servers import free_port, wait_for_http  # noqa: E402
+from servers import free_port, wait_for_http
 
 BIN = os.path.dirname(sys.executable)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Refuse a test that uses the Ray head without the ``ray`` marker: ``make test-fast`` must not start Ray."""
+    unmarked = [item.nodeid for item in items
+                if "head" in item.fixturenames and item.get_closest_marker("ray") is None]
+    if unmarked:
+        raise pytest.UsageError("these tests use the Ray head but are not marked @pytest.mark.ray: "
+                                + ", ".join(unmarked))
 
 
 @pytest.fixture(scope="session")

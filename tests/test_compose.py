@@ -78,6 +78,7 @@ def http_json(url: str, body=None):
         return json.loads(response.read())
 
 
+@pytest.mark.compose
 def test_compose_commands_run_a_cluster_that_trains_and_plays(tmp_path):
     compose = yaml.safe_load(open(os.path.join(ROOT, "docker-compose.yml")))["services"]
     temp_dir = tempfile.mkdtemp(prefix="ray", dir="/tmp")

@@ -11,6 +11,7 @@ import sys
 import time
 
 import numpy as np
+import pytest
 import ray
 import torch
 
@@ -20,6 +21,8 @@ from selfplay.distributed import RayLearner, RaySampler
 from selfplay.rollout import concatenate
 from selfplay.trainer import Trainer
 from servers import run_ray_job
+
+pytestmark = pytest.mark.ray
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BIN = os.path.dirname(sys.executable)

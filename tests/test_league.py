@@ -141,6 +141,7 @@ def test_command_line_prints_and_stores(league, capsys):
     assert ratings.main(["--league", empty.uri]) == 2
 
 
+@pytest.mark.ray
 @pytest.mark.parametrize("kind", ["vs_history", "cross"])
 def test_local_and_ray_give_the_same_results(league, connected, kind):
     if kind == "vs_history":

@@ -114,6 +114,7 @@ def serve_in_thread(app):
     return f"http://127.0.0.1:{port}", stop
 
 
+@pytest.mark.multiprocess
 def test_two_writers_at_once_lose_nothing(index, tmp_path):
     url, stop = serve_in_thread(make_app(index))
     script = f"""
@@ -144,6 +145,7 @@ for step in range(1, 26):
         stop()
 
 
+@pytest.mark.ray
 def test_the_service_as_a_named_ray_actor_with_training_runs_registering(connected, tmp_path):
     league = str(tmp_path / "league")
     store = LeagueStore(league)
@@ -178,6 +180,7 @@ def test_the_service_as_a_named_ray_actor_with_training_runs_registering(connect
         ray.kill(actor)
 
 
+@pytest.mark.multiprocess
 def test_the_command_serves_a_league_without_ray(index):
     port = free_port()
     process = subprocess.Popen([sys.executable, "-m", "services.league_service", "--no-ray", "--league",

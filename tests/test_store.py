@@ -153,6 +153,7 @@ def s3_server():
         process.wait(timeout=10)
 
 
+@pytest.mark.multiprocess
 def test_s3_store_against_a_real_server(s3_server):
     store = LeagueStore("s3://league-bucket/experiments", s3_endpoint=s3_server)
     store.write_run_config("pc-seed0", {"algo": "pc"})

@@ -173,6 +173,7 @@ def test_runs_are_never_overwritten_and_resume_checks_settings(tmp_path):
     assert more.steps == 1024
 
 
+@pytest.mark.multiprocess
 def test_command_line_trains_and_writes_tensorboard(tmp_path):
     league = tmp_path / "league"
     command = [sys.executable, os.path.join(ROOT, "selfplay", "train.py"), "--local", "--algo", "clip",
