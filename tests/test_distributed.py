@@ -16,6 +16,7 @@ import ray
 import torch
 
 from league.store import LeagueStore
+from selfplay import distributed
 from selfplay.config import TrainConfig, preset
 from selfplay.distributed import RayLearner, RaySampler
 from selfplay.rollout import concatenate
@@ -79,14 +80,35 @@ def test_one_ray_worker_reproduces_the_local_run(connected, tmp_path):
     assert all(np.array_equal(a[k], b[k]) for k in a)
 
 
-def test_a_killed_worker_is_restarted_and_its_fragment_collected_again(connected, tmp_path):
+def test_a_killed_worker_is_restarted_and_its_fragment_collected_again(connected, tmp_path, monkeypatch):
+    playing = tmp_path / "worker-0-is-playing"
+
+    class ReportingWorker(distributed.RolloutWorkerActor):
+        """Worker 0 writes ``playing`` once it has played 20 control steps of its fragment (of 4000)."""
+
+        def __init__(self, config, worker_index, first_game, num_games):
+            super().__init__(config, worker_index, first_game, num_games)
+            if worker_index == 0:
+                step, played = self.env.step, [0]
+
+                def reporting_step(actions):
+                    played[0] += 1
+                    if played[0] == 20:
+                        playing.touch()
+                    return step(actions)
+                self.env.step = reporting_step
+
+    monkeypatch.setattr(distributed, "RolloutWorkerActor", ReportingWorker)  # what RaySampler starts
     config = small_config(tmp_path, horizon=4000, total_steps=4 * 4000)
     torch.manual_seed(0)
     sampler, learner = RaySampler(config), RayLearner(config)
     try:
         pids = sampler.process_ids()
         pending = sampler.submit(learner, 0)
-        time.sleep(1.0)  # the workers are now playing
+        deadline = time.monotonic() + 120
+        while not playing.exists():  # the worker is now collecting, far from its fragment's end
+            assert time.monotonic() < deadline, "worker 0 did not start collecting"
+            time.sleep(0.01)
         os.kill(pids[0], signal.SIGKILL)
         batch_refs, stats = sampler.gather(pending)
         assert any("rollout worker 0 died" in note for note in sampler.notes)

@@ -14,6 +14,7 @@ from aiohttp import web
 from aiohttp.test_utils import TestClient, TestServer
 
 from league.store import LeagueStore
+from selfplay.config import TrainConfig, preset
 from services.league_service import LeagueIndex, make_app, start_actor
 from servers import free_port, wait_for_http
 from test_league import make_run
@@ -115,32 +116,43 @@ def serve_in_thread(app):
 
 
 @pytest.mark.multiprocess
-def test_two_writers_at_once_lose_nothing(index, tmp_path):
+def test_two_writers_of_one_run_register_every_snapshot_with_one_service(index, tmp_path):
+    """Two processes save the odd and the even steps of one run at once, each registering with one service.
+
+    The snapshot files are then moved away, so that the service's listing comes from the
+    registrations alone (it also re-reads the store): a registration lost in a race would show.
+    """
     url, stop = serve_in_thread(make_app(index))
+    store = index.store
+    config = TrainConfig(**preset("clip"), run_id="shared")
+    store.write_run_config("shared", config.to_dict())
     script = f"""
-import json, sys, urllib.request, torch
+import json, sys, urllib.request
 sys.path.insert(0, {ROOT!r})
 from league.store import LeagueStore
 from selfplay.config import TrainConfig, preset
 from selfplay.learner import Learner
-run = sys.argv[1]
-store = LeagueStore({index.store.uri!r})
-config = TrainConfig(**preset("clip"), run_id=run)
-if not store.has_run(run):
-    store.write_run_config(run, config.to_dict())
-learner = Learner(config, 120, 8)
-for step in range(1, 26):
-    store.save_snapshot(run, step, learner.weights(), dict(learner.model_metadata(), algo="clip", step=step))
-    request = urllib.request.Request({url!r} + f"/api/runs/{{run}}/snapshots", data=json.dumps({{"step": step}}).encode(),
+first = int(sys.argv[1])
+store = LeagueStore({store.uri!r})
+learner = Learner(TrainConfig(**preset("clip"), run_id="shared"), 120, 8)
+counts = []
+for step in range(first, 51, 2):
+    store.save_snapshot("shared", step, learner.weights(), dict(learner.model_metadata(), algo="clip", step=step))
+    request = urllib.request.Request({url!r} + "/api/runs/shared/snapshots", data=json.dumps({{"step": step}}).encode(),
                                      headers={{"Content-Type": "application/json"}}, method="POST")
-    assert urllib.request.urlopen(request).status == 200
+    counts.append(json.load(urllib.request.urlopen(request))["snapshots"])
+print(json.dumps(counts))
 """
     try:
-        writers = [subprocess.Popen([sys.executable, "-c", script, run]) for run in ("writer-1", "writer-2")]
-        assert [w.wait(timeout=300) for w in writers] == [0, 0]
-        assert index.snapshots("writer-1") == index.snapshots("writer-2") == list(range(1, 26))
-        fresh = LeagueIndex(index.store.uri)  # and the store itself holds every one
-        assert fresh.snapshots("writer-1") == list(range(1, 26))
+        writers = [subprocess.Popen([sys.executable, "-c", script, first], stdout=subprocess.PIPE, text=True)
+                   for first in ("1", "2")]
+        outputs = [w.communicate(timeout=300)[0] for w in writers]
+        assert [w.returncode for w in writers] == [0, 0]
+        counts = sorted(c for out in outputs for c in json.loads(out))
+        assert counts == list(range(1, 51))  # each registration counted once, none lost or doubled
+        snapshots = os.path.join(store.run_path("shared"), "snapshots")
+        os.rename(snapshots, str(tmp_path / "moved-away"))
+        assert index.snapshots("shared") == list(range(1, 51))
     finally:
         stop()
 

@@ -1,6 +1,9 @@
 """The checkpoint store: the Arrow file format, its refusals, local and S3 filesystems."""
 
+import contextlib
+import errno
 import os
+import resource
 import subprocess
 import sys
 
@@ -103,31 +106,46 @@ def test_runs_and_snapshots_in_step_order(tmp_path):
         store.snapshots("../escape")
 
 
-def test_file_uri_and_atomic_writes(tmp_path):
+def test_file_uri_round_trip(tmp_path):
     store = LeagueStore(f"file://{tmp_path}")
     store.save_snapshot("run", 1, ARRAYS, {"v": 1})
-    with pytest.raises(TypeError):  # a failed write leaves the stored file as it was
-        store.save_snapshot("run", 1, {"bad": np.array([object()])}, {"v": 2})
-    _, metadata = store.load_snapshot("run", 1)
-    assert metadata["v"] == 1
-    leftovers = [n for _, _, files in os.walk(tmp_path) for n in files if n.startswith(".tmp")]
-    assert leftovers == []
-
-
-def test_a_write_that_fails_midway_keeps_the_old_file_and_leaves_no_debris(tmp_path, monkeypatch):
-    store = LeagueStore(str(tmp_path))
-    path = store.save_snapshot("run", 1, ARRAYS, {"v": 1})
-    real_fsync = os.fsync
-
-    def disk_full(fd):
-        raise OSError(28, "No space left on device")
-
-    monkeypatch.setattr(os, "fsync", disk_full)
-    with pytest.raises(OSError, match="No space"):
-        store.save_snapshot("run", 1, ARRAYS, {"v": 2})
-    monkeypatch.setattr(os, "fsync", real_fsync)
+    assert (tmp_path / "run" / "snapshots" / "step-000000000001.arrow").is_file()
     assert store.load_snapshot("run", 1)[1]["v"] == 1
-    assert sorted(os.listdir(os.path.dirname(path))) == ["step-000000000001.arrow"]
+
+
+@contextlib.contextmanager
+def files_limited_to(size: int):
+    """The OS refuses to grow any file of this process past ``size`` bytes (EFBIG), as a full disk would."""
+    soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (size, hard))
+    try:
+        yield
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+
+
+@pytest.mark.parametrize("failure", ["the disk fills midway", "fsync fails after the last byte"])
+def test_a_failed_write_keeps_the_old_file_and_leaves_no_debris(tmp_path, monkeypatch, failure):
+    store = LeagueStore(str(tmp_path))
+    weights = {"weights": np.random.default_rng(0).standard_normal(50_000).astype(np.float32)}  # a 200 kB file
+    path = store.save_snapshot("run", 1, weights, {"v": 1})
+    with open(path, "rb") as handle:
+        old = handle.read()
+    if failure == "the disk fills midway":
+        with files_limited_to(len(old) // 2), pytest.raises(OSError) as raised:
+            store.save_snapshot("run", 1, {"weights": -weights["weights"]}, {"v": 2})
+        assert raised.value.errno == errno.EFBIG  # refused with half the new file written
+    else:
+        def disk_full(fd):
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        monkeypatch.setattr(os, "fsync", disk_full)
+        with pytest.raises(OSError, match="No space"):
+            store.save_snapshot("run", 1, {"weights": -weights["weights"]}, {"v": 2})
+        monkeypatch.undo()
+    with open(path, "rb") as handle:
+        assert handle.read() == old
+    assert os.listdir(os.path.dirname(path)) == [os.path.basename(path)]
 
 
 @pytest.fixture(scope="module")
