@@ -4,7 +4,7 @@
 per game). Physics runs game by game; observations, rewards and the end of a game are computed
 for the whole batch with NumPy, so the PettingZoo environment (M = 1) and the batched form used
 by rollout workers (``envs.vector``) run the very same code. The facts come from
-``../shared/docs/sumo-ant-spec.md``; ``envs/sumo_ant_v0.py`` documents them for users.
+``docs/environment.md``; ``envs/sumo_ant_v0.py`` documents them for users.
 """
 
 from __future__ import annotations

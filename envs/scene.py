@@ -2,7 +2,7 @@
 
 One ant model, written for this project after RoboSumo's ``ant.xml``, is attached twice to a
 scene holding the floor, the square mat ("tatami") and its four border markers. Every figure
-below is one of ``../shared/docs/sumo-ant-spec.md``; the tests check the compiled model against
+below is one of ``docs/environment.md``; the tests check the compiled model against
 them.
 """
 

@@ -3,7 +3,7 @@
 A faithful port of RoboSumo's ``RoboSumo-Ant-vs-Ant-v0`` (Al-Shedivat et al., 2018), the
 environment of the policy-consolidation paper's self-play experiments, from mujoco-py to the
 ``mujoco`` bindings. The facts, and the reasons where we differ, are in
-``../shared/docs/sumo-ant-spec.md``.
+``docs/environment.md``.
 
 Usage::
 

@@ -4,7 +4,7 @@
 one Adam per policy. It takes a ``Batch`` of experience and updates; it knows nothing of
 environments, processes or files, so the local trainer and a Ray actor use it unchanged.
 
-The loss minimised on each minibatch (notes: policy-consolidation-notes.md)::
+The loss minimised on each minibatch (docs/policy-consolidation.md)::
 
     loss = policy_loss + kl_penalty + vf_coef * value_loss - ent_coef * entropy
 

@@ -2,7 +2,8 @@
 
 The cascade is N Gaussian policies pi_1 .. pi_N; pi_1 acts, pi_2 .. pi_N are hidden and remember
 it at timescales growing by omega. Tensors hold policy k at index k - 1 on axis 0. With "old" the
-parameters recorded when the batch was collected, the penalty minimised is (notes, L^PPO + L^CASC)
+parameters recorded when the batch was collected, the penalty minimised is L^PPO + L^CASC
+(``docs/policy-consolidation.md``):
 
     E[ sum_{k=1..N} beta * omega^(k-1) * KL(pi_k || pi_k,old) ]
   + E[ omega_12 * KL(pi_1 || pi_2,old) + sum_{k=2..N} ( omega * KL(pi_k || pi_{k-1},old)

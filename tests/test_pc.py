@@ -50,7 +50,7 @@ def tensors():
 
 
 def hand_penalty(beta, omega, omega_12, reverse=True):
-    """L^PPO + L^CASC written out term by term from the notes, for N = 3."""
+    """L^PPO + L^CASC written out term by term from docs/policy-consolidation.md, for N = 3."""
     m, s, om, os_ = MEAN, STD, OLD_MEAN, OLD_STD
     if reverse:
         self_terms = [kl_1d(m[k], s[k], om[k], os_[k]) for k in range(3)]
