@@ -13,10 +13,16 @@ import sys
 import tempfile
 
 import pytest
+import torch
 
 from servers import free_port, wait_for_http
 
 BIN = os.path.dirname(sys.executable)
+
+# Torch on one thread in the test process: the tests' tensors are tiny, and a second thread only
+# adds synchronisation; on the shared 2-core machine one bandit test took 135 s with two threads
+# and 20 s with one. (Processes the tests start keep torch's default, or their --torch-threads.)
+torch.set_num_threads(1)
 
 
 def pytest_collection_modifyitems(config, items):
