@@ -106,6 +106,7 @@ class OffscreenRenderer:
     """(height, width, 3) uint8 frames of ``model`` from a free camera, drawn offscreen."""
 
     def __init__(self, model: mujoco.MjModel, width: int, height: int, max_geom: int = 10_000):
+        self._context = None  # made last: close() and __del__ free only what was made
         if width > model.vis.global_.offwidth or height > model.vis.global_.offheight:
             raise ValueError(f"a {width} x {height} frame is larger than the model's offscreen buffer "
                              f"({model.vis.global_.offwidth} x {model.vis.global_.offheight})")
@@ -116,12 +117,13 @@ class OffscreenRenderer:
         self._scene = mujoco.MjvScene(model, maxgeom=max_geom)
         self._option = mujoco.MjvOption()
         self._perturb = mujoco.MjvPerturb()
-        self._context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150.value)
-        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self._context)
         self._rect = mujoco.MjrRect(0, 0, width, height)
         self._pixels = np.empty((height, width, 3), dtype=np.uint8)
+        self._context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150.value)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self._context)
 
     def render(self, data: mujoco.MjData, camera: mujoco.MjvCamera) -> np.ndarray:
+        """The frame of ``data`` seen from ``camera``."""
         if self._context is None:
             raise RuntimeError("render() after close()")
         self._gl.make_current()
@@ -132,11 +134,15 @@ class OffscreenRenderer:
         return np.flipud(self._pixels).copy()  # OpenGL's rows run bottom to top
 
     def close(self) -> None:
+        """Free MuJoCo's GL resources (with their context current, as OpenGL needs), then the context."""
         if self._context is not None:
             self._gl.make_current()
             self._context.free()
             self._context = None
             self._gl.free()
+
+    def __del__(self) -> None:
+        self.close()
 
 
 def main() -> None:

@@ -13,7 +13,8 @@ import textwrap
 
 import pytest
 
-from envs.render import AUTOMATIC, RenderBackendError, choose_backend
+from envs import scene
+from envs.render import AUTOMATIC, OffscreenRenderer, RenderBackendError, choose_backend
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 GL_LIBRARIES = ("libGL.", "libGLX", "libEGL", "libOSMesa")
@@ -129,3 +130,9 @@ def test_the_backend_is_the_users_else_egl_else_osmesa_else_an_error():
         choose_backend("disable", works_if("egl"))
     with pytest.raises(RenderBackendError, match="not a backend of MuJoCo"):
         choose_backend("vulkan", works_if("egl"))
+
+
+def test_a_frame_larger_than_the_offscreen_buffer_is_refused_before_any_opengl():
+    model = scene.compile_scene()
+    with pytest.raises(ValueError, match="larger than the model's offscreen buffer"):
+        OffscreenRenderer(model, model.vis.global_.offwidth + 1, 10)
