@@ -257,6 +257,7 @@ def test_snapshots_play_under_the_fall_rule_they_trained_with(tmp_path):
     assert table.column("fall_z_offset").to_pylist() == [-0.5]
 
 
+@pytest.mark.multiprocess
 def test_train_command_ends_with_the_final_scores_and_a_replay(tmp_path):
     import os
     import subprocess

@@ -297,6 +297,7 @@ def test_a_second_signal_during_a_save_leaves_no_debris(tmp_path):
     assert (tmp_path / "run" / "state.arrow").read_bytes() == b"old"
 
 
+@pytest.mark.multiprocess
 def test_command_line_trains_and_writes_tensorboard(tmp_path):
     league = tmp_path / "league"
     command = [sys.executable, os.path.join(ROOT, "selfplay", "train.py"), "--local", "--algo", "clip",
