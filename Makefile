@@ -29,10 +29,12 @@ test: $(STAMP) render-deps
 test-fast: $(STAMP) render-deps
 	MUJOCO_GL=$(TEST_GL) $(VPY) -m pytest -q -m "$(FAST)"
 
-# The self-play trainer on its defaults (the paper's PC preset, 10 updates: about 10 minutes here).
-# Extra flags: make train ARGS="--algo clip --run-id clip-try"
+# The main job: PC with the fast recipe (10M steps) on Ray, one rollout worker per core (at most 16),
+# then the final snapshot against still and random and a GIF of it (docs/learning.md).
+# Extra flags: make train ARGS="--algo clip --run-id clip-fast"; continue with ARGS="--run-id pc-seed0 --resume".
+NUM_WORKERS ?= $(shell n=$$(nproc); [ $$n -gt 16 ] && n=16; echo $$n)
 train: $(STAMP)
-	$(VPY) selfplay/train.py --local $(ARGS)
+	$(VPY) selfplay/train.py --settings fast --num-workers $(NUM_WORKERS) --final-eval $(ARGS)
 
 # Debian's OSMesa, for headless rendering on the CPU (MUJOCO_GL=osmesa); needs root.
 system-deps:

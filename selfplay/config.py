@@ -95,6 +95,8 @@ class TrainConfig:
     """Width of both hidden layers of every policy."""
     init_log_std: float = 0.0
     """Initial log standard deviation of every policy's actions (0: std 1, as in the paper's code)."""
+    log_std_floor: float = -20.0
+    """Every policy acts and learns with max(log_std, this floor): exploration that cannot collapse, and PC's KL terms, measured in units of the std, that cannot explode (-20: none)."""
     normalise_rewards: bool = False
     """Divide rewards by the running std of the discounted return before GAE (baselines' VecNormalize; the paper: off)."""
     obs_clip: float = 10.0
@@ -232,6 +234,8 @@ class TrainConfig:
             bad("num_policies", f"must be 1 for {self.algo} (only pc has a cascade)")
         if not math.isfinite(self.init_log_std):
             bad("init_log_std", "must be finite")
+        if not -20.0 <= self.log_std_floor <= self.init_log_std:
+            bad("log_std_floor", f"must be in [-20, --init-log-std ({self.init_log_std})]")
         for name in ("beta", "lr", "adam_eps", "max_grad_norm", "clip_coef", "d_targ", "obs_clip"):
             if not getattr(self, name) > 0 or not math.isfinite(getattr(self, name)):
                 bad(name, "must be a positive number")

@@ -103,7 +103,7 @@ class Learner:
         self.config = config
         self.device = torch.device(device)
         self.cascade = Cascade(config.num_policies, obs_size, action_size, config.hidden,
-                               init_log_std=config.init_log_std).to(self.device)
+                               init_log_std=config.init_log_std, log_std_floor=config.log_std_floor).to(self.device)
         self.normaliser = RunningNormaliser(obs_size, clip=config.obs_clip)
         self.reward_normaliser = (ReturnNormaliser(config.num_envs * config.seats_learnt, config.gamma)
                                   if config.normalise_rewards else None)

@@ -115,6 +115,10 @@ class ReturnNormaliser:
         self.returns = np.array(state["returns"], dtype=np.float64)
 
 
+NO_LOG_STD_FLOOR = -20.0
+"""The floor when none is asked for: a std of 2e-9, below anything training reaches."""
+
+
 def _init_linear(layer: nn.Linear, gain: float) -> nn.Linear:
     nn.init.orthogonal_(layer.weight, gain)
     nn.init.zeros_(layer.bias)
@@ -128,8 +132,10 @@ class GaussianPolicy(nn.Module):
     """
 
     def __init__(self, obs_size: int, action_size: int, hidden: int = 64, with_value: bool = False,
-                 init_log_std: float = 0.0):
+                 init_log_std: float = 0.0, log_std_floor: float = NO_LOG_STD_FLOOR):
         super().__init__()
+        self.log_std_floor = float(log_std_floor)
+        """The log-std acted and learnt with is max(log_std, floor): exploration that cannot vanish."""
         self.layer1 = _init_linear(nn.Linear(obs_size, hidden), math.sqrt(2))
         self.layer2 = _init_linear(nn.Linear(hidden, hidden), math.sqrt(2))
         self.mean_head = _init_linear(nn.Linear(hidden, action_size), 0.01)
@@ -143,7 +149,7 @@ class GaussianPolicy(nn.Module):
         """Mean (B, A), log-std (A,) and, for the visible policy, value (B,)."""
         features = self.trunk(obs)
         value = self.value_head(features).squeeze(-1) if self.value_head is not None else None
-        return self.mean_head(features), self.log_std, value
+        return self.mean_head(features), torch.clamp(self.log_std, min=self.log_std_floor), value
 
     def policy_parameters(self):
         """The parameters that define the action distribution (not the value head)."""
@@ -157,19 +163,21 @@ class Cascade(nn.Module):
     """
 
     def __init__(self, num_policies: int, obs_size: int, action_size: int, hidden: int = 64,
-                 init_log_std: float = 0.0):
+                 init_log_std: float = 0.0, log_std_floor: float = NO_LOG_STD_FLOOR):
         super().__init__()
         if num_policies < 1:
             raise ValueError(f"a cascade needs at least one policy, got {num_policies}")
-        visible = GaussianPolicy(obs_size, action_size, hidden, with_value=True, init_log_std=init_log_std)
+        visible = GaussianPolicy(obs_size, action_size, hidden, with_value=True, init_log_std=init_log_std,
+                                 log_std_floor=log_std_floor)
         hidden_policies = []
         for _ in range(num_policies - 1):
-            policy = GaussianPolicy(obs_size, action_size, hidden, with_value=False)
+            policy = GaussianPolicy(obs_size, action_size, hidden, with_value=False, log_std_floor=log_std_floor)
             for mine, theirs in zip(policy.policy_parameters(), visible.policy_parameters()):
                 mine.data.copy_(theirs.data)
             hidden_policies.append(policy)
         self.policies = nn.ModuleList([visible] + hidden_policies)
         self.obs_size, self.action_size, self.hidden = obs_size, action_size, hidden
+        self.log_std_floor = float(log_std_floor)
 
     @property
     def num_policies(self) -> int:
@@ -195,7 +203,7 @@ class Cascade(nn.Module):
         wm = torch.stack([q.mean_head.weight for q in p]).transpose(1, 2)  # (N, H, A)
         bm = torch.stack([q.mean_head.bias for q in p]).unsqueeze(1)
         mean = torch.baddbmm(bm, h2, wm)
-        log_std = torch.stack([q.log_std for q in p]).unsqueeze(1)
+        log_std = torch.clamp(torch.stack([q.log_std for q in p]), min=self.log_std_floor).unsqueeze(1)
         value = p[0].value_head(h2[0]).squeeze(-1)
         return mean, log_std, value
 

@@ -7,12 +7,14 @@ name and configuration, and the step count.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 
-from selfplay.features import policy_input
+from selfplay.features import FEATURE_SIZES, policy_input
 from selfplay.config import MAX_HIDDEN, MAX_POLICIES
-from selfplay.networks import Cascade, RunningNormaliser
+from selfplay.networks import NO_LOG_STD_FLOOR, Cascade, RunningNormaliser
 
 
 def model_arrays(cascade: Cascade, normaliser: RunningNormaliser) -> dict[str, np.ndarray]:
@@ -23,10 +25,11 @@ def model_arrays(cascade: Cascade, normaliser: RunningNormaliser) -> dict[str, n
 
 
 def model_metadata(cascade: Cascade, features: str = "raw") -> dict:
-    """What rebuilds the model: the cascade's shape, and the features its input is made of
-    (``obs_size`` is the size of that input)."""
+    """What rebuilds the model: the cascade's shape, its log-std floor, and the features its input is
+    made of (``obs_size`` is the size of that input)."""
     return {"num_policies": cascade.num_policies, "obs_size": cascade.obs_size,
-            "action_size": cascade.action_size, "hidden": cascade.hidden, "features": features}
+            "action_size": cascade.action_size, "hidden": cascade.hidden, "features": features,
+            "log_std_floor": cascade.log_std_floor}
 
 
 def load_model_into(cascade: Cascade, normaliser: RunningNormaliser, arrays: dict[str, np.ndarray]) -> None:
@@ -52,6 +55,13 @@ def check_model(arrays: dict[str, np.ndarray], metadata: dict) -> None:
         value = metadata.get(name)
         if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= limit:
             raise ValueError(f"{name} must be an integer in [1, {limit}], got {str(value)[:40]!r}")
+    features = metadata.get("features", "raw")
+    if features not in FEATURE_SIZES or metadata["obs_size"] != FEATURE_SIZES[features]:
+        raise ValueError(f"features {str(features)[:40]!r} with an input of {metadata['obs_size']} numbers: "
+                         f"known features and their sizes are {FEATURE_SIZES}")
+    floor = metadata.get("log_std_floor", NO_LOG_STD_FLOOR)
+    if isinstance(floor, bool) or not isinstance(floor, (int, float)) or not math.isfinite(floor):
+        raise ValueError(f"log_std_floor must be a finite number, got {str(floor)[:40]!r}")
     shapes = {f"cascade/{name}": tuple(t.shape) for name, t in _empty_cascade(metadata).state_dict().items()}
     shapes.update({f"normaliser/{name}": (metadata["obs_size"],) for name in ("mean", "var")})
     shapes.update({f"normaliser/{name}": () for name in ("count", "clip", "eps")})
@@ -71,7 +81,8 @@ def check_model(arrays: dict[str, np.ndarray], metadata: dict) -> None:
 def _empty_cascade(metadata: dict) -> Cascade:
     """The declared cascade on torch's meta device: shapes only, nothing allocated or initialised."""
     with torch.device("meta"):
-        return Cascade(metadata["num_policies"], metadata["obs_size"], metadata["action_size"], metadata["hidden"])
+        return Cascade(metadata["num_policies"], metadata["obs_size"], metadata["action_size"], metadata["hidden"],
+                       log_std_floor=metadata.get("log_std_floor", NO_LOG_STD_FLOOR))
 
 
 def load_model(arrays: dict[str, np.ndarray], metadata: dict) -> tuple[Cascade, RunningNormaliser]:

@@ -373,7 +373,8 @@ class RolloutWorker:
 
     def new_model(self) -> ActingModel:
         c = self.config
-        return ActingModel(Cascade(c.num_policies, input_size(c.features), ACTION_SIZE, c.hidden),
+        return ActingModel(Cascade(c.num_policies, input_size(c.features), ACTION_SIZE, c.hidden,
+                                   log_std_floor=c.log_std_floor),
                            RunningNormaliser(input_size(c.features), clip=c.obs_clip))
 
     def set_weights(self, weights: dict[str, np.ndarray]) -> None:

@@ -355,6 +355,7 @@ def test_bad_entries_are_skipped_and_reported_not_fatal(tmp_path):
     assert ratings.main(["--league", store.uri]) == 0
 
 
+@pytest.mark.multiprocess
 def test_a_damaged_snapshot_is_refused_by_name_and_the_service_lives_on(index):
     path = index.store.snapshot_path("pc-a", 300)
     data = bytearray(open(path, "rb").read())
@@ -373,6 +374,7 @@ def test_a_damaged_snapshot_is_refused_by_name_and_the_service_lives_on(index):
     assert done.returncode == 2 and "step-000000000300.arrow" in done.stderr, done.stderr
 
 
+@pytest.mark.multiprocess
 def test_a_port_in_use_is_refused_before_any_work(index):
     import socket
 

@@ -236,6 +236,7 @@ def policy_snapshot(store, run="victim", step=100, **metadata):
                                                                   config=config.to_dict(), **metadata))
 
 
+@pytest.mark.multiprocess
 def test_every_flipped_byte_is_refused_and_nothing_crashes(tmp_path):
     """Each byte of the first and last 2 KB (and a sample between) flipped, in subprocesses: all refused."""
     path = policy_snapshot(LeagueStore(str(tmp_path)))
@@ -355,6 +356,7 @@ def test_a_run_has_one_writer_at_a_time(tmp_path):
     assert not owner.exists()
 
 
+@pytest.mark.multiprocess
 def test_the_lease_of_a_dead_process_lapses_at_once_and_debris_is_cleared(tmp_path):
     store = LeagueStore(str(tmp_path))
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
@@ -368,6 +370,7 @@ def test_the_lease_of_a_dead_process_lapses_at_once_and_debris_is_cleared(tmp_pa
     lease.release()
 
 
+@pytest.mark.multiprocess
 def test_the_run_lease_on_s3(s3_server):
     first = LeagueStore("s3://league-bucket/leases", s3_endpoint=s3_server)
     lease = first.lease_run("pc-seed0")

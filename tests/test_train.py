@@ -215,6 +215,7 @@ def test_a_non_finite_loss_stops_training_and_keeps_the_last_good_snapshot(tmp_p
     assert store.load_training_state(trainer.config.run_id)[1]["step"] == 512
 
 
+@pytest.mark.multiprocess
 def test_non_finite_rewards_stop_the_command_with_nothing_saved(tmp_path):
     league = tmp_path / "league"
     command = [sys.executable, os.path.join(ROOT, "selfplay", "train.py"), "--local", "--algo", "clip",
@@ -234,6 +235,7 @@ def test_a_bad_league_is_refused_before_anything_starts(tmp_path, capsys):
     assert "is a file, not a folder" in capsys.readouterr().err
 
 
+@pytest.mark.multiprocess
 def test_a_second_trainer_of_a_run_is_refused_and_a_stopped_run_exits_non_zero(tmp_path):
     """Two processes with the same --run-id: the second is refused while the first trains; SIGTERM exits 143.
 
@@ -288,6 +290,7 @@ print("the write went on")
 """
 
 
+@pytest.mark.multiprocess
 def test_a_second_signal_during_a_save_leaves_no_debris(tmp_path):
     done = subprocess.run([sys.executable, "-c", SECOND_SIGNAL, str(tmp_path)], capture_output=True, text=True,
                           timeout=120, cwd=ROOT)
