@@ -139,7 +139,12 @@ def test_compose_commands_run_a_cluster_that_trains_and_plays(tmp_path):
         done = run_ray_job(job, dict(base, **head_env), timeout=600)
         assert done.returncode == 0, done.stdout + done.stderr
         assert http_json(f"{api}/api/runs/compose-run/snapshots") == [128, 256, 384]
-        # A tournament through the service's API, played on the cluster.
+        # A tournament through the service's API, played on the cluster, once the automatic ones are done
+        # (two at once is the service's limit).
+        deadline = time.monotonic() + 300
+        while any(j["state"] == "running" for j in http_json(f"{api}/api/tournaments")["jobs"]):
+            assert time.monotonic() < deadline
+            time.sleep(0.5)
         job_id = http_json(f"{api}/api/tournaments", {"kind": "vs_history", "run": "compose-run", "games": 2,
                                                       "max_steps": 30}, token=variables["LEAGUE_TOKEN"])["job"]
         deadline = time.monotonic() + 300
