@@ -15,7 +15,7 @@ import tempfile
 import pytest
 import torch
 
-from servers import free_port, wait_for_http
+from servers import free_port, node_ports, wait_for_http
 
 BIN = os.path.dirname(sys.executable)
 
@@ -44,7 +44,7 @@ def head():
     process = subprocess.Popen(
         [os.path.join(BIN, "ray"), "start", "--head", "--block", "--node-ip-address", "127.0.0.1",
          "--port", str(port), "--dashboard-host", "127.0.0.1", "--dashboard-port", str(dashboard),
-         "--num-cpus", "4", "--temp-dir", temp_dir, "--disable-usage-stats"],
+         "--num-cpus", "4", "--temp-dir", temp_dir, "--disable-usage-stats", *node_ports()],
         env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         wait_for_http(f"http://127.0.0.1:{dashboard}/api/version", process, 120, "the Ray head")

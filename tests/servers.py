@@ -13,6 +13,16 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def node_ports() -> list[str]:
+    """``ray start`` flags that give a node free ports where Ray's default is fixed.
+
+    The dashboard agent listens on 52365 by default: with several Ray nodes on one machine (a test's
+    head and worker, another user's cluster) only the first gets it, and jobs submitted to a node
+    whose agent lost fail with "No available agent to submit job".
+    """
+    return ["--dashboard-agent-listen-port", str(free_port())]
+
+
 def wait_for_http(url: str, process: subprocess.Popen, timeout: float, what: str) -> None:
     """Return once ``url`` answers (any HTTP status); fail if ``process`` exits or time runs out."""
     deadline = time.monotonic() + timeout

@@ -24,7 +24,7 @@ import pytest
 import yaml
 
 from league.store import LeagueStore
-from servers import free_port, run_ray_job, wait_for_http
+from servers import free_port, node_ports, run_ray_job, wait_for_http
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BIN = os.path.dirname(sys.executable)
@@ -106,12 +106,12 @@ def test_compose_commands_run_a_cluster_that_trains_and_plays(tmp_path):
                      {})
         wait_for_http(f"http://127.0.0.1:{variables['MINIO_PORT']}/", moto, 60, "moto (MinIO's place)")
         head_env = environment(compose["ray-head"], variables)
-        head_argv = command(compose["ray-head"], variables) + ["--temp-dir", temp_dir]
+        head_argv = command(compose["ray-head"], variables) + ["--temp-dir", temp_dir, *node_ports()]
         head = start("ray-head", head_argv, head_env)
         dashboard = f"http://127.0.0.1:{variables['RAY_DASHBOARD_PORT']}"
         wait_for_http(f"{dashboard}/api/version", head, 120, "the Ray head")
-        # Two nodes on one machine need their own temp dirs (containers have theirs).
-        start("ray-worker", command(compose["ray-worker"], variables) + ["--temp-dir", worker_temp_dir],
+        # Two nodes on one machine need their own temp dirs and agent ports (containers have theirs).
+        start("ray-worker", command(compose["ray-worker"], variables) + ["--temp-dir", worker_temp_dir, *node_ports()],
               environment(compose["ray-worker"], variables))
         league_env = environment(compose["league"], variables)
         league = start("league", command(compose["league"], variables), league_env)
