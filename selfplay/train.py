@@ -22,7 +22,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from selfplay.config import TrainConfig, parse_args
+from selfplay.config import OPPONENT_KINDS, TrainConfig, parse_args
 
 
 def format_levels(values) -> str:
@@ -44,10 +44,11 @@ def progress_line(report, config: TrainConfig) -> str:
     )
     if config.num_policies > 1:
         line += f"  to_deeper {format_levels(m['kl_to_deeper'])}  to_shallower {format_levels(m['kl_to_shallower'])}"
-    kinds = [k for k in ("latest", "history", "still", "random") if f"vs_{k}_games" in g]
-    if kinds != ["latest"] and kinds:
-        line = line.replace("\n", "\n  opponents: " + "  ".join(
-            f"{k} {g[f'vs_{k}_score']:.2f} (draw {g[f'vs_{k}_draw_rate']:.2f}, {g[f'vs_{k}_games']})" for k in kinds) + "\n", 1)
+    kinds = [k for k in OPPONENT_KINDS if f"vs_{k}_games" in g]
+    if kinds and kinds != ["latest"]:  # after the first line: seat 0's score against each kind met
+        first, rest = line.split("\n", 1)
+        line = first + "\n  opponents: " + "  ".join(
+            f"{k} {g[f'vs_{k}_score']:.2f} (draw {g[f'vs_{k}_draw_rate']:.2f}, {g[f'vs_{k}_games']})" for k in kinds) + "\n" + rest
     terms = {k[len("shaping_"):]: v for k, v in g.items() if k.startswith("shaping_") and k != "shaping_return"}
     if terms and config.shaping == "dense":
         line += "\n  shaping per step: " + "  ".join(f"{k} {v:.3g}" for k, v in terms.items())

@@ -5,6 +5,9 @@ the paper's, and a run with the options resumes exactly.
 """
 
 import math
+import os
+import subprocess
+import sys
 
 import mujoco
 import numpy as np
@@ -259,10 +262,6 @@ def test_snapshots_play_under_the_fall_rule_they_trained_with(tmp_path):
 
 @pytest.mark.multiprocess
 def test_train_command_ends_with_the_final_scores_and_a_replay(tmp_path):
-    import os
-    import subprocess
-    import sys
-
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     command = [sys.executable, os.path.join(root, "selfplay", "train.py"), "--local", "--settings", "fast",
                "--num-envs", "2", "--horizon", "64", "--minibatches", "2", "--epochs", "1", "--total-steps", "128",
