@@ -29,7 +29,7 @@ import torch
 
 from envs.vector import SumoAntVectorEnv
 from selfplay.config import TrainConfig, preset
-from selfplay.distributed import RayLearner, RaySampler
+from selfplay.distributed import RayLearner, RaySampler, ray_backend
 from selfplay.learner import Learner
 from selfplay.rollout import RolloutWorker
 from selfplay.trainer import Trainer
@@ -48,7 +48,7 @@ def bare_rate(num_games: int, steps: int) -> float:
 def one_worker_rate(config: TrainConfig, num_games: int) -> float:
     torch.set_num_threads(1)
     worker = RolloutWorker(config, 0, 0, num_games)
-    weights = Learner(config, 120, 8).weights()
+    weights = Learner(config).weights()
     worker.collect(weights, 0)  # warm-up
     begin = time.perf_counter()
     worker.collect(weights, 0)
@@ -58,21 +58,21 @@ def one_worker_rate(config: TrainConfig, num_games: int) -> float:
 def ray_workers_rate(config: TrainConfig, rounds: int) -> float:
     sampler, learner = RaySampler(config), RayLearner(config)
     try:
-        sampler.gather(sampler.submit(learner, 0))  # warm-up: actors started, weights shipped
+        sampler.gather(sampler.submit(learner.weights(), 0))  # warm-up: actors started, weights shipped
         times = []
         for _ in range(rounds):
             begin = time.perf_counter()
-            sampler.gather(sampler.submit(learner, 0))
+            sampler.gather(sampler.submit(learner.weights(), 0))
             times.append(time.perf_counter() - begin)
     finally:
         sampler.close()
-        ray.kill(learner.actor)
+        learner.close()
     return config.batch_steps / statistics.median(times)
 
 
 def training_loop(config: TrainConfig) -> list:
     with tempfile.TemporaryDirectory() as league:
-        trainer = Trainer(TrainConfig(**dict(config.to_dict(), league=league)), backend="ray")
+        trainer = Trainer(TrainConfig(**dict(config.to_dict(), league=league)), backend=ray_backend)
         reports = []
         try:
             trainer.run(on_update=lambda report, path: reports.append((report, time.perf_counter())))

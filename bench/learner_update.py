@@ -24,8 +24,9 @@ import torch
 from envs.game import ACTION_SIZE, OBS_SIZE
 from envs.vector import SumoAntVectorEnv
 from selfplay.config import TrainConfig, preset
-from selfplay.learner import Batch, Learner
-from selfplay.rollout import ActingModel, RolloutCollector
+from selfplay.batch import Batch
+from selfplay.learner import Learner
+from selfplay.rollout import RolloutCollector
 
 
 def synthetic_batch(learner: Learner, samples: int, streams: int, rng: np.random.Generator) -> tuple[Batch, float]:
@@ -33,7 +34,7 @@ def synthetic_batch(learner: Learner, samples: int, streams: int, rng: np.random
     steps = samples // streams
     obs = rng.normal(size=(steps, streams, OBS_SIZE)).astype(np.float32)
     begin = time.perf_counter()
-    old_mean, old_log_std = ActingModel(learner.cascade, learner.normaliser).all_distributions(obs.reshape(-1, OBS_SIZE))
+    old_mean, old_log_std = learner.policy.distributions(obs.reshape(-1, OBS_SIZE))
     seconds = time.perf_counter() - begin
     batch = Batch(
         obs=obs, actions=rng.normal(size=(steps, streams, ACTION_SIZE)).astype(np.float32),
@@ -50,7 +51,7 @@ def synthetic_batch(learner: Learner, samples: int, streams: int, rng: np.random
 def time_update(algo: str, samples: int) -> float:
     config = TrainConfig(**preset(algo))
     torch.manual_seed(0)
-    learner = Learner(config, OBS_SIZE, ACTION_SIZE)
+    learner = Learner(config)
     batch, old_seconds = synthetic_batch(learner, samples, 16, np.random.default_rng(0))
     begin = time.perf_counter()
     learner.update(batch)
@@ -69,12 +70,12 @@ def bare_batched_rate(steps: int) -> float:
 
 def trainer_sampling_rate(steps: int) -> float:
     config = TrainConfig(**preset("pc"))
-    learner = Learner(config, OBS_SIZE, ACTION_SIZE)
+    learner = Learner(config)
     collector = RolloutCollector(SumoAntVectorEnv(16, max_cycles=500), horizon=steps, learn_from="seat0",
                                  total_steps=config.total_steps, shaping_fraction=0.15)
     collector.reset(seed=0)
     begin = time.perf_counter()
-    collector.collect(ActingModel(learner.cascade, learner.normaliser), 0, torch.Generator().manual_seed(0))
+    collector.collect(learner.policy, 0, torch.Generator().manual_seed(0))
     return steps * 16 / (time.perf_counter() - begin)
 
 

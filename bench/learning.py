@@ -38,6 +38,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from league.store import LeagueStore  # noqa: E402
 from league.tournament import plan_cross, plan_vs_history, plan_vs_reference, play_tournament, run_tournament  # noqa: E402
 from selfplay.config import ALGORITHMS, OPPONENT_KINDS, SETTINGS, TrainConfig, preset  # noqa: E402
+from selfplay.backend import local_backend  # noqa: E402
+from selfplay.distributed import ray_backend  # noqa: E402
 from selfplay.trainer import Trainer  # noqa: E402
 
 
@@ -95,7 +97,7 @@ def train(algo: str, args, store: LeagueStore, overrides: dict, variant: str = "
 
     from selfplay.trainer import report_scalars
 
-    trainer = Trainer(config, backend="local" if args.local else "ray")
+    trainer = Trainer(config, backend=local_backend if args.local else ray_backend)
     writer = SummaryWriter(config.logdir)
     points = []
     begin = time.perf_counter()

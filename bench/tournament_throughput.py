@@ -43,7 +43,7 @@ def make_history(store: LeagueStore, snapshots: int) -> None:
     store.write_run_config("bench", config.to_dict())
     for i in range(snapshots):
         torch.manual_seed(i)
-        learner = Learner(config, 120, 8)
+        learner = Learner(config)
         store.save_snapshot("bench", (i + 1) * 1000, learner.weights(),
                             dict(learner.model_metadata(), algo="pc", config=config.to_dict(), step=(i + 1) * 1000))
 

@@ -3,11 +3,12 @@
 A match plays ``games`` games at once (one ``envs.game.SumoAntGames`` batch, one forward pass for
 all games of a side), the player in seat 0 of the even games and seat 1 of the odd ones, each game
 ending at a win, a loss or the draw at ``max_steps`` (the paper's tests: 5000). The player scores
-1 for a win, 0.5 for a draw, 0 for a loss. Game g starts from ``game_seed(seed, g)``, so every
+1 for a win, 0.5 for a draw, 0 for a loss. Game g starts from ``match_game_seed(seed, g)``, so every
 match of a tournament starts from the same positions, and a match is reproducible wherever it
 runs (in this process or as a Ray task).
 
-A player is a snapshot (``PlayerSpec(run, step, policy_index)``) or a reference opponent:
+A player is a snapshot (``PlayerSpec(run, step, policy_index)``, played as a
+``selfplay.policy.Policy``) or a reference opponent:
 ``random`` (uniform actions in [-1, 1], seeded) or ``still`` (zero actions: it never walks off the
 mat by itself, so it has to be pushed).
 """
@@ -21,6 +22,7 @@ import torch
 
 from envs.game import ACTION_SIZE, OPPONENT_XY, OWN_XY, GameConfig, Outcome, SumoAntGames
 from league.store import LeagueStore
+from selfplay.policy import load_policy
 
 REFERENCE_PLAYERS = ("random", "still")
 
@@ -49,20 +51,6 @@ class PlayerSpec:
         return f"{self.run}@{self.step}{hidden}"
 
 
-class SnapshotPlayer:
-    """A stored policy: the mean action, or a sample when ``stochastic``."""
-
-    def __init__(self, policy, policy_index: int = 0, stochastic: bool = False):
-        if not 0 <= policy_index < policy.cascade.num_policies:
-            raise ValueError(f"--policy-index {policy_index} is out of range: the snapshot's cascade has "
-                             f"{policy.cascade.num_policies} policies (0 is the visible one)")
-        self.policy, self.policy_index, self.stochastic = policy, policy_index, stochastic
-
-    def act(self, obs: np.ndarray, generator: torch.Generator) -> np.ndarray:
-        return self.policy.act(obs, deterministic=not self.stochastic, policy_index=self.policy_index,
-                               generator=generator)
-
-
 class RandomPlayer:
     """Uniform random actions in [-1, 1], from the match's generator."""
 
@@ -84,10 +72,11 @@ def load_player(store: LeagueStore | None, spec: PlayerSpec, stochastic: bool = 
         return StillPlayer()
     if store is None:
         raise ValueError(f"player {spec.label} is a snapshot: a store is needed to load it")
-    return SnapshotPlayer(store.load_policy(spec.run, spec.step), spec.policy_index, stochastic)
+    return load_policy(store, spec.run, spec.step).playing(spec.policy_index, stochastic)
 
 
-def game_seed(seed: int, game: int) -> np.random.SeedSequence:
+def match_game_seed(seed: int, game: int) -> np.random.SeedSequence:
+    """Where game ``game`` of a match seeded with ``seed`` starts (the same in every match of a tournament)."""
     return np.random.SeedSequence([seed, game])
 
 
@@ -132,7 +121,7 @@ def play_match(player, opponent, *, games: int = 30, max_steps: int = 5000, seed
     if max_steps < 1:
         raise ValueError(f"--max-steps must be >= 1, got {max_steps}")
     core = SumoAntGames(games, GameConfig(max_cycles=max_steps, fall_z_offset=fall_z_offset))
-    obs = np.stack([core.reset_game(g, np.random.default_rng(game_seed(seed, g))) for g in range(games)])
+    obs = np.stack([core.reset_game(g, np.random.default_rng(match_game_seed(seed, g))) for g in range(games)])
     player_seat = np.arange(games) % 2
     active = np.ones(games, dtype=bool)
     generator = torch.Generator().manual_seed(seed)

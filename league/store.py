@@ -56,6 +56,46 @@ class CheckpointError(Exception):
     """A stored file that is missing, truncated, altered or not one of ours."""
 
 
+# --- nested state and the names of its arrays ----------------------------------------------------
+PATH_SEPARATOR = "/"
+"""Joins the keys of a nested state into the name of one stored array: ``optim/0/3/exp_avg``."""
+
+
+def flatten_state(state: dict, prefix: str = "") -> dict[str, np.ndarray]:
+    """A nested state (dicts of dicts of arrays, string keys) as one array per path, e.g. ``{"a/b": x}``.
+
+    The stored files name their arrays this way, so that a file stays readable with pyarrow alone;
+    components of the trainer only ever see the nested form.
+    """
+    flat = {}
+    for key, value in state.items():
+        if not isinstance(key, str) or not key or PATH_SEPARATOR in key:
+            raise ValueError(f"state key {key!r} (under {prefix or 'the top'!r}) must be a non-empty string "
+                             f"without {PATH_SEPARATOR!r}")
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            flat.update(flatten_state(value, name + PATH_SEPARATOR))
+        else:
+            flat[name] = value
+    return flat
+
+
+def unflatten_state(arrays: dict[str, np.ndarray], where: str = "file") -> dict:
+    """The nested state back from ``flatten_state``'s names; ``CheckpointError`` when two names collide."""
+    state: dict = {}
+    for name, value in arrays.items():
+        *folders, leaf = name.split(PATH_SEPARATOR)
+        node = state
+        for folder in folders:
+            node = node.setdefault(folder, {})
+            if not isinstance(node, dict):
+                raise CheckpointError(f"{where}: array {short(name)} lies under another array's name")
+        if leaf in node or not leaf:
+            raise CheckpointError(f"{where}: array name {short(name)} is empty or collides with another")
+        node[leaf] = value
+    return state
+
+
 # --- the file format -------------------------------------------------------------------------
 FORMATS_READ = ("sumo-pc-arrays/1", FORMAT)
 """Formats this code reads: /1 files (before the whole-file digest) are checked by their content checksum alone."""
@@ -599,6 +639,35 @@ class LeagueStore:
             raise CheckpointError(f"{path}: not a JSON object")
         return config
 
+    def open_run(self, run_id: str, config: dict, *, resume: bool, may_change) -> tuple[RunLease, bool]:
+        """Check that the run may start (new) or continue (``resume``), then take its lease.
+
+        A new run must not exist; a resumed one must exist, with the stored configuration equal to
+        ``config`` but for the fields in ``may_change``, and a training state if it has snapshots.
+        Returns the lease and whether a training state is there to continue from.
+        """
+        saved_state = self.exists(self.training_state_path(run_id))
+        if resume:
+            if not self.has_run(run_id):
+                raise FileNotFoundError(f"--resume: run {run_id!r} is not in the league {self.uri!r}")
+            stored = self.read_run_config(run_id)
+            changed = [k for k in config if k not in may_change and k in stored and stored[k] != config[k]]
+            if changed:
+                detail = ", ".join(f"{k}: stored {stored.get(k)!r}, asked {config[k]!r}" for k in changed)
+                raise ValueError(f"--resume: the run {run_id!r} was made with other settings ({detail})")
+            if not saved_state and self.snapshots(run_id):
+                raise CheckpointError(f"--resume: run {run_id!r} has snapshots but no training state "
+                                      f"({self.training_state_path(run_id)} is missing): remove the folder "
+                                      f"{self.run_path(run_id)} to start it again, or choose another --run-id")
+        elif self.has_run(run_id):
+            saved_nothing = "" if saved_state or self.snapshots(run_id) else (
+                " (it stopped before its first save: --resume starts it from the beginning)")
+            raise FileExistsError(
+                f"run {run_id!r} already exists in the league {self.uri!r}{saved_nothing}: "
+                "pass --resume to continue it, or choose another --run-id"
+            )
+        return self.lease_run(run_id), saved_state
+
     def lease_run(self, run_id: str, seconds: float = LEASE_SECONDS) -> RunLease:
         """Take the run's lease (``RunBusyError`` if another trainer holds it), and clear a killed writer's debris."""
         lease = RunLease(self, run_id, seconds).acquire()
@@ -606,10 +675,11 @@ class LeagueStore:
         return lease
 
     # --- snapshots
-    def save_snapshot(self, run_id: str, step: int, arrays: dict[str, np.ndarray], metadata: dict) -> str:
+    def save_snapshot(self, run_id: str, step: int, state: dict, metadata: dict) -> str:
+        """Write a nested state (``flatten_state``) and its JSON metadata as the run's snapshot at ``step``."""
         path = self.snapshot_path(run_id, step)
         metadata = dict(metadata, run_id=run_id, step=int(step))
-        self.write_bytes(path, encode_arrays(arrays, metadata, kind="snapshot"))
+        self.write_bytes(path, encode_arrays(flatten_state(state), metadata, kind="snapshot"))
         return path
 
     def snapshots(self, run_id: str) -> list[SnapshotInfo]:
@@ -632,8 +702,8 @@ class LeagueStore:
             raise CheckpointError(f"run {run_id!r} has no snapshots in {self.uri!r}")
         return available[-1].step
 
-    def load_snapshot(self, run_id: str, step: int | None = None) -> tuple[dict[str, np.ndarray], dict]:
-        """Arrays and metadata of the snapshot at ``step`` (default: the latest).
+    def load_snapshot(self, run_id: str, step: int | None = None) -> tuple[dict, dict]:
+        """Nested state and metadata of the snapshot at ``step`` (default: the latest).
 
         Its metadata must name this run and step: a snapshot copied into another run's folder, or
         renamed, is refused rather than played under a name that is not its own.
@@ -645,30 +715,21 @@ class LeagueStore:
             raise CheckpointError(f"{path}: holds run {short(metadata.get('run_id'))} at step "
                                   f"{short(metadata.get('step'))}, not run {run_id!r} at step {step} "
                                   "(copied or renamed from elsewhere?)")
-        return arrays, metadata
-
-    def load_policy(self, run_id: str, step: int | None = None):
-        """A snapshot as a ``selfplay.policy.SnapshotPolicy`` that acts (``CheckpointError`` if it cannot be built)."""
-        from selfplay.policy import SnapshotPolicy
-
-        step = self._snapshot_step(run_id, step)
-        arrays, metadata = self.load_snapshot(run_id, step)
-        try:
-            return SnapshotPolicy.from_arrays(arrays, metadata)
-        except (ValueError, KeyError, TypeError, RuntimeError) as error:
-            raise CheckpointError(f"{self.snapshot_path(run_id, step)}: not a policy this code can build: "
-                                  f"{error}") from None
+        return unflatten_state(arrays, path), metadata
 
     # --- training state
-    def save_training_state(self, run_id: str, arrays: dict[str, np.ndarray], metadata: dict) -> str:
+    def save_training_state(self, run_id: str, state: dict, metadata: dict) -> str:
+        """Write a nested state (``flatten_state``) and its JSON metadata as the run's training state."""
         path = self.training_state_path(run_id)
-        self.write_bytes(path, encode_arrays(arrays, dict(metadata, run_id=run_id), kind="training_state"))
+        self.write_bytes(path, encode_arrays(flatten_state(state), dict(metadata, run_id=run_id),
+                                             kind="training_state"))
         return path
 
-    def load_training_state(self, run_id: str) -> tuple[dict[str, np.ndarray], dict]:
+    def load_training_state(self, run_id: str) -> tuple[dict, dict]:
+        """Nested state and metadata of the run's training state."""
         path = self.training_state_path(run_id)
         arrays, metadata = decode_arrays(self.read_bytes(path), where=path, kind="training_state")
         if metadata.get("run_id", run_id) != run_id:
             raise CheckpointError(f"{path}: holds the training state of run {short(metadata.get('run_id'))}, "
                                   f"not of {run_id!r} (copied from elsewhere?)")
-        return arrays, metadata
+        return unflatten_state(arrays, path), metadata

@@ -6,10 +6,11 @@
   A worker that dies (killed process, lost node) is restarted by Ray (``max_restarts=-1``) and
   its fragment is collected again, with fresh games, so no sample is missing or duplicated; the
   log says so.
-- ``RayLearner`` runs ``selfplay.learner.Learner`` in an actor, on a GPU when ``learner_gpus`` > 0;
-  it receives the fragments' object references and concatenates them itself.
+- ``RayLearner`` runs ``selfplay.learner.Learner`` in an actor (``LearnerActor``), on a GPU when
+  ``learner_gpus`` > 0; it receives the fragments' object references and concatenates them itself.
 
-``selfplay.trainer.Trainer`` drives both exactly as it drives the local sampler and learner.
+``ray_backend`` builds both; ``selfplay.trainer.Trainer`` drives them through the interfaces of
+``selfplay.backend`` exactly as it drives the local sampler and learner.
 """
 
 from __future__ import annotations
@@ -22,12 +23,11 @@ import ray
 import torch
 from ray.exceptions import ActorUnavailableError, RayActorError
 
-from envs.game import ACTION_SIZE
+from selfplay.backend import Backend, WorkerState
+from selfplay.batch import Batch, concatenate
 from selfplay.config import TrainConfig
-from selfplay.features import input_size
-from selfplay.learner import Batch, Learner
-from selfplay.rollout import EpisodeStats, RolloutWorker, concatenate, game_seed
-from selfplay.trainer import split_games
+from selfplay.learner import Learner
+from selfplay.rollout import EpisodeStats, RolloutWorker, restart_game_seed, split_games
 
 
 def set_torch_threads(config: TrainConfig, default: int) -> None:
@@ -47,7 +47,7 @@ class RolloutWorkerActor(RolloutWorker):
 
     def restart_games(self, generation: int, first_game: int) -> None:
         """New games after a restart, seeded apart from the ones the dead process played."""
-        seeds = [game_seed(self.config.seed * 1_000 + generation, first_game + m) for m in range(self.env.num_games)]
+        seeds = [restart_game_seed(self.config.seed, generation, first_game + m) for m in range(self.env.num_games)]
         self.collector.reset(seed=seeds)
 
 
@@ -69,9 +69,9 @@ class RaySampler:
         self.notes: list[str] = []
         """What happened since the trainer last read them (worker restarts)."""
 
-    def submit(self, learner: "RayLearner", start_step: int) -> dict:
-        """Start every worker's fragment with the learner's current weights; returns the pending collection."""
-        weights_ref = learner.weights_ref()
+    def submit(self, weights: dict, start_step: int) -> dict:
+        """Start every worker's fragment with ``weights`` (sent once, as one object); returns the pending collection."""
+        weights_ref = ray.put(weights)
         refs = [w.collect.options(num_returns=2).remote(weights_ref, start_step) for w in self.workers]
         return {"weights": weights_ref, "start_step": start_step, "refs": refs}
 
@@ -93,7 +93,7 @@ class RaySampler:
             batch_refs.append(batch_ref)
         return batch_refs, stats
 
-    def add_opponent(self, weights: dict[str, np.ndarray]) -> None:
+    def add_opponent(self, weights: dict) -> None:
         """Every worker's pool of history opponents gains this snapshot (before its next collection)."""
         ref = ray.put(weights)
         self.opponent_refs.append(ref)
@@ -115,15 +115,15 @@ class RaySampler:
                 time.sleep(0.5)
         return worker.collect.options(num_returns=2).remote(pending["weights"], pending["start_step"])
 
-    def get_state(self) -> list[tuple[dict, dict]]:
-        return ray.get([w.get_state.remote() for w in self.workers])
+    def state_dict(self) -> list[WorkerState]:
+        return ray.get([w.state_dict.remote() for w in self.workers])
 
-    def set_state(self, states: list[tuple[dict, dict]]) -> None:
+    def load_state_dict(self, states: list[WorkerState]) -> None:
         if len(states) != len(self.workers):
             self.notes.append(f"the saved state holds {len(states)} workers' games and this run has "
                               f"{len(self.workers)} workers: the workers start new games")
             return
-        ray.get([w.set_state.remote(*state) for w, state in zip(self.workers, states)])
+        ray.get([w.load_state_dict.remote(*state) for w, state in zip(self.workers, states)])
 
     def process_ids(self) -> list[int]:
         return ray.get([w.process_id.remote() for w in self.workers])
@@ -133,8 +133,8 @@ class RaySampler:
             ray.kill(worker)
 
 
-class LearnerActor:
-    """A ``Learner`` in its own process; the driver calls its methods by name."""
+class LearnerActor(Learner):
+    """``Learner`` as Ray runs it: the same class, in its own process, taking the fragments of a batch."""
 
     def __init__(self, config: TrainConfig):
         # The learner asks Ray for no CPU: in the synchronous loop it works while the workers wait, and
@@ -142,45 +142,51 @@ class LearnerActor:
         cores = os.cpu_count() or 1
         set_torch_threads(config, max(1, cores - config.num_workers) if config.overlap else cores)
         torch.manual_seed(config.seed)  # the same initial networks as a local run
-        device = "cuda" if config.learner_gpus > 0 and torch.cuda.is_available() else "cpu"
-        self.learner = Learner(config, input_size(config.features), ACTION_SIZE, device=device)
+        super().__init__(config, device="cuda" if config.learner_gpus > 0 and torch.cuda.is_available() else "cpu")
 
     def update(self, *fragments: Batch) -> dict:
-        return self.learner.update(concatenate(list(fragments)))
-
-    def call(self, method: str, *args):
-        return getattr(self.learner, method)(*args)
+        return super().update(concatenate(list(fragments)))
 
 
 class RayLearner:
-    """The driver's handle on the learner actor, with the methods of ``Learner`` the trainer uses."""
+    """The driver's handle on the learner actor (``selfplay.backend.TrainingLearner``)."""
 
     def __init__(self, config: TrainConfig):
         options = {"num_gpus": config.learner_gpus} if config.learner_gpus > 0 else {"num_cpus": 0}
         self.actor = ray.remote(**options)(LearnerActor).remote(config)
-        self._weights_ref = None
-        self.config = config
+        self._weights: dict | None = None
+        """The current weights, fetched once per update."""
 
-    def weights_ref(self):
-        """The current weights as one object in the object store (fetched once per update)."""
-        if self._weights_ref is None:
-            self._weights_ref = self.actor.call.remote("weights")
-        return self._weights_ref
-
-    def weights(self) -> dict[str, np.ndarray]:
-        return ray.get(self.weights_ref())
+    def weights(self) -> dict:
+        if self._weights is None:
+            self._weights = ray.get(self.actor.weights.remote())
+        return self._weights
 
     def update(self, batch_refs: list) -> dict:
         metrics = ray.get(self.actor.update.remote(*batch_refs))
-        self._weights_ref = None
+        self._weights = None
         return metrics
 
     def model_metadata(self) -> dict:
-        return ray.get(self.actor.call.remote("model_metadata"))
+        return ray.get(self.actor.model_metadata.remote())
 
-    def training_state(self):
-        return ray.get(self.actor.call.remote("training_state"))
+    def state_dict(self) -> tuple[dict, dict]:
+        return ray.get(self.actor.state_dict.remote())
 
-    def load_training_state(self, arrays, metadata) -> None:
-        ray.get(self.actor.call.remote("load_training_state", arrays, metadata))
-        self._weights_ref = None
+    def load_state_dict(self, state: dict, metadata: dict) -> None:
+        ray.get(self.actor.load_state_dict.remote(state, metadata))
+        self._weights = None
+
+    def close(self) -> None:
+        ray.kill(self.actor)
+
+
+def ray_backend(config: TrainConfig) -> Backend:
+    """The learner and ``num_workers`` rollout workers as actors on the Ray cluster this process joined."""
+    learner = RayLearner(config)
+    try:
+        sampler = RaySampler(config)
+    except BaseException:
+        learner.close()
+        raise
+    return Backend(sampler, learner)

@@ -20,29 +20,18 @@ A is the GAE advantage, normalised per minibatch; ratio = pi_1(a|s) / pi_1,old(a
 
 from __future__ import annotations
 
-import dataclasses
-import math
 import time
 
 import numpy as np
 import torch
 
+from selfplay.batch import Batch
 from selfplay.config import TrainConfig
+from selfplay.gaussian import gaussian_entropy, gaussian_kl, gaussian_log_prob
 from selfplay.networks import Cascade, ReturnNormaliser, RunningNormaliser
-from selfplay.pc import CascadeKL, cascade_kl_terms, gaussian_kl, penalty_from_terms
-from selfplay.policy import load_model_into, model_arrays, model_metadata
+from selfplay.pc import CascadeKL, cascade_kl_terms, penalty_from_terms
+from selfplay.policy import Policy
 
-LOG_2PI = math.log(2.0 * math.pi)
-
-
-def gaussian_log_prob(mean, log_std, action) -> torch.Tensor:
-    """log N(action; mean, exp(log_std)^2), summed over the action axis."""
-    z = (action - mean) * torch.exp(-log_std)
-    return (-0.5 * z**2 - log_std - 0.5 * LOG_2PI).sum(dim=-1)
-
-
-def gaussian_entropy(log_std) -> torch.Tensor:
-    return (log_std + 0.5 * (LOG_2PI + 1.0)).sum(dim=-1)
 
 
 def compute_gae(rewards, values, dones, last_values, *, gamma: float, lam: float):
@@ -65,46 +54,16 @@ def compute_gae(rewards, values, dones, last_values, *, gamma: float, lam: float
     return advantages, advantages + values
 
 
-@dataclasses.dataclass
-class Batch:
-    """Experience of one update: T control steps of S learnt-from streams (games x seats)."""
-
-    obs: np.ndarray
-    """(T, S, obs) raw observations (float32)."""
-    actions: np.ndarray
-    """(T, S, A) actions as sampled (before MuJoCo's clamping)."""
-    log_probs: np.ndarray
-    """(T, S) log pi_1,old(a|s) of the behaviour policy."""
-    values: np.ndarray
-    """(T, S) value estimates at collection."""
-    rewards: np.ndarray
-    """(T, S) alpha * shaping + (1 - alpha) * main."""
-    main_rewards: np.ndarray
-    shaping_rewards: np.ndarray
-    dones: np.ndarray
-    """(T, S) bool: the game ended with this transition."""
-    last_values: np.ndarray
-    """(S,) value of the state after the last transition."""
-    old_mean: np.ndarray
-    """(N, T, S, A) every cascade level's mean at collection."""
-    old_log_std: np.ndarray
-    """(N, 1, A) every cascade level's log-std at collection."""
-
-    @property
-    def num_samples(self) -> int:
-        return self.obs.shape[0] * self.obs.shape[1]
-
-
 class Learner:
     """Updates a cascade (or a single PPO policy) from batches of experience."""
 
-    def __init__(self, config: TrainConfig, obs_size: int, action_size: int, device: str = "cpu"):
-        """Networks initialised from torch's global generator (seed it first); minibatches from ``config.seed``."""
+    def __init__(self, config: TrainConfig, device: str = "cpu", *, policy: Policy | None = None):
+        """``policy``: what to learn, by default ``Policy.build(config)`` (networks initialised from torch's
+        global generator: seed it first). Minibatches are drawn from ``config.seed``."""
         self.config = config
         self.device = torch.device(device)
-        self.cascade = Cascade(config.num_policies, obs_size, action_size, config.hidden,
-                               init_log_std=config.init_log_std, log_std_floor=config.log_std_floor).to(self.device)
-        self.normaliser = RunningNormaliser(obs_size, clip=config.obs_clip)
+        self.policy = policy if policy is not None else Policy.build(config, self.device)
+        """What is learnt: the cascade and the observation normaliser."""
         self.reward_normaliser = (ReturnNormaliser(config.num_envs * config.seats_learnt, config.gamma)
                                   if config.normalise_rewards else None)
         """Scales the rewards of each batch (``--normalise-rewards``); None: rewards as collected."""
@@ -116,6 +75,14 @@ class Learner:
         """The KL coefficient in force (adaptive_kl changes it after each update)."""
         self.generator = torch.Generator().manual_seed(config.seed)
         """Random stream of the minibatch order."""
+
+    @property
+    def cascade(self) -> Cascade:
+        return self.policy.cascade
+
+    @property
+    def normaliser(self) -> RunningNormaliser:
+        return self.policy.normaliser
 
     def learning_rate(self, index: int) -> float:
         """Adam step size of policy k = index + 1: omega^(1-k) * lr."""
@@ -226,47 +193,49 @@ class Learner:
             self.beta /= 2.0
         return kl
 
-    def weights(self) -> dict[str, np.ndarray]:
-        """The policy as arrays (cascade and normaliser), for the rollout workers and snapshots."""
-        return model_arrays(self.cascade, self.normaliser)
+    def weights(self) -> dict:
+        """The policy's state (``Policy.state_dict``), for the rollout workers and snapshots."""
+        return self.policy.state_dict()
 
     def model_metadata(self) -> dict:
-        return model_metadata(self.cascade, self.config.features)
+        return self.policy.describe()
+
+    def close(self) -> None:
+        """Nothing to release: it lives in this process."""
 
     # --- saving -----------------------------------------------------------------------------
-    def training_state(self) -> tuple[dict[str, np.ndarray], dict]:
-        """Arrays and JSON metadata that let ``load_training_state`` continue this learner exactly."""
-        arrays = self.weights()
-        groups = []
-        for k, optimiser in enumerate(self.optimisers):
-            state = optimiser.state_dict()
-            for pid, entries in state["state"].items():
-                for key, value in entries.items():
-                    arrays[f"optim/{k}/{pid}/{key}"] = torch.as_tensor(value).cpu().numpy().copy()
-            groups.append(state["param_groups"])
-        arrays["learner/generator"] = self.generator.get_state().numpy()
-        if self.reward_normaliser is not None:
-            for key, value in self.reward_normaliser.state_dict().items():
-                arrays[f"learner/reward_normaliser/{key}"] = value
-        return arrays, {"optimiser_groups": groups, "beta": self.beta}
+    def state_dict(self) -> tuple[dict, dict]:
+        """Nested arrays and JSON metadata that let ``load_state_dict`` continue this learner exactly.
 
-    def load_training_state(self, arrays: dict[str, np.ndarray], metadata: dict) -> None:
-        load_model_into(self.cascade, self.normaliser, arrays)
+        The arrays: the policy's, each Adam's state by policy and parameter (``optim``), the
+        minibatch generator and the reward normaliser (``learner``).
+        """
+        state = self.policy.state_dict()
+        state["optim"], groups = {}, []
         for k, optimiser in enumerate(self.optimisers):
-            state: dict = {}
-            prefix = f"optim/{k}/"
-            for name, value in arrays.items():
-                if name.startswith(prefix):
-                    pid, key = name[len(prefix):].split("/")
-                    tensor = torch.from_numpy(np.array(value))
-                    state.setdefault(int(pid), {})[key] = tensor if key == "step" else tensor.to(self.device)
-            optimiser.load_state_dict({"state": state, "param_groups": metadata["optimiser_groups"][k]})
-        self.beta = float(metadata["beta"])
-        self.generator.set_state(torch.from_numpy(np.array(arrays["learner/generator"])))
+            saved = optimiser.state_dict()
+            state["optim"][str(k)] = {str(pid): {key: torch.as_tensor(value).cpu().numpy().copy()
+                                                 for key, value in entries.items()}
+                                      for pid, entries in saved["state"].items()}
+            groups.append(saved["param_groups"])
+        state["learner"] = {"generator": self.generator.get_state().numpy()}
         if self.reward_normaliser is not None:
-            prefix = "learner/reward_normaliser/"
-            self.reward_normaliser.load_state_dict({name[len(prefix):]: value for name, value in arrays.items()
-                                                    if name.startswith(prefix)})
+            state["learner"]["reward_normaliser"] = self.reward_normaliser.state_dict()
+        return state, {"optimiser_groups": groups, "beta": self.beta}
+
+    def load_state_dict(self, state: dict, metadata: dict) -> None:
+        self.policy.load_state_dict(state)
+        for k, optimiser in enumerate(self.optimisers):
+            entries = state.get("optim", {}).get(str(k), {})
+            optim_state = {int(pid): {key: torch.from_numpy(np.array(value)) if key == "step"
+                                      else torch.from_numpy(np.array(value)).to(self.device)
+                                      for key, value in values.items()}
+                           for pid, values in entries.items()}
+            optimiser.load_state_dict({"state": optim_state, "param_groups": metadata["optimiser_groups"][k]})
+        self.beta = float(metadata["beta"])
+        self.generator.set_state(torch.from_numpy(np.array(state["learner"]["generator"])))
+        if self.reward_normaliser is not None:
+            self.reward_normaliser.load_state_dict(state["learner"]["reward_normaliser"])
 
 
 def explained_variance(predicted: np.ndarray, target: np.ndarray) -> float:

@@ -103,15 +103,13 @@ class ReturnNormaliser:
     def scale(self) -> float:
         return float(np.sqrt(self.stats.var[0] + self.stats.eps))
 
-    def state_dict(self) -> dict[str, np.ndarray]:
-        state = {f"stats/{name}": value for name, value in self.stats.state_dict().items()}
-        return dict(state, returns=self.returns.copy())
+    def state_dict(self) -> dict:
+        return {"stats": self.stats.state_dict(), "returns": self.returns.copy()}
 
     def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
         if np.shape(state["returns"]) != self.returns.shape:
             raise ValueError(f"return normaliser of {np.shape(state['returns'])} streams does not fit {self.returns.shape}")
-        self.stats.load_state_dict({name[len("stats/"):]: value for name, value in state.items()
-                                    if name.startswith("stats/")})
+        self.stats.load_state_dict(state["stats"])
         self.returns = np.array(state["returns"], dtype=np.float64)
 
 

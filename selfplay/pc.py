@@ -20,16 +20,7 @@ import dataclasses
 
 import torch
 
-
-def gaussian_kl(mean_p, log_std_p, mean_q, log_std_q) -> torch.Tensor:
-    """KL(p || q) of diagonal Gaussians, summed over the last (action) axis.
-
-    Per dimension, with d = log_std_p - log_std_q: (e^(2d) - 1 - 2d) / 2 + (mean_p - mean_q)^2 / (2 var_q),
-    written with expm1 so that nearly equal distributions give a KL near 0 rather than rounding noise.
-    """
-    d = log_std_p - log_std_q
-    per_dim = 0.5 * torch.expm1(2.0 * d) - d + 0.5 * (mean_p - mean_q) ** 2 * torch.exp(-2.0 * log_std_q)
-    return per_dim.sum(dim=-1)
+from selfplay.gaussian import gaussian_kl
 
 
 @dataclasses.dataclass

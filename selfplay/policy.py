@@ -1,52 +1,34 @@
-"""A stored stage of training as a policy that acts, and the conversion of a learner to and from arrays.
+"""The policy: a cascade, its observation normaliser and what describes them, in one object.
 
-A snapshot holds the whole cascade (every policy, hidden ones included, so that any of them can
-be played: the paper's section 4.3.1), the value head, the observation normaliser, the algorithm's
-name and configuration, and the step count.
+The learner trains one, every rollout worker acts with a copy, history opponents and matches play
+stored ones, and snapshots are one saved. A snapshot holds the whole cascade (every policy, hidden
+ones included, so that any of them can be played: the paper's section 4.3.1), the value head, the
+observation normaliser, the algorithm's name and configuration, and the step count.
 """
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
 import torch
 
-from selfplay.features import FEATURE_SIZES, policy_input
-from selfplay.config import MAX_HIDDEN, MAX_POLICIES
+from envs.game import ACTION_SIZE
+from league.store import CheckpointError, LeagueStore
+from selfplay.config import MAX_HIDDEN, MAX_POLICIES, TrainConfig
+from selfplay.features import FEATURE_SIZES, input_size, policy_input
+from selfplay.gaussian import gaussian_log_prob
 from selfplay.networks import NO_LOG_STD_FLOOR, Cascade, RunningNormaliser
 
-
-def model_arrays(cascade: Cascade, normaliser: RunningNormaliser) -> dict[str, np.ndarray]:
-    """The cascade's parameters and the normaliser's statistics as named arrays."""
-    arrays = {f"cascade/{name}": t.detach().cpu().numpy().copy() for name, t in cascade.state_dict().items()}
-    arrays.update({f"normaliser/{name}": value for name, value in normaliser.state_dict().items()})
-    return arrays
-
-
-def model_metadata(cascade: Cascade, features: str = "raw") -> dict:
-    """What rebuilds the model: the cascade's shape, its log-std floor, and the features its input is
-    made of (``obs_size`` is the size of that input)."""
-    return {"num_policies": cascade.num_policies, "obs_size": cascade.obs_size,
-            "action_size": cascade.action_size, "hidden": cascade.hidden, "features": features,
-            "log_std_floor": cascade.log_std_floor}
-
-
-def load_model_into(cascade: Cascade, normaliser: RunningNormaliser, arrays: dict[str, np.ndarray]) -> None:
-    """Copy ``model_arrays`` output into an existing cascade and normaliser of the same shape."""
-    params = {name[len("cascade/"):]: torch.from_numpy(np.array(v)) for name, v in arrays.items()
-              if name.startswith("cascade/")}
-    cascade.load_state_dict(params, strict=True)
-    normaliser.load_state_dict({name[len("normaliser/"):]: v for name, v in arrays.items()
-                                if name.startswith("normaliser/")})
-
-
+NETWORK_KEYS = ("num_policies", "obs_size", "action_size", "hidden", "features", "log_std_floor")
+"""The metadata entries that describe a policy's networks (``Policy.describe``)."""
 MODEL_LIMITS = {"num_policies": MAX_POLICIES, "obs_size": 10_000, "action_size": 1_000, "hidden": MAX_HIDDEN}
-"""The largest value of each ``model_metadata`` entry a stored model may declare."""
+"""The largest value of each ``Policy.describe`` entry a stored model may declare."""
 
 
-def check_model(arrays: dict[str, np.ndarray], metadata: dict) -> None:
-    """Refuse (``ValueError`` naming it) metadata beyond ``MODEL_LIMITS`` or arrays that do not fit it.
+def check_model(state: dict, metadata: dict) -> None:
+    """Refuse (``ValueError`` naming it) metadata beyond ``MODEL_LIMITS`` or a state that does not fit it.
 
     The network is built from the metadata, so a crafted file could declare a huge one; this
     compares the declared shapes with the arrays present, without allocating (torch's meta device).
@@ -62,54 +44,92 @@ def check_model(arrays: dict[str, np.ndarray], metadata: dict) -> None:
     floor = metadata.get("log_std_floor", NO_LOG_STD_FLOOR)
     if isinstance(floor, bool) or not isinstance(floor, (int, float)) or not math.isfinite(floor):
         raise ValueError(f"log_std_floor must be a finite number, got {str(floor)[:40]!r}")
-    shapes = {f"cascade/{name}": tuple(t.shape) for name, t in _empty_cascade(metadata).state_dict().items()}
-    shapes.update({f"normaliser/{name}": (metadata["obs_size"],) for name in ("mean", "var")})
-    shapes.update({f"normaliser/{name}": () for name in ("count", "clip", "eps")})
-    for name, shape in shapes.items():
-        if name not in arrays:
-            raise ValueError(f"array {name} is missing")
-        if arrays[name].shape != shape or arrays[name].dtype.kind not in "fiu":
-            raise ValueError(f"array {name} has shape {arrays[name].shape} and dtype {arrays[name].dtype}; "
+    shapes = {("cascade", name): tuple(t.shape) for name, t in _declared_cascade(metadata).state_dict().items()}
+    shapes.update({("normaliser", name): (metadata["obs_size"],) for name in ("mean", "var")})
+    shapes.update({("normaliser", name): () for name in ("count", "clip", "eps")})
+    for part in ("cascade", "normaliser"):
+        if not isinstance(state.get(part), dict):
+            raise ValueError(f"the {part}'s arrays are missing")
+    for (part, name), shape in shapes.items():
+        label = f"{part}/{name}"
+        if name not in state[part]:
+            raise ValueError(f"array {label} is missing")
+        array = state[part][name]
+        if not isinstance(array, np.ndarray) or array.shape != shape or array.dtype.kind not in "fiu":
+            raise ValueError(f"array {label} has shape {np.shape(array)} and dtype {getattr(array, 'dtype', None)}; "
                              f"the metadata declares shape {shape} of numbers")
-        if not np.isfinite(arrays[name]).all():
-            raise ValueError(f"array {name} holds non-finite numbers")
-    unknown = sorted(n for n in arrays if n.startswith(("cascade/", "normaliser/")) and n not in shapes)
+        if not np.isfinite(array).all():
+            raise ValueError(f"array {label} holds non-finite numbers")
+    unknown = sorted(f"{part}/{name}" for part in ("cascade", "normaliser") for name in state[part]
+                     if (part, name) not in shapes)
     if unknown:
         raise ValueError(f"arrays the declared model does not have: {', '.join(unknown[:5])}")
 
 
-def _empty_cascade(metadata: dict) -> Cascade:
+def _declared_cascade(metadata: dict) -> Cascade:
     """The declared cascade on torch's meta device: shapes only, nothing allocated or initialised."""
     with torch.device("meta"):
         return Cascade(metadata["num_policies"], metadata["obs_size"], metadata["action_size"], metadata["hidden"],
                        log_std_floor=metadata.get("log_std_floor", NO_LOG_STD_FLOOR))
 
 
-def load_model(arrays: dict[str, np.ndarray], metadata: dict) -> tuple[Cascade, RunningNormaliser]:
-    """A cascade and normaliser rebuilt from ``model_arrays`` output and ``model_metadata`` (checked first).
+class Policy:
+    """A cascade of Gaussian policies and the normaliser of their inputs, with the metadata describing them.
 
-    The cascade is allocated empty and filled from the arrays: no time is spent initialising
-    weights that are overwritten, and it takes no more memory than the arrays already do.
+    ``sample``, ``values`` and ``distributions`` work on policy inputs (what the rollout records and
+    the learner trains on); ``act`` on raw observations, making the inputs as in training (its
+    ``features``), as a match or a replay plays it. ``policy_index`` and ``stochastic`` are how it
+    plays by default (``playing`` sets them).
     """
-    check_model(arrays, metadata)
-    cascade = _empty_cascade(metadata).to_empty(device="cpu")
-    normaliser = RunningNormaliser(metadata["obs_size"])
-    load_model_into(cascade, normaliser, arrays)
-    return cascade, normaliser
 
-
-class SnapshotPolicy:
-    """Acts with one policy of a stored cascade (the visible one by default)."""
-
-    def __init__(self, cascade: Cascade, normaliser: RunningNormaliser, metadata: dict):
-        self.cascade = cascade.eval()
+    def __init__(self, cascade: Cascade, normaliser: RunningNormaliser, metadata: dict | None = None):
+        self.cascade = cascade
         self.normaliser = normaliser
+        metadata = dict(metadata or {})
+        metadata.update(num_policies=cascade.num_policies, obs_size=cascade.obs_size, action_size=cascade.action_size,
+                        hidden=cascade.hidden, features=metadata.get("features", "raw"),
+                        log_std_floor=cascade.log_std_floor)
         self.metadata = metadata
+        """What describes it: its networks (``describe``), and for a snapshot the algorithm, step, configuration.
+        Snapshots written before features existed have raw ones."""
+        self.policy_index = 0
+        self.stochastic = False
 
     @classmethod
-    def from_arrays(cls, arrays: dict[str, np.ndarray], metadata: dict) -> "SnapshotPolicy":
-        cascade, normaliser = load_model(arrays, metadata)
-        return cls(cascade, normaliser, metadata)
+    def build(cls, config: TrainConfig, device: str | torch.device = "cpu", *, obs_size: int | None = None,
+              action_size: int = ACTION_SIZE) -> "Policy":
+        """The initial policy of a run (weights from torch's global generator: seed it first).
+
+        Its input is the size of ``config.features`` unless ``obs_size`` says otherwise (a test's own task).
+        """
+        obs_size = input_size(config.features) if obs_size is None else obs_size
+        cascade = Cascade(config.num_policies, obs_size, action_size, config.hidden,
+                          init_log_std=config.init_log_std, log_std_floor=config.log_std_floor).to(device)
+        return cls(cascade, RunningNormaliser(obs_size, clip=config.obs_clip), {"features": config.features})
+
+    @classmethod
+    def from_state(cls, state: dict, metadata: dict) -> "Policy":
+        """A policy rebuilt from ``state_dict`` output and its metadata, both checked first (``ValueError``).
+
+        The cascade is allocated empty and filled from the arrays: no time is spent initialising
+        weights that are overwritten, and it takes no more memory than the arrays already do.
+        """
+        check_model(state, metadata)
+        policy = cls(_declared_cascade(metadata).to_empty(device="cpu"), RunningNormaliser(metadata["obs_size"]),
+                     metadata)
+        policy.load_state_dict(state)
+        policy.cascade.eval()
+        return policy
+
+    # --- what it is ---------------------------------------------------------------------------
+    def describe(self) -> dict:
+        """What rebuilds the networks: the cascade's shape, its log-std floor, and the features its input
+        is made of (``obs_size`` is the size of that input)."""
+        return {name: self.metadata[name] for name in NETWORK_KEYS}
+
+    @property
+    def features(self) -> str:
+        return self.metadata["features"]
 
     @property
     def step(self) -> int:
@@ -119,16 +139,61 @@ class SnapshotPolicy:
     def algo(self) -> str:
         return self.metadata["algo"]
 
-    @property
-    def features(self) -> str:
-        return self.metadata.get("features", "raw")  # snapshots written before features existed: raw
+    # --- saving -------------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        """The cascade's parameters and the normaliser's statistics, as nested arrays (copies)."""
+        return {"cascade": {name: t.detach().cpu().numpy().copy() for name, t in self.cascade.state_dict().items()},
+                "normaliser": self.normaliser.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Copy ``state_dict`` output into this policy (of the same shape)."""
+        self.cascade.load_state_dict({name: torch.from_numpy(np.array(v))
+                                      for name, v in state["cascade"].items()}, strict=True)
+        self.normaliser.load_state_dict(state["normaliser"])
+
+    def copy(self) -> "Policy":
+        return copy.deepcopy(self)
+
+    # --- acting on policy inputs (training) ----------------------------------------------------
+    def _inputs(self, inputs) -> torch.Tensor:
+        return self.normaliser.normalise(torch.as_tensor(inputs, dtype=torch.float32))
 
     @torch.no_grad()
-    def act(self, obs, *, deterministic: bool = True, policy_index: int = 0,
-            generator: torch.Generator | None = None) -> np.ndarray:
+    def sample(self, inputs: np.ndarray, generator: torch.Generator):
+        """Stochastic actions of pi_1 for (B, input) policy inputs: actions, log-probs, values (tensors)."""
+        mean, log_std, value = self.cascade.visible(self._inputs(inputs))
+        action = mean + torch.exp(log_std) * torch.randn(mean.shape, generator=generator)
+        return action, gaussian_log_prob(mean, log_std, action), value
+
+    @torch.no_grad()
+    def values(self, inputs: np.ndarray) -> np.ndarray:
+        return self.cascade.visible(self._inputs(inputs))[2].numpy()
+
+    @torch.no_grad()
+    def distributions(self, inputs: np.ndarray):
+        """Every cascade level's mean (N, B, A) and log-std (N, 1, A) on policy inputs (B, input)."""
+        mean, log_std, _ = self.cascade(self._inputs(inputs))
+        return mean.numpy(), log_std.numpy()
+
+    # --- playing on raw observations (matches, replays) -----------------------------------------
+    def playing(self, policy_index: int = 0, stochastic: bool = False) -> "Policy":
+        """This policy (the same networks) playing policy ``policy_index`` of its cascade, sampled or the mean."""
+        if not 0 <= policy_index < self.cascade.num_policies:
+            raise ValueError(f"--policy-index {policy_index} is out of range: the snapshot's cascade has "
+                             f"{self.cascade.num_policies} policies (0 is the visible one)")
+        player = copy.copy(self)
+        player.policy_index, player.stochastic = policy_index, stochastic
+        return player
+
+    @torch.no_grad()
+    def act(self, obs, generator: torch.Generator | None = None, *, deterministic: bool | None = None,
+            policy_index: int | None = None) -> np.ndarray:
         """Actions for raw observations (..., 120): the mean, or a sample when not deterministic.
 
-        The policy's input is made from them as it was in training (its ``features``)."""
+        By default as it plays (``playing``): policy ``policy_index``, deterministic unless ``stochastic``.
+        """
+        policy_index = self.policy_index if policy_index is None else policy_index
+        deterministic = not self.stochastic if deterministic is None else deterministic
         if not 0 <= policy_index < self.cascade.num_policies:
             raise ValueError(f"policy_index must be in [0, {self.cascade.num_policies}), got {policy_index}")
         obs = policy_input(obs, self.features)
@@ -137,3 +202,13 @@ class SnapshotPolicy:
         if not deterministic:
             mean = mean + torch.exp(log_std) * torch.randn(mean.shape, generator=generator)
         return mean.numpy().reshape(obs.shape[:-1] + (mean.shape[-1],))
+
+
+def load_policy(store: LeagueStore, run_id: str, step: int | None = None) -> Policy:
+    """A run's snapshot (default: the latest) as a ``Policy``; ``CheckpointError`` if it cannot be built."""
+    state, metadata = store.load_snapshot(run_id, step)
+    try:
+        return Policy.from_state(state, metadata)
+    except (ValueError, KeyError, TypeError, RuntimeError) as error:
+        raise CheckpointError(f"{store.snapshot_path(run_id, metadata['step'])}: not a policy this code can build: "
+                              f"{error}") from None

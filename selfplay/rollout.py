@@ -9,7 +9,7 @@ the progress line: wins, draws, losses, lengths, returns.
 
 ``RolloutWorker`` is a share of a run's games with its own copy of the policy and its own random
 stream: the local trainer runs one holding every game, the Ray trainer one per actor. The batch
-of an update is the concatenation of the workers' fragments (``concatenate``).
+of an update is the concatenation of the workers' fragments (``selfplay.batch.concatenate``).
 """
 
 from __future__ import annotations
@@ -20,13 +20,12 @@ import time
 import numpy as np
 import torch
 
-from envs.game import ACTION_SIZE, START_RADIUS, Outcome
+from envs.game import START_RADIUS, Outcome
 from envs.vector import SumoAntVectorEnv
+from selfplay.batch import Batch
 from selfplay.config import OPPONENT_KINDS, TrainConfig, parse_opponents
 from selfplay.features import input_size, policy_input
-from selfplay.learner import Batch, gaussian_log_prob
-from selfplay.networks import Cascade, RunningNormaliser
-from selfplay.policy import load_model_into
+from selfplay.policy import Policy
 from selfplay.shaping import DENSE_TERMS, DenseWeights, dense_terms
 
 
@@ -37,9 +36,14 @@ def shaping_alpha(step: int, total_steps: int, fraction: float) -> float:
     return max(0.0, 1.0 - step / (fraction * total_steps))
 
 
-def game_seed(run_seed: int, game: int) -> int:
+def training_game_seed(run_seed: int, game: int) -> int:
     """Seed of game ``game`` (its index in the whole run) of a run seeded with ``run_seed``."""
     return int(np.random.SeedSequence([run_seed, 0, game]).generate_state(1)[0])
+
+
+def restart_game_seed(run_seed: int, generation: int, game: int) -> int:
+    """Seed of game ``game`` when its worker starts new games for the ``generation``-th time (after a restart)."""
+    return int(np.random.SeedSequence([run_seed, 3, generation, game]).generate_state(1)[0])
 
 
 def worker_seed(run_seed: int, worker: int) -> int:
@@ -112,55 +116,6 @@ class EpisodeStats:
         return summary
 
 
-def concatenate(fragments: list[Batch]) -> Batch:
-    """One batch from workers' fragments of the same horizon, streams side by side."""
-    if len(fragments) == 1:
-        return fragments[0]
-    fields = {}
-    for field in dataclasses.fields(Batch):
-        values = [getattr(f, field.name) for f in fragments]
-        if field.name == "old_mean":
-            fields[field.name] = np.concatenate(values, axis=2)
-        elif field.name == "old_log_std":
-            fields[field.name] = values[0]
-        elif field.name == "last_values":
-            fields[field.name] = np.concatenate(values, axis=0)
-        else:
-            fields[field.name] = np.concatenate(values, axis=1)
-    return Batch(**fields)
-
-
-class ActingModel:
-    """The policy as the rollout side holds it: a cascade and the normaliser, on the CPU.
-
-    It acts on policy inputs (``selfplay.features.policy_input`` of the raw observations).
-    """
-
-    def __init__(self, cascade: Cascade, normaliser: RunningNormaliser):
-        self.cascade = cascade
-        self.normaliser = normaliser
-
-    @torch.no_grad()
-    def act(self, obs: np.ndarray, generator: torch.Generator):
-        """Stochastic actions of pi_1 for (B, input) policy inputs: actions, log-probs, values."""
-        x = self.normaliser.normalise(torch.as_tensor(obs, dtype=torch.float32))
-        mean, log_std, value = self.cascade.visible(x)
-        action = mean + torch.exp(log_std) * torch.randn(mean.shape, generator=generator)
-        return action, gaussian_log_prob(mean, log_std, action), value
-
-    @torch.no_grad()
-    def values(self, obs: np.ndarray) -> np.ndarray:
-        x = self.normaliser.normalise(torch.as_tensor(obs, dtype=torch.float32))
-        return self.cascade.visible(x)[2].numpy()
-
-    @torch.no_grad()
-    def all_distributions(self, obs: np.ndarray):
-        """Every cascade level's mean (N, B, A) and log-std (N, 1, A) on policy inputs (B, input)."""
-        x = self.normaliser.normalise(torch.as_tensor(obs, dtype=torch.float32))
-        mean, log_std, _ = self.cascade(x)
-        return mean.numpy(), log_std.numpy()
-
-
 class OpponentDraw:
     """Who plays seat 1 of each game: a kind of ``OPPONENT_KINDS`` per game, drawn when the game starts.
 
@@ -226,7 +181,7 @@ class RolloutCollector:
         self.opponents = OpponentDraw(opponents or {"latest": 1.0}, env.num_games, opponent_seed)
         self.close_start_radius = close_start_radius
         """Start radius of games reset while alpha is 1; it moves out to the rules' as alpha falls."""
-        self.pool: list[ActingModel] = []
+        self.pool: list[Policy] = []
         """Stored snapshots that history opponents are drawn from, oldest first."""
         self.obs: np.ndarray | None = None
         self.main_return = np.zeros(env.num_games)
@@ -252,9 +207,9 @@ class RolloutCollector:
         history = kind == OPPONENT_KINDS.index("history")
         for snapshot in np.unique(index[history]):
             games = np.flatnonzero(history & (index == snapshot))
-            action[games, 1] = self.pool[snapshot].act(inputs[games, 1], generator)[0].numpy()
+            action[games, 1] = self.pool[snapshot].sample(inputs[games, 1], generator)[0].numpy()
 
-    def collect(self, model: ActingModel, start_step: int, generator: torch.Generator) -> tuple[Batch, EpisodeStats]:
+    def collect(self, policy: Policy, start_step: int, generator: torch.Generator) -> tuple[Batch, EpisodeStats]:
         """``horizon`` control steps of every game, from env step ``start_step`` of the run."""
         if self.obs is None:
             raise RuntimeError("call reset(seed) before collect()")
@@ -276,7 +231,7 @@ class RolloutCollector:
             alpha[t] = shaping_alpha(start_step + t * self.run_games, self.total_steps, self.shaping_fraction)
             self.env.games.start_radius = self.start_radius(alpha[t])  # for the games that end at this step
             inputs = policy_input(self.obs, self.features)
-            action, logp, value = model.act(inputs.reshape(M * 2, in_size), generator)
+            action, logp, value = policy.sample(inputs.reshape(M * 2, in_size), generator)
             action = action.numpy().reshape(M, 2, action_size)
             if not self.opponents.latest_only:
                 self.opponent_actions(action, inputs, generator)
@@ -319,8 +274,8 @@ class RolloutCollector:
                 self.opponents.draw(ended, len(self.pool))
             self.obs = step.obs
         stats.alpha = float(alpha[-1])
-        last_value = model.values(policy_input(self.obs, self.features).reshape(M * 2, in_size))
-        old_mean, old_log_std = model.all_distributions(obs_buf.reshape(T * M * S, in_size))
+        last_value = policy.values(policy_input(self.obs, self.features).reshape(M * 2, in_size))
+        old_mean, old_log_std = policy.distributions(obs_buf.reshape(T * M * S, in_size))
         rewards = alpha[:, None, None] * shaping_buf + (1.0 - alpha[:, None, None]) * main_buf
         flat = lambda a: a.reshape((T, M * S) + a.shape[3:])  # noqa: E731  (T, games x seats, ...)
         batch = Batch(
@@ -350,7 +305,7 @@ class RolloutCollector:
 class RolloutWorker:
     """Games ``first_game .. first_game + num_games - 1`` of a run and a copy of its policy.
 
-    ``collect(weights, start_step)`` loads the weights (arrays of ``selfplay.policy.model_arrays``)
+    ``collect(weights, start_step)`` loads the weights (``Policy.state_dict``)
     and returns this worker's fragment of the batch and its finished games. ``add_opponent``
     adds a stored snapshot to the pool that history opponents are drawn from.
     """
@@ -367,38 +322,32 @@ class RolloutWorker:
                                           opponents=parse_opponents(config.opponents),
                                           opponent_seed=opponent_seed(config.seed, worker_index),
                                           close_start_radius=config.close_start_radius)
-        self.collector.reset(seed=[game_seed(config.seed, first_game + m) for m in range(num_games)])
-        self.model = self.new_model()
+        self.collector.reset(seed=[training_game_seed(config.seed, first_game + m) for m in range(num_games)])
+        self.policy = Policy.build(config)
         self.generator = torch.Generator().manual_seed(worker_seed(config.seed, worker_index))
 
-    def new_model(self) -> ActingModel:
-        c = self.config
-        return ActingModel(Cascade(c.num_policies, input_size(c.features), ACTION_SIZE, c.hidden,
-                                   log_std_floor=c.log_std_floor),
-                           RunningNormaliser(input_size(c.features), clip=c.obs_clip))
+    def set_weights(self, weights: dict) -> None:
+        self.policy.load_state_dict(weights)
 
-    def set_weights(self, weights: dict[str, np.ndarray]) -> None:
-        load_model_into(self.model.cascade, self.model.normaliser, weights)
+    def add_opponent(self, weights: dict) -> None:
+        """A snapshot's weights (``Policy.state_dict``) join the history opponents' pool."""
+        opponent = Policy.build(self.config)
+        opponent.load_state_dict(weights)
+        self.collector.pool.append(opponent)
 
-    def add_opponent(self, weights: dict[str, np.ndarray]) -> None:
-        """A snapshot's weights (``model_arrays``) join the history opponents' pool."""
-        model = self.new_model()
-        load_model_into(model.cascade, model.normaliser, weights)
-        self.collector.pool.append(model)
-
-    def set_opponent_pool(self, *pool: dict[str, np.ndarray]) -> None:
+    def set_opponent_pool(self, *pool: dict) -> None:
         """The whole pool at once (after a restart)."""
         self.collector.pool = []
         for weights in pool:
             self.add_opponent(weights)
 
-    def collect(self, weights: dict[str, np.ndarray] | None, start_step: int) -> tuple[Batch, EpisodeStats]:
+    def collect(self, weights: dict | None, start_step: int) -> tuple[Batch, EpisodeStats]:
         if weights is not None:
             self.set_weights(weights)
-        return self.collector.collect(self.model, start_step, self.generator)
+        return self.collector.collect(self.policy, start_step, self.generator)
 
-    def get_state(self) -> tuple[dict[str, np.ndarray], dict]:
-        """Arrays and JSON metadata that let ``set_state`` continue this worker exactly."""
+    def state_dict(self) -> tuple[dict[str, np.ndarray], dict]:
+        """Arrays and JSON metadata that let ``load_state_dict`` continue this worker exactly."""
         state = self.collector.get_state()
         env = state["env"]
         arrays = {"physics": env["games"]["physics"], "steps": env["games"]["steps"], "xy": env["games"]["xy"],
@@ -406,7 +355,7 @@ class RolloutWorker:
                   "generator": self.generator.get_state().numpy(), **state["opponents"]}
         return arrays, {"rngs": env["rngs"], "opponent_rng": state["opponent_rng"]}
 
-    def set_state(self, arrays: dict[str, np.ndarray], metadata: dict) -> None:
+    def load_state_dict(self, arrays: dict[str, np.ndarray], metadata: dict) -> None:
         self.collector.set_state({
             "env": {"games": {"physics": arrays["physics"], "steps": arrays["steps"], "xy": arrays["xy"]},
                     "rngs": metadata["rngs"], "obs": arrays["obs"]},
@@ -415,3 +364,14 @@ class RolloutWorker:
             "opponent_rng": metadata.get("opponent_rng"),
         })
         self.generator.set_state(torch.from_numpy(np.array(arrays["generator"])))
+
+
+def split_games(num_envs: int, num_workers: int) -> list[tuple[int, int]]:
+    """(first game, number of games) of each worker, as even as possible."""
+    base, extra = divmod(num_envs, num_workers)
+    shares, first = [], 0
+    for w in range(num_workers):
+        count = base + (1 if w < extra else 0)
+        shares.append((first, count))
+        first += count
+    return shares

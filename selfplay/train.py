@@ -109,19 +109,19 @@ def final_evaluation(config: TrainConfig, console: Console, games: int = 30, max
         console.print(f"[yellow]no replay: rendering failed ({type(error).__name__}: {error})[/]")
 
 
-def train(config: TrainConfig, backend: str = "local", console: Console | None = None) -> int:
-    """Run ``config`` (in this process, or on Ray), with progress on the console and in TensorBoard.
+def train(config: TrainConfig, use_ray: bool = False, console: Console | None = None) -> int:
+    """Run ``config`` (in this process, or on the Ray cluster joined), with progress on the console and in
+    TensorBoard. The workers and the learner are stopped however it ends.
 
     Returns the exit status: 0 when the run reached its budget, 128 + the signal's number when a
     signal stopped it early (its state saved): a run that is not finished does not report success.
     """
-    from torch.utils.tensorboard import SummaryWriter
-
-    from selfplay.trainer import Trainer, default_logdir, report_scalars
+    from selfplay.backend import local_backend
+    from selfplay.trainer import Trainer
 
     console = console or Console(soft_wrap=True)
     service = None
-    if config.league_service and backend == "ray":
+    if config.league_service and use_ray:
         import ray
 
         from services.league_service import NAMESPACE
@@ -131,7 +131,22 @@ def train(config: TrainConfig, backend: str = "local", console: Console | None =
         except ValueError:
             raise ValueError(f"--league-service: no actor named {config.league_service!r} on this Ray cluster "
                              "(start it with python -m services.league_service)") from None
-    trainer = Trainer(config, backend=backend)
+    if use_ray:
+        from selfplay.distributed import ray_backend
+    trainer = Trainer(config, backend=ray_backend if use_ray else local_backend)
+    try:
+        return run_with_progress(trainer, console, service)
+    finally:
+        trainer.close()
+
+
+def run_with_progress(trainer, console: Console, service) -> int:
+    """``trainer.run`` with a progress bar, a line per update, TensorBoard scalars; stops cleanly on a signal."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    from selfplay.trainer import default_logdir, report_scalars
+
+    config = trainer.config
     stop = StopRequest()
     stop.install()
     logdir = default_logdir(config, trainer.store)
@@ -151,6 +166,8 @@ def train(config: TrainConfig, backend: str = "local", console: Console | None =
             writer.flush()
             progress.update(task, completed=report.steps)
             if snapshot_path and service is not None:
+                import ray
+
                 ray.get(service.register_snapshot.remote(config.run_id, report.steps))
             for note in report.notes:
                 progress.console.print(f"[yellow]  note: {note}[/]")
@@ -159,9 +176,10 @@ def train(config: TrainConfig, backend: str = "local", console: Console | None =
                 if snapshot_path:
                     progress.console.print(f"  snapshot: {snapshot_path}")
 
-        trainer.run(on_update=on_update, should_stop=lambda: stop.requested)
-    writer.close()
-    trainer.close()
+        try:
+            trainer.run(on_update=on_update, should_stop=lambda: stop.requested)
+        finally:
+            writer.close()
     if stop.requested:
         console.print(f"stopped at step {trainer.steps:,}; training state saved: continue with "
                       f"--run-id {config.run_id} --resume")
@@ -173,8 +191,7 @@ def train(config: TrainConfig, backend: str = "local", console: Console | None =
 
 def main(argv=None) -> int:
     config, args = parse_args(argv)
-    backend = "local" if args.local else "ray"
-    if backend == "ray":
+    if not args.local:
         import ray
 
         # Joins the cluster of RAY_ADDRESS (set by `ray job submit`), else starts Ray on this machine.
@@ -183,7 +200,7 @@ def main(argv=None) -> int:
     from selfplay.trainer import TrainingDiverged
 
     try:
-        status = train(config, backend)
+        status = train(config, use_ray=not args.local)
         if status == 0 and args.final_eval:
             final_evaluation(config, Console(soft_wrap=True))
         return status
@@ -194,7 +211,7 @@ def main(argv=None) -> int:
         print(f"error: {error}", file=sys.stderr)
         return 1
     except Exception as error:  # the learner actor or the cluster died: say how to continue
-        if backend == "ray" and type(error).__module__.startswith("ray"):
+        if not args.local and type(error).__module__.startswith("ray"):
             print(f"error: Ray failed ({type(error).__name__}: {error}); the run can continue from its last saved "
                   f"state with --run-id {config.run_id} --resume", file=sys.stderr)
             return 1

@@ -4,9 +4,10 @@
 learner updates, and the ``LeagueStore`` receives a snapshot every ``save_every`` updates and at
 the end, with the full training state beside it so that ``resume`` continues the run exactly.
 
-The sampler and the learner are either plain objects in this process (``LocalSampler`` around one
-``RolloutWorker`` holding every game, and ``Learner``), or their Ray counterparts of
-``selfplay.distributed`` with the same methods: the loop is the same code.
+The sampler and the learner come from a ``selfplay.backend.Backend``: plain objects in this process
+(``local_backend``, the default), or their Ray counterparts (``selfplay.distributed.ray_backend``)
+with the same interfaces; the caller chooses, the loop is the same code. Whether a run may start
+or continue is the store's to say (``LeagueStore.open_run``).
 """
 
 from __future__ import annotations
@@ -15,16 +16,14 @@ import dataclasses
 import datetime
 import os
 import time
+from typing import Callable
 
 import numpy as np
 import torch
 
-from envs.game import ACTION_SIZE
 from league.store import CheckpointError, LeagueStore
+from selfplay.backend import Backend, local_backend
 from selfplay.config import TrainConfig, parse_opponents
-from selfplay.features import input_size
-from selfplay.learner import Batch, Learner
-from selfplay.rollout import EpisodeStats, RolloutWorker
 
 # Fields that may differ when a run is resumed; every other field must match the stored run.
 RESUMABLE_CHANGES = ("total_steps", "resume", "quiet", "logdir", "torch_threads", "league", "s3_endpoint",
@@ -51,90 +50,26 @@ class TrainingDiverged(RuntimeError):
     """An update gave a non-finite loss: training stops, and nothing of that update is saved."""
 
 
-class LocalSampler:
-    """Collects batches in this process with one worker that holds every game of the run."""
-
-    def __init__(self, config: TrainConfig):
-        self.worker = RolloutWorker(config, worker_index=0, first_game=0, num_games=config.num_envs)
-        self.notes: list[str] = []
-
-    def submit(self, learner: Learner, start_step: int) -> tuple[Batch, EpisodeStats]:
-        """Collect at once (one process has nothing to overlap); ``gather`` hands the result over."""
-        return self.worker.collect(learner.weights(), start_step)
-
-    def gather(self, pending: tuple[Batch, EpisodeStats]) -> tuple[Batch, EpisodeStats]:
-        return pending
-
-    def add_opponent(self, weights: dict[str, np.ndarray]) -> None:
-        self.worker.add_opponent(weights)
-
-    def get_state(self) -> list[tuple[dict, dict]]:
-        return [self.worker.get_state()]
-
-    def set_state(self, states: list[tuple[dict, dict]]) -> None:
-        if len(states) != 1:
-            self.notes.append(f"the saved state holds {len(states)} workers' games and a local run has one "
-                              "worker: it starts new games")
-            return
-        self.worker.set_state(*states[0])
-
-    def close(self) -> None:
-        pass
-
-
-def split_games(num_envs: int, num_workers: int) -> list[tuple[int, int]]:
-    """(first game, number of games) of each worker, as even as possible."""
-    base, extra = divmod(num_envs, num_workers)
-    shares, first = [], 0
-    for w in range(num_workers):
-        count = base + (1 if w < extra else 0)
-        shares.append((first, count))
-        first += count
-    return shares
-
-
 class Trainer:
     """Self-play training of one run."""
 
-    def __init__(self, config: TrainConfig, store: LeagueStore | None = None, *, backend: str = "local"):
-        """``backend``: "local" (everything in this process) or "ray" (actors on the Ray cluster joined)."""
-        if backend not in ("local", "ray"):
-            raise ValueError(f"backend must be 'local' or 'ray', got {backend!r}")
+    def __init__(self, config: TrainConfig, store: LeagueStore | None = None, *,
+                 backend: Callable[[TrainConfig], Backend] = local_backend):
+        """``backend(config)`` builds the sampler and learner (``local_backend``, or
+        ``selfplay.distributed.ray_backend``) once the store has said the run may start and its lease is held."""
         self.config = config.validate()
         self.store = store if store is not None else LeagueStore(config.league, config.s3_endpoint)
         if config.torch_threads:
             torch.set_num_threads(config.torch_threads)
-        saved_state = self.store.exists(self.store.training_state_path(config.run_id))
-        if config.resume:
-            if not self.store.has_run(config.run_id):
-                raise FileNotFoundError(f"--resume: run {config.run_id!r} is not in the league {config.league!r}")
-            self._check_resumable(self.store.read_run_config(config.run_id))
-            if not saved_state and self.store.snapshots(config.run_id):
-                raise CheckpointError(f"--resume: run {config.run_id!r} has snapshots but no training state "
-                                      f"({self.store.training_state_path(config.run_id)} is missing): remove the folder "
-                                      f"{self.store.run_path(config.run_id)} to start it again, or choose another --run-id")
-        elif self.store.has_run(config.run_id):
-            saved_nothing = "" if saved_state or self.store.snapshots(config.run_id) else (
-                " (it stopped before its first save: --resume starts it from the beginning)")
-            raise FileExistsError(
-                f"run {config.run_id!r} already exists in the league {config.league!r}{saved_nothing}: "
-                "pass --resume to continue it, or choose another --run-id"
-            )
-        if config.overlap and backend == "local":
-            raise ValueError("--overlap needs Ray: one process cannot collect while it updates (drop --local)")
-        if config.league_service and backend == "local":
-            raise ValueError("--league-service needs Ray: the service is a Ray actor (drop --local)")
-        self.lease = self.store.lease_run(config.run_id)
+        self.lease, saved_state = self.store.open_run(config.run_id, config.to_dict(), resume=config.resume,
+                                                      may_change=RESUMABLE_CHANGES)
         """This trainer's right to write the run (``RunBusyError`` here if another trainer holds it)."""
-        if backend == "ray":
-            from selfplay.distributed import RayLearner, RaySampler
-
-            self.learner = RayLearner(config)
-            self.sampler = RaySampler(config)
-        else:
-            torch.manual_seed(config.seed)  # network initialisation
-            self.learner = Learner(config, input_size(config.features), ACTION_SIZE)
-            self.sampler = LocalSampler(config)
+        try:
+            self.backend = backend(config)
+        except BaseException:
+            self.lease.release()
+            raise
+        self.learner, self.sampler = self.backend.learner, self.backend.sampler
         self.steps = 0
         self.updates = 0
         self._pending = None
@@ -145,19 +80,12 @@ class Trainer:
             try:
                 self._load_training_state()
             except (CheckpointError, KeyError, TypeError, ValueError, RuntimeError) as error:
-                self.lease.release()
+                self.close()
                 path = self.store.training_state_path(config.run_id)
                 raise CheckpointError(error if isinstance(error, CheckpointError) else
                                       f"{path}: not a training state this run can continue from: {error!r}") from None
         else:  # a new run, or one resumed that had saved nothing yet: it starts from the beginning
             self.store.write_run_config(config.run_id, config.to_dict())
-
-    def _check_resumable(self, stored: dict) -> None:
-        mine = self.config.to_dict()
-        changed = [k for k in mine if k not in RESUMABLE_CHANGES and k in stored and stored[k] != mine[k]]
-        if changed:
-            detail = ", ".join(f"{k}: stored {stored.get(k)!r}, asked {mine[k]!r}" for k in changed)
-            raise ValueError(f"--resume: the run {self.config.run_id!r} was made with other settings ({detail})")
 
     # --- the loop --------------------------------------------------------------------------
     def train_one_update(self) -> UpdateReport:
@@ -168,12 +96,12 @@ class Trainer:
         distribution, so it stays a valid PPO update.
         """
         begin = time.perf_counter()
-        pending = self._pending if self._pending is not None else self.sampler.submit(self.learner, self.steps)
+        pending = self._pending if self._pending is not None else self.sampler.submit(self.learner.weights(), self.steps)
         self._pending = None
         batch, stats = self.sampler.gather(pending)
         collected = time.perf_counter()
         if self.config.overlap and self.updates + 1 < self.config.num_updates:
-            self._pending = self.sampler.submit(self.learner, self.steps + self.config.batch_steps)
+            self._pending = self.sampler.submit(self.learner.weights(), self.steps + self.config.batch_steps)
         metrics = self.learner.update(batch)
         self._check_finite(metrics)
         done = time.perf_counter()
@@ -233,28 +161,25 @@ class Trainer:
         return path
 
     def save_training_state(self) -> str:
-        arrays, learner_meta = self.learner.training_state()
-        workers = []
+        """The learner's state, the workers' under ``worker/<index>``, and the snapshot's metadata."""
+        state, learner_meta = self.learner.state_dict()
         # With a collection under way the games are ahead of the learner: they are not saved, and a
         # resumed run starts new games (everything else continues exactly).
-        worker_states = [] if self._pending is not None else self.sampler.get_state()
-        for w, (worker_arrays, worker_meta) in enumerate(worker_states):
-            arrays.update({f"worker/{w}/{name}": value for name, value in worker_arrays.items()})
-            workers.append(worker_meta)
-        metadata = dict(self.snapshot_metadata(), learner=learner_meta, workers=workers)
-        return self.store.save_training_state(self.config.run_id, arrays, metadata)
+        worker_states = [] if self._pending is not None else self.sampler.state_dict()
+        if worker_states:
+            state["worker"] = {str(w): arrays for w, (arrays, _) in enumerate(worker_states)}
+        metadata = dict(self.snapshot_metadata(), learner=learner_meta, workers=[meta for _, meta in worker_states])
+        return self.store.save_training_state(self.config.run_id, state, metadata)
 
     def _load_training_state(self) -> None:
-        arrays, metadata = self.store.load_training_state(self.config.run_id)
+        state, metadata = self.store.load_training_state(self.config.run_id)
         if metadata["num_policies"] != self.config.num_policies:
             raise CheckpointError("training state holds another cascade than the configuration asks for")
-        self.learner.load_training_state(arrays, metadata["learner"])
-        states = []
-        for w, worker_meta in enumerate(metadata["workers"]):
-            prefix = f"worker/{w}/"
-            states.append(({n[len(prefix):]: v for n, v in arrays.items() if n.startswith(prefix)}, worker_meta))
+        self.learner.load_state_dict(state, metadata["learner"])
+        workers = state.get("worker", {})
+        states = [(workers.get(str(w), {}), worker_meta) for w, worker_meta in enumerate(metadata["workers"])]
         if states:
-            self.sampler.set_state(states)
+            self.sampler.load_state_dict(states)
         self.steps = int(metadata["step"])
         self.updates = int(metadata["updates"])
         if self.uses_history:  # the pool as it was: every snapshot saved up to this step, in order
@@ -265,7 +190,7 @@ class Trainer:
     def close(self) -> None:
         """Stop the workers (a collection still under way is dropped) and give the run's lease back."""
         self._pending = None
-        self.sampler.close()
+        self.backend.close()
         self.lease.release()
 
 

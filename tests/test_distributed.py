@@ -15,11 +15,12 @@ import pytest
 import ray
 import torch
 
-from league.store import LeagueStore
+from league.store import LeagueStore, flatten_state
 from selfplay import distributed
 from selfplay.config import TrainConfig, preset
-from selfplay.distributed import RayLearner, RaySampler
-from selfplay.rollout import concatenate
+from selfplay.batch import concatenate
+from selfplay.distributed import RayLearner, RaySampler, ray_backend
+from selfplay.policy import load_policy
 from selfplay.trainer import Trainer
 from servers import run_ray_job
 
@@ -38,7 +39,7 @@ def small_config(tmp_path, **overrides) -> TrainConfig:
 
 def train_on_ray(config):
     """Train ``config`` with Ray actors; the report of each update."""
-    trainer = Trainer(config, backend="ray")
+    trainer = Trainer(config, backend=ray_backend)
     reports = []
     try:
         trainer.run(on_update=lambda report, path: reports.append(report))
@@ -53,7 +54,7 @@ def test_ray_run_trains_saves_and_samples_exactly_the_batch_asked(connected, tmp
     assert [r.learner["samples"] for r in reports] == [4 * 128 * 2] * 3
     store = LeagueStore(config.league)
     assert [s.step for s in store.snapshots(config.run_id)] == [512, 1024, 1536]
-    policy = store.load_policy(config.run_id)
+    policy = load_policy(store, config.run_id)
     assert policy.act(np.zeros(120)).shape == (8,)
 
 
@@ -70,13 +71,13 @@ def test_one_ray_worker_reproduces_the_local_run(connected, tmp_path):
     local = Trainer(small_config(tmp_path / "local", num_workers=1, torch_threads=1))
     local.run()
     torch.set_num_threads(threads)
-    distributed = Trainer(small_config(tmp_path / "ray", num_workers=1, torch_threads=1), backend="ray")
+    distributed = Trainer(small_config(tmp_path / "ray", num_workers=1, torch_threads=1), backend=ray_backend)
     try:
         distributed.run()
     finally:
         distributed.close()
-    a = LeagueStore(str(tmp_path / "local" / "league")).load_snapshot("pc-seed5")[0]
-    b = LeagueStore(str(tmp_path / "ray" / "league")).load_snapshot("pc-seed5")[0]
+    a = flatten_state(LeagueStore(str(tmp_path / "local" / "league")).load_snapshot("pc-seed5")[0])
+    b = flatten_state(LeagueStore(str(tmp_path / "ray" / "league")).load_snapshot("pc-seed5")[0])
     assert all(np.array_equal(a[k], b[k]) for k in a)
 
 
@@ -104,7 +105,7 @@ def test_a_killed_worker_is_restarted_and_its_fragment_collected_again(connected
     sampler, learner = RaySampler(config), RayLearner(config)
     try:
         pids = sampler.process_ids()
-        pending = sampler.submit(learner, 0)
+        pending = sampler.submit(learner.weights(), 0)
         deadline = time.monotonic() + 120
         while not playing.exists():  # the worker is now collecting, far from its fragment's end
             assert time.monotonic() < deadline, "worker 0 did not start collecting"
@@ -120,6 +121,7 @@ def test_a_killed_worker_is_restarted_and_its_fragment_collected_again(connected
         assert metrics["samples"] == 4 * 4000
     finally:
         sampler.close()
+        learner.close()
 
 
 def driver(head, tmp_path, *flags, **kwargs):

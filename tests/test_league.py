@@ -11,7 +11,7 @@ import torch
 
 from envs.game import GameConfig, SumoAntGames
 from league import tournament
-from league.match import MatchResult, PlayerSpec, RandomPlayer, StillPlayer, game_seed, load_player, play_match
+from league.match import MatchResult, PlayerSpec, RandomPlayer, StillPlayer, match_game_seed, load_player, play_match
 from league.ratings import fit_ratings
 from league.store import LeagueStore
 from selfplay.config import TrainConfig, preset
@@ -26,7 +26,7 @@ def make_run(store: LeagueStore, run: str, steps, seed: int, algo: str = "pc"):
     store.write_run_config(run, config.to_dict())
     for i, step in enumerate(steps):
         torch.manual_seed(seed * 100 + i)
-        learner = Learner(config, 120, 8)
+        learner = Learner(config)
         for p in learner.cascade.parameters():  # bolder policies than the near-zero initial means
             p.data.add_(0.3 * torch.randn_like(p))
         store.save_snapshot(run, step, learner.weights(), dict(learner.model_metadata(), algo=algo,
@@ -58,7 +58,7 @@ def test_seats_alternate_and_every_game_is_counted():
 
     result = play_match(Recorder(), RandomPlayer(), games=4, max_steps=20, seed=9)
     core = SumoAntGames(4, GameConfig(max_cycles=20))
-    starts = [core.reset_game(g, np.random.default_rng(game_seed(9, g))) for g in range(4)]
+    starts = [core.reset_game(g, np.random.default_rng(match_game_seed(9, g))) for g in range(4)]
     expected = np.stack([starts[g][g % 2] for g in range(4)])  # seat 0 in even games, seat 1 in odd ones
     assert np.array_equal(seen[0], expected)
     assert result.wins + result.draws + result.losses == 4

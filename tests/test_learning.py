@@ -11,19 +11,20 @@ import pytest
 import torch
 
 from selfplay.config import TrainConfig, preset
-from selfplay.learner import Batch, Learner
-from selfplay.rollout import ActingModel
+from selfplay.batch import Batch
+from selfplay.learner import Learner
+from selfplay.policy import Policy
 
 OBS, ACT = 6, 3
 TARGET = np.array([0.6, -0.4, 0.3])
 
 
-def bandit_batch(model: ActingModel, generator: torch.Generator, rng: np.random.Generator, samples: int) -> Batch:
+def bandit_batch(model: Policy, generator: torch.Generator, rng: np.random.Generator, samples: int) -> Batch:
     obs = rng.normal(size=(samples, OBS)).astype(np.float32)
-    action, log_prob, value = model.act(obs, generator)
+    action, log_prob, value = model.sample(obs, generator)
     action = action.numpy()
     reward = -np.square(action - TARGET).sum(axis=1)
-    old_mean, old_log_std = model.all_distributions(obs)
+    old_mean, old_log_std = model.distributions(obs)
     one = lambda a: a.reshape((1, samples) + a.shape[1:])  # noqa: E731  one step of `samples` streams
     return Batch(obs=one(obs), actions=one(action.astype(np.float32)), log_probs=one(log_prob.numpy()),
                  values=one(value.numpy()), rewards=one(reward), main_rewards=one(reward),
@@ -36,13 +37,13 @@ def test_every_algorithm_moves_its_policy_to_the_best_action(algo):
     config = TrainConfig(**preset(algo), lr=3e-3, epochs=4, minibatches=4, num_envs=8, horizon=64,
                          total_steps=512, seed=0).validate()
     torch.manual_seed(0)
-    learner = Learner(config, OBS, ACT)
-    model = ActingModel(learner.cascade, learner.normaliser)
+    learner = Learner(config, policy=Policy.build(config, obs_size=OBS, action_size=ACT))
+    model = learner.policy
     generator, rng = torch.Generator().manual_seed(0), np.random.default_rng(0)
     probe = rng.normal(size=(256, OBS)).astype(np.float32)
 
     def distance() -> float:
-        mean, _ = model.all_distributions(probe)
+        mean, _ = model.distributions(probe)
         return float(np.linalg.norm(mean[0] - TARGET, axis=1).mean())
 
     before = distance()

@@ -9,9 +9,10 @@ from torch.distributions import Independent, Normal, kl_divergence
 
 from envs.game import ACTION_SIZE, OBS_SIZE
 from selfplay.config import TrainConfig, preset
-from selfplay.learner import Batch, Learner, gaussian_entropy, gaussian_log_prob
+from selfplay.batch import Batch
+from selfplay.gaussian import gaussian_entropy, gaussian_log_prob
+from selfplay.learner import Learner
 from selfplay.networks import Cascade
-from selfplay.rollout import ActingModel
 from selfplay.pc import cascade_kl_penalty, cascade_kl_terms, gaussian_kl
 
 
@@ -132,7 +133,7 @@ def test_hidden_policies_start_as_copies():
 
 def test_each_policy_has_its_own_adam_with_scaled_learning_rate():
     config = TrainConfig(**preset("pc"), lr=3e-4)
-    learner = Learner(config, OBS_SIZE, ACTION_SIZE)
+    learner = Learner(config)
     assert len(learner.optimisers) == 8
     for k, (policy, optimiser) in enumerate(zip(learner.cascade.policies, learner.optimisers)):
         assert isinstance(optimiser, torch.optim.Adam)
@@ -145,7 +146,7 @@ def random_batch(seed=0, steps=64, streams=4, num_policies=1, learner=None):
     rng = np.random.default_rng(seed)
     obs = rng.normal(size=(steps, streams, OBS_SIZE)).astype(np.float32)
     if learner is not None:
-        old_mean, old_log_std = ActingModel(learner.cascade, learner.normaliser).all_distributions(obs.reshape(-1, OBS_SIZE))
+        old_mean, old_log_std = learner.policy.distributions(obs.reshape(-1, OBS_SIZE))
         old_mean = old_mean.reshape(num_policies, steps, streams, ACTION_SIZE)
     actions = rng.normal(size=(steps, streams, ACTION_SIZE)).astype(np.float32)
     return Batch(
@@ -160,7 +161,7 @@ def random_batch(seed=0, steps=64, streams=4, num_policies=1, learner=None):
 
 def updated_parameters(config):
     torch.manual_seed(0)
-    learner = Learner(config, OBS_SIZE, ACTION_SIZE)
+    learner = Learner(config)
     batch = random_batch(learner=learner, num_policies=config.num_policies)
     learner.update(batch)
     return [p.detach().clone() for p in learner.cascade.visible.parameters()], learner
@@ -181,7 +182,7 @@ def test_history_flows_one_level_deeper_per_update():
     """Hidden policies are pulled only by *old* neighbours, so update u moves policies 1 .. u."""
     config = TrainConfig(**preset("pc"), epochs=2, minibatches=4, num_envs=4, horizon=64, total_steps=256).validate()
     torch.manual_seed(0)
-    learner = Learner(config, OBS_SIZE, ACTION_SIZE)
+    learner = Learner(config)
     initial = [[p.detach().clone() for p in policy.parameters()] for policy in learner.cascade.policies]
     for update in range(1, 4):
         batch = random_batch(seed=update, learner=learner, num_policies=8)
@@ -196,7 +197,7 @@ def test_history_flows_one_level_deeper_per_update():
 
 def test_adaptive_beta_doubles_and_halves():
     config = TrainConfig(**preset("adaptive_kl"), num_envs=4, horizon=64, total_steps=256, minibatches=4).validate()
-    learner = Learner(config, OBS_SIZE, ACTION_SIZE)
+    learner = Learner(config)
     obs = torch.randn(32, OBS_SIZE)
     mean, log_std, _ = learner.cascade(obs)
     far = (mean + 1.0).detach()
@@ -212,7 +213,7 @@ def test_adaptive_beta_doubles_and_halves():
 
 def test_clip_loss_is_the_clipped_surrogate():
     config = TrainConfig(**preset("clip"), num_envs=4, horizon=64, total_steps=256, minibatches=4).validate()
-    learner = Learner(config, OBS_SIZE, ACTION_SIZE)
+    learner = Learner(config)
     g = torch.Generator().manual_seed(0)
     obs, actions = torch.randn(16, OBS_SIZE, generator=g), torch.randn(16, ACTION_SIZE, generator=g)
     mean, log_std, _ = learner.cascade(obs)

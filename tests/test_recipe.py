@@ -17,10 +17,11 @@ import torch
 from envs.game import OPPONENT_XY, OWN_XY, Outcome
 from envs.scene import OUT_OF_BOUNDS
 from envs.vector import SumoAntVectorEnv
-from league.match import PlayerSpec, SnapshotPlayer, play_match
+from league.match import PlayerSpec, play_match
 from league.store import LeagueStore
 from league.tournament import plan_vs_history, plan_vs_reference, results_table
 from selfplay.config import FAST, OPPONENT_KINDS, SETTINGS, TrainConfig, parse_args, parse_opponents, preset
+from selfplay.policy import load_policy
 from selfplay.features import egocentric, input_size, policy_input, to_body_frame
 from selfplay.rollout import OpponentDraw, RolloutWorker
 from selfplay.shaping import DENSE_TERMS, DenseWeights, dense_terms
@@ -98,8 +99,7 @@ def test_each_kind_of_opponent_plays_seat_1(tmp_path):
     config = small_config(tmp_path)
     worker = RolloutWorker(config, 0, 0, 4)
     other = RolloutWorker(small_config(tmp_path, seed=9), 0, 0, 4)
-    worker.add_opponent({f"cascade/{k}": v.numpy() for k, v in other.model.cascade.state_dict().items()}
-                        | {f"normaliser/{k}": v for k, v in other.model.normaliser.state_dict().items()})
+    worker.add_opponent(other.policy.state_dict())
     collector = worker.collector
     collector.opponents.kind[:] = [OPPONENT_KINDS.index(k) for k in OPPONENT_KINDS]
     collector.opponents.index[:] = [-1, 0, -1, -1]
@@ -110,7 +110,7 @@ def test_each_kind_of_opponent_plays_seat_1(tmp_path):
     collector.opponent_actions(action, inputs, generator)
     np.testing.assert_array_equal(action[:, 0], latest[:, 0])  # seat 0 is always the learner
     np.testing.assert_array_equal(action[0, 1], latest[0, 1])  # latest: the current policy's action
-    expected = collector.pool[0].act(inputs[[1], 1], torch.Generator().manual_seed(0))[0].numpy()[0]
+    expected = collector.pool[0].sample(inputs[[1], 1], torch.Generator().manual_seed(0))[0].numpy()[0]
     np.testing.assert_array_equal(action[1, 1], expected)  # history: the stored policy, sampled
     assert np.all(action[2, 1] == 0.0)  # still
     assert np.all(np.abs(action[3, 1]) <= 1.0) and not np.allclose(action[3, 1], 0.3)  # random
@@ -119,8 +119,7 @@ def test_each_kind_of_opponent_plays_seat_1(tmp_path):
 def test_a_collection_meets_every_kind_and_reports_scores_per_kind(tmp_path):
     config = small_config(tmp_path, max_cycles=10, opponents="latest=1,history=1,still=1,random=1")
     worker = RolloutWorker(config, 0, 0, 4)
-    worker.add_opponent({f"cascade/{k}": v.numpy() for k, v in worker.model.cascade.state_dict().items()}
-                        | {f"normaliser/{k}": v for k, v in worker.model.normaliser.state_dict().items()})
+    worker.add_opponent(worker.policy.state_dict())
     batch, stats = worker.collect(None, 0)
     assert set(stats.by_opponent) == set(OPPONENT_KINDS)
     assert sum(c[0] for c in stats.by_opponent.values()) == stats.games
@@ -248,14 +247,14 @@ def test_snapshots_play_under_the_fall_rule_they_trained_with(tmp_path):
     trainer.run()
     trainer.close()
     store = LeagueStore(str(tmp_path))
-    policy = store.load_policy(config.run_id)
+    policy = load_policy(store, config.run_id)
     assert policy.features == "egocentric" and policy.cascade.obs_size == 132
     assert policy.act(np.zeros((5, 120))).shape == (5, 8)  # acts on raw observations
     plan = plan_vs_reference(store, config.run_id, "still", games=2, max_steps=20)
     assert plan.fall_z_offset == -0.5
     assert plan_vs_history(store, config.run_id, games=2, max_steps=20).fall_z_offset == -0.5
     assert plan_vs_reference(store, config.run_id, "still", games=2, max_steps=20, fall_z_offset=0.0).fall_z_offset == 0.0
-    table = results_table(plan, [play_match(SnapshotPlayer(policy), SnapshotPlayer(policy), games=2, max_steps=20, player_spec=PlayerSpec("a", 1),
+    table = results_table(plan, [play_match(policy, policy, games=2, max_steps=20, player_spec=PlayerSpec("a", 1),
                                             opponent_spec=PlayerSpec("b", 1), fall_z_offset=plan.fall_z_offset)])
     assert table.column("fall_z_offset").to_pylist() == [-0.5]
 
@@ -302,7 +301,7 @@ def test_a_log_std_floor_bounds_exploration_in_acting_learning_and_snapshots(tmp
     assert np.all(batch.old_log_std == -1.0)  # the behaviour distribution is the floored one
     trainer.save()
     trainer.close()
-    policy = LeagueStore(str(tmp_path)).load_policy(config.run_id)
+    policy = load_policy(LeagueStore(str(tmp_path)), config.run_id)
     assert policy.metadata["log_std_floor"] == -1.0 and policy.cascade.log_std_floor == -1.0
     with pytest.raises(SystemExit):
         parse_args(["--local", "--log-std-floor", "0.5"])  # above the initial log-std

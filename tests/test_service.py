@@ -140,7 +140,7 @@ from selfplay.config import TrainConfig, preset
 from selfplay.learner import Learner
 first = int(sys.argv[1])
 store = LeagueStore({store.uri!r})
-learner = Learner(TrainConfig(**preset("clip"), run_id="shared"), 120, 8)
+learner = Learner(TrainConfig(**preset("clip"), run_id="shared"))
 counts = []
 for step in range(first, 51, 2):
     store.save_snapshot("shared", step, learner.weights(), dict(learner.model_metadata(), algo="clip", step=step))

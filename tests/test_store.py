@@ -16,6 +16,7 @@ import pyarrow.fs as pafs
 import pytest
 
 from league.store import CheckpointError, LeagueStore, RunBusyError, decode_arrays, encode_arrays
+from selfplay.policy import load_policy
 from servers import free_port, wait_for_http
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -203,15 +204,16 @@ def test_s3_store_against_a_real_server(s3_server):
 # --- hostile files ------------------------------------------------------------------------------
 FLIP_CHILD = """
 import sys
-from league.store import CheckpointError, decode_arrays
-from selfplay.policy import SnapshotPolicy
+from league.store import CheckpointError, decode_arrays, unflatten_state
+from selfplay.policy import Policy
 path, offsets = sys.argv[1], [int(o) for o in sys.argv[2].split(",")]
 data = open(path, "rb").read()
 for offset in offsets:
     flipped = bytearray(data)
     flipped[offset] ^= 0xFF
     try:
-        SnapshotPolicy.from_arrays(*decode_arrays(bytes(flipped), where=path, kind="snapshot"))
+        arrays, metadata = decode_arrays(bytes(flipped), where=path, kind="snapshot")
+        Policy.from_state(unflatten_state(arrays, path), metadata)
         outcome = "accepted"
     except CheckpointError:
         outcome = "refused"
@@ -231,7 +233,7 @@ def policy_snapshot(store, run="victim", step=100, **metadata):
     config = TrainConfig(**preset("clip"), run_id=run)
     store.write_run_config(run, config.to_dict())
     torch.manual_seed(0)
-    learner = Learner(config, 120, 8)
+    learner = Learner(config)
     return store.save_snapshot(run, step, learner.weights(), dict(learner.model_metadata(), algo="clip",
                                                                   config=config.to_dict(), **metadata))
 
@@ -281,17 +283,17 @@ def test_a_declared_network_is_checked_against_its_arrays_before_it_is_built(tmp
     policy_snapshot(store, step=1, hidden=1000)  # the metadata claims 1000 units, the arrays hold 64
     begin = time.perf_counter()
     with pytest.raises(CheckpointError, match=r"step-000000000001\.arrow.*cascade/policies\.0\..*shape"):
-        store.load_policy("victim", 1)
+        load_policy(store, "victim", 1)
     assert time.perf_counter() - begin < 5  # refused before anything of that size is allocated
     policy_snapshot(store, step=2, num_policies=10**6)
     with pytest.raises(CheckpointError, match=r"num_policies must be an integer in \[1, 64\], got '1000000'"):
-        store.load_policy("victim", 2)
+        load_policy(store, "victim", 2)
     policy_snapshot(store, step=4, hidden=2000)
     with pytest.raises(CheckpointError, match=r"hidden must be an integer in \[1, 1024\]"):
-        store.load_policy("victim", 4)
+        load_policy(store, "victim", 4)
     policy_snapshot(store, step=3, hidden="64")
     with pytest.raises(CheckpointError, match="hidden must be an integer"):
-        store.load_policy("victim", 3)
+        load_policy(store, "victim", 3)
 
 
 def test_a_snapshot_copied_into_another_run_is_refused(tmp_path):
@@ -301,12 +303,12 @@ def test_a_snapshot_copied_into_another_run_is_refused(tmp_path):
     copy = store.snapshot_path("weak", 500)
     store.write_bytes(copy, open(source, "rb").read())
     with pytest.raises(CheckpointError, match="holds run 'strong' at step 500, not run 'weak'"):
-        store.load_policy("weak", 500)
+        load_policy(store, "weak", 500)
     renamed = store.snapshot_path("strong", 900)
     store.write_bytes(renamed, open(source, "rb").read())
     with pytest.raises(CheckpointError, match="at step 500, not run 'strong' at step 900"):
         store.load_snapshot("strong", 900)
-    assert store.load_policy("strong", 500).step == 500
+    assert load_policy(store, "strong", 500).step == 500
 
 
 def test_damaged_metadata_json_and_bad_dtypes_are_refused():

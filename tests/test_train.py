@@ -13,10 +13,11 @@ import torch
 
 from envs import sumo_ant_v0
 from envs.vector import SumoAntVectorEnv
-from league.store import LeagueStore
+from league.store import LeagueStore, flatten_state
 from selfplay.config import TrainConfig, parse_args, preset
 from selfplay.learner import Learner
-from selfplay.rollout import ActingModel, RolloutCollector, shaping_alpha
+from selfplay.policy import load_policy
+from selfplay.rollout import RolloutCollector, shaping_alpha
 from selfplay.trainer import Trainer, TrainingDiverged
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -78,22 +79,22 @@ def test_bad_flags_are_refused_with_a_message_naming_them(argv, named, capsys):
 
 def test_initial_log_std_and_reward_scaling_are_set_from_the_flags():
     config, _ = parse_args(["--local", "--init-log-std", "-0.5", "--normalise-rewards"])
-    learner = Learner(config, sumo_ant_v0.OBS_SIZE, sumo_ant_v0.ACTION_SIZE)
+    learner = Learner(config)
     for policy in learner.cascade.policies:
         assert torch.all(policy.log_std == -0.5)
     assert learner.reward_normaliser is not None and learner.reward_normaliser.returns.shape == (16,)
     plain, _ = parse_args(["--local"])
-    assert Learner(plain, sumo_ant_v0.OBS_SIZE, sumo_ant_v0.ACTION_SIZE).reward_normaliser is None
+    assert Learner(plain).reward_normaliser is None
 
 
 def test_rewards_are_mixed_by_alpha_and_both_seats_can_be_learnt():
     config = TrainConfig(**preset("clip"), num_envs=2, horizon=64, total_steps=500, minibatches=4,
                          learn_from="both").validate()
-    learner = Learner(config, 120, 8)
+    learner = Learner(config)
     collector = RolloutCollector(SumoAntVectorEnv(2), horizon=64, learn_from="both", total_steps=500,
                                  shaping_fraction=0.15)
     collector.reset(seed=0)
-    batch, stats = collector.collect(ActingModel(learner.cascade, learner.normaliser), 0,
+    batch, stats = collector.collect(learner.policy, 0,
                                      torch.Generator().manual_seed(0))
     assert batch.obs.shape == (64, 4, 120) and batch.old_mean.shape == (1, 64, 4, 8)
     alpha = np.array([shaping_alpha(t * 2, 500, 0.15) for t in range(64)])[:, None]
@@ -112,7 +113,7 @@ def test_short_seeded_run_saves_snapshots_that_load_and_act(tmp_path):
     store = LeagueStore(str(tmp_path))
     assert store.runs() == [config.run_id]
     assert [s.step for s in store.snapshots(config.run_id)] == [1024, 2048]
-    policy = store.load_policy(config.run_id)
+    policy = load_policy(store, config.run_id)
     assert policy.step == 2048 and policy.algo == "pc" and policy.metadata["config"]["seed"] == 3
     assert policy.cascade.num_policies == 8
     for k, (a, b) in enumerate(zip(policy.cascade.state_dict().values(), trainer.learner.cascade.state_dict().values())):
@@ -164,8 +165,8 @@ def test_resume_continues_exactly(tmp_path, algo, first, options):
         assert straight.learner.reward_normaliser.scale == resumed.learner.reward_normaliser.scale
         assert np.array_equal(straight.learner.reward_normaliser.returns, resumed.learner.reward_normaliser.returns)
     a, b = LeagueStore(str(tmp_path / "straight")), LeagueStore(str(tmp_path / "split"))
-    arrays_a, _ = a.load_snapshot(straight.config.run_id)
-    arrays_b, _ = b.load_snapshot(straight.config.run_id)
+    arrays_a = flatten_state(a.load_snapshot(straight.config.run_id)[0])
+    arrays_b = flatten_state(b.load_snapshot(straight.config.run_id)[0])
     assert all(np.array_equal(arrays_a[k], arrays_b[k]) for k in arrays_a)
 
 

@@ -1,0 +1,62 @@
+"""Write a small run the way the code of a given checkout saves it, for tests/test_checkpoint_compat.py.
+
+    python tests/data/make_checkpoint.py OUT       # with the checkout to record on sys.path
+
+Trains a tiny PC run (3 policies, egocentric inputs, dense shaping, history opponents, reward
+scaling) for 2 of its 3 updates, saving after each, and copies the run's folder to OUT/run; then
+continues it to the end in a scratch copy and writes OUT/expected.json: the SHA-256 of every array
+of the final snapshot. A later checkout that loads OUT/run and continues it must reach the same
+bytes.
+"""
+
+import hashlib
+import json
+import os
+import shutil
+import sys
+import tempfile
+
+import numpy as np
+
+from league.store import LeagueStore
+from selfplay.config import TrainConfig, preset
+from selfplay.trainer import Trainer
+
+CONFIG = dict(preset("pc"), num_policies=3, hidden=8, num_envs=2, horizon=32, minibatches=2, epochs=1,
+              total_steps=3 * 64, save_every=1, quiet=True, seed=11, run_id="old-run", features="egocentric",
+              shaping="dense", opponents="latest=0.5,history=0.3,still=0.1,random=0.1", normalise_rewards=True,
+              fall_z_offset=-0.5, max_cycles=20)
+
+
+def flat(arrays: dict, prefix: str = "") -> dict:
+    out = {}
+    for key, value in arrays.items():
+        if isinstance(value, dict):
+            out.update(flat(value, f"{prefix}{key}/"))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+def digests(arrays: dict) -> dict:
+    return {name: hashlib.sha256(np.ascontiguousarray(value).tobytes()).hexdigest()
+            for name, value in sorted(flat(arrays).items())}
+
+
+def main(out: str) -> None:
+    with tempfile.TemporaryDirectory() as league:
+        trainer = Trainer(TrainConfig(**CONFIG, league=league).validate())
+        trainer.run(stop_after=2)
+        trainer.close()
+        shutil.copytree(os.path.join(league, "old-run"), os.path.join(out, "run"),
+                        ignore=shutil.ignore_patterns("owner.json", ".tmp-*"))
+        resumed = Trainer(TrainConfig(**CONFIG, league=league, resume=True).validate())
+        resumed.run()
+        resumed.close()
+        arrays, metadata = LeagueStore(league).load_snapshot("old-run")
+        with open(os.path.join(out, "expected.json"), "w") as handle:
+            json.dump({"step": metadata["step"], "sha256": digests(arrays)}, handle, indent=1, sort_keys=True)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1])
