@@ -120,5 +120,6 @@ def local_backend(config: TrainConfig) -> Backend:
         raise ValueError("--overlap needs Ray: one process cannot collect while it updates (drop --local)")
     if config.league_service:
         raise ValueError("--league-service needs Ray: the service is a Ray actor (drop --local)")
-    torch.manual_seed(config.seed)  # network initialisation
-    return Backend(LocalSampler(config), Learner(config))
+    torch.manual_seed(config.seed)  # network initialisation: the learner's first, as the Ray learner's
+    learner = Learner(config)
+    return Backend(LocalSampler(config), learner)
