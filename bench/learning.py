@@ -33,14 +33,12 @@ import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-from league.store import LeagueStore  # noqa: E402
-from league.tournament import plan_cross, plan_vs_history, plan_vs_reference, play_tournament, run_tournament  # noqa: E402
-from selfplay.config import ALGORITHMS, OPPONENT_KINDS, SETTINGS, TrainConfig, preset  # noqa: E402
-from selfplay.backend import local_backend  # noqa: E402
-from selfplay.distributed import ray_backend  # noqa: E402
-from selfplay.trainer import Trainer  # noqa: E402
+from league.store import LeagueStore
+from league.tournament import plan_cross, plan_vs_history, plan_vs_reference, play_tournament, run_tournament
+from selfplay.config import ALGORITHMS, OPPONENT_KINDS, SETTINGS, TrainConfig, preset
+from selfplay.backend import local_backend
+from selfplay.distributed import ray_backend
+from selfplay.trainer import Trainer
 
 
 ABLATION_KNOBS = {
@@ -69,7 +67,8 @@ def parse_overrides(pairs: list[str]) -> dict:
         key = key.replace("-", "_")
         if key not in fields or not text:
             raise ValueError(f"--set {pair!r}: expected KEY=VALUE with KEY a TrainConfig field")
-        kind = {"int": int, "float": float, "str": str, "bool": lambda t: t.lower() in ("1", "true", "yes")}[fields[key].type]
+        default = fields[key].default
+        kind = (lambda t: t.lower() in ("1", "true", "yes")) if isinstance(default, bool) else type(default)
         values[key] = kind(text)
     return values
 

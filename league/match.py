@@ -32,6 +32,20 @@ class MatchCancelled(Exception):
 
 
 @dataclasses.dataclass(frozen=True)
+class MatchRules:
+    """How the games of a match are played; the defaults are the paper's tests."""
+
+    games: int = 30
+    """Games per match."""
+    max_steps: int = 5000
+    """Control steps after which a game is a draw."""
+    seed: int = 0
+    """Seed of the games' starting positions and of the players' noise."""
+    stochastic: bool = False
+    """Snapshots sample their actions instead of playing the mean."""
+
+
+@dataclasses.dataclass(frozen=True)
 class PlayerSpec:
     """Who plays: a run's snapshot at ``step`` (policy ``policy_index`` of its cascade), or a reference."""
 
@@ -107,7 +121,8 @@ class MatchResult:
         return (self.wins + 0.5 * self.draws) / decided if decided else float("nan")
 
 
-def play_match(player, opponent, *, games: int = 30, max_steps: int = 5000, seed: int = 0,
+def play_match(player, opponent, *, games: int = MatchRules.games, max_steps: int = MatchRules.max_steps,
+               seed: int = MatchRules.seed,
                player_spec: PlayerSpec | None = None, opponent_spec: PlayerSpec | None = None,
                on_game_end=None, should_stop=None, fall_z_offset: float = 0.0) -> MatchResult:
     """``games`` games of ``player`` against ``opponent``, seats alternated; see the module docstring.

@@ -32,7 +32,7 @@ from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
 
-from league.match import MatchCancelled, MatchResult, PlayerSpec, load_player, play_match
+from league.match import MatchCancelled, MatchResult, MatchRules, PlayerSpec, load_player, play_match
 from league.store import CheckpointError, LeagueStore, add_store_arguments
 
 RESULT_COLUMNS = ("tournament", "kind", "player_run", "player_step", "player_policy_index", "opponent_run",
@@ -53,10 +53,7 @@ class TournamentPlan:
     tournament_id: str
     kind: str
     pairings: list[tuple[PlayerSpec, PlayerSpec]]
-    games: int = 30
-    max_steps: int = 5000
-    seed: int = 0
-    stochastic: bool = False
+    rules: MatchRules = MatchRules()
     fall_z_offset: float = 0.0
     """The fall rule of every game (``envs.game.GameConfig``): by default the one the runs trained with."""
 
@@ -90,11 +87,13 @@ def training_fall_z_offset(store: LeagueStore, runs: list[str]) -> float:
 
 
 def _rules(store: LeagueStore, runs: list[str], rules: dict) -> dict:
-    """The match rules asked for, with the fall rule of the runs when none was asked for."""
+    """``TournamentPlan``'s fields from the keywords of a plan: the ``MatchRules`` fields asked for (the rest
+    the defaults), and the fall rule asked for, else the one the runs trained with."""
     rules = dict(rules)
-    if rules.get("fall_z_offset") is None:
-        rules["fall_z_offset"] = training_fall_z_offset(store, runs)
-    return rules
+    fall_z_offset = rules.pop("fall_z_offset", None)
+    if fall_z_offset is None:
+        fall_z_offset = training_fall_z_offset(store, runs)
+    return {"rules": MatchRules(**rules), "fall_z_offset": fall_z_offset}
 
 
 def sample_evenly(items: list, count: int | None) -> list:
@@ -144,8 +143,9 @@ def plan_vs_reference(store: LeagueStore, run: str, opponent: str, policy_index:
 
 def run_match(store: LeagueStore, player: PlayerSpec, opponent: PlayerSpec, plan: TournamentPlan,
               on_game_end=None, should_stop=None) -> MatchResult:
-    return play_match(load_player(store, player, plan.stochastic), load_player(store, opponent, plan.stochastic),
-                      games=plan.games, max_steps=plan.max_steps, seed=plan.seed, player_spec=player,
+    rules = plan.rules
+    return play_match(load_player(store, player, rules.stochastic), load_player(store, opponent, rules.stochastic),
+                      games=rules.games, max_steps=rules.max_steps, seed=rules.seed, player_spec=player,
                       opponent_spec=opponent, on_game_end=on_game_end, should_stop=should_stop,
                       fall_z_offset=plan.fall_z_offset)
 
@@ -185,7 +185,7 @@ def play_tournament(store: LeagueStore, plan: TournamentPlan, *, use_ray: bool =
                     bar.advance(job)
             results = done
         else:
-            job = bar.add_task(f"{plan.kind}: games", total=len(plan.pairings) * plan.games)
+            job = bar.add_task(f"{plan.kind}: games", total=len(plan.pairings) * plan.rules.games)
             for a, b in plan.pairings:
                 results.append(run_match(store, a, b, plan, on_game_end=lambda: bar.advance(job),
                                          should_stop=should_stop))
@@ -203,7 +203,7 @@ def results_table(plan: TournamentPlan, results: list[MatchResult]) -> pa.Table:
                       opponent_policy_index=r.opponent.policy_index, games=r.games, wins=r.wins, draws=r.draws,
                       losses=r.losses, score=r.score, closest_approach=r.closest_approach, seed=r.seed,
                       max_steps=r.max_steps,
-                      stochastic=plan.stochastic, created_at=created, unstable=r.unstable,
+                      stochastic=plan.rules.stochastic, created_at=created, unstable=r.unstable,
                       fall_z_offset=plan.fall_z_offset)
         for name in RESULT_COLUMNS:
             rows[name].append(values[name])
@@ -258,7 +258,7 @@ def load_all_results(store: LeagueStore, problems: list[str] | None = None) -> p
 
 
 def print_results(plan: TournamentPlan, results: list[MatchResult], console: Console) -> None:
-    table = Table(title=f"{plan.tournament_id}: {plan.games} games a match, {plan.max_steps}-step limit")
+    table = Table(title=f"{plan.tournament_id}: {plan.rules.games} games a match, {plan.rules.max_steps}-step limit")
     for column in ("player", "opponent", "wins", "draws", "losses", "score"):
         table.add_column(column, justify="right" if column in ("wins", "draws", "losses", "score") else "left")
     for r in results:
@@ -325,9 +325,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--run", help="the run under test (--vs-history, --opponent)")
     parser.add_argument("--at", type=int, help="--vs-history: the snapshot step to test (default: the last)")
     add_store_arguments(parser)
-    parser.add_argument("--games", type=int, default=30, help="games per match (default 30)")
-    parser.add_argument("--max-steps", type=int, default=5000, help="control steps before a draw (default 5000)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the games' starting positions")
+    parser.add_argument("--games", type=int, default=MatchRules.games, help="games per match (default %(default)s)")
+    parser.add_argument("--max-steps", type=int, default=MatchRules.max_steps,
+                        help="control steps before a draw (default %(default)s)")
+    parser.add_argument("--seed", type=int, default=MatchRules.seed, help="seed of the games' starting positions")
     parser.add_argument("--policy-index", type=int, default=0, help="policy of the cascade to play (0: visible)")
     parser.add_argument("--stochastic", action="store_true", help="sample actions instead of playing the mean")
     parser.add_argument("--fall-z-offset", type=float, default=None,

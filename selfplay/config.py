@@ -1,24 +1,34 @@
-"""The trainer's configuration: one typed dataclass, presets from the paper, and its command line.
+"""The trainer's configuration: one typed dataclass, the registry of named presets, and its command line.
 
-``TrainConfig`` holds every knob with a docstring; ``preset(algo)`` gives the paper's self-play
-column of table S1 for each algorithm; ``parse_args`` builds the command line from the dataclass
-(``--algo`` picks the preset, every other flag overrides one field) and refuses a bad value with
-a message naming it before anything starts.
+``TrainConfig`` holds every knob with a docstring (choices as ``Literal`` types; the fields a
+resumed run may change are marked ``resumable``); ``preset(algo, settings)`` gives the paper's
+self-play column of table S1 for each algorithm, with a named preset of ``SETTINGS`` on top;
+``parse_args`` makes the command line from the dataclass with ``tyro`` (``--algo`` and
+``--settings`` pick the defaults, every other flag overrides one field) and refuses a bad value
+with a message naming it before anything starts.
 """
 
 from __future__ import annotations
 
 import argparse
-import ast
 import dataclasses
-import inspect
 import math
 import re
-import textwrap
+import sys
+import typing
+from typing import Annotated, Literal
 
-ALGORITHMS = ("pc", "fixed_kl", "adaptive_kl", "clip")
-SHAPINGS = ("robosumo", "dense")
-FEATURES = ("raw", "egocentric")
+import tyro
+
+Algorithm = Literal["pc", "fixed_kl", "adaptive_kl", "clip"]
+Shaping = Literal["robosumo", "dense"]
+Features = Literal["raw", "egocentric"]
+KLDirection = Literal["reverse", "forward"]
+LearnFrom = Literal["seat0", "both"]
+SettingsName = Literal["paper", "small-budget", "fast"]
+ALGORITHMS = typing.get_args(Algorithm)
+SHAPINGS = typing.get_args(Shaping)
+FEATURES = typing.get_args(Features)
 OPPONENT_KINDS = ("latest", "history", "still", "random")
 MAX_TORCH_THREADS = 1024
 """More threads than this are refused (torch crashes creating 100,000)."""
@@ -28,6 +38,11 @@ MAX_POLICIES = 64
 """The largest networks a run may have: every snapshot and training state of one stays loadable
 (under the store's file size limit; ``selfplay.policy.MODEL_LIMITS`` refuses larger ones)."""
 PAPER_BATCH = 16 * 8192
+
+
+def resumable(default):
+    """A field a resumed run may change (``--resume`` refuses a change of any other)."""
+    return dataclasses.field(default=default, metadata={"resumable": True})
 
 
 def parse_opponents(text: str) -> dict[str, float]:
@@ -57,7 +72,7 @@ class TrainConfig:
     """Everything a self-play training run depends on. Defaults: the paper's PC self-play preset."""
 
     # --- algorithm ---
-    algo: str = "pc"
+    algo: Algorithm = "pc"
     """Algorithm: pc (policy consolidation), fixed_kl, adaptive_kl or clip (PPO baselines)."""
     num_policies: int = 8
     """Policies in the cascade, the visible one included (pc: 8, i.e. 7 hidden; baselines: 1)."""
@@ -67,7 +82,7 @@ class TrainConfig:
     """Ratio of timescales of consecutive policies of the cascade."""
     omega_12: float = 0.25
     """Weight of KL(pi_1 || pi_2,old): how much the visible policy is pulled to its history."""
-    kl_direction: str = "reverse"
+    kl_direction: KLDirection = "reverse"
     """Self KL terms: reverse = KL(pi || pi_old) (the paper's main results), forward = KL(pi_old || pi)."""
     d_targ: float = 0.01
     """adaptive_kl: target KL; beta doubles above 1.5 * d_targ and halves below d_targ / 1.5."""
@@ -107,11 +122,11 @@ class TrainConfig:
     """Games played at once; both seats of each are played by the current policy."""
     horizon: int = 8192
     """Control steps per game per update (a batch holds num_envs * horizon steps)."""
-    total_steps: int = 10 * PAPER_BATCH
+    total_steps: int = resumable(10 * PAPER_BATCH)
     """Environment steps (games x control steps) of the run; the paper: 600,000,000."""
     shaping_fraction: float = 0.15
     """Alpha falls linearly from 1 to 0 over this fraction of total_steps; then the main reward alone."""
-    learn_from: str = "seat0"
+    learn_from: LearnFrom = "seat0"
     """Whose experience is learnt from: seat0 (the paper) or both seats."""
     max_cycles: int = 500
     """Control steps after which a training game is a draw."""
@@ -121,7 +136,7 @@ class TrainConfig:
     """Training games' fall rule: added to the torso z before the fall test (RoboSumo's demos: -0.5, so a flipped ant on the mat loses); matches of the run's snapshots use the same value."""
 
     # --- learning recipe (what the learner is paid and whom it meets; defaults: the paper) ---
-    shaping: str = "robosumo"
+    shaping: Shaping = "robosumo"
     """Dense reward mixed in by alpha: robosumo (the environment's terms) or dense (the *_coef terms below, see selfplay/shaping.py)."""
     approach_coef: float = 20.0
     """dense: paid per metre the agent's torso moves towards the opponent (negative when it moves away)."""
@@ -137,7 +152,7 @@ class TrainConfig:
     """Training games start with the torsos this far from the centre while alpha is 1, moving out to the rules' 1.15 as alpha falls to 0: contact, hence pushing, happens early (1.15: the rules throughout; at least 0.6)."""
     opponents: str = "latest=1"
     """Who plays seat 1 of each training game, drawn when a game starts: a mixture of latest (the current policy), history (a uniform draw from this run's snapshots), still, random, e.g. latest=0.5,history=0.2,still=0.2,random=0.1."""
-    features: str = "raw"
+    features: Features = "raw"
     """Policy input: raw (the 120 observed numbers) or egocentric (plus the opponent, the centre and the own velocity in the torso's frame, and distances to the edge: selfplay/features.py)."""
 
     # --- run ---
@@ -145,29 +160,29 @@ class TrainConfig:
     """Seed of everything: networks, actions, minibatches, games."""
     run_id: str = ""
     """Name of the run in the league; empty: ALGO-seedSEED."""
-    league: str = "runs"
+    league: str = resumable("runs")
     """Where snapshots and training state go: a folder, file://..., or s3://bucket/prefix."""
-    s3_endpoint: str = ""
+    s3_endpoint: str = resumable("")
     """S3 endpoint (host:port or URL) for an S3-compatible server; empty: AWS."""
     save_every: int = 10
     """A snapshot every this many updates (and one at the end)."""
-    resume: bool = False
+    resume: bool = resumable(False)
     """Continue the run from its saved training state."""
-    logdir: str = ""
+    logdir: str = resumable("")
     """TensorBoard folder; empty: <league>/<run_id>/tensorboard for a local league, else runs/<run_id>/tensorboard."""
-    torch_threads: int = 0
+    torch_threads: int = resumable(0)
     """Threads of torch's CPU kernels; 0: torch's default."""
-    quiet: bool = False
+    quiet: bool = resumable(False)
     """Print no progress lines (TensorBoard still gets the metrics)."""
 
     # --- distributed (Ray) ---
-    num_workers: int = 2
+    num_workers: int = resumable(2)
     """Ray rollout actors sharing the num_envs games (without --local)."""
-    overlap: bool = False
+    overlap: bool = resumable(False)
     """Ray: collect the next batch with the previous weights while the learner updates."""
-    learner_gpus: float = 0.0
+    learner_gpus: float = resumable(0.0)
     """Ray: GPUs for the learner actor (0: it runs on a CPU)."""
-    league_service: str = ""
+    league_service: str = resumable("")
     """Ray: name of the league service actor to register each snapshot with (empty: none)."""
 
     def __post_init__(self):
@@ -192,16 +207,11 @@ class TrainConfig:
         def bad(name, rule):
             raise ValueError(f"--{name.replace('_', '-')} {rule}, got {getattr(self, name)!r}")
 
-        if self.algo not in ALGORITHMS:
-            bad("algo", f"must be one of {', '.join(ALGORITHMS)}")
-        if self.kl_direction not in ("reverse", "forward"):
-            bad("kl_direction", "must be reverse or forward")
-        if self.learn_from not in ("seat0", "both"):
-            bad("learn_from", "must be seat0 or both")
-        if self.shaping not in SHAPINGS:
-            bad("shaping", f"must be one of {', '.join(SHAPINGS)}")
-        if self.features not in FEATURES:
-            bad("features", f"must be one of {', '.join(FEATURES)}")
+        hints = typing.get_type_hints(TrainConfig)
+        for field in dataclasses.fields(self):  # the choices (Literal types): checked here too, for configs not parsed
+            choices = typing.get_args(hints[field.name]) if typing.get_origin(hints[field.name]) is Literal else ()
+            if choices and getattr(self, field.name) not in choices:
+                bad(field.name, f"must be one of {', '.join(choices)}")
         try:
             mixture = parse_opponents(self.opponents)
         except ValueError as error:
@@ -282,18 +292,14 @@ class TrainConfig:
         return cls(**values)
 
 
-def preset(algo: str) -> dict:
-    """The paper's self-play settings (table S1) for ``algo``, as overrides of ``TrainConfig``."""
-    presets = {
-        "pc": dict(num_policies=8, beta=0.1, omega=4.0, omega_12=0.25),
-        "fixed_kl": dict(num_policies=1, beta=1.0, omega_12=0.0),
-        "adaptive_kl": dict(num_policies=1, beta=1.0, omega_12=0.0, d_targ=0.01),
-        "clip": dict(num_policies=1, clip_coef=0.2, omega_12=0.0),
-    }
-    if algo not in presets:
-        raise ValueError(f"--algo must be one of {', '.join(ALGORITHMS)}, got {algo!r}")
-    return dict(algo=algo, **presets[algo])
-
+# --- the presets -------------------------------------------------------------------------------
+PAPER = {
+    "pc": dict(num_policies=8, beta=0.1, omega=4.0, omega_12=0.25),
+    "fixed_kl": dict(num_policies=1, beta=1.0, omega_12=0.0),
+    "adaptive_kl": dict(num_policies=1, beta=1.0, omega_12=0.0, d_targ=0.01),
+    "clip": dict(num_policies=1, clip_coef=0.2, omega_12=0.0),
+}
+"""The paper's self-play settings (table S1) of each algorithm, as overrides of ``TrainConfig``."""
 
 SMALL_BUDGET = dict(horizon=512, lr=3e-4, normalise_rewards=True, shaping_fraction=0.5, init_log_std=-0.5)
 """For a budget of a few million steps: 245 updates of 8,192 steps instead of 16 of 131,072 in 2M steps,
@@ -311,54 +317,60 @@ SETTINGS = {"paper": {}, "small-budget": SMALL_BUDGET, "fast": FAST}
 """Named presets applied on top of the algorithm's paper preset; flags given on the command line win."""
 
 
-def field_docs(cls) -> dict[str, str]:
-    """The docstring written under each field of a dataclass, by field name."""
-    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
-    body = tree.body[0].body
-    docs = {}
-    for node, following in zip(body, body[1:]):
-        if (isinstance(node, ast.AnnAssign) and isinstance(following, ast.Expr)
-                and isinstance(following.value, ast.Constant) and isinstance(following.value.value, str)):
-            docs[node.target.id] = " ".join(following.value.value.split())
-    return docs
+def preset(algo: str, settings: str = "paper") -> dict:
+    """The overrides of ``TrainConfig`` for ``algo``: its paper column, then the named ``settings``."""
+    if algo not in PAPER:
+        raise ValueError(f"--algo must be one of {', '.join(ALGORITHMS)}, got {algo!r}")
+    if settings not in SETTINGS:
+        raise ValueError(f"--settings must be one of {', '.join(SETTINGS)}, got {settings!r}")
+    return dict(algo=algo, **PAPER[algo], **SETTINGS[settings])
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="selfplay/train.py",
-        description="Self-play training of sumo ants with policy consolidation or a PPO baseline.",
-    )
-    parser.add_argument("--local", action="store_true", help="run in this one process (no Ray)")
-    parser.add_argument("--final-eval", action="store_true",
-                        help="after training: the final snapshot against still and random (30 games, 500 steps) "
-                             "and a GIF of a game against still")
-    parser.add_argument("--settings", choices=sorted(SETTINGS), default="paper",
-                        help="named preset on top of --algo's paper preset: paper (none), small-budget, or fast "
-                             "(the recipe that learns within 10M steps; see docs/learning.md) (default: paper)")
-    docs = field_docs(TrainConfig)
-    for field in dataclasses.fields(TrainConfig):
-        flag = "--" + field.name.replace("_", "-")
-        help_text = docs.get(field.name, "")
-        if field.type in ("bool", bool):
-            parser.add_argument(flag, action="store_true", default=None, help=help_text)
-        else:
-            kind = {"int": int, "float": float, "str": str}[field.type if isinstance(field.type, str) else field.type.__name__]
-            parser.add_argument(flag, type=kind, default=None, help=f"{help_text} (default: %(default)s)")
-    return parser
+# --- the command line ----------------------------------------------------------------------------
+@dataclasses.dataclass
+class TrainCommand:
+    """What ``selfplay/train.py`` is asked: where to run, what after, and the run's configuration."""
+
+    config: Annotated[TrainConfig, tyro.conf.OmitArgPrefixes, tyro.conf.arg(name="")]
+    local: bool = False
+    """Run in this one process (no Ray)."""
+    final_eval: bool = False
+    """After training: the final snapshot against still and random (30 games, 500 steps) and a GIF of a game against still."""
+    settings: SettingsName = "paper"
+    """Named preset on top of --algo's paper preset: paper (none), small-budget, or fast (the recipe that learns within 10M steps; see docs/learning.md)."""
 
 
-def parse_args(argv=None) -> tuple[TrainConfig, argparse.Namespace]:
-    """The configuration asked for on the command line: the preset of --algo, then each flag."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    values = preset(args.algo or "pc") if (args.algo or "pc") in ALGORITHMS else {"algo": args.algo}
-    values.update(SETTINGS[args.settings])
-    for field in dataclasses.fields(TrainConfig):
-        given = getattr(args, field.name)
-        if given is not None:
-            values[field.name] = given
+PROG = "selfplay/train.py"
+
+
+def parse_args(argv=None) -> tuple[TrainConfig, TrainCommand]:
+    """The configuration asked for on the command line: the preset of --algo and --settings, then each flag.
+
+    A bad value (of a type, a choice, or a rule of ``TrainConfig.validate``) exits with status 2 and a
+    message naming the flag, as argparse does.
+    """
+    argv = sys.argv[1:] if argv is None else list(argv)
+    chosen, _ = _PRESET_FLAGS.parse_known_args(argv)
+    algo = chosen.algo if chosen.algo in ALGORITHMS else "pc"  # else tyro refuses it below, naming --algo
+    settings = chosen.settings if chosen.settings in SETTINGS else "paper"
+    defaults = TrainConfig(**preset(algo, settings))
+    defaults.run_id = ""  # made from the algorithm and seed parsed
+    command = tyro.cli(TrainCommand, args=argv, prog=PROG, default=TrainCommand(defaults, settings=settings),
+                       description="Self-play training of sumo ants with policy consolidation or a PPO baseline.")
     try:
-        config = TrainConfig(**values).validate()
+        command.config.validate()
     except ValueError as error:
-        parser.error(str(error))
-    return config, args
+        print(f"usage: {PROG} [-h] [OPTIONS]\n{PROG}: error: {error}", file=sys.stderr)
+        raise SystemExit(2) from None
+    return command.config, command
+
+
+_PRESET_FLAGS = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
+_PRESET_FLAGS.add_argument("--algo")
+_PRESET_FLAGS.add_argument("--settings")
+"""Reads the two flags that choose the defaults of every other one, before the command line is parsed."""
+
+
+def resumable_fields() -> tuple[str, ...]:
+    """The fields marked ``resumable``: they may differ when a run is resumed; every other must match the stored run."""
+    return tuple(f.name for f in dataclasses.fields(TrainConfig) if f.metadata.get("resumable"))

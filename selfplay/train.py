@@ -5,7 +5,9 @@
     python selfplay/train.py --local --run-id pc-seed0 --resume
 
 Every flag is a field of ``selfplay.config.TrainConfig`` (``--help`` lists them with the
-preset's defaults); a bad value is refused before anything starts. Progress is printed after
+preset's defaults); a bad value is refused before anything starts. The project is imported as
+installed (``make venv`` installs this checkout in place; a Ray job's ``--working-dir`` comes first
+on its ``PYTHONPATH``). Progress is printed after
 each update and written to TensorBoard; snapshots go to the league store (``--league``).
 """
 
@@ -14,10 +16,6 @@ from __future__ import annotations
 import os
 import signal
 import sys
-
-# Run as a script (``python selfplay/train.py``, also from a Ray job's working directory): import the
-# project next to this file, not an installed copy.
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
@@ -82,7 +80,7 @@ class StopRequest:
 
 def final_evaluation(config: TrainConfig, console: Console, games: int = 30, max_steps: int = 500) -> None:
     """The final snapshot against still and random (deterministic actions, the run's fall rule), and a GIF
-    of one game against still beside the run's snapshots."""
+    of one game against still beside the run's snapshots (``--final-eval``: 30 games, 500-step limit)."""
     from league.replay import record_game, write_video
     from league.match import PlayerSpec, load_player
     from league.store import LeagueStore

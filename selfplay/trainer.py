@@ -23,12 +23,7 @@ import torch
 
 from league.store import CheckpointError, LeagueStore
 from selfplay.backend import Backend, local_backend
-from selfplay.config import TrainConfig, parse_opponents
-
-# Fields that may differ when a run is resumed; every other field must match the stored run.
-RESUMABLE_CHANGES = ("total_steps", "resume", "quiet", "logdir", "torch_threads", "league", "s3_endpoint",
-                     "num_workers", "overlap", "learner_gpus", "league_service")
-
+from selfplay.config import TrainConfig, parse_opponents, resumable_fields
 
 @dataclasses.dataclass
 class UpdateReport:
@@ -62,7 +57,7 @@ class Trainer:
         if config.torch_threads:
             torch.set_num_threads(config.torch_threads)
         self.lease, saved_state = self.store.open_run(config.run_id, config.to_dict(), resume=config.resume,
-                                                      may_change=RESUMABLE_CHANGES)
+                                                      may_change=resumable_fields())
         """This trainer's right to write the run (``RunBusyError`` here if another trainer holds it)."""
         try:
             self.backend = backend(config)

@@ -53,7 +53,7 @@ import uuid
 import numpy as np
 from aiohttp import web
 
-from league.match import MatchCancelled, PlayerSpec, load_player
+from league.match import MatchCancelled, MatchRules, PlayerSpec, load_player
 from league.ratings import fit_ratings, plot_ratings
 from league.store import CheckpointError, LeagueStore, add_store_arguments, short
 from league.tournament import (TournamentError, load_all_results, plan_cross, plan_vs_history, plan_vs_reference,
@@ -107,7 +107,8 @@ class LeagueIndex:
         self.s3_endpoint = s3_endpoint
         self.auto_tournaments = auto_tournaments
         self.history_sample = history_sample
-        self.auto_rules = {"games": 30, "max_steps": 5000, "seed": 0, **(auto_rules or {})}
+        paper = MatchRules()
+        self.auto_rules = {"games": paper.games, "max_steps": paper.max_steps, "seed": paper.seed, **(auto_rules or {})}
         self.limits = limits or Limits()
         self._lock = threading.Lock()
         self._snapshots: dict[str, set[int]] = {}
@@ -217,8 +218,10 @@ class LeagueIndex:
             raise RequestError(f"kind must be one of {', '.join(KINDS)}, got {short(kind)}")
         limits = self.limits
         rules = {}
-        for name, default, low, high in (("games", 30, 1, limits.games), ("max_steps", 5000, 1, limits.max_steps),
-                                         ("seed", 0, 0, 2**63 - 1), ("policy_index", 0, 0, 63),
+        paper = MatchRules()
+        for name, default, low, high in (("games", paper.games, 1, limits.games),
+                                         ("max_steps", paper.max_steps, 1, limits.max_steps),
+                                         ("seed", paper.seed, 0, 2**63 - 1), ("policy_index", 0, 0, 63),
                                          ("history_sample", None, 1, limits.history_sample)):
             value = request.get(name, default)
             if value is None and default is None:
@@ -580,8 +583,8 @@ def main(argv=None) -> int:
     parser.add_argument("--auto-tournaments", action="store_true",
                         help="on each registered snapshot, play it against a sample of its history")
     parser.add_argument("--history-sample", type=int, default=8, help="snapshots of history per automatic tournament")
-    parser.add_argument("--games", type=int, default=30, help="games per match of automatic tournaments")
-    parser.add_argument("--max-steps", type=int, default=5000, help="step limit of automatic tournaments")
+    parser.add_argument("--games", type=int, default=MatchRules.games, help="games per match of automatic tournaments")
+    parser.add_argument("--max-steps", type=int, default=MatchRules.max_steps, help="step limit of automatic tournaments")
     defaults = Limits()
     for field in dataclasses.fields(Limits):
         parser.add_argument(f"--limit-{field.name.replace('_', '-')}", type=int, default=getattr(defaults, field.name),
