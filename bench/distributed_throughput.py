@@ -107,7 +107,7 @@ def main() -> None:
 
     steady = [r for r, _ in sync[1:]]
     wall = sum(r.collect_seconds + r.update_seconds for r in steady)
-    inside = sum(r.worker_seconds + r.learner["update_seconds"] for r in steady)
+    inside = sum(r.worker_seconds + r.learner.update_seconds for r in steady)
     sync_rate = config.batch_steps * len(steady) / wall
     sampling_alone = config.batch_steps / together
     ends = [t for _, t in overlap]

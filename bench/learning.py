@@ -105,15 +105,15 @@ def train(algo: str, args, store: LeagueStore, overrides: dict, variant: str = "
         g, m = report.games, report.learner
         points.append({"steps": report.steps, "main_return": g["main_return"], "win_rate": g["win_rate"],
                        "draw_rate": g["draw_rate"], "loss_rate": g["loss_rate"], "episode_length": g["episode_length"],
-                       "alpha": g["alpha"], "entropy": m["entropy"], "value_loss": m["value_loss"],
-                       "policy_loss": m["policy_loss"], "kl_self_1": float(np.atleast_1d(m["kl_self"])[0]),
+                       "alpha": g["alpha"], "entropy": m.entropy, "value_loss": m.value_loss,
+                       "policy_loss": m.policy_loss, "kl_self_1": float(np.atleast_1d(m.kl_self)[0]),
                        **{k: v for k, v in g.items() if k.startswith("vs_")}})
         for tag, value in report_scalars(report, config.batch_steps).items():
             writer.add_scalar(tag, value, report.steps)
         scores = "".join(f" vs_{k} {g[f'vs_{k}_score']:.2f}" for k in OPPONENT_KINDS if f"vs_{k}_score" in g)
         print(f"{config.run_id}: update {report.update}/{config.num_updates} steps {report.steps:,} "
-              f"len {g['episode_length']:.0f} draw {g['draw_rate']:.2f}{scores} ent {m['entropy']:.2f} "
-              f"vf {m['value_loss']:.3g} ({time.perf_counter() - begin:.0f} s)", flush=True)
+              f"len {g['episode_length']:.0f} draw {g['draw_rate']:.2f}{scores} ent {m.entropy:.2f} "
+              f"vf {m.value_loss:.3g} ({time.perf_counter() - begin:.0f} s)", flush=True)
 
     try:
         trainer.run(on_update=on_update)

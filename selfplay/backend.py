@@ -17,7 +17,7 @@ import torch
 
 from selfplay.batch import Batch
 from selfplay.config import TrainConfig
-from selfplay.learner import Learner
+from selfplay.learner import Learner, UpdateMetrics
 from selfplay.rollout import EpisodeStats, RolloutWorker
 
 WorkerState = tuple[dict, dict]
@@ -58,7 +58,7 @@ class TrainingLearner(Protocol):
     def model_metadata(self) -> dict:
         """What describes the policy's networks (``Policy.describe``)."""
 
-    def update(self, batch: Any) -> dict:
+    def update(self, batch: Any) -> UpdateMetrics:
         """One update on a gathered batch; its metrics."""
 
     def state_dict(self) -> tuple[dict, dict]:

@@ -26,7 +26,7 @@ from ray.exceptions import ActorUnavailableError, RayActorError
 from selfplay.backend import Backend, WorkerState
 from selfplay.batch import Batch, concatenate
 from selfplay.config import TrainConfig
-from selfplay.learner import Learner
+from selfplay.learner import Learner, UpdateMetrics
 from selfplay.rollout import EpisodeStats, RolloutWorker, restart_game_seed, split_games
 
 
@@ -144,7 +144,7 @@ class LearnerActor(Learner):
         torch.manual_seed(config.seed)  # the same initial networks as a local run
         super().__init__(config, device="cuda" if config.learner_gpus > 0 and torch.cuda.is_available() else "cpu")
 
-    def update(self, *fragments: Batch) -> dict:
+    def update(self, *fragments: Batch) -> UpdateMetrics:
         return super().update(concatenate(list(fragments)))
 
 
@@ -162,7 +162,7 @@ class RayLearner:
             self._weights = ray.get(self.actor.weights.remote())
         return self._weights
 
-    def update(self, batch_refs: list) -> dict:
+    def update(self, batch_refs: list) -> UpdateMetrics:
         metrics = ray.get(self.actor.update.remote(*batch_refs))
         self._weights = None
         return metrics

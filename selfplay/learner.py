@@ -20,6 +20,7 @@ A is the GAE advantage, normalised per minibatch; ratio = pi_1(a|s) / pi_1,old(a
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
@@ -52,6 +53,56 @@ def compute_gae(rewards, values, dones, last_values, *, gamma: float, lam: float
         advantages[t] = running
         next_value = values[t]
     return advantages, advantages + values
+
+
+def tagged(tag: str | None = None, default=dataclasses.MISSING):
+    """A field of ``UpdateMetrics`` and its TensorBoard tag (None: not written; a ``/`` at the end: one
+    scalar per cascade level, ``.../pi_k``)."""
+    return dataclasses.field(default=default, metadata={"tag": tag})
+
+
+@dataclasses.dataclass
+class UpdateMetrics:
+    """What one update measured: means over its minibatch steps, unless said otherwise."""
+
+    loss: float = tagged("losses/loss")
+    policy_loss: float = tagged("losses/policy_loss")
+    kl_penalty: float = tagged("losses/kl_penalty")
+    value_loss: float = tagged("losses/value_loss")
+    entropy: float = tagged("losses/entropy")
+    """The visible policy's entropy."""
+    clip_fraction: float = tagged("losses/clip_fraction")
+    """Share of samples whose probability ratio left [1 - clip_coef, 1 + clip_coef]."""
+    kl_self: np.ndarray = tagged("kl_self/")
+    """(N,) each level's KL to its old self."""
+    kl_to_deeper: np.ndarray = tagged("kl_to_deeper/")
+    kl_to_shallower: np.ndarray = tagged("kl_to_shallower/")
+    beta: float = tagged("charts/beta")
+    """The KL coefficient the update used."""
+    samples: int = tagged()
+    explained_variance: float = tagged("losses/explained_variance")
+    """Of the returns by the values at collection (before the update)."""
+    update_seconds: float = tagged()
+    reward_scale: float | None = tagged("charts/reward_scale", None)
+    """With ``normalise_rewards``: what the rewards were divided by."""
+    kl_after_update: float | None = tagged("charts/kl_after_update", None)
+    """adaptive_kl: the visible policy's KL to its old self over the whole batch after the update."""
+
+    LOSSES = ("loss", "policy_loss", "kl_penalty", "value_loss")
+    """The terms that must be finite for an update to count."""
+
+    def scalars(self) -> dict[str, float]:
+        """The figures by TensorBoard tag (those that were measured)."""
+        scalars = {}
+        for field in dataclasses.fields(self):
+            tag, value = field.metadata["tag"], getattr(self, field.name)
+            if tag is None or value is None:
+                continue
+            if tag.endswith("/"):
+                scalars.update({f"{tag}pi_{level}": float(v) for level, v in enumerate(np.atleast_1d(value), start=1)})
+            else:
+                scalars[tag] = float(value)
+        return scalars
 
 
 class Learner:
@@ -118,7 +169,7 @@ class Learner:
                     entropy=entropy, kl=terms, clip_fraction=clip_fraction)
 
     # --- the update -----------------------------------------------------------------------
-    def update(self, batch: Batch) -> dict:
+    def update(self, batch: Batch) -> UpdateMetrics:
         """Epochs of minibatch steps on ``batch``; then adaptive beta and the normaliser. Returns metrics."""
         c = self.config
         begin = time.perf_counter()
@@ -159,20 +210,17 @@ class Learner:
                     sums[name] = sums.get(name, 0.0) + terms[name].detach()  # no device sync per minibatch
                 kl = torch.stack([terms["kl"].self_kl, terms["kl"].to_deeper, terms["kl"].to_shallower]).detach()
                 kl_sums = kl if kl_sums is None else kl_sums + kl
-        metrics = {name: float(total) / steps for name, total in sums.items()}
         kl_means = (kl_sums / steps).cpu().numpy()
-        metrics["kl_self"] = kl_means[0]
-        metrics["kl_to_deeper"] = kl_means[1]
-        metrics["kl_to_shallower"] = kl_means[2]
-        metrics["beta"] = self.beta
-        metrics["samples"] = n
+        metrics = UpdateMetrics(**{name: float(total) / steps for name, total in sums.items()},
+                                kl_self=kl_means[0], kl_to_deeper=kl_means[1], kl_to_shallower=kl_means[2],
+                                beta=self.beta, samples=n, explained_variance=0.0, update_seconds=0.0)
         if self.reward_normaliser is not None:
-            metrics["reward_scale"] = self.reward_normaliser.scale
+            metrics.reward_scale = self.reward_normaliser.scale
         if c.algo == "adaptive_kl":
-            metrics["kl_after_update"] = self.adapt_beta(obs, old_mean[:1], old_log_std[:1])
-        metrics["explained_variance"] = explained_variance(batch.values.reshape(n), returns.reshape(n))
+            metrics.kl_after_update = self.adapt_beta(obs, old_mean[:1], old_log_std[:1])
+        metrics.explained_variance = explained_variance(batch.values.reshape(n), returns.reshape(n))
         self.normaliser.update(batch.obs.reshape(n, obs_size))
-        metrics["update_seconds"] = time.perf_counter() - begin
+        metrics.update_seconds = time.perf_counter() - begin
         return metrics
 
     def adapt_beta(self, obs, old_mean, old_log_std) -> float:

@@ -36,12 +36,12 @@ def progress_line(report, config: TrainConfig) -> str:
         f"update {report.update_seconds:.1f}s)  alpha {g['alpha']:.2f}  "
         f"games {g['games']}: win {g['win_rate']:.2f} draw {g['draw_rate']:.2f} loss {g['loss_rate']:.2f} "
         f"len {g['episode_length']:.0f}\n"
-        f"  loss {m['loss']:.3g}  pg {m['policy_loss']:.3g}  kl_pen {m['kl_penalty']:.3g}  "
-        f"vf {m['value_loss']:.3g}  ent {m['entropy']:.3g}  beta {m['beta']:.3g}\n"
-        f"  KL self {format_levels(m['kl_self'])}"
+        f"  loss {m.loss:.3g}  pg {m.policy_loss:.3g}  kl_pen {m.kl_penalty:.3g}  "
+        f"vf {m.value_loss:.3g}  ent {m.entropy:.3g}  beta {m.beta:.3g}\n"
+        f"  KL self {format_levels(m.kl_self)}"
     )
     if config.num_policies > 1:
-        line += f"  to_deeper {format_levels(m['kl_to_deeper'])}  to_shallower {format_levels(m['kl_to_shallower'])}"
+        line += f"  to_deeper {format_levels(m.kl_to_deeper)}  to_shallower {format_levels(m.kl_to_shallower)}"
     kinds = [k for k in OPPONENT_KINDS if f"vs_{k}_games" in g]
     if kinds and kinds != ["latest"]:  # after the first line: seat 0's score against each kind met
         first, rest = line.split("\n", 1)

@@ -24,6 +24,7 @@ import torch
 from league.store import CheckpointError, LeagueStore
 from selfplay.backend import Backend, local_backend
 from selfplay.config import TrainConfig, parse_opponents, resumable_fields
+from selfplay.learner import UpdateMetrics
 
 @dataclasses.dataclass
 class UpdateReport:
@@ -34,7 +35,7 @@ class UpdateReport:
     collect_seconds: float
     update_seconds: float
     games: dict
-    learner: dict
+    learner: UpdateMetrics
     worker_seconds: float = 0.0
     """Time the slowest worker spent collecting, measured inside it (the rest of collect_seconds is transport)."""
     notes: list[str] = dataclasses.field(default_factory=list)
@@ -129,10 +130,9 @@ class Trainer:
             if stopping:
                 break
 
-    def _check_finite(self, metrics: dict) -> None:
+    def _check_finite(self, metrics: UpdateMetrics) -> None:
         """Stop (``TrainingDiverged``) on a non-finite loss, before anything of this update is saved."""
-        bad = {name: metrics[name] for name in ("loss", "policy_loss", "kl_penalty", "value_loss")
-               if not np.isfinite(metrics[name])}
+        bad = {name: getattr(metrics, name) for name in UpdateMetrics.LOSSES if not np.isfinite(getattr(metrics, name))}
         if bad:
             snapshots = self.store.snapshots(self.config.run_id)
             raise TrainingDiverged(
@@ -205,7 +205,6 @@ def report_scalars(report: UpdateReport, batch_steps: int) -> dict[str, float]:
         "charts/sampling_steps_per_second": batch_steps / report.collect_seconds,
         "time/collect_seconds": report.collect_seconds,
         "time/update_seconds": report.update_seconds,
-        "charts/beta": float(report.learner["beta"]),
     }
     for name, value in report.games.items():
         if name.startswith("vs_"):
@@ -214,12 +213,5 @@ def report_scalars(report: UpdateReport, batch_steps: int) -> dict[str, float]:
             scalars[f"shaping/{name[len('shaping_'):]}"] = float(value)
         else:
             scalars[f"games/{name}"] = float(value)
-    for name in ("loss", "policy_loss", "kl_penalty", "value_loss", "entropy", "clip_fraction", "explained_variance"):
-        scalars[f"losses/{name}"] = float(report.learner[name])
-    for name in ("kl_after_update", "reward_scale"):
-        if name in report.learner:
-            scalars[f"charts/{name}"] = float(report.learner[name])
-    for kind in ("kl_self", "kl_to_deeper", "kl_to_shallower"):
-        for level, value in enumerate(np.atleast_1d(report.learner[kind]), start=1):
-            scalars[f"{kind}/pi_{level}"] = float(value)
+    scalars.update(report.learner.scalars())
     return scalars

@@ -51,7 +51,7 @@ def train_on_ray(config):
 def test_ray_run_trains_saves_and_samples_exactly_the_batch_asked(connected, tmp_path):
     config = small_config(tmp_path, learn_from="both")
     reports = train_on_ray(config)
-    assert [r.learner["samples"] for r in reports] == [4 * 128 * 2] * 3
+    assert [r.learner.samples for r in reports] == [4 * 128 * 2] * 3
     store = LeagueStore(config.league)
     assert [s.step for s in store.snapshots(config.run_id)] == [512, 1024, 1536]
     policy = load_policy(store, config.run_id)
@@ -61,9 +61,9 @@ def test_ray_run_trains_saves_and_samples_exactly_the_batch_asked(connected, tmp
 def test_overlapped_collection_trains_on_whole_batches(connected, tmp_path):
     config = small_config(tmp_path, overlap=True, total_steps=4 * 512)
     reports = train_on_ray(config)
-    assert [r.learner["samples"] for r in reports] == [512] * 4
+    assert [r.learner.samples for r in reports] == [512] * 4
     assert [s.step for s in LeagueStore(config.league).snapshots(config.run_id)] == [512, 1024, 1536, 2048]
-    assert all(np.isfinite(r.learner["loss"]) for r in reports)
+    assert all(np.isfinite(r.learner.loss) for r in reports)
 
 
 def test_one_ray_worker_reproduces_the_local_run(connected, tmp_path):
@@ -118,7 +118,7 @@ def test_a_killed_worker_is_restarted_and_its_fragment_collected_again(connected
         assert np.all(np.abs(batch.obs).sum(axis=-1) > 0)  # no hole where the lost fragment was
         assert sampler.process_ids()[0] != pids[0]
         metrics = learner.update(batch_refs)
-        assert metrics["samples"] == 4 * 4000
+        assert metrics.samples == 4 * 4000
     finally:
         sampler.close()
         learner.close()

@@ -192,7 +192,7 @@ def test_history_flows_one_level_deeper_per_update():
         moved = [any(not torch.equal(a, b) for a, b in zip(policy.parameters(), initial[k]))
                  for k, policy in enumerate(learner.cascade.policies)]
         assert moved == [k < update for k in range(8)]
-        assert metrics["kl_self"].shape == (8,) and np.all(np.isfinite(metrics["kl_self"]))
+        assert metrics.kl_self.shape == (8,) and np.all(np.isfinite(metrics.kl_self))
 
 
 def test_adaptive_beta_doubles_and_halves():

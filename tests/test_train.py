@@ -1,5 +1,6 @@
 """Local self-play training end to end: presets, refusals, snapshots that act, exact resume."""
 
+import dataclasses
 import glob
 import os
 import signal
@@ -205,7 +206,7 @@ def test_a_non_finite_loss_stops_training_and_keeps_the_last_good_snapshot(tmp_p
     def update(batch):
         metrics = real_update(batch)
         calls.append(1)
-        return dict(metrics, value_loss=float("nan")) if len(calls) == 2 else metrics
+        return dataclasses.replace(metrics, value_loss=float("nan")) if len(calls) == 2 else metrics
 
     trainer.learner.update = update
     with pytest.raises(TrainingDiverged, match=r"update 2 .*non-finite loss \(value_loss nan\).*step-000000000512"):
