@@ -18,7 +18,6 @@ from __future__ import annotations
 import os
 import time
 
-import numpy as np
 import ray
 import torch
 from ray.exceptions import ActorUnavailableError, RayActorError
