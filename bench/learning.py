@@ -33,12 +33,12 @@ import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-from league.store import LeagueStore  # noqa: E402
-from league.tournament import plan_cross, plan_vs_history, plan_vs_reference, play_tournament, run_tournament  # noqa: E402
-from selfplay.config import ALGORITHMS, OPPONENT_KINDS, SETTINGS, TrainConfig, preset  # noqa: E402
-from selfplay.trainer import Trainer  # noqa: E402
+from league.store import LeagueStore
+from league.tournament import plan_cross, plan_vs_history, plan_vs_reference, play_tournament, run_tournament
+from selfplay.config import ALGORITHMS, OPPONENT_KINDS, SETTINGS, TrainConfig, preset
+from selfplay.backend import local_backend
+from selfplay.distributed import ray_backend
+from selfplay.trainer import Trainer
 
 
 ABLATION_KNOBS = {
@@ -67,7 +67,8 @@ def parse_overrides(pairs: list[str]) -> dict:
         key = key.replace("-", "_")
         if key not in fields or not text:
             raise ValueError(f"--set {pair!r}: expected KEY=VALUE with KEY a TrainConfig field")
-        kind = {"int": int, "float": float, "str": str, "bool": lambda t: t.lower() in ("1", "true", "yes")}[fields[key].type]
+        default = fields[key].default
+        kind = (lambda t: t.lower() in ("1", "true", "yes")) if isinstance(default, bool) else type(default)
         values[key] = kind(text)
     return values
 
@@ -95,7 +96,7 @@ def train(algo: str, args, store: LeagueStore, overrides: dict, variant: str = "
 
     from selfplay.trainer import report_scalars
 
-    trainer = Trainer(config, backend="local" if args.local else "ray")
+    trainer = Trainer(config, backend=local_backend if args.local else ray_backend)
     writer = SummaryWriter(config.logdir)
     points = []
     begin = time.perf_counter()
@@ -104,15 +105,15 @@ def train(algo: str, args, store: LeagueStore, overrides: dict, variant: str = "
         g, m = report.games, report.learner
         points.append({"steps": report.steps, "main_return": g["main_return"], "win_rate": g["win_rate"],
                        "draw_rate": g["draw_rate"], "loss_rate": g["loss_rate"], "episode_length": g["episode_length"],
-                       "alpha": g["alpha"], "entropy": m["entropy"], "value_loss": m["value_loss"],
-                       "policy_loss": m["policy_loss"], "kl_self_1": float(np.atleast_1d(m["kl_self"])[0]),
+                       "alpha": g["alpha"], "entropy": m.entropy, "value_loss": m.value_loss,
+                       "policy_loss": m.policy_loss, "kl_self_1": float(np.atleast_1d(m.kl_self)[0]),
                        **{k: v for k, v in g.items() if k.startswith("vs_")}})
         for tag, value in report_scalars(report, config.batch_steps).items():
             writer.add_scalar(tag, value, report.steps)
         scores = "".join(f" vs_{k} {g[f'vs_{k}_score']:.2f}" for k in OPPONENT_KINDS if f"vs_{k}_score" in g)
         print(f"{config.run_id}: update {report.update}/{config.num_updates} steps {report.steps:,} "
-              f"len {g['episode_length']:.0f} draw {g['draw_rate']:.2f}{scores} ent {m['entropy']:.2f} "
-              f"vf {m['value_loss']:.3g} ({time.perf_counter() - begin:.0f} s)", flush=True)
+              f"len {g['episode_length']:.0f} draw {g['draw_rate']:.2f}{scores} ent {m.entropy:.2f} "
+              f"vf {m.value_loss:.3g} ({time.perf_counter() - begin:.0f} s)", flush=True)
 
     try:
         trainer.run(on_update=on_update)

@@ -5,7 +5,9 @@
     python selfplay/train.py --local --run-id pc-seed0 --resume
 
 Every flag is a field of ``selfplay.config.TrainConfig`` (``--help`` lists them with the
-preset's defaults); a bad value is refused before anything starts. Progress is printed after
+preset's defaults); a bad value is refused before anything starts. The project is imported as
+installed (``make venv`` installs this checkout in place; a Ray job's ``--working-dir`` comes first
+on its ``PYTHONPATH``). Progress is printed after
 each update and written to TensorBoard; snapshots go to the league store (``--league``).
 """
 
@@ -14,10 +16,6 @@ from __future__ import annotations
 import os
 import signal
 import sys
-
-# Run as a script (``python selfplay/train.py``, also from a Ray job's working directory): import the
-# project next to this file, not an installed copy.
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
@@ -38,12 +36,12 @@ def progress_line(report, config: TrainConfig) -> str:
         f"update {report.update_seconds:.1f}s)  alpha {g['alpha']:.2f}  "
         f"games {g['games']}: win {g['win_rate']:.2f} draw {g['draw_rate']:.2f} loss {g['loss_rate']:.2f} "
         f"len {g['episode_length']:.0f}\n"
-        f"  loss {m['loss']:.3g}  pg {m['policy_loss']:.3g}  kl_pen {m['kl_penalty']:.3g}  "
-        f"vf {m['value_loss']:.3g}  ent {m['entropy']:.3g}  beta {m['beta']:.3g}\n"
-        f"  KL self {format_levels(m['kl_self'])}"
+        f"  loss {m.loss:.3g}  pg {m.policy_loss:.3g}  kl_pen {m.kl_penalty:.3g}  "
+        f"vf {m.value_loss:.3g}  ent {m.entropy:.3g}  beta {m.beta:.3g}\n"
+        f"  KL self {format_levels(m.kl_self)}"
     )
     if config.num_policies > 1:
-        line += f"  to_deeper {format_levels(m['kl_to_deeper'])}  to_shallower {format_levels(m['kl_to_shallower'])}"
+        line += f"  to_deeper {format_levels(m.kl_to_deeper)}  to_shallower {format_levels(m.kl_to_shallower)}"
     kinds = [k for k in OPPONENT_KINDS if f"vs_{k}_games" in g]
     if kinds and kinds != ["latest"]:  # after the first line: seat 0's score against each kind met
         first, rest = line.split("\n", 1)
@@ -82,7 +80,7 @@ class StopRequest:
 
 def final_evaluation(config: TrainConfig, console: Console, games: int = 30, max_steps: int = 500) -> None:
     """The final snapshot against still and random (deterministic actions, the run's fall rule), and a GIF
-    of one game against still beside the run's snapshots."""
+    of one game against still beside the run's snapshots (``--final-eval``: 30 games, 500-step limit)."""
     from league.replay import record_game, write_video
     from league.match import PlayerSpec, load_player
     from league.store import LeagueStore
@@ -109,19 +107,19 @@ def final_evaluation(config: TrainConfig, console: Console, games: int = 30, max
         console.print(f"[yellow]no replay: rendering failed ({type(error).__name__}: {error})[/]")
 
 
-def train(config: TrainConfig, backend: str = "local", console: Console | None = None) -> int:
-    """Run ``config`` (in this process, or on Ray), with progress on the console and in TensorBoard.
+def train(config: TrainConfig, use_ray: bool = False, console: Console | None = None) -> int:
+    """Run ``config`` (in this process, or on the Ray cluster joined), with progress on the console and in
+    TensorBoard. The workers and the learner are stopped however it ends.
 
     Returns the exit status: 0 when the run reached its budget, 128 + the signal's number when a
     signal stopped it early (its state saved): a run that is not finished does not report success.
     """
-    from torch.utils.tensorboard import SummaryWriter
-
-    from selfplay.trainer import Trainer, default_logdir, report_scalars
+    from selfplay.backend import local_backend
+    from selfplay.trainer import Trainer
 
     console = console or Console(soft_wrap=True)
     service = None
-    if config.league_service and backend == "ray":
+    if config.league_service and use_ray:
         import ray
 
         from services.league_service import NAMESPACE
@@ -131,7 +129,22 @@ def train(config: TrainConfig, backend: str = "local", console: Console | None =
         except ValueError:
             raise ValueError(f"--league-service: no actor named {config.league_service!r} on this Ray cluster "
                              "(start it with python -m services.league_service)") from None
-    trainer = Trainer(config, backend=backend)
+    if use_ray:
+        from selfplay.distributed import ray_backend
+    trainer = Trainer(config, backend=ray_backend if use_ray else local_backend)
+    try:
+        return run_with_progress(trainer, console, service)
+    finally:
+        trainer.close()
+
+
+def run_with_progress(trainer, console: Console, service) -> int:
+    """``trainer.run`` with a progress bar, a line per update, TensorBoard scalars; stops cleanly on a signal."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    from selfplay.trainer import default_logdir, report_scalars
+
+    config = trainer.config
     stop = StopRequest()
     stop.install()
     logdir = default_logdir(config, trainer.store)
@@ -151,6 +164,8 @@ def train(config: TrainConfig, backend: str = "local", console: Console | None =
             writer.flush()
             progress.update(task, completed=report.steps)
             if snapshot_path and service is not None:
+                import ray
+
                 ray.get(service.register_snapshot.remote(config.run_id, report.steps))
             for note in report.notes:
                 progress.console.print(f"[yellow]  note: {note}[/]")
@@ -159,9 +174,10 @@ def train(config: TrainConfig, backend: str = "local", console: Console | None =
                 if snapshot_path:
                     progress.console.print(f"  snapshot: {snapshot_path}")
 
-        trainer.run(on_update=on_update, should_stop=lambda: stop.requested)
-    writer.close()
-    trainer.close()
+        try:
+            trainer.run(on_update=on_update, should_stop=lambda: stop.requested)
+        finally:
+            writer.close()
     if stop.requested:
         console.print(f"stopped at step {trainer.steps:,}; training state saved: continue with "
                       f"--run-id {config.run_id} --resume")
@@ -173,8 +189,7 @@ def train(config: TrainConfig, backend: str = "local", console: Console | None =
 
 def main(argv=None) -> int:
     config, args = parse_args(argv)
-    backend = "local" if args.local else "ray"
-    if backend == "ray":
+    if not args.local:
         import ray
 
         # Joins the cluster of RAY_ADDRESS (set by `ray job submit`), else starts Ray on this machine.
@@ -183,7 +198,7 @@ def main(argv=None) -> int:
     from selfplay.trainer import TrainingDiverged
 
     try:
-        status = train(config, backend)
+        status = train(config, use_ray=not args.local)
         if status == 0 and args.final_eval:
             final_evaluation(config, Console(soft_wrap=True))
         return status
@@ -194,7 +209,7 @@ def main(argv=None) -> int:
         print(f"error: {error}", file=sys.stderr)
         return 1
     except Exception as error:  # the learner actor or the cluster died: say how to continue
-        if backend == "ray" and type(error).__module__.startswith("ray"):
+        if not args.local and type(error).__module__.startswith("ray"):
             print(f"error: Ray failed ({type(error).__name__}: {error}); the run can continue from its last saved "
                   f"state with --run-id {config.run_id} --resume", file=sys.stderr)
             return 1
