@@ -7,9 +7,9 @@ STAMP := $(VENV)/.installed
 .PHONY: venv test test-fast train bench bench-learning system-deps render-deps clean-venv
 
 # The tests draw frames with MUJOCO_GL=osmesa (on the CPU, the same on every machine) unless the user
-# chose another backend. FAST: every test but the Ray, compose and multi-process ones.
+# chose another backend. FAST: every test but the Ray, compose, multi-process and MuJoCo Warp ones.
 TEST_GL := $(or $(MUJOCO_GL),osmesa)
-FAST := not ray and not compose and not multiprocess
+FAST := not ray and not compose and not multiprocess and not warp
 # Exit status 0 when the OSMesa library is missing (PyOpenGL looks it up the same way).
 OSMESA_MISSING := $(PYTHON) -c "import ctypes.util, sys; sys.exit(ctypes.util.find_library('OSMesa') is not None)"
 

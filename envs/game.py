@@ -5,6 +5,10 @@ per game). Physics runs game by game; observations, rewards and the end of a gam
 for the whole batch with NumPy, so the PettingZoo environment (M = 1) and the batched form used
 by rollout workers (``envs.vector``) run the very same code. The facts come from
 ``docs/environment.md``; ``envs/sumo_ant_v0.py`` documents them for users.
+
+The rules themselves (``start_qpos``, ``observe``, ``judge``) are written once in array-API form:
+they take NumPy arrays here (float64, the C physics) and torch tensors on any device in
+``envs.warp_vector`` (float32, the MuJoCo Warp physics), so both backends play by the same code.
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ import enum
 import logging
 import math
 
+import array_api_compat
 import mujoco
 import numpy as np
 
@@ -142,7 +147,29 @@ def _agent_indices(model: mujoco.MjModel):
     return qpos, qvel, bodies
 
 
-def _observation_index(model: mujoco.MjModel) -> np.ndarray:
+def check_actions(actions, num_games: int) -> np.ndarray:
+    """Actions as a float64 (M, 2, 8) array; refuses a wrong shape, a non-finite value or one beyond MAX_ACTION."""
+    actions = np.asarray(actions, dtype=np.float64)
+    expected = (num_games, NUM_AGENTS, ACTION_SIZE)
+    if actions.shape != expected:
+        raise ValueError(f"actions must have shape {expected}, got {actions.shape}")
+    if not np.isfinite(actions).all():
+        game, agent, motor = np.argwhere(~np.isfinite(actions))[0]
+        raise ValueError(
+            f"action of agent {agent} in game {game} is not finite: motor {motor} = "
+            f"{actions[game, agent, motor]} (actions must be finite; out-of-range values are clamped)"
+        )
+    if np.abs(actions).max(initial=0.0) > MAX_ACTION:
+        game, agent, motor = np.argwhere(np.abs(actions) > MAX_ACTION)[0]
+        raise ValueError(
+            f"action of agent {agent} in game {game} is not physical: motor {motor} = "
+            f"{actions[game, agent, motor]:.3g} (the control range is [-1, 1]; values beyond +-{MAX_ACTION:g} "
+            "are refused, as their control cost would overflow)"
+        )
+    return actions
+
+
+def observation_index(model: mujoco.MjModel) -> np.ndarray:
     """(2, 120) indices into the state vector [qpos, qvel, forces] giving each agent's observation."""
     qpos, qvel, bodies = _agent_indices(model)
     rows = []
@@ -161,6 +188,103 @@ def _observation_index(model: mujoco.MjModel) -> np.ndarray:
     return index
 
 
+def observation_offset(config: GameConfig) -> np.ndarray:
+    """(120,) added to every observation: ``fall_z_offset`` on the own and the opponent's torso z."""
+    offset = np.zeros(OBS_SIZE)
+    offset[[2, 109]] = config.fall_z_offset
+    return offset
+
+
+def torso_columns(model: mujoco.MjModel) -> np.ndarray:
+    """(2,) qpos address of each ant's free joint: its torso x, y, z, then its quaternion."""
+    qpos, _, _ = _agent_indices(model)
+    return np.array(qpos)
+
+
+def start_qpos(qpos0, phi, noise, torso_qpos, start_radius: float):
+    """(G, nq) start positions of G games: torsos at ``start_radius`` on opposite sides at angle
+    ``phi`` (G,), at START_HEIGHT, plus ``noise`` (G, nq), each torso quaternion normalised
+    (the original leaves it unnormalised). ``torso_qpos`` is ``torso_columns`` as Python ints."""
+    xp = array_api_compat.array_namespace(phi)
+    qpos = xp.zeros_like(noise) + qpos0
+    for i, adr in enumerate(torso_qpos):
+        angle = phi + i * math.pi
+        qpos[:, adr] = start_radius * xp.cos(angle)
+        qpos[:, adr + 1] = start_radius * xp.sin(angle)
+        qpos[:, adr + 2] = START_HEIGHT
+    qpos = qpos + noise
+    for adr in torso_qpos:
+        quat = qpos[:, adr + 3:adr + 7]
+        qpos[:, adr + 3:adr + 7] = quat / xp.linalg.vector_norm(quat, axis=-1, keepdims=True)
+    return qpos
+
+
+def observe(state, index, offset):
+    """(G, 2, 120) observations from G state rows [qpos, qvel, cfrc_ext]: the contact forces
+    clipped to +-FORCE_CLIP and taken in absolute value, gathered by ``observation_index``,
+    plus ``observation_offset``."""
+    xp = array_api_compat.array_namespace(state)
+    forces = xp.abs(xp.clip(state[:, _FORCE_AT:], min=-FORCE_CLIP, max=FORCE_CLIP))
+    state = xp.concat([state[:, :_FORCE_AT], forces], axis=1)
+    return state[:, index] + offset
+
+
+@dataclasses.dataclass
+class Judgement:
+    """What the rules make of one control step of G games (arrays of the caller's library)."""
+
+    shaping_terms: dict
+    """Each shaping term by name (``SHAPING_TERMS``), (G, 2)."""
+    shaping: object
+    """(G, 2) sum of the shaping terms."""
+    outcome: object
+    """(G, 2) int8 ``Outcome`` codes."""
+    main: object
+    """(G, 2) win, loss or draw reward; 0 while the game runs."""
+
+
+def judge(config: GameConfig, actions, xy_before, xy, torso_z, steps, unstable) -> Judgement:
+    """The rewards and the end of G games after a control step.
+
+    ``actions`` (G, 2, 8) as given (before clamping); ``xy_before`` and ``xy`` (G, 2, 2) each
+    torso's x, y before and after the step; ``torso_z`` (G, 2) each torso's z plus
+    ``fall_z_offset``; ``steps`` (G,) control steps played, this one included; ``unstable`` (G,)
+    bool, games whose physics failed (no result, no shaping).
+    """
+    xp = array_api_compat.array_namespace(xy)
+    # Shaping: control cost, pushing the opponent away from the centre, moving towards it.
+    opp_xy = xp.flip(xy, axis=1)
+    ctrl = -CTRL_COST * xp.sum(actions * actions, axis=-1)
+    push = -PUSH_COEF * xp.exp(-xp.linalg.vector_norm(opp_xy, axis=-1))
+    velocity = (xy - xy_before) / scene.CONTROL_DT
+    direction = opp_xy - xy_before
+    direction = direction / xp.maximum(xp.linalg.vector_norm(direction, axis=-1, keepdims=True), 1e-12)
+    move = MOVE_COEF * xp.maximum(xp.sum(velocity * direction, axis=-1), 0.0)
+    zero = xp.zeros_like(ctrl)
+    ctrl, push, move = (xp.where(unstable[:, None], zero, term) for term in (ctrl, push, move))  # no result
+    shaping = ctrl + push + move
+
+    # The end of a game: out of bounds or fallen loses; both at once, or the step limit, draws.
+    lost = (torso_z < FALL_Z) | (xp.max(xp.abs(xy), axis=-1) >= scene.OUT_OF_BOUNDS)
+    one_lost = xp.any(lost, axis=1, keepdims=True)
+    both_lost = xp.all(lost, axis=1, keepdims=True)
+    timeout = (steps >= config.max_cycles)[:, None]
+
+    def code(value: Outcome):
+        return xp.full_like(lost, int(value), dtype=xp.int8)
+
+    outcome = xp.where(lost, code(Outcome.LOSS), code(Outcome.WIN))
+    outcome = xp.where(both_lost | (~one_lost & timeout), code(Outcome.DRAW), outcome)
+    outcome = xp.where(one_lost | timeout, outcome, code(Outcome.NONE))
+    outcome = xp.where(unstable[:, None], code(Outcome.UNSTABLE), outcome)
+    main = zero
+    for value, reward in ((Outcome.WIN, config.win_reward), (Outcome.LOSS, config.lose_reward),
+                          (Outcome.DRAW, config.draw_reward)):
+        main = xp.where(outcome == int(value), xp.full_like(zero, reward), main)
+    return Judgement(shaping_terms=dict(zip(SHAPING_TERMS, (ctrl, push, move))), shaping=shaping,
+                     outcome=outcome, main=main)
+
+
 class SumoAntGames:
     """M sumo-ant games on one compiled scene: reset, step, observe, judge.
 
@@ -175,14 +299,10 @@ class SumoAntGames:
         self.model = model if model is not None else scene.compile_scene()
         self.datas = [mujoco.MjData(self.model) for _ in range(num_games)]
         self.num_games = int(num_games)
-        qpos, _, _ = _agent_indices(self.model)
-        self._torso_qpos = np.array(qpos)
+        self._torso_qpos = torso_columns(self.model)
         self._torso_xy = self._torso_qpos[:, None] + np.arange(2)
-        self._obs_index = _observation_index(self.model)
-        self._obs_offset = np.zeros(OBS_SIZE)
-        self._obs_offset[[2, 109]] = self.config.fall_z_offset  # own and opponent torso z
-        c = self.config
-        self._main_by_outcome = np.array([0.0, c.win_reward, c.lose_reward, c.draw_reward, 0.0])
+        self._obs_index = observation_index(self.model)
+        self._obs_offset = observation_offset(self.config)
         self._state = np.zeros((num_games, _STATE_SIZE))
         self._xy = np.zeros((num_games, NUM_AGENTS, 2))
         self.steps = np.zeros(num_games, dtype=np.int64)
@@ -198,25 +318,14 @@ class SumoAntGames:
         row[_QVEL_AT:_FORCE_AT] = data.qvel
         row[_FORCE_AT:] = data.cfrc_ext.reshape(-1)
 
-    def _observe(self, games) -> np.ndarray:
-        state = self._state[games]
-        state[:, _FORCE_AT:] = np.abs(np.clip(state[:, _FORCE_AT:], -FORCE_CLIP, FORCE_CLIP))
-        return state[:, self._obs_index] + self._obs_offset
-
     def reset_game(self, game: int, rng: np.random.Generator) -> np.ndarray:
         """Start game ``game`` afresh with randomness from ``rng``; returns its (2, 120) observation."""
         model, data = self.model, self.datas[game]
         mujoco.mj_resetData(model, data)
         phi = rng.uniform(0.0, 2.0 * np.pi)
-        qpos = model.qpos0.copy()
-        for i, adr in enumerate(self._torso_qpos):
-            angle = phi + i * np.pi
-            qpos[adr:adr + 3] = (self.start_radius * np.cos(angle), self.start_radius * np.sin(angle), START_HEIGHT)
-        qpos += rng.uniform(-QPOS_NOISE, QPOS_NOISE, size=model.nq)
+        noise = rng.uniform(-QPOS_NOISE, QPOS_NOISE, size=model.nq)
         qvel = QVEL_NOISE * rng.standard_normal(model.nv)
-        for adr in self._torso_qpos:  # the original leaves the noisy quaternion unnormalised
-            quat = qpos[adr + 3:adr + 7]
-            quat /= np.linalg.norm(quat)
+        qpos = start_qpos(model.qpos0, np.array([phi]), noise[None], self._torso_qpos.tolist(), self.start_radius)[0]
         data.qpos[:] = qpos
         data.qvel[:] = qvel
         mujoco.mj_forward(model, data)
@@ -224,28 +333,11 @@ class SumoAntGames:
         self._read(game)
         self._xy[game] = qpos[self._torso_xy]
         self.steps[game] = 0
-        return self._observe([game])[0]
+        return observe(self._state[[game]], self._obs_index, self._obs_offset)[0]
 
     def check_actions(self, actions) -> np.ndarray:
         """Actions as a float64 (M, 2, 8) array; refuses a wrong shape, a non-finite value or one beyond MAX_ACTION."""
-        actions = np.asarray(actions, dtype=np.float64)
-        expected = (self.num_games, NUM_AGENTS, ACTION_SIZE)
-        if actions.shape != expected:
-            raise ValueError(f"actions must have shape {expected}, got {actions.shape}")
-        if not np.isfinite(actions).all():
-            game, agent, motor = np.argwhere(~np.isfinite(actions))[0]
-            raise ValueError(
-                f"action of agent {agent} in game {game} is not finite: motor {motor} = "
-                f"{actions[game, agent, motor]} (actions must be finite; out-of-range values are clamped)"
-            )
-        if np.abs(actions).max(initial=0.0) > MAX_ACTION:
-            game, agent, motor = np.argwhere(np.abs(actions) > MAX_ACTION)[0]
-            raise ValueError(
-                f"action of agent {agent} in game {game} is not physical: motor {motor} = "
-                f"{actions[game, agent, motor]:.3g} (the control range is [-1, 1]; values beyond +-{MAX_ACTION:g} "
-                "are refused, as their control cost would overflow)"
-            )
-        return actions
+        return check_actions(actions, self.num_games)
 
     def step(self, actions, active: np.ndarray | None = None) -> StepResult:
         """One control step (FRAME_SKIP MuJoCo steps) of every game; ``actions`` is (M, 2, 8).
@@ -278,37 +370,16 @@ class SumoAntGames:
         xy = qpos[:, self._torso_xy]
         self._xy[:] = xy
         torso_z = qpos[:, self._torso_qpos + 2] + self.config.fall_z_offset
-        obs = self._observe(slice(None))
-
-        # Shaping: control cost, pushing the opponent away from the centre, moving towards it.
-        opp_xy = xy[:, ::-1]
-        ctrl = -CTRL_COST * np.square(actions).sum(axis=-1)
-        push = -PUSH_COEF * np.exp(-np.linalg.norm(opp_xy, axis=-1))
-        velocity = (xy - xy_before) / scene.CONTROL_DT
-        direction = opp_xy - xy_before
-        direction /= np.maximum(np.linalg.norm(direction, axis=-1, keepdims=True), 1e-12)
-        move = MOVE_COEF * np.maximum((velocity * direction).sum(axis=-1), 0.0)
-        ctrl, push, move = (np.where(unstable[:, None], 0.0, term) for term in (ctrl, push, move))  # no result
-        shaping = ctrl + push + move
-
-        # The end of a game: out of bounds or fallen loses; both at once, or the step limit, draws.
-        lost = (torso_z < FALL_Z) | (np.abs(xy).max(axis=-1) >= scene.OUT_OF_BOUNDS)
-        one_lost = lost.any(axis=1, keepdims=True)
-        both_lost = lost.all(axis=1, keepdims=True)
-        timeout = (self.steps >= self.config.max_cycles)[:, None]
-        outcome = np.where(lost, Outcome.LOSS, Outcome.WIN)
-        outcome = np.where(both_lost | (~one_lost & timeout), Outcome.DRAW, outcome)
-        outcome = np.where(one_lost | timeout, outcome, Outcome.NONE)
-        outcome = np.where(unstable[:, None], Outcome.UNSTABLE, outcome).astype(np.int8)
-        main = self._main_by_outcome[outcome]
+        obs = observe(self._state, self._obs_index, self._obs_offset)
+        judged = judge(self.config, actions, xy_before, xy, torso_z, self.steps, unstable)
         return StepResult(
             obs=obs,
-            reward=main + shaping,
-            main_reward=main,
-            shaping_reward=shaping,
-            shaping_terms=dict(zip(SHAPING_TERMS, (ctrl, push, move))),
-            terminated=outcome[:, 0] != Outcome.NONE,
-            outcome=outcome,
+            reward=judged.main + judged.shaping,
+            main_reward=judged.main,
+            shaping_reward=judged.shaping,
+            shaping_terms=judged.shaping_terms,
+            terminated=judged.outcome[:, 0] != Outcome.NONE,
+            outcome=judged.outcome,
             episode_length=self.steps.copy(),
         )
 

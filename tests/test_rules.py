@@ -1,0 +1,90 @@
+"""The rules of envs/game.py give the same results on NumPy (the C backend) and torch (the Warp backend)."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from envs import game, scene
+from envs.game import FALL_Z, GameConfig, Outcome
+
+
+def _inputs(seed: int, games: int = 64):
+    """Step inputs that reach every rule: torsos inside, on and past the border, fallen, at the step limit."""
+    rng = np.random.default_rng(seed)
+    xy_before = rng.uniform(-2.3, 2.3, size=(games, 2, 2))
+    xy = xy_before + rng.normal(0.0, 0.05, size=xy_before.shape)
+    xy[:8, 0, 0] = scene.OUT_OF_BOUNDS  # exactly on the line: out
+    xy[8:16, 1, 1] = -scene.OUT_OF_BOUNDS + 1e-9  # just inside
+    xy[16:20] = xy_before[16:20]  # standing still: no move reward
+    torso_z = rng.uniform(0.0, 1.0, size=(games, 2))
+    torso_z[20:24, 0] = FALL_Z
+    actions = rng.uniform(-2.0, 2.0, size=(games, 2, 8))
+    steps = rng.integers(1, 12, size=games)
+    unstable = rng.random(games) < 0.1
+    return actions, xy_before, xy, torso_z, steps, unstable
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_judge_is_the_same_on_numpy_and_torch(seed):
+    config = GameConfig(max_cycles=10, draw_reward=-1500.0)
+    inputs = _inputs(seed)
+    on_numpy = game.judge(config, *inputs)
+    on_torch = game.judge(config, *(torch.as_tensor(x) for x in inputs))
+    assert isinstance(on_torch.outcome, torch.Tensor) and on_torch.outcome.dtype == torch.int8
+    np.testing.assert_array_equal(on_torch.outcome.numpy(), on_numpy.outcome)
+    codes = set(np.unique(on_numpy.outcome).tolist())
+    assert codes == {int(o) for o in Outcome}, codes  # every outcome was reached
+    np.testing.assert_allclose(on_torch.main.numpy(), on_numpy.main, rtol=0, atol=0)
+    np.testing.assert_allclose(on_torch.shaping.numpy(), on_numpy.shaping, rtol=1e-12, atol=1e-12)
+    for name in game.SHAPING_TERMS:
+        np.testing.assert_allclose(on_torch.shaping_terms[name].numpy(), on_numpy.shaping_terms[name],
+                                   rtol=1e-12, atol=1e-12)
+    # float32, as the Warp backend computes: the same outcomes, rewards to float32 precision
+    in_float32 = game.judge(config, *(torch.as_tensor(x).to(torch.float32) if x.dtype == np.float64
+                                      else torch.as_tensor(x) for x in inputs))
+    inside = np.abs(np.abs(inputs[2]).max(axis=-1) - scene.OUT_OF_BOUNDS) > 1e-6  # not on the line
+    np.testing.assert_array_equal(in_float32.outcome.numpy()[inside.all(axis=1)],
+                                  on_numpy.outcome[inside.all(axis=1)])
+    np.testing.assert_allclose(in_float32.shaping.numpy(), on_numpy.shaping, rtol=1e-5, atol=1e-4)
+
+
+def test_judge_follows_the_written_rules():
+    config = GameConfig(max_cycles=5)
+    actions = np.zeros((3, 2, 8))
+    actions[0, 0, 0] = 1.0
+    xy_before = np.array([[[1.0, 0.0], [-1.0, 0.0]]] * 3)
+    xy = xy_before.copy()
+    xy[0, 0, 0] = 0.9  # ant 0 moved 0.1 towards ant 1
+    xy[1, 1, 0] = -2.2  # game 1: ant 1 out
+    torso_z = np.full((3, 2), 0.75)
+    steps = np.array([1, 1, 5])  # game 2: the step limit
+    judged = game.judge(config, actions, xy_before, xy, torso_z, steps, np.zeros(3, dtype=bool))
+    assert judged.shaping_terms["ctrl_reward"][0, 0] == pytest.approx(-0.1)
+    assert judged.shaping_terms["push_opp_reward"][0, 0] == pytest.approx(-10 * math.exp(-1.0))
+    assert judged.shaping_terms["move_to_opp_reward"][0, 0] == pytest.approx(0.1 * 0.1 / scene.CONTROL_DT)
+    assert judged.outcome.tolist() == [[0, 0], [Outcome.WIN, Outcome.LOSS], [Outcome.DRAW, Outcome.DRAW]]
+    assert judged.main.tolist() == [[0, 0], [2000, -2000], [-1000, -1000]]
+
+
+def test_observe_and_start_positions_are_the_same_on_numpy_and_torch():
+    model = scene.compile_scene()
+    rng = np.random.default_rng(3)
+    state = rng.normal(0.0, 80.0, size=(5, model.nq + model.nv + 6 * model.nbody))
+    index, offset = game.observation_index(model), game.observation_offset(GameConfig(fall_z_offset=-0.5))
+    on_numpy = game.observe(state, index, offset)
+    on_torch = game.observe(torch.as_tensor(state), torch.as_tensor(index), torch.as_tensor(offset))
+    np.testing.assert_array_equal(on_torch.numpy(), on_numpy)
+    assert on_numpy.shape == (5, 2, game.OBS_SIZE) and (on_numpy[:, :, 29:107] <= game.FORCE_CLIP).all()
+
+    torso = game.torso_columns(model).tolist()
+    phi = rng.uniform(0, 2 * np.pi, size=4)
+    noise = rng.uniform(-0.1, 0.1, size=(4, model.nq))
+    qpos = game.start_qpos(model.qpos0, phi, noise, torso, 1.15)
+    qpos_torch = game.start_qpos(torch.as_tensor(model.qpos0), torch.as_tensor(phi), torch.as_tensor(noise), torso, 1.15)
+    np.testing.assert_allclose(qpos_torch.numpy(), qpos, rtol=0, atol=1e-15)
+    for i, adr in enumerate(torso):
+        expected = 1.15 * np.stack([np.cos(phi + i * np.pi), np.sin(phi + i * np.pi)], axis=1) + noise[:, adr:adr + 2]
+        np.testing.assert_allclose(qpos[:, adr:adr + 2], expected, atol=1e-12)
+        np.testing.assert_allclose(np.linalg.norm(qpos[:, adr + 3:adr + 7], axis=1), 1.0, atol=1e-12)
