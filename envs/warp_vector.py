@@ -29,28 +29,31 @@ It needs the ``gpu`` extra (``pip install -e '.[gpu]'``); Warp's CPU device runs
 from __future__ import annotations
 
 import contextlib
-import dataclasses
+import logging
 import math
 
-import mujoco
 import numpy as np
 import torch
 
 from envs import game, scene
-from envs.game import (ACTION_SIZE, MAX_ACTION, NUM_AGENTS, QPOS_NOISE, QVEL_NOISE, SHAPING_TERMS, GameConfig,
-                       Outcome, StepResult)
+from envs.game import ACTION_SIZE, MAX_ACTION, NUM_AGENTS, QPOS_NOISE, QVEL_NOISE, GameConfig, Outcome
 from envs.vector import VectorStep
 
 try:
-    import mujoco_warp as mjw
     import warp as wp
+
+    if getattr(wp, "LOG_WARNING", None) is not None:  # no banner, no line per compiled kernel (Warp >= 1.20)
+        wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)
+    else:
+        wp.config.quiet = True
+    import mujoco_warp as mjw
 except ImportError as error:  # the CPU install has no Warp
     raise ImportError(
         f"envs.warp_vector needs MuJoCo Warp ({error}): install the gpu extra, pip install -e '.[gpu]' "
         "(docs/gpu.md)"
     ) from error
 
-wp.config.quiet = True  # no banner on import; kernel compile messages still appear on the first run
+_log = logging.getLogger(__name__)
 
 NCONMAX = 24
 """Contacts allocated per world (real games use at most about 6; two ants piled up, about 20)."""
@@ -80,10 +83,17 @@ class WarpSumoAntVectorEnv:
     ``step`` takes a float tensor (M, 2, 8) on ``device`` and returns a ``VectorStep`` whose
     arrays are torch tensors on ``device``: obs and final_obs (M, 2, 120) float32, rewards
     (M, 2) float32, terminated (M,) bool, outcome (M, 2) int8, episode_length (M,) int64.
+
+    ``nconmax`` and ``njmax``: contacts and constraint rows allocated per world (a world that
+    needs more ends its game as unstable). ``deterministic``: MuJoCo Warp's fixed contact order
+    and atomic sums, so that a seeded run repeats on a GPU too. ``graphs``: record the physics,
+    the reset and the forward pass once as Warp graphs and replay them (much faster: no Python
+    launch of each kernel). ``check_actions``: refuse non-finite or huge action values, at the
+    cost of reading one flag from the device per step.
     """
 
     def __init__(self, num_games: int, device: str | torch.device = "cuda", *, nconmax: int = NCONMAX,
-                 njmax: int = NJMAX, deterministic: bool = True, cuda_graphs: bool = True,
+                 njmax: int = NJMAX, deterministic: bool = True, graphs: bool = True,
                  check_actions: bool = True, **game_kwargs):
         if isinstance(num_games, bool) or not isinstance(num_games, (int, np.integer)) or num_games < 1:
             raise ValueError(f"num_games must be a positive integer, got {num_games!r}")
@@ -128,7 +138,7 @@ class WarpSumoAntVectorEnv:
         """The random generator of every reset (seeded by ``reset(seed)``)."""
         self._obs: torch.Tensor | None = None
         self._graphs: dict[str, object] = {}
-        if cuda_graphs and self.device.type == "cuda":
+        if graphs:
             self._capture_graphs()
 
     # --- physics ---------------------------------------------------------------------------
@@ -156,13 +166,25 @@ class WarpSumoAntVectorEnv:
     _PARTS = {"physics": _launch_physics, "reset": _launch_reset, "forward": _launch_forward}
 
     def _capture_graphs(self) -> None:
-        """Record each part once as a CUDA graph (hundreds of small kernels, then one launch each).
-        Running them first compiles the kernels; the state they leave is overwritten by ``reset``."""
+        """Record each part once as a Warp graph (a CUDA graph on a GPU; Warp records CPU kernels
+        too): hundreds of small kernels, then one launch each, and no Python between them.
+
+        A first reset and step, launched kernel by kernel from a valid start, compile and load
+        every kernel (a capture can neither compile nor execute); ``reset`` overwrites their state.
+        A part whose capture fails is launched kernel by kernel, with a warning.
+        """
+        self.generator.manual_seed(0)
+        self._reset_worlds(torch.ones(self.num_games, dtype=torch.bool, device=self.device))
+        self.physics_step(torch.zeros((self.num_games, NUM_AGENTS, ACTION_SIZE), device=self.device))
         with self._on_device():
             for name, launch in self._PARTS.items():
-                launch(self)
-                with wp.ScopedCapture() as capture:
-                    launch(self)
+                try:
+                    with wp.ScopedCapture() as capture:
+                        launch(self)
+                except Exception as error:  # noqa: BLE001 - the part still runs, only slower
+                    _log.warning("MuJoCo Warp's %s could not be captured as a CUDA graph (%s); it is launched "
+                                 "kernel by kernel", name, error)
+                    continue
                 self._graphs[name] = capture.graph
 
     def _run(self, part: str) -> None:
@@ -302,4 +324,4 @@ class WarpSumoAntVectorEnv:
         pass
 
 
-__all__ = ["WarpSumoAntVectorEnv", "NCONMAX", "NJMAX", "SHAPING_TERMS", "StepResult", "VectorStep"]
+__all__ = ["WarpSumoAntVectorEnv", "NCONMAX", "NJMAX", "VectorStep"]

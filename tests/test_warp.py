@@ -24,18 +24,19 @@ pytestmark = pytest.mark.warp
 
 RECORD_AT = (10, 40, 80, 120, 160, 200, 240, 280)
 """Control steps of the recorded C games at which their state is taken (the ants close in from 0.6)."""
-C_GAMES = 8
+C_GAMES = 16
 # One control step from a shared state, Warp against C (measured: see docs/gpu.md).
 QPOS_TOL = 1e-2
-"""Largest difference of any qpos entry (measured here 1.8e-3, with an ant on the floor)."""
+"""Largest difference of any qpos entry (measured on these 128 states: 5.0e-3, with an ant on the floor)."""
 ON_MAT_QPOS_TOL = 1e-4
-"""The same in the games where both ants are on the mat (measured 2e-7: float32 rounding)."""
+"""The same in the games where both ants are on the mat (measured 2.5e-7: float32 rounding)."""
 QVEL_P99_TOL = 5e-2
-"""99th percentile of the qvel differences (measured 1.7e-3; the largest 0.07, and up to 0.55 elsewhere)."""
+"""99th percentile of the qvel differences (measured 2.0e-3; the largest 0.24)."""
 QVEL_MAX_TOL = 1.0
 FORCE_P99_TOL = 1.0
 """99th percentile of the observed contact-force differences (clipped to 100; measured 7e-5, with rare
-outliers elsewhere where MuJoCo Warp orients a plane-capsule friction pyramid differently from C)."""
+outliers (measured: largest 6.1, 0.04 % above 1) where MuJoCo Warp orients the friction pyramid of a
+steep leg's plane-capsule contact differently from C)."""
 
 
 def _actions(rng: np.random.Generator, games: int) -> np.ndarray:
@@ -99,7 +100,7 @@ def test_one_control_step_from_recorded_c_states_is_within_tolerance(recorded, o
     diff = np.abs(warp_obs - c_obs)
     off_mat = np.abs(c_obs[:, :, 0:2]).max(axis=(1, 2)) > scene.MAT_HALF_SIZE
     assert off_mat.sum() >= 8 and (~off_mat).sum() >= 8, off_mat.sum()  # both kinds of state were recorded
-    assert recorded["ncon"].max() >= 4
+    assert recorded["ncon"].max() >= 4 and len(c_obs) == C_GAMES * len(RECORD_AT)
     # On the mat (box contacts) the two agree to float32 rounding; the floor's plane-capsule contacts differ more.
     assert diff[~off_mat][:, :, 0:15].max() < ON_MAT_QPOS_TOL, diff[~off_mat][:, :, 0:15].max()
     qpos, qvel, forces, opponent = diff[:, :, 0:15], diff[:, :, 15:29], diff[:, :, 29:107], diff[:, :, 107:120]
@@ -190,6 +191,14 @@ def test_two_seeded_runs_are_bit_identical():
     _assert_identical(runs[0], runs[1])
     other = WarpSumoAntVectorEnv(3, "cpu", max_cycles=4)
     assert not torch.equal(other.reset(seed=12), runs[0][0][0])
+
+
+def test_recorded_graphs_play_as_kernel_by_kernel_launches():
+    results = []
+    for graphs in (True, False):
+        env = WarpSumoAntVectorEnv(2, "cpu", max_cycles=3, graphs=graphs)
+        results.append([(env.reset(seed=6),)] + _play(env, 4, seed=3))  # a reset on the way
+    _assert_identical(results[0], results[1])
 
 
 def test_a_world_alone_equals_the_same_world_in_a_batch():
