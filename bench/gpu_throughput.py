@@ -129,7 +129,7 @@ def outcome_table(rows: dict[str, tuple[np.ndarray, np.ndarray]]) -> list[str]:
     """Each backend's shares of seat 0's outcomes (+- their standard error) and game lengths."""
     names = [o.label for o in SEAT0_OUTCOMES]
     lines = [f"{'backend':<8} {'games':>6} " + " ".join(f"{'seat0 ' + n:>16}" for n in names)
-             + f" {'length mean':>12} {'p10':>5} {'p50':>5} {'p90':>5}"]
+             + f" {'length mean':>16} {'p10':>5} {'p50':>5} {'p90':>5}"]
     shares = {}
     for backend, (outcome, length) in rows.items():
         cells = []
@@ -138,7 +138,8 @@ def outcome_table(rows: dict[str, tuple[np.ndarray, np.ndarray]]) -> list[str]:
             cells.append(f"{p:>8.3f} +-{_standard_error(p, len(outcome)):.3f}")
         p10, p50, p90 = np.percentile(length, [10, 50, 90])
         lines.append(f"{backend:<8} {len(outcome):>6} " + " ".join(f"{c:>16}" for c in cells)
-                     + f" {length.mean():>12.1f} {p10:>5.0f} {p50:>5.0f} {p90:>5.0f}")
+                     + f" {length.mean():>8.1f} +-{length.std() / math.sqrt(len(length)):<5.1f}"
+                     + f" {p10:>5.0f} {p50:>5.0f} {p90:>5.0f}")
     a, b = rows
     gaps = []
     for code in SEAT0_OUTCOMES:
@@ -163,6 +164,8 @@ def main() -> None:
     parser.add_argument("--outcome-games", type=int, default=2048, help="games played to their end on each backend")
     parser.add_argument("--max-cycles", type=int, default=500, help="step limit of those games")
     parser.add_argument("--no-graphs", action="store_true", help="launch Warp's kernels one by one (no graphs)")
+    parser.add_argument("--nondeterministic", action="store_true",
+                        help="MuJoCo Warp's free contact order and atomic sums (faster on a GPU, runs may differ)")
     args = parser.parse_args()
     for name in ("steps", "c_games", "c_steps", "cores", "outcome_games", "max_cycles"):
         if getattr(args, name) < 1:
@@ -181,7 +184,8 @@ def main() -> None:
     device = torch.device(args.device)
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else "Warp's CPU device"
     print(f"MuJoCo Warp on {args.device} ({name}); torch {torch.__version__}, warp {warp.__version__}, "
-          f"mujoco {mujoco.__version__}; C backend: {args.cores} processes x {args.c_games} games")
+          f"mujoco {mujoco.__version__}; graphs {not args.no_graphs}, deterministic {not args.nondeterministic}; "
+          f"C backend: {args.cores} processes x {args.c_games} games")
     with multiprocessing.get_context("spawn").Pool(args.cores) as pool:  # spawn: no Warp or CUDA state inherited
         c_physics = c_all_cores(pool, "physics", args.c_games, args.c_steps, args.cores)
         c_env = c_all_cores(pool, "env", args.c_games, args.c_steps, args.cores)
@@ -190,7 +194,8 @@ def main() -> None:
               f" {'env / physics':>14}")
         print("(the first env compiles MuJoCo Warp's kernels: about a minute on a fresh machine, cached after)")
         for games in args.games:
-            env = WarpSumoAntVectorEnv(games, device, graphs=not args.no_graphs)
+            env = WarpSumoAntVectorEnv(games, device, graphs=not args.no_graphs,
+                                       deterministic=not args.nondeterministic)
             rates = warp_rates(env, args.steps)
             print(f"{games:>6} {rates['physics']:>12,.0f} {rates['physics'] / c_physics:>7.2f}"
                   f" {rates['env']:>12,.0f} {rates['env'] / c_env:>7.2f} {rates['env_checked']:>12,.0f}"
@@ -203,8 +208,8 @@ def main() -> None:
         parts = pool.map(_c_outcomes, [(min(per_core, args.outcome_games - i * per_core), args.max_cycles, 100 + i)
                                        for i in range(args.cores) if i * per_core < args.outcome_games])
     c_rows = (np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]))
-    env = WarpSumoAntVectorEnv(args.outcome_games, device, max_cycles=args.max_cycles,
-                               graphs=not args.no_graphs, check_actions=False)
+    env = WarpSumoAntVectorEnv(args.outcome_games, device, max_cycles=args.max_cycles, graphs=not args.no_graphs,
+                               deterministic=not args.nondeterministic, check_actions=False)
     warp_rows = warp_outcomes(env, args.max_cycles)
     print(f"first game of each of {args.outcome_games} games under uniform random actions, step limit {args.max_cycles}:")
     for line in outcome_table({"C": c_rows, "Warp": warp_rows}):

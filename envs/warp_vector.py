@@ -56,9 +56,9 @@ except ImportError as error:  # the CPU install has no Warp
 _log = logging.getLogger(__name__)
 
 NCONMAX = 24
-"""Contacts allocated per world (real games use at most about 6; two ants piled up, about 20)."""
+"""Contacts allocated per world (games seen so far used at most 6)."""
 NJMAX = 128
-"""Constraint rows allocated per world (real games use at most about 45)."""
+"""Constraint rows allocated per world (games seen so far used at most 44)."""
 MAX_VALUE = 1e10
 """MuJoCo's mjMAXVAL: a qpos, qvel or qacc beyond it (or not finite) is an unstable simulation."""
 _CAPACITY_OVERFLOWS = int(mjw.OverflowType.NEFC | mjw.OverflowType.NJMAX_NNZ | mjw.OverflowType.BROADPHASE
@@ -97,6 +97,7 @@ class WarpSumoAntVectorEnv:
                  check_actions: bool = True, **game_kwargs):
         if isinstance(num_games, bool) or not isinstance(num_games, (int, np.integer)) or num_games < 1:
             raise ValueError(f"num_games must be a positive integer, got {num_games!r}")
+        self.config = GameConfig(**game_kwargs)
         for name, value in (("nconmax", nconmax), ("njmax", njmax)):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
@@ -104,7 +105,6 @@ class WarpSumoAntVectorEnv:
         self._wp_device = warp_device(self.device)
         if self.device.type == "cuda" and self.device.index is None:
             self.device = torch.device("cuda", torch.cuda.current_device())
-        self.config = GameConfig(**game_kwargs)
         self.num_games = int(num_games)
         self.check_actions = bool(check_actions)
         self.model = scene.compile_scene()
@@ -142,13 +142,19 @@ class WarpSumoAntVectorEnv:
             self._capture_graphs()
 
     # --- physics ---------------------------------------------------------------------------
+    def _torch_stream(self):
+        """Torch's current stream on this env's GPU, as a Warp stream (None on the CPU)."""
+        if self.device.type != "cuda":
+            return None
+        return wp.stream_from_torch(torch.cuda.current_stream(self.device))
+
     def _on_device(self):
         """Warp calls on this env's device, and on CUDA on torch's current stream (so torch's
         reads and writes of the shared arrays are ordered with Warp's kernels)."""
         stack = contextlib.ExitStack()
         stack.enter_context(wp.ScopedDevice(self._wp_device))
         if self.device.type == "cuda":
-            stack.enter_context(wp.ScopedStream(wp.stream_from_torch(torch.cuda.current_stream(self.device))))
+            stack.enter_context(wp.ScopedStream(self._torch_stream()))
         return stack
 
     def _launch_physics(self) -> None:
@@ -170,28 +176,39 @@ class WarpSumoAntVectorEnv:
         too): hundreds of small kernels, then one launch each, and no Python between them.
 
         A first reset and step, launched kernel by kernel from a valid start, compile and load
-        every kernel (a capture can neither compile nor execute); ``reset`` overwrites their state.
-        A part whose capture fails is launched kernel by kernel, with a warning.
+        every kernel (a capture executes nothing); ``reset`` overwrites the state they leave. On
+        CUDA the capture runs on a stream of its own (torch's default stream cannot be captured),
+        and ``_run`` launches the graphs on torch's current stream. A part whose capture fails is
+        launched kernel by kernel, with a warning.
         """
         self.generator.manual_seed(0)
         self._reset_worlds(torch.ones(self.num_games, dtype=torch.bool, device=self.device))
         self.physics_step(torch.zeros((self.num_games, NUM_AGENTS, ACTION_SIZE), device=self.device))
-        with self._on_device():
-            for name, launch in self._PARTS.items():
+        capture_stream = None
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+            capture_stream = wp.Stream(self._wp_device)
+        for name, launch in self._PARTS.items():
+            with contextlib.ExitStack() as scope:
+                scope.enter_context(wp.ScopedDevice(self._wp_device))
+                if capture_stream is not None:
+                    scope.enter_context(wp.ScopedStream(capture_stream))
                 try:
                     with wp.ScopedCapture() as capture:
                         launch(self)
                 except Exception as error:  # noqa: BLE001 - the part still runs, only slower
-                    _log.warning("MuJoCo Warp's %s could not be captured as a CUDA graph (%s); it is launched "
+                    _log.warning("MuJoCo Warp's %s could not be recorded as a graph (%s); it is launched "
                                  "kernel by kernel", name, error)
                     continue
-                self._graphs[name] = capture.graph
+            self._graphs[name] = capture.graph
 
     def _run(self, part: str) -> None:
-        with self._on_device():
-            if part in self._graphs:
-                wp.capture_launch(self._graphs[part])
-            else:
+        """Run one part of the physics: its graph when recorded, else its kernels one by one."""
+        if part in self._graphs:
+            with wp.ScopedDevice(self._wp_device):
+                wp.capture_launch(self._graphs[part], stream=self._torch_stream())
+        else:
+            with self._on_device():
                 self._PARTS[part](self)
 
     def physics_step(self, actions: torch.Tensor) -> None:
