@@ -297,3 +297,25 @@ def test_bad_input_is_refused_before_any_work():
     if not torch.cuda.is_available():
         with pytest.raises(ValueError, match="no CUDA"):
             WarpSumoAntVectorEnv(1, "cuda")
+
+
+def test_an_unstable_world_ends_its_game_with_no_result_and_restarts():
+    env = WarpSumoAntVectorEnv(2, "cpu", max_cycles=1000)
+    env.reset(seed=5)
+    state = env.get_state()
+    state["qvel"][1, 3] = 1e12  # beyond MuJoCo's mjMAXVAL: what MuJoCo calls a bad qvel
+    env.set_state(state)
+    result = env.step(torch.zeros((2, 2, 8)))
+    assert result.outcome.tolist() == [[Outcome.NONE] * 2, [Outcome.UNSTABLE] * 2]
+    assert result.terminated.tolist() == [False, True]
+    assert result.reward[1].tolist() == [0.0, 0.0]  # no result, no shaping
+    assert torch.equal(result.final_obs[1], torch.zeros_like(result.final_obs[1]))
+    assert torch.isfinite(result.obs).all() and env.steps.tolist() == [1, 0]
+    assert abs(float(result.obs[1, 0, 2]) - game.START_HEIGHT) <= game.QPOS_NOISE + 1e-6  # a fresh start
+
+
+def test_a_world_out_of_constraint_room_ends_its_game_as_unstable():
+    env = WarpSumoAntVectorEnv(2, "cpu", max_cycles=1000, njmax=4)  # landing needs more rows than 4
+    env.reset(seed=0)
+    outcomes = [env.step(torch.zeros((2, 2, 8))).outcome for _ in range(25)]
+    assert any((o == int(Outcome.UNSTABLE)).any() for o in outcomes)
