@@ -189,7 +189,8 @@ def main() -> None:
     with multiprocessing.get_context("spawn").Pool(args.cores) as pool:  # spawn: no Warp or CUDA state inherited
         c_physics = c_all_cores(pool, "physics", args.c_games, args.c_steps, args.cores)
         c_env = c_all_cores(pool, "env", args.c_games, args.c_steps, args.cores)
-        print(f"C backend, all {args.cores} cores: physics {c_physics:,.0f} steps/s, env with rules {c_env:,.0f} steps/s")
+        print(f"C backend, all {args.cores} cores: physics {c_physics:,.0f} steps/s, "
+              f"env with rules {c_env:,.0f} steps/s")
         print(f"{'games':>6} {'physics/s':>12} {'/ C':>7} {'env/s':>12} {'/ C':>7} {'env+check/s':>12} {'/ C':>7}"
               f" {'env / physics':>14}")
         print("(the first env compiles MuJoCo Warp's kernels: about a minute on a fresh machine, cached after)")
@@ -211,7 +212,8 @@ def main() -> None:
     env = WarpSumoAntVectorEnv(args.outcome_games, device, max_cycles=args.max_cycles, graphs=not args.no_graphs,
                                deterministic=not args.nondeterministic, check_actions=False)
     warp_rows = warp_outcomes(env, args.max_cycles)
-    print(f"first game of each of {args.outcome_games} games under uniform random actions, step limit {args.max_cycles}:")
+    print(f"first game of each of {args.outcome_games} games under uniform random actions, "
+          f"step limit {args.max_cycles}:")
     for line in outcome_table({"C": c_rows, "Warp": warp_rows}):
         print(line)
 

@@ -117,7 +117,8 @@ class WarpSumoAntVectorEnv:
         d = self._d
         # Torch views of the worlds' arrays (shared memory): writing them writes the physics.
         self._qpos, self._qvel, self._qacc = wp.to_torch(d.qpos), wp.to_torch(d.qvel), wp.to_torch(d.qacc)
-        self._warmstart, self._ctrl, self._time = wp.to_torch(d.qacc_warmstart), wp.to_torch(d.ctrl), wp.to_torch(d.time)
+        self._warmstart, self._ctrl = wp.to_torch(d.qacc_warmstart), wp.to_torch(d.ctrl)
+        self._time = wp.to_torch(d.time)
         self._cfrc_ext, self._overflow = wp.to_torch(d.cfrc_ext), wp.to_torch(d.overflow)
         self._reset_mask = torch.zeros(self.num_games, dtype=torch.bool, device=self.device)
         self._reset_mask_wp = wp.from_torch(self._reset_mask)
@@ -127,7 +128,8 @@ class WarpSumoAntVectorEnv:
         self._torso_xy = torch.as_tensor(torso[:, None] + np.arange(2), device=self.device)
         self._torso_z = torch.as_tensor(torso + 2, device=self.device)
         self._obs_index = torch.as_tensor(game.observation_index(self.model), device=self.device)
-        self._obs_offset = torch.as_tensor(game.observation_offset(self.config), dtype=torch.float32, device=self.device)
+        offset = game.observation_offset(self.config)
+        self._obs_offset = torch.as_tensor(offset, dtype=torch.float32, device=self.device)
         self._qpos0 = torch.as_tensor(self.model.qpos0, dtype=torch.float64, device=self.device)
         self._xy = torch.zeros((self.num_games, NUM_AGENTS, 2), device=self.device)
         self.steps = torch.zeros(self.num_games, dtype=torch.int64, device=self.device)

@@ -82,7 +82,8 @@ def test_observe_and_start_positions_are_the_same_on_numpy_and_torch():
     phi = rng.uniform(0, 2 * np.pi, size=4)
     noise = rng.uniform(-0.1, 0.1, size=(4, model.nq))
     qpos = game.start_qpos(model.qpos0, phi, noise, torso, 1.15)
-    qpos_torch = game.start_qpos(torch.as_tensor(model.qpos0), torch.as_tensor(phi), torch.as_tensor(noise), torso, 1.15)
+    qpos_torch = game.start_qpos(torch.as_tensor(model.qpos0), torch.as_tensor(phi), torch.as_tensor(noise), torso,
+                                 1.15)
     np.testing.assert_allclose(qpos_torch.numpy(), qpos, rtol=0, atol=1e-15)
     for i, adr in enumerate(torso):
         expected = 1.15 * np.stack([np.cos(phi + i * np.pi), np.sin(phi + i * np.pi)], axis=1) + noise[:, adr:adr + 2]

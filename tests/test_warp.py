@@ -3,7 +3,8 @@
 Warp's float32 physics cannot follow C's trajectories for long (the game is chaotic), so the
 physics is compared one control step from recorded C states; the rules run the same code as
 C's (tests/test_rules.py) and are checked here on what the two backends compute from the same
-states. The first test to build an env compiles Warp's kernels (about 45 s, cached after).
+states. The first test to build an env compiles Warp's kernels (about a minute of CPU time, cached in
+~/.cache/warp after).
 """
 
 import sys
@@ -163,7 +164,8 @@ def test_the_ends_of_games_are_those_of_the_c_backend(case):
     assert c_result.outcome[0].tolist() == expected
     assert warp_result.outcome[0].tolist() == expected
     np.testing.assert_array_equal(warp_result.main_reward.numpy(), c_result.main_reward)
-    assert warp_result.terminated.tolist() == [True] and warp_result.episode_length.tolist() == c_result.episode_length.tolist()
+    assert warp_result.terminated.tolist() == [True]
+    assert warp_result.episode_length.tolist() == c_result.episode_length.tolist()
 
 
 def _play(env: WarpSumoAntVectorEnv, steps: int, seed: int) -> list:
