@@ -306,12 +306,17 @@ SMALL_BUDGET = dict(horizon=512, lr=3e-4, normalise_rewards=True, shaping_fracti
 a 3x step size, rewards scaled by the std of the return (the value loss shares pi_1's trunk and gradient
 clip), alpha falling over half the run instead of 15 %, and an initial action std of 0.61 instead of 1."""
 
-FAST = dict(SMALL_BUDGET, total_steps=10_000_000, save_every=20, fall_z_offset=-0.5, shaping="dense",
-            opponents="latest=0.4,history=0.2,still=0.3,random=0.1", features="egocentric")
-"""The recipe that learns to approach and push within 10M steps on a laptop (docs/learning.md): the
-small-budget optimisation, a flipped ant loses (fall offset -0.5), the dense shaping (approach, push,
-survival, clamped control cost), a mixture of opponents (the still one makes walking up and pushing a
-single-agent task; history keeps old strategies beaten) and egocentric inputs."""
+FAST = dict(SMALL_BUDGET, total_steps=10_000_000, horizon=128, lr=1e-4, init_log_std=-1.5, save_every=80,
+            fall_z_offset=-0.5, shaping="dense", approach_coef=100.0, push_coef=100.0, alive_bonus=0.5,
+            opponents="still=0.7,latest=0.1,history=0.1,random=0.1", features="egocentric")
+"""The best measured recipe for a laptop's 10M steps (docs/learning.md, "Screens against a still
+opponent"; it walks up to a still opponent with its mean action within 1M steps, and does not yet
+meet the learning goal): updates of 2,048 steps at the paper's step size (PC's unclipped surrogate
+collapses its entropy at 3e-4), an initial action std of 0.22 (with more noise the policy moves by
+shuffling and its mean stands), a flipped ant loses (fall offset -0.5), the dense shaping with the
+approach and push terms at 100 per metre and survival at 0.5 per step, mostly still opponents (walking
+up and pushing as a single-agent task; self-play holds the approach back) with some latest, history
+and random ones, and egocentric inputs."""
 
 SETTINGS = {"paper": {}, "small-budget": SMALL_BUDGET, "fast": FAST}
 """Named presets applied on top of the algorithm's paper preset; flags given on the command line win."""
