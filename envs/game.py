@@ -201,11 +201,17 @@ def torso_columns(model: mujoco.MjModel) -> np.ndarray:
     return np.array(qpos)
 
 
+def array_namespace(x):
+    """NumPy itself for NumPy arrays (NumPy 2 implements the array API; its compat wrapper costs a
+    third of a single game's step), else array-api-compat's namespace (torch)."""
+    return np if isinstance(x, np.ndarray) else array_api_compat.array_namespace(x)
+
+
 def start_qpos(qpos0, phi, noise, torso_qpos, start_radius: float):
     """(G, nq) start positions of G games: torsos at ``start_radius`` on opposite sides at angle
     ``phi`` (G,), at START_HEIGHT, plus ``noise`` (G, nq), each torso quaternion normalised
     (the original leaves it unnormalised). ``torso_qpos`` is ``torso_columns`` as Python ints."""
-    xp = array_api_compat.array_namespace(phi)
+    xp = array_namespace(phi)
     qpos = xp.zeros_like(noise) + qpos0
     for i, adr in enumerate(torso_qpos):
         angle = phi + i * math.pi
@@ -223,7 +229,7 @@ def observe(state, index, offset):
     """(G, 2, 120) observations from G state rows [qpos, qvel, cfrc_ext]: the contact forces
     clipped to +-FORCE_CLIP and taken in absolute value, gathered by ``observation_index``,
     plus ``observation_offset``."""
-    xp = array_api_compat.array_namespace(state)
+    xp = array_namespace(state)
     forces = xp.abs(xp.clip(state[:, _FORCE_AT:], min=-FORCE_CLIP, max=FORCE_CLIP))
     state = xp.concat([state[:, :_FORCE_AT], forces], axis=1)
     return state[:, index] + offset
@@ -251,7 +257,7 @@ def judge(config: GameConfig, actions, xy_before, xy, torso_z, steps, unstable) 
     ``fall_z_offset``; ``steps`` (G,) control steps played, this one included; ``unstable`` (G,)
     bool, games whose physics failed (no result, no shaping).
     """
-    xp = array_api_compat.array_namespace(xy)
+    xp = array_namespace(xy)
     # Shaping: control cost, pushing the opponent away from the centre, moving towards it.
     opp_xy = xp.flip(xy, axis=1)
     ctrl = -CTRL_COST * xp.sum(actions * actions, axis=-1)
