@@ -17,7 +17,7 @@ the distribution of outcomes and lengths side by side, with the standard error o
         --outcome-games 16 --max-cycles 40                          # Warp's CPU device (about 5 min)
 
 Whole training (collect + PC update on the device) is not measured yet: it waits for the
-rollout's integration of this env (selfplay/ is being refactored); the bench prints a TODO line.
+rollout's integration of this env (not built yet: the all-GPU rollout and learner); the bench prints a TODO line.
 """
 
 from __future__ import annotations
@@ -203,7 +203,7 @@ def main() -> None:
                   f" {rates['env_checked'] / c_env:>7.2f} {rates['env'] / rates['physics']:>14.3f}")
             del env
         print("whole training (collect + PC update on the device): TODO, waits for the rollout integration "
-              "of WarpSumoAntVectorEnv (selfplay/ is being refactored)")
+              "of WarpSumoAntVectorEnv (not built yet: the all-GPU rollout and learner)")
 
         per_core = -(-args.outcome_games // args.cores)
         parts = pool.map(_c_outcomes, [(min(per_core, args.outcome_games - i * per_core), args.max_cycles, 100 + i)
