@@ -13,11 +13,14 @@ core, ``--c-games`` games each, the rates summed), measured in the same run. The
 the distribution of outcomes and lengths side by side, with the standard error of each share.
 
     python bench/gpu_throughput.py                                  # one GPU: 1k, 4k and 16k games
-    python bench/gpu_throughput.py --device cpu --small --games 8 32 --steps 10 \\
+    python bench/gpu_throughput.py --device cpu --small --games 8 32 --steps 10 --train-batch 256 \\
         --outcome-games 16 --max-cycles 40                          # Warp's CPU device (about 5 min)
 
-Whole training (collect + PC update on the device) is not measured yet: it waits for the
-rollout's integration of this env (not built yet: the all-GPU rollout and learner); the bench prints a TODO line.
+- whole training: the PC preset's collect + update with the games, the policy, the batch and the
+  learner on the device (``selfplay.device_rollout.DeviceRolloutWorker`` and ``Learner``), on
+  batches of ``--train-batch`` steps (the paper's 131,072: a horizon of batch / games), next to
+  the C backend's: every core collecting its share of the batch at once, then the same update on
+  the CPU with a thread per core.
 """
 
 from __future__ import annotations
@@ -58,6 +61,59 @@ def _c_rate(job: tuple[str, int, int, int]) -> float:
         else:
             env.step(actions[t % 16])
     return games * steps / (time.perf_counter() - begin)
+
+
+def training_config(games: int, batch: int, device: str = "cpu", backend: str = "mujoco", threads: int = 1):
+    """The paper's PC preset on ``games`` games with a horizon of batch / games."""
+    from selfplay.config import TrainConfig, preset
+
+    horizon = max(1, batch // games)
+    return TrainConfig(**dict(preset("pc"), num_envs=games, horizon=horizon, total_steps=games * horizon * 1000,
+                              backend=backend, device=device, torch_threads=threads, quiet=True)).validate()
+
+
+def _c_collect_rate(job: tuple[int, int, int]) -> float:
+    """Env steps per second of one process collecting ``steps`` control steps of ``games`` games with PC's policy."""
+    from selfplay.rollout import RolloutWorker
+
+    games, steps, core = job
+    os.sched_setaffinity(0, {core % os.cpu_count()})
+    torch.set_num_threads(1)
+    worker = RolloutWorker(training_config(games, games * steps), 0, core * games, games)
+    weights = worker.policy.state_dict()
+    worker.collect(weights, 0)  # warm-up
+    begin = time.perf_counter()
+    worker.collect(weights, 0)
+    return games * steps / (time.perf_counter() - begin)
+
+
+def _c_update_seconds(job: tuple[int, int]) -> float:
+    """Seconds of one PC update on the CPU (``threads`` threads) of a batch of ``batch`` steps."""
+    from selfplay.batch import Batch
+    from selfplay.learner import Learner
+
+    batch, threads = job
+    torch.set_num_threads(threads)
+    config = training_config(16, batch, threads=threads)
+    learner = Learner(config)
+    rng = np.random.default_rng(0)
+    t, s, n = config.horizon, config.num_envs, config.num_policies
+    random = lambda *shape: rng.normal(size=shape).astype(np.float32)  # noqa: E731
+    fake = Batch(obs=random(t, s, 120), actions=random(t, s, 8), log_probs=random(t, s), values=random(t, s),
+                 rewards=random(t, s), main_rewards=random(t, s), shaping_rewards=random(t, s),
+                 dones=rng.random((t, s)) < 0.01, last_values=random(s), old_mean=random(n, t, s, 8),
+                 old_log_std=np.zeros((n, 1, 8), dtype=np.float32))
+    begin = time.perf_counter()
+    learner.update(fake)
+    return time.perf_counter() - begin
+
+
+def c_training_rate(pool, batch: int, c_games: int, cores: int) -> tuple[float, float, float]:
+    """(env steps/s of whole training, of the collection, seconds of an update) on all cores."""
+    steps = max(1, batch // (c_games * cores))
+    collect = sum(pool.map(_c_collect_rate, [(c_games, steps, core) for core in range(cores)], chunksize=1))
+    update = pool.apply(_c_update_seconds, ((batch, cores),))
+    return batch / (batch / collect + update), collect, update
 
 
 def c_all_cores(pool, kind: str, games: int, steps: int, cores: int) -> float:
@@ -103,6 +159,31 @@ def warp_rates(env, steps: int) -> dict[str, float]:
         _synchronize(device)
         rates[name] = m * steps / (time.perf_counter() - begin)
     return rates
+
+
+def warp_training(games: int, batch: int, device: torch.device, updates: int) -> tuple[float, float, float]:
+    """(env steps/s of whole training, of the collection, seconds of an update) with everything on ``device``."""
+    from selfplay.device_rollout import DeviceRolloutWorker
+    from selfplay.learner import Learner
+
+    config = training_config(games, batch, device=str(device.type), backend="warp")
+    torch.manual_seed(0)
+    learner = Learner(config, device=device)
+    worker = DeviceRolloutWorker(config, device)
+    collect = update = 0.0
+    for u in range(updates + 1):  # the first: warm-up (graph uploads, torch's kernels)
+        _synchronize(device)
+        begin = time.perf_counter()
+        fragment, _ = worker.collect(learner.weights(), u * config.batch_steps)
+        _synchronize(device)
+        collected = time.perf_counter()
+        learner.update(fragment)
+        _synchronize(device)
+        if u:
+            collect += collected - begin
+            update += time.perf_counter() - collected
+    steps = updates * config.batch_steps
+    return steps / (collect + update), steps / collect, update / updates
 
 
 def warp_outcomes(env, max_cycles: int) -> tuple[np.ndarray, np.ndarray]:
@@ -161,13 +242,15 @@ def main() -> None:
     parser.add_argument("--c-games", type=int, default=16, help="games per C process")
     parser.add_argument("--c-steps", type=int, default=300, help="timed control steps per C process")
     parser.add_argument("--cores", type=int, default=os.cpu_count(), help="C processes, one a core")
+    parser.add_argument("--train-batch", type=int, default=131072, help="env steps per update of whole training")
+    parser.add_argument("--train-updates", type=int, default=3, help="timed updates of whole training")
     parser.add_argument("--outcome-games", type=int, default=2048, help="games played to their end on each backend")
     parser.add_argument("--max-cycles", type=int, default=500, help="step limit of those games")
     parser.add_argument("--no-graphs", action="store_true", help="launch Warp's kernels one by one (no graphs)")
     parser.add_argument("--nondeterministic", action="store_true",
                         help="MuJoCo Warp's free contact order and atomic sums (faster on a GPU, runs may differ)")
     args = parser.parse_args()
-    for name in ("steps", "c_games", "c_steps", "cores", "outcome_games", "max_cycles"):
+    for name in ("steps", "c_games", "c_steps", "cores", "outcome_games", "max_cycles", "train_batch", "train_updates"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if args.cores > os.cpu_count():
@@ -202,8 +285,15 @@ def main() -> None:
                   f" {rates['env']:>12,.0f} {rates['env'] / c_env:>7.2f} {rates['env_checked']:>12,.0f}"
                   f" {rates['env_checked'] / c_env:>7.2f} {rates['env'] / rates['physics']:>14.3f}")
             del env
-        print("whole training (collect + PC update on the device): TODO, waits for the rollout integration "
-              "of WarpSumoAntVectorEnv (not built yet: the all-GPU rollout and learner)")
+        c_train, c_collect, c_update = c_training_rate(pool, args.train_batch, args.c_games, args.cores)
+        print(f"whole training, PC on batches of {args.train_batch:,} steps; C backend on all {args.cores} cores: "
+              f"{c_train:,.0f} steps/s (collection {c_collect:,.0f} steps/s, update {c_update:.2f} s)")
+        print(f"{'games':>6} {'horizon':>7} {'training/s':>12} {'/ C':>7} {'collect/s':>12} {'/ C':>7}"
+              f" {'update s':>9} {'/ C':>7}")
+        for games in args.games:
+            rate, collect, update = warp_training(games, args.train_batch, device, args.train_updates)
+            print(f"{games:>6} {max(1, args.train_batch // games):>7} {rate:>12,.0f} {rate / c_train:>7.2f}"
+                  f" {collect:>12,.0f} {collect / c_collect:>7.2f} {update:>9.2f} {update / c_update:>7.2f}")
 
         per_core = -(-args.outcome_games // args.cores)
         parts = pool.map(_c_outcomes, [(min(per_core, args.outcome_games - i * per_core), args.max_cycles, 100 + i)

@@ -84,10 +84,11 @@ class Backend:
 
 
 class LocalSampler:
-    """Collects batches in this process with one worker that holds every game of the run."""
+    """Collects batches in this process with one worker that holds every game of the run: a
+    ``RolloutWorker`` (C games) or a ``selfplay.device_rollout.DeviceRolloutWorker`` (games on a device)."""
 
-    def __init__(self, config: TrainConfig):
-        self.worker = RolloutWorker(config, worker_index=0, first_game=0, num_games=config.num_envs)
+    def __init__(self, worker):
+        self.worker = worker
         self.notes: list[str] = []
 
     def submit(self, weights: dict, start_step: int) -> tuple[Batch, EpisodeStats]:
@@ -115,11 +116,20 @@ class LocalSampler:
 
 
 def local_backend(config: TrainConfig) -> Backend:
-    """Everything in this process: a ``Learner`` (networks from ``config.seed``) and a ``LocalSampler``."""
+    """Everything in this process: a ``Learner`` on ``config.device`` (networks from ``config.seed``) and
+    a ``LocalSampler`` of every game: C games, or with ``--backend warp`` games on the device."""
     if config.overlap:
         raise ValueError("--overlap needs Ray: one process cannot collect while it updates (drop --local)")
     if config.league_service:
         raise ValueError("--league-service needs Ray: the service is a Ray actor (drop --local)")
+    if config.device == "cuda" and not torch.cuda.is_available():
+        raise ValueError("--device cuda needs a CUDA GPU and a CUDA build of torch; this process sees none "
+                         "(docs/gpu.md)")
     torch.manual_seed(config.seed)  # network initialisation: the learner's first, as the Ray learner's
-    learner = Learner(config)
-    return Backend(LocalSampler(config), learner)
+    learner = Learner(config, device=config.device)
+    if config.backend == "warp":
+        from selfplay.device_rollout import DeviceRolloutWorker
+
+        return Backend(LocalSampler(DeviceRolloutWorker(config, config.device)), learner)
+    return Backend(LocalSampler(RolloutWorker(config, worker_index=0, first_game=0, num_games=config.num_envs)),
+                   learner)

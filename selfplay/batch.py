@@ -1,10 +1,15 @@
-"""The experience of one update, as the rollout workers collect it and the learner takes it."""
+"""The experience of one update, as the rollout workers collect it and the learner takes it.
+
+Its arrays are NumPy arrays (the C rollout) or torch tensors on one device (the rollout on MuJoCo
+Warp, ``selfplay.device_rollout``); the learner takes either.
+"""
 
 from __future__ import annotations
 
 import dataclasses
 
 import numpy as np
+import torch
 
 
 @dataclasses.dataclass
@@ -38,18 +43,19 @@ class Batch:
 
 
 def concatenate(fragments: list[Batch]) -> Batch:
-    """One batch from workers' fragments of the same horizon, streams side by side."""
+    """One batch from workers' fragments of the same horizon, streams side by side (NumPy or torch, as given)."""
     if len(fragments) == 1:
         return fragments[0]
     fields = {}
     for field in dataclasses.fields(Batch):
         values = [getattr(f, field.name) for f in fragments]
+        join = torch.cat if isinstance(values[0], torch.Tensor) else np.concatenate
         if field.name == "old_mean":
-            fields[field.name] = np.concatenate(values, axis=2)
+            fields[field.name] = join(values, 2)
         elif field.name == "old_log_std":
             fields[field.name] = values[0]
         elif field.name == "last_values":
-            fields[field.name] = np.concatenate(values, axis=0)
+            fields[field.name] = join(values, 0)
         else:
-            fields[field.name] = np.concatenate(values, axis=1)
+            fields[field.name] = join(values, 1)
     return Batch(**fields)

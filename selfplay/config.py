@@ -26,6 +26,8 @@ Features = Literal["raw", "egocentric"]
 KLDirection = Literal["reverse", "forward"]
 LearnFrom = Literal["seat0", "both"]
 SettingsName = Literal["paper", "small-budget", "fast"]
+PhysicsBackend = Literal["mujoco", "warp"]
+Device = Literal["cpu", "cuda"]
 ALGORITHMS = typing.get_args(Algorithm)
 SHAPINGS = typing.get_args(Shaping)
 FEATURES = typing.get_args(Features)
@@ -175,6 +177,12 @@ class TrainConfig:
     quiet: bool = resumable(False)
     """Print no progress lines (TensorBoard still gets the metrics)."""
 
+    # --- where it runs ---
+    backend: PhysicsBackend = "mujoco"
+    """Physics of the training games: mujoco (MuJoCo's C library on CPU cores, the rollout workers) or warp (MuJoCo Warp: every game, the policy's actions and the batch stay on --device; needs the gpu extra, docs/gpu.md)."""
+    device: Device = resumable("cpu")
+    """Torch device of the learner, and with --backend warp of the games and the rollout: cpu or cuda."""
+
     # --- distributed (Ray) ---
     num_workers: int = resumable(2)
     """Ray rollout actors sharing the num_envs games (without --local)."""
@@ -182,6 +190,8 @@ class TrainConfig:
     """Ray: collect the next batch with the previous weights while the learner updates."""
     learner_gpus: float = resumable(0.0)
     """Ray: GPUs for the learner actor (0: it runs on a CPU)."""
+    rollout_gpus: float = resumable(0.0)
+    """Ray with --backend warp --device cuda: GPUs for each rollout actor (e.g. 0.5 with --learner-gpus 0.5: one GPU shared)."""
     league_service: str = resumable("")
     """Ray: name of the league service actor to register each snapshot with (empty: none)."""
 
@@ -238,8 +248,12 @@ class TrainConfig:
                 f"must be at most {MAX_HIDDEN if self.hidden > MAX_HIDDEN else MAX_POLICIES}")
         if not 1 <= self.num_workers <= self.num_envs:
             bad("num_workers", f"must be between 1 and --num-envs ({self.num_envs})")
-        if not self.learner_gpus >= 0:
-            bad("learner_gpus", "must be >= 0")
+        for name in ("learner_gpus", "rollout_gpus"):
+            if not getattr(self, name) >= 0 or not math.isfinite(getattr(self, name)):
+                bad(name, "must be a finite number >= 0")
+        if self.backend == "warp" and not set(mixture) <= {"latest", "still", "random"}:
+            bad("opponents", "must name only latest, still and random with --backend warp (a history opponent "
+                             "needs its own network per game on the device)")
         if self.algo != "pc" and self.num_policies != 1:
             bad("num_policies", f"must be 1 for {self.algo} (only pc has a cascade)")
         if not math.isfinite(self.init_log_std):

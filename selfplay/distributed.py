@@ -25,6 +25,7 @@ from ray.exceptions import ActorUnavailableError, RayActorError
 from selfplay.backend import Backend, WorkerState
 from selfplay.batch import Batch, concatenate
 from selfplay.config import TrainConfig
+from selfplay.device_rollout import DeviceRolloutWorker
 from selfplay.learner import Learner, UpdateMetrics
 from selfplay.rollout import EpisodeStats, RolloutWorker, restart_game_seed, split_games
 
@@ -34,20 +35,33 @@ def set_torch_threads(config: TrainConfig, default: int) -> None:
     torch.set_num_threads(config.torch_threads or default)
 
 
-class RolloutWorkerActor(RolloutWorker):
-    """``RolloutWorker`` as Ray runs it: the same class, plus what only a process can tell."""
+class ActorProcess:
+    """What only an actor's process can tell."""
+
+    def process_id(self) -> int:
+        return os.getpid()
+
+
+class RolloutWorkerActor(RolloutWorker, ActorProcess):
+    """``RolloutWorker`` as Ray runs it: the same class, in a process of its own."""
 
     def __init__(self, config: TrainConfig, worker_index: int, first_game: int, num_games: int):
         set_torch_threads(config, 1)  # one CPU per worker
         super().__init__(config, worker_index, first_game, num_games)
 
-    def process_id(self) -> int:
-        return os.getpid()
-
     def restart_games(self, generation: int, first_game: int) -> None:
         """New games after a restart, seeded apart from the ones the dead process played."""
         seeds = [restart_game_seed(self.config.seed, generation, first_game + m) for m in range(self.env.num_games)]
         self.collector.reset(seed=seeds)
+
+
+class DeviceRolloutWorkerActor(DeviceRolloutWorker, ActorProcess):
+    """``DeviceRolloutWorker`` as Ray runs it (``--backend warp``): its games on the GPU Ray gave it, or
+    on Warp's CPU device with ``--device cpu``."""
+
+    def __init__(self, config: TrainConfig, worker_index: int, first_game: int, num_games: int):
+        set_torch_threads(config, 1)
+        super().__init__(config, config.device, worker_index, num_games)
 
 
 class RaySampler:
@@ -59,7 +73,11 @@ class RaySampler:
 
     def __init__(self, config: TrainConfig):
         self.config = config
-        actor = ray.remote(num_cpus=1, max_restarts=-1, max_task_retries=0)(RolloutWorkerActor)
+        if config.backend == "warp":
+            resources = {"num_gpus": config.rollout_gpus} if config.device == "cuda" else {}
+            actor = ray.remote(num_cpus=1, max_restarts=-1, max_task_retries=0, **resources)(DeviceRolloutWorkerActor)
+        else:
+            actor = ray.remote(num_cpus=1, max_restarts=-1, max_task_retries=0)(RolloutWorkerActor)
         self.shares = split_games(config.num_envs, config.num_workers)
         self.workers = [actor.remote(config, w, first, count) for w, (first, count) in enumerate(self.shares)]
         self.generations = [0] * len(self.workers)
@@ -141,7 +159,7 @@ class LearnerActor(Learner):
         cores = os.cpu_count() or 1
         set_torch_threads(config, max(1, cores - config.num_workers) if config.overlap else cores)
         torch.manual_seed(config.seed)  # the same initial networks as a local run
-        super().__init__(config, device="cuda" if config.learner_gpus > 0 and torch.cuda.is_available() else "cpu")
+        super().__init__(config, device="cuda" if config.learner_gpus > 0 and torch.cuda.is_available() else config.device)
 
     def update(self, *fragments: Batch) -> UpdateMetrics:
         return super().update(concatenate(list(fragments)))
@@ -181,7 +199,17 @@ class RayLearner:
 
 
 def ray_backend(config: TrainConfig) -> Backend:
-    """The learner and ``num_workers`` rollout workers as actors on the Ray cluster this process joined."""
+    """The learner and ``num_workers`` rollout workers as actors on the Ray cluster this process joined.
+
+    With ``--device cuda`` the actors that use it must be given GPUs: ``--learner-gpus`` (and with
+    ``--backend warp`` ``--rollout-gpus``), so Ray places them on a node that has them.
+    """
+    if config.device == "cuda" and not config.learner_gpus > 0:
+        raise ValueError("--device cuda on Ray needs --learner-gpus > 0 (a GPU for the learner actor), got "
+                         f"--learner-gpus {config.learner_gpus}")
+    if config.device == "cuda" and config.backend == "warp" and not config.rollout_gpus > 0:
+        raise ValueError("--backend warp --device cuda on Ray needs --rollout-gpus > 0 (a GPU share for each "
+                         f"rollout actor), got --rollout-gpus {config.rollout_gpus}")
     learner = RayLearner(config)
     try:
         sampler = RaySampler(config)

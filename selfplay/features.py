@@ -20,8 +20,9 @@ The policy's metadata names its features; ``policy_input`` is the one place they
 from __future__ import annotations
 
 import numpy as np
+import torch
 
-from envs.game import OBS_SIZE, OPPONENT_XY, OWN_XY
+from envs.game import OBS_SIZE, OPPONENT_XY, OWN_XY, array_namespace
 from envs.scene import OUT_OF_BOUNDS
 
 FEATURE_SIZES = {"raw": OBS_SIZE, "egocentric": OBS_SIZE + 12}
@@ -39,44 +40,57 @@ def input_size(features: str) -> int:
     return FEATURE_SIZES[features]
 
 
-def to_body_frame(quat: np.ndarray, vectors: np.ndarray) -> np.ndarray:
-    """World vectors (..., 3) in the frame of bodies with unit quaternions (..., 4) (MuJoCo order w, x, y, z)."""
-    w, x, y, z = np.moveaxis(quat, -1, 0)
+def _einsum(xp):
+    return np.einsum if xp is np else torch.einsum
+
+
+def to_body_frame(quat, vectors):
+    """World vectors (..., 3) in the frame of bodies with unit quaternions (..., 4) (MuJoCo order w, x, y, z).
+
+    NumPy arrays or torch tensors: the rollout on a GPU computes features where its games are."""
+    xp = array_namespace(quat)
+    w, x, y, z = (quat[..., i] for i in range(4))
     # Rows of the rotation matrix R (body -> world); R^T v gives body coordinates.
-    r = np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], axis=-1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], axis=-1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=-1),
+    r = xp.stack([
+        xp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], axis=-1),
+        xp.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], axis=-1),
+        xp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=-1),
     ], axis=-2)
-    return np.einsum("...ji,...j->...i", r, vectors)
+    return _einsum(xp)("...ji,...j->...i", r, vectors)
 
 
-def egocentric(obs: np.ndarray) -> np.ndarray:
-    """The 12 egocentric features of raw observations (..., 120)."""
-    obs = np.asarray(obs, dtype=np.float64)
+def egocentric(obs):
+    """The 12 egocentric features of raw observations (..., 120): float64 for NumPy, the tensor's dtype for torch."""
+    if not isinstance(obs, torch.Tensor):
+        obs = np.asarray(obs, dtype=np.float64)
+    xp = array_namespace(obs)
     quat = obs[..., _OWN_QUAT]
-    quat = quat / np.maximum(np.linalg.norm(quat, axis=-1, keepdims=True), 1e-12)
+    quat = quat / xp.clip(xp.linalg.vector_norm(quat, axis=-1, keepdims=True), 1e-12, None)
     own = obs[..., _OWN_POS]
     to_opponent = obs[..., _OPP_POS] - own
-    to_centre = np.concatenate([-own[..., :2], np.zeros(own.shape[:-1] + (1,))], axis=-1)
+    to_centre = xp.concat([-own[..., :2], xp.zeros_like(own[..., :1])], axis=-1)
     own_xy, opp_xy = obs[..., OWN_XY], obs[..., OPPONENT_XY]
-    return np.concatenate([
+    return xp.concat([
         to_body_frame(quat, to_opponent),
         to_body_frame(quat, to_centre),
         to_body_frame(quat, obs[..., _OWN_VEL]),
-        np.linalg.norm(own_xy - opp_xy, axis=-1, keepdims=True),
-        OUT_OF_BOUNDS - np.abs(own_xy).max(axis=-1, keepdims=True),
-        OUT_OF_BOUNDS - np.abs(opp_xy).max(axis=-1, keepdims=True),
+        xp.linalg.vector_norm(own_xy - opp_xy, axis=-1, keepdims=True),
+        OUT_OF_BOUNDS - xp.max(xp.abs(own_xy), axis=-1, keepdims=True),
+        OUT_OF_BOUNDS - xp.max(xp.abs(opp_xy), axis=-1, keepdims=True),
     ], axis=-1)
 
 
-def policy_input(obs: np.ndarray, features: str) -> np.ndarray:
-    """The policy's input (..., input_size(features)) for raw observations (..., 120), as float32."""
-    obs = np.asarray(obs)
+def policy_input(obs, features: str):
+    """The policy's input (..., input_size(features)) for raw observations (..., 120), as float32: a
+    NumPy array, or for a torch tensor a tensor on its device (the GPU rollout's observations)."""
+    if not isinstance(obs, torch.Tensor):
+        obs = np.asarray(obs)
     if obs.shape[-1] != OBS_SIZE:
-        raise ValueError(f"observations must have {OBS_SIZE} numbers on the last axis, got shape {obs.shape}")
+        raise ValueError(f"observations must have {OBS_SIZE} numbers on the last axis, got shape {tuple(obs.shape)}")
+    if features not in FEATURE_SIZES:
+        raise ValueError(f"features must be one of {', '.join(FEATURE_SIZES)}, got {features!r}")
+    if isinstance(obs, torch.Tensor):  # the features in the observations' precision (Warp's: float32)
+        return (obs if features == "raw" else torch.cat([obs, egocentric(obs)], dim=-1)).to(torch.float32)
     if features == "raw":
         return obs.astype(np.float32, copy=False)
-    if features == "egocentric":
-        return np.concatenate([obs, egocentric(obs)], axis=-1).astype(np.float32)
-    raise ValueError(f"features must be one of {', '.join(FEATURE_SIZES)}, got {features!r}")
+    return np.concatenate([obs, egocentric(obs)], axis=-1).astype(np.float32)

@@ -26,6 +26,7 @@ import time
 import numpy as np
 import torch
 
+from envs.game import array_namespace
 from selfplay.batch import Batch
 from selfplay.config import TrainConfig
 from selfplay.gaussian import gaussian_entropy, gaussian_kl, gaussian_log_prob
@@ -36,17 +37,19 @@ from selfplay.policy import Policy
 
 
 def compute_gae(rewards, values, dones, last_values, *, gamma: float, lam: float):
-    """Generalised advantage estimates and returns, (T, S) arrays.
+    """Generalised advantage estimates and returns, (T, S) arrays, in float64.
 
     ``dones[t]`` marks that the game ended with transition t: no bootstrapping across it (every
     end of a sumo game is a termination). ``last_values`` (S,) bootstraps the unfinished games.
+    NumPy arrays, or torch tensors (a batch collected on a GPU stays there).
     """
-    rewards = np.asarray(rewards, dtype=np.float64)
-    values = np.asarray(values, dtype=np.float64)
-    not_done = 1.0 - np.asarray(dones, dtype=np.float64)
-    advantages = np.zeros_like(rewards)
-    next_value = np.asarray(last_values, dtype=np.float64)
-    running = np.zeros_like(next_value)
+    xp = array_namespace(rewards)
+    as64 = (lambda a: np.asarray(a, dtype=np.float64)) if xp is np else (lambda a: a.to(torch.float64))  # noqa: E731
+    rewards, values = as64(rewards), as64(values)
+    not_done = 1.0 - as64(dones)
+    advantages = xp.zeros_like(rewards)
+    next_value = as64(last_values)
+    running = xp.zeros_like(next_value)
     for t in range(rewards.shape[0] - 1, -1, -1):
         delta = rewards[t] + gamma * next_value * not_done[t] - values[t]
         running = delta + gamma * lam * not_done[t] * running
@@ -286,6 +289,11 @@ class Learner:
             self.reward_normaliser.load_state_dict(state["learner"]["reward_normaliser"])
 
 
-def explained_variance(predicted: np.ndarray, target: np.ndarray) -> float:
+def explained_variance(predicted, target) -> float:
+    """1 - Var[target - predicted] / Var[target] (NumPy arrays or torch tensors); NaN for a constant target."""
+    if isinstance(target, torch.Tensor):
+        target, predicted = target.to(torch.float64), predicted.to(torch.float64)
+        variance = float(target.var(correction=0))
+        return float("nan") if variance == 0 else 1.0 - float((target - predicted).var(correction=0)) / variance
     variance = np.var(target)
     return float("nan") if variance == 0 else float(1.0 - np.var(target - predicted) / variance)

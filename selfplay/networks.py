@@ -33,12 +33,22 @@ class RunningNormaliser:
         self._tensors: dict = {}
         """(mean, std) as tensors per (dtype, device): the rollout loop normalises every step."""
 
-    def update(self, batch: np.ndarray) -> None:
-        batch = np.asarray(batch, dtype=np.float64).reshape(-1, self.mean.shape[0])
-        n = batch.shape[0]
-        if n == 0:
-            return
-        batch_mean, batch_var = batch.mean(axis=0), batch.var(axis=0)
+    def update(self, batch) -> None:
+        """Merge a batch (..., size) into the statistics: a NumPy array, or a torch tensor (reduced on
+        its own device; only the statistics come to the host)."""
+        if isinstance(batch, torch.Tensor):
+            batch = batch.detach().to(torch.float64).reshape(-1, self.mean.shape[0])
+            n = batch.shape[0]
+            if n == 0:
+                return
+            batch_mean = batch.mean(dim=0).cpu().numpy()
+            batch_var = batch.var(dim=0, correction=0).cpu().numpy()
+        else:
+            batch = np.asarray(batch, dtype=np.float64).reshape(-1, self.mean.shape[0])
+            n = batch.shape[0]
+            if n == 0:
+                return
+            batch_mean, batch_var = batch.mean(axis=0), batch.var(axis=0)
         total = self.count + n
         delta = batch_mean - self.mean
         m2 = self.var * self.count + batch_var * n + delta**2 * self.count * n / total
@@ -86,18 +96,28 @@ class ReturnNormaliser:
         self.gamma = float(gamma)
         self.clip = float(clip)
 
-    def __call__(self, rewards: np.ndarray, dones: np.ndarray) -> np.ndarray:
-        """Update the statistics with a (T, S) batch, in time order; return its rewards scaled."""
-        rewards = np.asarray(rewards, dtype=np.float64)
-        if rewards.shape[1:] != self.returns.shape:
-            raise ValueError(f"rewards of {rewards.shape[1:]} streams do not fit {self.returns.shape[0]} streams")
-        seen = np.empty_like(rewards)
+    def __call__(self, rewards, dones):
+        """Update the statistics with a (T, S) batch, in time order; return its rewards scaled.
+
+        NumPy arrays, or torch tensors (computed on their device, in float64)."""
+        on_device = isinstance(rewards, torch.Tensor)
+        if on_device:
+            rewards = rewards.to(torch.float64)
+            returns = torch.as_tensor(self.returns, device=rewards.device)
+            xp = torch
+        else:
+            rewards = np.asarray(rewards, dtype=np.float64)
+            returns, xp = self.returns, np
+        if tuple(rewards.shape[1:]) != self.returns.shape:
+            raise ValueError(f"rewards of {tuple(rewards.shape[1:])} streams do not fit {self.returns.shape[0]} streams")
+        seen = xp.empty_like(rewards)
         for t in range(rewards.shape[0]):
-            self.returns = self.gamma * self.returns + rewards[t]
-            seen[t] = self.returns
-            self.returns = np.where(dones[t], 0.0, self.returns)
+            returns = self.gamma * returns + rewards[t]
+            seen[t] = returns
+            returns = xp.where(dones[t], 0.0, returns)
+        self.returns = returns.cpu().numpy() if on_device else returns
         self.stats.update(seen.reshape(-1, 1))
-        return np.clip(rewards / self.scale, -self.clip, self.clip)
+        return xp.clip(rewards / self.scale, -self.clip, self.clip)
 
     @property
     def scale(self) -> float:

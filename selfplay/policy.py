@@ -155,25 +155,31 @@ class Policy:
         return copy.deepcopy(self)
 
     # --- acting on policy inputs (training) ----------------------------------------------------
+    # Inputs are NumPy arrays (the C rollout: results as NumPy arrays, ``sample``'s as CPU tensors)
+    # or torch tensors on the cascade's device (the GPU rollout: results stay there).
     def _inputs(self, inputs) -> torch.Tensor:
         return self.normaliser.normalise(torch.as_tensor(inputs, dtype=torch.float32))
 
     @torch.no_grad()
-    def sample(self, inputs: np.ndarray, generator: torch.Generator):
-        """Stochastic actions of pi_1 for (B, input) policy inputs: actions, log-probs, values (tensors)."""
+    def sample(self, inputs, generator: torch.Generator):
+        """Stochastic actions of pi_1 for (B, input) policy inputs: actions, log-probs, values (tensors).
+
+        The noise is drawn from ``generator`` on the inputs' device."""
         mean, log_std, value = self.cascade.visible(self._inputs(inputs))
-        action = mean + torch.exp(log_std) * torch.randn(mean.shape, generator=generator)
+        noise = torch.randn(mean.shape, generator=generator, device=mean.device)
+        action = mean + torch.exp(log_std) * noise
         return action, gaussian_log_prob(mean, log_std, action), value
 
     @torch.no_grad()
-    def values(self, inputs: np.ndarray) -> np.ndarray:
-        return self.cascade.visible(self._inputs(inputs))[2].numpy()
+    def values(self, inputs):
+        value = self.cascade.visible(self._inputs(inputs))[2]
+        return value if isinstance(inputs, torch.Tensor) else value.numpy()
 
     @torch.no_grad()
-    def distributions(self, inputs: np.ndarray):
+    def distributions(self, inputs):
         """Every cascade level's mean (N, B, A) and log-std (N, 1, A) on policy inputs (B, input)."""
         mean, log_std, _ = self.cascade(self._inputs(inputs))
-        return mean.numpy(), log_std.numpy()
+        return (mean, log_std) if isinstance(inputs, torch.Tensor) else (mean.numpy(), log_std.numpy())
 
     # --- playing on raw observations (matches, replays) -----------------------------------------
     def playing(self, policy_index: int = 0, stochastic: bool = False) -> "Policy":

@@ -36,6 +36,11 @@ def shaping_alpha(step: int, total_steps: int, fraction: float) -> float:
     return max(0.0, 1.0 - step / (fraction * total_steps))
 
 
+def curriculum_start_radius(alpha: float, close_start_radius: float) -> float:
+    """Start radius of the games reset at shaping weight ``alpha``: ``close_start_radius`` at 1, the rules' at 0."""
+    return START_RADIUS - alpha * (START_RADIUS - close_start_radius)
+
+
 def training_game_seed(run_seed: int, game: int) -> int:
     """Seed of game ``game`` (its index in the whole run) of a run seeded with ``run_seed``."""
     return int(np.random.SeedSequence([run_seed, 0, game]).generate_state(1)[0])
@@ -188,7 +193,7 @@ class RolloutCollector:
         self.shaping_return = np.zeros(env.num_games)
 
     def start_radius(self, alpha: float) -> float:
-        return START_RADIUS - alpha * (START_RADIUS - self.close_start_radius)
+        return curriculum_start_radius(alpha, self.close_start_radius)
 
     def reset(self, seed, alpha: float = 1.0) -> None:
         self.env.games.start_radius = self.start_radius(alpha)

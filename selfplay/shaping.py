@@ -24,9 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 
-import numpy as np
-
-from envs.game import OPPONENT_XY, OWN_XY, Outcome
+from envs.game import OPPONENT_XY, OWN_XY, Outcome, array_namespace
 
 DENSE_TERMS = ("approach", "push", "alive", "ctrl", "centre")
 
@@ -47,26 +45,28 @@ class DenseWeights:
                    ctrl=config.ctrl_coef, centre=config.centre_coef)
 
 
-def dense_terms(weights: DenseWeights, obs_before: np.ndarray, obs_after: np.ndarray, actions: np.ndarray,
-                outcome: np.ndarray, steps: np.ndarray, max_cycles: int) -> dict[str, np.ndarray]:
+def dense_terms(weights: DenseWeights, obs_before, obs_after, actions, outcome, steps,
+                max_cycles: int) -> dict:
     """Each dense term, (M, 2), of one control step of M games.
 
     ``obs_before``/``obs_after`` (M, 2, 120): raw observations of both seats before the step and
     after it (for a game that ended: its last observation, not the next game's first);
     ``actions`` (M, 2, 8) as sampled; ``outcome`` (M, 2) ``Outcome`` codes; ``steps`` (M,) control
-    steps played in each game, this one included.
+    steps played in each game, this one included. NumPy arrays, or torch tensors on one device
+    (the rollout on a GPU): the terms come back in the same kind.
     """
+    xp = array_namespace(obs_before)
     own_before, own_after = obs_before[..., OWN_XY], obs_after[..., OWN_XY]
     to_opponent = obs_before[..., OPPONENT_XY] - own_before
-    direction = to_opponent / np.maximum(np.linalg.norm(to_opponent, axis=-1, keepdims=True), 1e-12)
-    approach = weights.approach * ((own_after - own_before) * direction).sum(axis=-1)
-    opp_edge_before = np.abs(obs_before[..., OPPONENT_XY]).max(axis=-1)
-    opp_edge_after = np.abs(obs_after[..., OPPONENT_XY]).max(axis=-1)
+    direction = to_opponent / xp.clip(xp.linalg.vector_norm(to_opponent, axis=-1, keepdims=True), 1e-12, None)
+    approach = weights.approach * xp.sum((own_after - own_before) * direction, axis=-1)
+    opp_edge_before = xp.max(xp.abs(obs_before[..., OPPONENT_XY]), axis=-1)
+    opp_edge_after = xp.max(xp.abs(obs_after[..., OPPONENT_XY]), axis=-1)
     push = weights.push * (opp_edge_after - opp_edge_before)
-    won = outcome == Outcome.WIN
-    lost = outcome == Outcome.LOSS
-    remaining = np.maximum(max_cycles - np.asarray(steps), 0)[:, None]
-    alive = weights.alive * np.where(lost, 0.0, 1.0 + np.where(won, remaining, 0.0))
-    ctrl = -weights.ctrl * np.square(np.clip(actions, -1.0, 1.0)).sum(axis=-1)
-    centre = -weights.centre * np.abs(own_after).max(axis=-1)
+    won = outcome == int(Outcome.WIN)
+    lost = outcome == int(Outcome.LOSS)
+    remaining = xp.clip(max_cycles - steps, 0, None)[:, None]
+    alive = weights.alive * xp.where(lost, 0.0, 1.0 + xp.where(won, xp.astype(remaining, approach.dtype), 0.0))
+    ctrl = -weights.ctrl * xp.sum(xp.square(xp.clip(actions, -1.0, 1.0)), axis=-1)
+    centre = -weights.centre * xp.max(xp.abs(own_after), axis=-1)
     return dict(zip(DENSE_TERMS, (approach, push, alive, ctrl, centre)))

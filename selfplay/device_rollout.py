@@ -1,0 +1,272 @@
+"""The rollout on one device: MuJoCo Warp games, the policy's actions and the batch never leave it.
+
+``DeviceRolloutCollector`` is ``selfplay.rollout.RolloutCollector`` for the games of
+``envs.warp_vector.WarpSumoAntVectorEnv``: the same loop (pi_1 acts in both seats, seat 1's
+opponent drawn per game, the same shaping and features, alpha * shaping + (1 - alpha) * main), on
+torch tensors. Nothing is read back to the host while it steps: the finished games are counted
+into tensors and read once at the end of the collection, so a GPU runs the whole horizon without
+waiting for Python. The ``Batch`` it returns holds tensors on the device, which
+``selfplay.learner.Learner`` on the same device takes as it is.
+
+What differs from the C rollout, and why:
+
+- Opponents: ``latest``, ``still`` and ``random``. ``history`` is refused: each game would need
+  its own snapshot's network evaluated, which on a device means a network per snapshot over
+  every game, or a read of the games' opponents every step; the paper's self-play (latest only)
+  needs neither.
+- Random streams are torch generators on the device (the games' resets, the action noise, the
+  opponents' draws and actions), so a seeded run repeats on the same device and software, and
+  differs from the same seed on the C backend (whose physics differ anyway: float32).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+
+from envs.game import ACTION_SIZE, START_RADIUS, Outcome
+from selfplay.batch import Batch
+from selfplay.config import OPPONENT_KINDS, TrainConfig, parse_opponents
+from selfplay.features import input_size, policy_input
+from selfplay.policy import Policy
+from selfplay.rollout import EpisodeStats, curriculum_start_radius, shaping_alpha
+from selfplay.shaping import DENSE_TERMS, DenseWeights, dense_terms
+
+DEVICE_OPPONENTS = ("latest", "still", "random")
+"""The opponent kinds the device rollout plays (``history`` needs a snapshot's network per game)."""
+OUTCOMES = len(Outcome)
+
+
+def check_device_opponents(mixture: dict[str, float]) -> None:
+    """``ValueError`` naming an opponent kind the device rollout does not play."""
+    unsupported = [kind for kind in mixture if kind not in DEVICE_OPPONENTS]
+    if unsupported:
+        raise ValueError(f"--backend warp plays opponents {', '.join(DEVICE_OPPONENTS)} only, got "
+                         f"{', '.join(unsupported)} (a history opponent needs its own network per game)")
+
+
+def device_seed(run_seed: int, worker: int, stream: int) -> int:
+    """Seed of one of a device rollout worker's random streams: 0 resets, 1 action noise, 2 opponents,
+    3 + g the resets after its g-th restart."""
+    return int(np.random.SeedSequence([run_seed, 4, worker, stream]).generate_state(1)[0])
+
+
+class DeviceRolloutCollector:
+    """Plays self-play games on the device of a ``WarpSumoAntVectorEnv`` and gathers the batch of one update."""
+
+    def __init__(self, env, *, horizon: int, learn_from: str, total_steps: int, shaping_fraction: float,
+                 run_games: int | None = None, shaping: str = "robosumo", dense_weights: DenseWeights | None = None, features: str = "raw",
+                 opponents: dict[str, float] | None = None, opponent_seed: int = 0,
+                 close_start_radius: float = START_RADIUS):
+        opponents = opponents or {"latest": 1.0}
+        check_device_opponents(opponents)
+        self.env = env
+        self.device = env.device
+        self.horizon = horizon
+        self.seats = [0, 1] if learn_from == "both" else [0]
+        self.total_steps = total_steps
+        self.shaping_fraction = shaping_fraction
+        self.run_games = run_games or env.num_games
+        """Games of the whole run (all workers): a control step advances the run by this many steps."""
+        self.shaping = shaping
+        self.dense_weights = dense_weights or DenseWeights()
+        self.features = features
+        self.latest_only = list(opponents) == ["latest"]
+        self.kinds = torch.tensor([OPPONENT_KINDS.index(k) for k in opponents], device=self.device)
+        self.probabilities = torch.tensor(list(opponents.values()), dtype=torch.float64, device=self.device)
+        self.opponent_rng = torch.Generator(device=self.device).manual_seed(opponent_seed)
+        """Draws of opponents and the random opponent's actions."""
+        self.kind = torch.zeros(env.num_games, dtype=torch.int64, device=self.device)
+        """Index into OPPONENT_KINDS of each game's opponent in seat 1."""
+        self.close_start_radius = close_start_radius
+        self.obs: torch.Tensor | None = None
+        self.main_return = torch.zeros(env.num_games, dtype=torch.float64, device=self.device)
+        self.shaping_return = torch.zeros(env.num_games, dtype=torch.float64, device=self.device)
+
+    def start_radius(self, alpha: float) -> float:
+        return curriculum_start_radius(alpha, self.close_start_radius)
+
+    def draw_opponents(self, games: torch.Tensor) -> None:
+        """New opponents for the games of the mask ``games`` (M,) (drawn for all, kept where the mask is set)."""
+        if self.latest_only:
+            return
+        drawn = self.kinds[torch.multinomial(self.probabilities, self.env.num_games, replacement=True,
+                                             generator=self.opponent_rng)]
+        self.kind = torch.where(games, drawn, self.kind)
+
+    def reset(self, seed: int, alpha: float = 1.0) -> None:
+        self.env.start_radius = self.start_radius(alpha)
+        self.obs = self.env.reset(seed=seed)
+        self.main_return.zero_()
+        self.shaping_return.zero_()
+        self.draw_opponents(torch.ones(self.env.num_games, dtype=torch.bool, device=self.device))
+
+    def opponent_actions(self, action: torch.Tensor) -> torch.Tensor:
+        """Seat 1's actions (M, 2, A) replaced in the games whose opponent is not the current policy."""
+        if self.latest_only:
+            return action
+        seat1 = action[:, 1]
+        seat1 = torch.where((self.kind == OPPONENT_KINDS.index("still"))[:, None], 0.0, seat1)
+        uniform = 2.0 * torch.rand(seat1.shape, generator=self.opponent_rng, device=self.device) - 1.0
+        seat1 = torch.where((self.kind == OPPONENT_KINDS.index("random"))[:, None], uniform, seat1)
+        return torch.stack([action[:, 0], seat1], dim=1)
+
+    @torch.no_grad()
+    def collect(self, policy: Policy, start_step: int, generator: torch.Generator) -> tuple[Batch, EpisodeStats]:
+        """``horizon`` control steps of every game, from env step ``start_step`` of the run."""
+        if self.obs is None:
+            raise RuntimeError("call reset(seed) before collect()")
+        begin = time.perf_counter()
+        env, seats, T, device = self.env, self.seats, self.horizon, self.device
+        M, S = env.num_games, len(self.seats)
+        in_size = input_size(self.features)
+        zeros = lambda *shape, dtype=torch.float32: torch.zeros(shape, dtype=dtype, device=device)  # noqa: E731
+        obs_buf, act_buf = zeros(T, M, S, in_size), zeros(T, M, S, ACTION_SIZE)
+        logp_buf, value_buf = zeros(T, M, S), zeros(T, M, S)
+        main_buf, shaping_buf = zeros(T, M, S), zeros(T, M, S)
+        done_buf = zeros(T, M, S, dtype=torch.bool)
+        alpha = np.zeros(T)
+        counts = zeros(len(OPPONENT_KINDS) * OUTCOMES, dtype=torch.int64)
+        """Seat 0's finished games by (opponent kind, outcome)."""
+        total_length = zeros(dtype=torch.int64)
+        total_main, total_shaping = zeros(dtype=torch.float64), zeros(dtype=torch.float64)
+        term_sums = {}
+        for t in range(T):
+            alpha[t] = shaping_alpha(start_step + t * self.run_games, self.total_steps, self.shaping_fraction)
+            env.start_radius = self.start_radius(alpha[t])  # for the games that end at this step
+            inputs = policy_input(self.obs, self.features)
+            action, logp, value = policy.sample(inputs.reshape(M * 2, in_size), generator)
+            action = self.opponent_actions(action.reshape(M, 2, ACTION_SIZE))
+            step = env.step(action)
+            if self.shaping == "dense":
+                terms = dense_terms(self.dense_weights, self.obs, step.final_obs, action, step.outcome,
+                                    step.episode_length, env.config.max_cycles)
+                shaping = sum(terms[name] for name in DENSE_TERMS)
+            else:
+                terms, shaping = step.shaping_terms, step.shaping_reward
+            obs_buf[t] = inputs[:, seats]
+            act_buf[t] = action[:, seats]
+            logp_buf[t] = logp.reshape(M, 2)[:, seats]
+            value_buf[t] = value.reshape(M, 2)[:, seats]
+            main_buf[t] = step.main_reward[:, seats]
+            shaping_buf[t] = shaping[:, seats]
+            done_buf[t] = step.terminated[:, None]
+            for name, term in terms.items():
+                term_sums[name] = term_sums.get(name, 0.0) + term[:, seats].sum(dtype=torch.float64)
+            self.main_return += step.main_reward[:, 0]
+            self.shaping_return += shaping[:, 0]
+            ended = step.terminated
+            counts.index_add_(0, self.kind * OUTCOMES + step.outcome[:, 0].to(torch.int64), ended.to(torch.int64))
+            total_length += (step.episode_length * ended).sum()
+            total_main += (self.main_return * ended).sum()
+            total_shaping += (self.shaping_return * ended).sum()
+            self.main_return.masked_fill_(ended, 0.0)
+            self.shaping_return.masked_fill_(ended, 0.0)
+            self.draw_opponents(ended)
+            self.obs = step.obs
+        last_value = policy.values(policy_input(self.obs, self.features).reshape(M * 2, in_size))
+        old_mean, old_log_std = policy.distributions(obs_buf.reshape(T * M * S, in_size))
+        alpha_t = torch.as_tensor(alpha, dtype=torch.float32, device=device)[:, None, None]
+        rewards = alpha_t * shaping_buf + (1.0 - alpha_t) * main_buf
+        flat = lambda a: a.reshape((T, M * S) + tuple(a.shape[3:]))  # noqa: E731  (T, games x seats, ...)
+        batch = Batch(
+            obs=flat(obs_buf), actions=flat(act_buf), log_probs=flat(logp_buf), values=flat(value_buf),
+            rewards=flat(rewards), main_rewards=flat(main_buf), shaping_rewards=flat(shaping_buf),
+            dones=flat(done_buf), last_values=last_value.reshape(M, 2)[:, seats].reshape(M * S),
+            old_mean=old_mean.reshape(old_mean.shape[0], T, M * S, ACTION_SIZE), old_log_std=old_log_std,
+        )
+        stats = self._stats(counts, total_length, total_main, total_shaping, term_sums, M * S * T, float(alpha[-1]))
+        stats.seconds = time.perf_counter() - begin
+        return batch, stats
+
+    def _stats(self, counts, total_length, total_main, total_shaping, term_sums, samples, alpha) -> EpisodeStats:
+        """The collection's ``EpisodeStats`` from the device's counters (the one read of the collection)."""
+        by_kind = counts.reshape(len(OPPONENT_KINDS), OUTCOMES).cpu().numpy()
+        win, loss, draw, unstable = (int(by_kind[:, o].sum()) for o in
+                                     (Outcome.WIN, Outcome.LOSS, Outcome.DRAW, Outcome.UNSTABLE))
+        by_opponent = {}
+        for k, kind in enumerate(OPPONENT_KINDS):
+            games = int(by_kind[k].sum())
+            if games:
+                by_opponent[kind] = [games, int(by_kind[k, Outcome.WIN]), int(by_kind[k, Outcome.DRAW]),
+                                     int(by_kind[k, Outcome.LOSS])]
+        return EpisodeStats(games=int(by_kind.sum()), wins=win, draws=draw, losses=loss,
+                            total_length=int(total_length), total_main_return=float(total_main),
+                            total_shaping_return=float(total_shaping), alpha=alpha, unstable=unstable,
+                            by_opponent=by_opponent, term_sums={k: float(v) for k, v in term_sums.items()},
+                            samples=samples)
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """The games, the returns so far and the opponents, as host arrays."""
+        env = self.env.get_state()
+        arrays = {f"env_{key}": (value.cpu().numpy() if key != "generator" else value.numpy())
+                  for key, value in env.items() if value is not None}
+        arrays.update(main_return=self.main_return.cpu().numpy(), shaping_return=self.shaping_return.cpu().numpy(),
+                      opponent_kind=self.kind.cpu().numpy(), opponent_rng=self.opponent_rng.get_state().numpy())
+        return arrays
+
+    def load_state_dict(self, arrays: dict[str, np.ndarray]) -> None:
+        tensor = lambda key: torch.as_tensor(np.array(arrays[key]), device=self.device)  # noqa: E731
+        env = {key[len("env_"):]: tensor(key) for key in arrays if key.startswith("env_") and key != "env_generator"}
+        env["generator"] = torch.from_numpy(np.array(arrays["env_generator"]))
+        env.setdefault("obs", None)
+        self.env.set_state(env)
+        self.obs = None if env["obs"] is None else env["obs"].clone()
+        self.main_return.copy_(tensor("main_return"))
+        self.shaping_return.copy_(tensor("shaping_return"))
+        self.kind.copy_(tensor("opponent_kind"))
+        self.opponent_rng.set_state(torch.from_numpy(np.array(arrays["opponent_rng"])))
+
+
+class DeviceRolloutWorker:
+    """``num_games`` games of a run on one device and the copy of the policy that plays them (``RolloutWorker``'s
+    role): locally one worker holds every game; on Ray each rollout actor holds its share."""
+
+    def __init__(self, config: TrainConfig, device: str | torch.device, worker_index: int = 0,
+                 num_games: int | None = None):
+        from envs.warp_vector import WarpSumoAntVectorEnv  # the gpu extra: imported only when asked for
+
+        self.config = config
+        self.worker_index = worker_index
+        num_games = config.num_envs if num_games is None else num_games
+        self.env = WarpSumoAntVectorEnv(num_games, device, check_actions=False, max_cycles=config.max_cycles,
+                                        draw_reward=config.draw_reward, fall_z_offset=config.fall_z_offset)
+        self.device = self.env.device
+        self.collector = DeviceRolloutCollector(
+            self.env, horizon=config.horizon, learn_from=config.learn_from, total_steps=config.total_steps,
+            shaping_fraction=config.shaping_fraction, run_games=config.num_envs, shaping=config.shaping,
+            dense_weights=DenseWeights.from_config(config), features=config.features,
+            opponents=parse_opponents(config.opponents), opponent_seed=device_seed(config.seed, worker_index, 2),
+            close_start_radius=config.close_start_radius)
+        self.collector.reset(seed=device_seed(config.seed, worker_index, 0))
+        self.policy = Policy.build(config, self.device)
+        self.generator = torch.Generator(device=self.device).manual_seed(device_seed(config.seed, worker_index, 1))
+        """The action noise."""
+
+    def collect(self, weights: dict | None, start_step: int) -> tuple[Batch, EpisodeStats]:
+        if weights is not None:
+            self.policy.load_state_dict(weights)
+        return self.collector.collect(self.policy, start_step, self.generator)
+
+    def restart_games(self, generation: int, first_game: int = 0) -> None:
+        """New games after a restart of this worker, seeded apart from the ones it played before."""
+        self.collector.reset(seed=device_seed(self.config.seed, self.worker_index, 3 + generation))
+
+    def add_opponent(self, weights: dict) -> None:
+        raise ValueError("--backend warp plays no history opponents")  # TrainConfig.validate refuses them first
+
+    def set_opponent_pool(self, *pool: dict) -> None:
+        """The pool of history opponents (after a restart): none, as this rollout plays no history opponent."""
+        if pool:
+            raise ValueError("--backend warp plays no history opponents")
+
+    def state_dict(self) -> tuple[dict[str, np.ndarray], dict]:
+        arrays = self.collector.state_dict()
+        arrays["generator"] = self.generator.get_state().numpy()
+        return arrays, {"backend": "warp"}
+
+    def load_state_dict(self, arrays: dict[str, np.ndarray], metadata: dict) -> None:
+        self.collector.load_state_dict(arrays)
+        self.generator.set_state(torch.from_numpy(np.array(arrays["generator"])))
