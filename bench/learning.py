@@ -12,7 +12,9 @@ of win/draw rates against steps; score against random and still over the snapsho
 vs-history curve), the curves as JSON, and the league holding runs and results. It ends by
 printing one line per algorithm: ``ALGO vs_random=X.XX vs_still=Y.YY`` (the first eval mode).
 
-A run already complete in the league is not trained again (delete it, or pass another --seed).
+A run already complete in the league is not trained again (delete it, or pass another --seed); one
+that stopped before its budget (Ctrl-C or SIGTERM save its state and its curve first), or that is asked
+for more ``--total-steps``, continues where it stopped: the same command picks a long bench up again.
 ``--settings NAME`` applies one of ``selfplay.config.SETTINGS`` on top of every preset (``fast``:
 the recipe that learns within 10M steps; ``small-budget``: what learnt best in 2M steps with the
 paper's rules and shaping); ``--set KEY=VALUE`` overrides any training field (e.g. ``--set
@@ -38,6 +40,7 @@ from league.tournament import plan_cross, plan_vs_history, plan_vs_reference, pl
 from selfplay.config import ALGORITHMS, OPPONENT_KINDS, SETTINGS, TrainConfig, preset
 from selfplay.backend import local_backend
 from selfplay.distributed import ray_backend
+from selfplay.train import StopRequest
 from selfplay.trainer import Trainer
 
 
@@ -87,19 +90,31 @@ def train(algo: str, args, store: LeagueStore, overrides: dict, variant: str = "
     if config.save_every == 10:  # the preset: aim at about ten snapshots for the curves
         config.save_every = max(1, config.num_updates // 10)
     curve_path = os.path.join(args.out, f"{config.run_id}-curves.json")
-    if store.has_run(config.run_id) and os.path.exists(curve_path):
-        saved = json.load(open(curve_path))
+    saved = {"steps": 0, "points": [], "seconds": 0.0}
+    if store.has_run(config.run_id):
+        if os.path.exists(curve_path):
+            saved = json.load(open(curve_path))
         if saved["steps"] >= config.num_updates * config.batch_steps:
             print(f"{config.run_id}: reusing the complete run", flush=True)
             return config, saved["points"], saved["seconds"]
+        config.resume = True  # stopped before its budget (or asked for more steps): it continues
     from torch.utils.tensorboard import SummaryWriter
 
     from selfplay.trainer import report_scalars
 
     trainer = Trainer(config, backend=local_backend if args.local else ray_backend)
+    if config.resume:
+        print(f"{config.run_id}: continuing from step {trainer.steps:,}", flush=True)
     writer = SummaryWriter(config.logdir)
-    points = []
-    begin = time.perf_counter()
+    points = [p for p in saved["points"] if p["steps"] <= trainer.steps]  # the curve up to the saved state
+    begin = time.perf_counter() - saved["seconds"]
+
+    def save_curves(steps: int) -> None:
+        """The curve up to ``steps`` (the training state's), written atomically: a stopped bench continues from it."""
+        kept = [p for p in points if p["steps"] <= steps]
+        partial = curve_path + ".tmp"
+        json.dump({"steps": steps, "points": kept, "seconds": time.perf_counter() - begin}, open(partial, "w"))
+        os.replace(partial, curve_path)
 
     def on_update(report, path):
         g, m = report.games, report.learner
@@ -114,15 +129,22 @@ def train(algo: str, args, store: LeagueStore, overrides: dict, variant: str = "
         print(f"{config.run_id}: update {report.update}/{config.num_updates} steps {report.steps:,} "
               f"len {g['episode_length']:.0f} draw {g['draw_rate']:.2f}{scores} ent {m.entropy:.2f} "
               f"vf {m.value_loss:.3g} ({time.perf_counter() - begin:.0f} s)", flush=True)
+        if path is not None:  # a snapshot, and the training state beside it
+            save_curves(report.steps)
 
+    stop = StopRequest()
+    stop.install()
     try:
-        trainer.run(on_update=on_update)
+        trainer.run(on_update=on_update, should_stop=lambda: stop.requested)
+        if trainer.updates < config.num_updates:  # stopped by a signal: the state is saved at this step
+            save_curves(trainer.steps)
+            raise SystemExit(f"{config.run_id}: stopped at step {trainer.steps:,}; the same command continues it")
     finally:
         trainer.close()
         writer.close()
-    seconds = time.perf_counter() - begin
-    json.dump({"steps": trainer.steps, "points": points, "seconds": seconds}, open(curve_path, "w"))
-    return config, points, seconds
+        stop.uninstall()
+    save_curves(trainer.steps)
+    return config, points, time.perf_counter() - begin
 
 
 def evaluate(config: TrainConfig, store: LeagueStore, args) -> dict:

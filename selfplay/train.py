@@ -77,6 +77,11 @@ class StopRequest:
         signal.signal(signal.SIGTERM, self)
         signal.signal(signal.SIGINT, self)
 
+    def uninstall(self) -> None:
+        """Python's own handlers again (after the training: a signal then stops at once)."""
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
 
 def final_evaluation(config: TrainConfig, console: Console, games: int = 30, max_steps: int = 500) -> None:
     """The final snapshot against still and random (deterministic actions, the run's fall rule), and a GIF

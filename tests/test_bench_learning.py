@@ -1,0 +1,56 @@
+"""bench/learning.py picks a long bench up again: a run stopped by a signal, or asked for more steps, continues."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from league.store import LeagueStore, flatten_state
+
+pytestmark = pytest.mark.multiprocess
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TINY = ["--set", "num_envs=4", "--set", "horizon=16", "--set", "minibatches=4", "--set", "epochs=1",
+        "--set", "save_every=2", "--set", "torch_threads=1", "--set", "max_cycles=30"]
+
+
+def bench(out, total_steps, **popen):
+    command = [sys.executable, os.path.join(ROOT, "bench", "learning.py"), "--algos", "clip", "--local",
+               "--total-steps", str(total_steps), "--games", "2", "--max-steps", "20", "--history-max-steps", "0",
+               "--eval-actions", "deterministic", "--out", str(out), *TINY]
+    return subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **popen)
+
+
+def final_weights(out):
+    return flatten_state(LeagueStore(os.path.join(str(out), "league")).load_snapshot("clip-seed0")[0])
+
+
+def test_a_stopped_bench_continues_exactly_and_a_longer_one_trains_on(tmp_path):
+    whole = bench(tmp_path / "whole", 64 * 30)
+    split = bench(tmp_path / "split", 64 * 30)
+    curves = tmp_path / "split" / "clip-seed0-curves.json"
+    deadline = time.monotonic() + 120
+    while not curves.exists() and time.monotonic() < deadline:  # the first snapshot is saved
+        time.sleep(0.05)
+    split.send_signal(signal.SIGINT)
+    output = split.communicate(timeout=120)[0]
+    assert split.returncode != 0 and "stopped at step" in output, output
+    stopped = json.load(open(curves))
+    assert 0 < stopped["steps"] < 64 * 30 and [p["steps"] for p in stopped["points"]][-1] == stopped["steps"]
+    again = bench(tmp_path / "split", 64 * 30)
+    output = again.communicate(timeout=300)[0]
+    assert again.returncode == 0 and f"continuing from step {stopped['steps']:,}" in output, output
+    assert whole.communicate(timeout=300)[0] and whole.returncode == 0
+    a, b = final_weights(tmp_path / "whole"), final_weights(tmp_path / "split")
+    assert all(np.array_equal(a[k], b[k]) for k in a)
+    points = json.load(open(curves))["points"]
+    assert [p["steps"] for p in points] == [64 * u for u in range(1, 31)]  # every update once
+    longer = bench(tmp_path / "split", 64 * 34)
+    output = longer.communicate(timeout=300)[0]
+    assert longer.returncode == 0 and "continuing from step 1,920" in output, output
+    assert json.load(open(curves))["steps"] == 64 * 34
