@@ -54,6 +54,7 @@ ABLATION_KNOBS = {
     "reward_scaling": ("normalise_rewards",),
     "shaping_fraction": ("shaping_fraction",),
     "init_log_std": ("init_log_std",),
+    "log_std_floor": ("log_std_floor",),
 }
 """Each knob of the ablation and the training fields it reverts to the paper's values together."""
 
