@@ -321,7 +321,7 @@ a 3x step size, rewards scaled by the std of the return (the value loss shares p
 clip), alpha falling over half the run instead of 15 %, and an initial action std of 0.61 instead of 1."""
 
 FAST = dict(SMALL_BUDGET, total_steps=10_000_000, horizon=128, lr=1e-4, init_log_std=-1.5, log_std_floor=-2.0,
-            save_every=80,
+            shaping_fraction=1.0, save_every=80,
             fall_z_offset=-0.5, shaping="dense", approach_coef=100.0, push_coef=100.0, alive_bonus=0.5,
             opponents="still=0.7,latest=0.1,history=0.1,random=0.1", features="egocentric")
 """The best measured recipe for a laptop's 10M steps (docs/learning.md, "Screens against a still
@@ -331,9 +331,10 @@ collapses its entropy at 3e-4), an initial action std of 0.22 (with more noise t
 shuffling and its mean stands), a flipped ant loses (fall offset -0.5), the dense shaping with the
 approach and push terms at 100 per metre and survival at 0.5 per step, mostly still opponents (walking
 up and pushing as a single-agent task; self-play holds the approach back) with some latest, history
-and random ones, egocentric inputs, and a log-std floor of -2 (an action std of at least 0.14: PC's
+and random ones, egocentric inputs, a log-std floor of -2 (an action std of at least 0.14: PC's
 entropy otherwise falls steadily, -2.3 at 0.4M steps to -8.3 at 1.5M, and its KL penalty, measured
-in units of the std, grows with it to dominate the loss)."""
+in units of the std, grows with it to dominate the loss), and alpha falling over the whole run (over
+half of it, the approach and push the shaping taught faded with alpha from 1.6M steps on)."""
 
 SETTINGS = {"paper": {}, "small-budget": SMALL_BUDGET, "fast": FAST}
 """Named presets applied on top of the algorithm's paper preset; flags given on the command line win."""
