@@ -35,6 +35,8 @@ ANT_DENSITY = 13.0
 TORSO_RADIUS = 0.25
 LIMB_RADIUS = 0.08
 GEAR = 150.0
+MOTOR_RANGE = 1.0
+"""Every motor's control range is [-MOTOR_RANGE, MOTOR_RANGE]: MuJoCo clamps an action beyond it."""
 HIP_RANGE_DEG = (-30.0, 30.0)
 ANT_PREFIXES = ("ant0/", "ant1/")
 """Name prefixes of the two ants in the compiled scene (the original's scopes)."""
@@ -110,7 +112,7 @@ def build_ant_spec(rgba=ANT_COLOURS[0]) -> mujoco.MjSpec:
         motor = spec.add_actuator(name=joint, target=joint)
         motor.trntype = mujoco.mjtTrn.mjTRN_JOINT
         motor.gear = [GEAR, 0, 0, 0, 0, 0]
-        motor.ctrlrange = [-1.0, 1.0]
+        motor.ctrlrange = [-MOTOR_RANGE, MOTOR_RANGE]
         motor.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
     return spec
 

@@ -100,6 +100,8 @@ class TrainConfig:
     """Coefficient of the value loss."""
     ent_coef: float = 0.0
     """Coefficient of the visible policy's entropy bonus (the paper: 0)."""
+    action_bound_coef: float = 0.0
+    """Coefficient of the bound loss: the visible policy's mean action beyond the motors' range [-1, 1], squared and summed over the motors (0: none, the paper). Beyond the range MuJoCo clamps the action, so the noise there changes nothing and no gradient brings the mean back."""
     gamma: float = 0.995
     """Discount factor."""
     gae_lambda: float = 0.95
@@ -263,7 +265,7 @@ class TrainConfig:
         for name in ("beta", "lr", "adam_eps", "max_grad_norm", "clip_coef", "d_targ", "obs_clip"):
             if not getattr(self, name) > 0 or not math.isfinite(getattr(self, name)):
                 bad(name, "must be a positive number")
-        for name in ("vf_coef", "ent_coef", "omega_12"):
+        for name in ("vf_coef", "ent_coef", "omega_12", "action_bound_coef"):
             if not getattr(self, name) >= 0 or not math.isfinite(getattr(self, name)):
                 bad(name, "must be >= 0")
         if not self.omega >= 1 or not math.isfinite(self.omega):

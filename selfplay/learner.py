@@ -6,7 +6,10 @@ environments, processes or files, so the local trainer and a Ray actor use it un
 
 The loss minimised on each minibatch (docs/policy-consolidation.md)::
 
-    loss = policy_loss + kl_penalty + vf_coef * value_loss - ent_coef * entropy
+    loss = policy_loss + kl_penalty + vf_coef * value_loss - ent_coef * entropy + action_bound_coef * bound_loss
+
+bound_loss is the mean over samples of sum_i max(|mu_1,i| - 1, 0)^2: the visible policy's mean
+action beyond the motors' range (MuJoCo clamps the action to [-1, 1]), 0 by default.
 
 | algo | policy_loss | kl_penalty |
 | --- | --- | --- |
@@ -27,6 +30,7 @@ import numpy as np
 import torch
 
 from envs.game import array_namespace
+from envs.scene import MOTOR_RANGE
 from selfplay.batch import Batch
 from selfplay.config import TrainConfig
 from selfplay.gaussian import gaussian_entropy, gaussian_kl, gaussian_log_prob
@@ -74,6 +78,8 @@ class UpdateMetrics:
     value_loss: float = tagged("losses/value_loss")
     entropy: float = tagged("losses/entropy")
     """The visible policy's entropy."""
+    bound_loss: float = tagged("losses/bound_loss")
+    """The visible policy's mean action beyond [-1, 1], squared, summed over the motors (also when its coefficient is 0)."""
     clip_fraction: float = tagged("losses/clip_fraction")
     """Share of samples whose probability ratio left [1 - clip_coef, 1 + clip_coef]."""
     kl_self: np.ndarray = tagged("kl_self/")
@@ -165,11 +171,12 @@ class Learner:
             kl_penalty = penalty_from_terms(terms, beta=self.beta, omega=c.omega, omega_12=c.omega_12)
         value_loss = ((value - returns) ** 2).mean()
         entropy = gaussian_entropy(log_std[0]).mean()
-        loss = policy_loss + kl_penalty + c.vf_coef * value_loss - c.ent_coef * entropy
+        bound_loss = torch.square(torch.clamp(mean[0].abs() - MOTOR_RANGE, min=0.0)).sum(dim=-1).mean()
+        loss = policy_loss + kl_penalty + c.vf_coef * value_loss - c.ent_coef * entropy + c.action_bound_coef * bound_loss
         with torch.no_grad():
             clip_fraction = ((ratio - 1.0).abs() > c.clip_coef).float().mean()
         return dict(loss=loss, policy_loss=policy_loss, kl_penalty=kl_penalty, value_loss=value_loss,
-                    entropy=entropy, kl=terms, clip_fraction=clip_fraction)
+                    entropy=entropy, bound_loss=bound_loss, kl=terms, clip_fraction=clip_fraction)
 
     # --- the update -----------------------------------------------------------------------
     def update(self, batch: Batch) -> UpdateMetrics:
@@ -209,7 +216,7 @@ class Learner:
                     torch.nn.utils.clip_grad_norm_(policy.parameters(), c.max_grad_norm)
                     optimiser.step()
                 steps += 1
-                for name in ("loss", "policy_loss", "kl_penalty", "value_loss", "entropy", "clip_fraction"):
+                for name in ("loss", "policy_loss", "kl_penalty", "value_loss", "entropy", "bound_loss", "clip_fraction"):
                     sums[name] = sums.get(name, 0.0) + terms[name].detach()  # no device sync per minibatch
                 kl = torch.stack([terms["kl"].self_kl, terms["kl"].to_deeper, terms["kl"].to_shallower]).detach()
                 kl_sums = kl if kl_sums is None else kl_sums + kl

@@ -37,7 +37,8 @@ def progress_line(report, config: TrainConfig) -> str:
         f"games {g['games']}: win {g['win_rate']:.2f} draw {g['draw_rate']:.2f} loss {g['loss_rate']:.2f} "
         f"len {g['episode_length']:.0f}\n"
         f"  loss {m.loss:.3g}  pg {m.policy_loss:.3g}  kl_pen {m.kl_penalty:.3g}  "
-        f"vf {m.value_loss:.3g}  ent {m.entropy:.3g}  beta {m.beta:.3g}\n"
+        f"vf {m.value_loss:.3g}  ent {m.entropy:.3g}  beta {m.beta:.3g}"
+        + (f"  bound {m.bound_loss:.3g}" if config.action_bound_coef else "") + "\n"
         f"  KL self {format_levels(m.kl_self)}"
     )
     if config.num_policies > 1:
