@@ -335,8 +335,9 @@ approach and push terms at 100 per metre and survival at 0.5 per step, mostly st
 up and pushing as a single-agent task; self-play holds the approach back) with some latest, history
 and random ones, egocentric inputs, a log-std floor of -2 (an action std of at least 0.14: PC's
 entropy otherwise falls steadily, -2.3 at 0.4M steps to -8.3 at 1.5M, and its KL penalty, measured
-in units of the std, grows with it to dominate the loss), and alpha falling over the whole run (over
-half of it, the approach and push the shaping taught faded with alpha from 1.6M steps on)."""
+in units of the std, grows with it to dominate the loss), and alpha falling over the whole run (the
+runs with alpha over half of it did worse by 1.5M steps; both later lose their approach as their mean
+actions leave the motors' range, which ``action_bound_coef`` is meant to prevent: not yet measured)."""
 
 SETTINGS = {"paper": {}, "small-budget": SMALL_BUDGET, "fast": FAST}
 """Named presets applied on top of the algorithm's paper preset; flags given on the command line win."""
