@@ -89,20 +89,15 @@ def _c_collect_rate(job: tuple[int, int, int]) -> float:
 
 def _c_update_seconds(job: tuple[int, int]) -> float:
     """Seconds of one PC update on the CPU (``threads`` threads) of a batch of ``batch`` steps."""
-    from selfplay.batch import Batch
+    from learner_update import synthetic_batch  # bench/ is on the path of a bench run
+
     from selfplay.learner import Learner
 
     batch, threads = job
     torch.set_num_threads(threads)
     config = training_config(16, batch, threads=threads)
     learner = Learner(config)
-    rng = np.random.default_rng(0)
-    t, s, n = config.horizon, config.num_envs, config.num_policies
-    random = lambda *shape: rng.normal(size=shape).astype(np.float32)  # noqa: E731
-    fake = Batch(obs=random(t, s, 120), actions=random(t, s, 8), log_probs=random(t, s), values=random(t, s),
-                 rewards=random(t, s), main_rewards=random(t, s), shaping_rewards=random(t, s),
-                 dones=rng.random((t, s)) < 0.01, last_values=random(s), old_mean=random(n, t, s, 8),
-                 old_log_std=np.zeros((n, 1, 8), dtype=np.float32))
+    fake, _ = synthetic_batch(learner, config.num_envs * config.horizon, config.num_envs, np.random.default_rng(0))
     begin = time.perf_counter()
     learner.update(fake)
     return time.perf_counter() - begin

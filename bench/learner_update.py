@@ -26,7 +26,7 @@ from envs.vector import SumoAntVectorEnv
 from selfplay.config import TrainConfig, preset
 from selfplay.batch import Batch
 from selfplay.learner import Learner
-from selfplay.rollout import RolloutCollector
+from selfplay.rollout import CollectorSettings, RolloutCollector
 
 
 def synthetic_batch(learner: Learner, samples: int, streams: int, rng: np.random.Generator) -> tuple[Batch, float]:
@@ -71,8 +71,9 @@ def bare_batched_rate(steps: int) -> float:
 def trainer_sampling_rate(steps: int) -> float:
     config = TrainConfig(**preset("pc"))
     learner = Learner(config)
-    collector = RolloutCollector(SumoAntVectorEnv(16, max_cycles=500), horizon=steps, learn_from="seat0",
-                                 total_steps=config.total_steps, shaping_fraction=0.15)
+    settings = CollectorSettings(horizon=steps, learn_from="seat0", total_steps=config.total_steps,
+                                 shaping_fraction=0.15, run_games=16)
+    collector = RolloutCollector(SumoAntVectorEnv(16, max_cycles=500), settings)
     collector.reset(seed=0)
     begin = time.perf_counter()
     collector.collect(learner.policy, 0, torch.Generator().manual_seed(0))

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import io
 import json
 import os
 import sys
@@ -35,7 +36,7 @@ import time
 
 import numpy as np
 
-from league.store import LeagueStore
+from league.store import LeagueStore, write_file_atomically
 from league.tournament import plan_cross, plan_vs_history, plan_vs_reference, play_tournament, run_tournament
 from selfplay.config import ALGORITHMS, OPPONENT_KINDS, SETTINGS, TrainConfig, preset
 from selfplay.backend import local_backend
@@ -88,13 +89,16 @@ def train(algo: str, args, store: LeagueStore, overrides: dict, variant: str = "
     if args.total_steps:
         values["total_steps"] = args.total_steps
     config = TrainConfig(**values).validate()
-    if config.save_every == 10:  # the preset: aim at about ten snapshots for the curves
-        config.save_every = max(1, config.num_updates // 10)
+    if config.save_every == 10:  # the preset: aim at about ten snapshots for the curves (as the run began,
+        # when it continues with more steps: the stored run's interval, which a resumed run keeps)
+        config.save_every = (store.read_run_config(run_id)["save_every"] if store.has_run(run_id)
+                             else max(1, config.num_updates // 10))
     curve_path = os.path.join(args.out, f"{config.run_id}-curves.json")
     saved = {"steps": 0, "points": [], "seconds": 0.0}
     if store.has_run(config.run_id):
         if os.path.exists(curve_path):
-            saved = json.load(open(curve_path))
+            with open(curve_path) as handle:
+                saved = json.load(handle)
         if saved["steps"] >= config.num_updates * config.batch_steps:
             print(f"{config.run_id}: reusing the complete run", flush=True)
             return config, saved["points"], saved["seconds"]
@@ -113,9 +117,8 @@ def train(algo: str, args, store: LeagueStore, overrides: dict, variant: str = "
     def save_curves(steps: int) -> None:
         """The curve up to ``steps`` (the training state's), written atomically: a stopped bench continues from it."""
         kept = [p for p in points if p["steps"] <= steps]
-        partial = curve_path + ".tmp"
-        json.dump({"steps": steps, "points": kept, "seconds": time.perf_counter() - begin}, open(partial, "w"))
-        os.replace(partial, curve_path)
+        curve = {"steps": steps, "points": kept, "seconds": time.perf_counter() - begin}
+        write_file_atomically(curve_path, json.dumps(curve).encode())
 
     def on_update(report, path):
         g, m = report.games, report.learner
@@ -199,8 +202,10 @@ def plot(path: str, title: str, xlabel: str, ylabel: str, series: dict, ylim=Non
         ax.set_ylim(*ylim)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path)
+    image = io.BytesIO()
+    fig.savefig(image, format="png")
     plt.close(fig)
+    write_file_atomically(path, image.getvalue())
 
 
 def settings_note(args) -> str:
@@ -243,7 +248,7 @@ def write_report(args, rows: list[dict], ablation: list[dict], cross: list | Non
         lines += ["", "![cross-play](cross-play.png)"]
     lines += ["", "![main return](learning-curves.png)", "![win and draw rates](game-rates.png)",
               "![score vs references](vs-references.png)", "![vs history](vs-history.png)", ""]
-    open(os.path.join(args.out, "report.md"), "w").write("\n".join(lines))
+    write_file_atomically(os.path.join(args.out, "report.md"), "\n".join(lines).encode())
     everything = rows + ablation
     plot(os.path.join(args.out, "learning-curves.png"), "seat 0's main return per finished game", "env steps",
          "main return", {r["label"]: ([p["steps"] for p in r["points"]], [p["main_return"] for p in r["points"]])

@@ -381,6 +381,22 @@ RUN_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,99}")
 """A run id: 1 to 100 letters, digits, '.', '_' or '-', not starting with a punctuation mark."""
 
 
+def write_file_atomically(path: str, data: bytes) -> None:
+    """Write a local file so that readers see the old file or the whole new one, durable once visible;
+    a failed write leaves neither a new file nor debris."""
+    temporary = os.path.join(os.path.dirname(path) or ".", f".tmp-{uuid.uuid4().hex}")
+    try:
+        with open(temporary, "wb") as handle:
+            handle.write(data)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(temporary, path)
+    except BaseException:
+        if os.path.exists(temporary):
+            os.remove(temporary)
+        raise
+
+
 def short(text, limit: int = 60) -> str:
     """``repr(text)``, cut to about ``limit`` characters (a hostile name must not flood a message)."""
     shown = repr(text)
@@ -553,17 +569,7 @@ class LeagueStore:
         parent = path.rsplit("/", 1)[0]
         self.fs.create_dir(parent, recursive=True)
         if self.is_local:
-            temporary = f"{parent}/.tmp-{uuid.uuid4().hex}"
-            try:
-                with open(temporary, "wb") as handle:
-                    handle.write(data)
-                    handle.flush()
-                    os.fsync(handle.fileno())  # durable before it becomes visible
-                os.replace(temporary, path)
-            except BaseException:
-                if os.path.exists(temporary):
-                    os.remove(temporary)  # a failed write leaves neither a new file nor debris
-                raise
+            write_file_atomically(path, data)
         else:
             # An S3 upload cut short is still completed when its stream is closed (an empty or partial
             # object): so it goes to a temporary key, then a server-side copy makes the object appear whole.

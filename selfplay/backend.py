@@ -43,7 +43,8 @@ class Sampler(Protocol):
         """Every worker's state, in worker order."""
 
     def load_state_dict(self, states: list[WorkerState]) -> None:
-        """Continue the workers from ``state_dict`` output (another number of workers: new games, and a note)."""
+        """Continue the workers from ``state_dict`` output (another number of workers, or games saved on another
+        kind of device: new games, and a note)."""
 
     def close(self) -> None:
         """Stop the workers."""
@@ -109,7 +110,9 @@ class LocalSampler:
             self.notes.append(f"the saved state holds {len(states)} workers' games and a local run has one "
                               "worker: it starts new games")
             return
-        self.worker.load_state_dict(*states[0])
+        note = self.worker.load_state_dict(*states[0])
+        if note:
+            self.notes.append(note)
 
     def close(self) -> None:
         pass

@@ -59,3 +59,25 @@ def concatenate(fragments: list[Batch]) -> Batch:
         else:
             fields[field.name] = join(values, 1)
     return Batch(**fields)
+
+
+def assemble_batch(policy, last_inputs, seats: list[int], *, obs, actions, log_probs, values, main_rewards,
+                   shaping_rewards, dones, alpha) -> Batch:
+    """The ``Batch`` of a collection from its buffers (T, M, S, ...) of M games and the learnt-from ``seats``
+    (NumPy arrays or torch tensors, as collected; ``alpha`` (T,) of the same kind).
+
+    ``last_inputs`` (M, 2, input): the policy inputs after the last step, for the bootstrap values;
+    every cascade level's distribution is evaluated on the batch's inputs here, once, for the KL terms.
+    """
+    T, M, S = obs.shape[:3]
+    in_size = obs.shape[-1]
+    last_values = policy.values(last_inputs.reshape(M * 2, in_size)).reshape(M, 2)[:, seats].reshape(M * S)
+    old_mean, old_log_std = policy.distributions(obs.reshape(T * M * S, in_size))
+    weight = alpha[:, None, None]
+    rewards = weight * shaping_rewards + (1.0 - weight) * main_rewards
+    flat = lambda a: a.reshape((T, M * S) + tuple(a.shape[3:]))  # noqa: E731  (T, games x seats, ...)
+    return Batch(obs=flat(obs), actions=flat(actions), log_probs=flat(log_probs), values=flat(values),
+                 rewards=flat(rewards), main_rewards=flat(main_rewards), shaping_rewards=flat(shaping_rewards),
+                 dones=flat(dones), last_values=last_values,
+                 old_mean=old_mean.reshape((old_mean.shape[0], T, M * S) + tuple(old_mean.shape[2:])),
+                 old_log_std=old_log_std)

@@ -392,9 +392,9 @@ def parse_args(argv=None) -> tuple[TrainConfig, TrainCommand]:
 
 
 _PRESET_FLAGS = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
+"""Reads the two flags that choose the defaults of every other one, before the command line is parsed."""
 _PRESET_FLAGS.add_argument("--algo")
 _PRESET_FLAGS.add_argument("--settings")
-"""Reads the two flags that choose the defaults of every other one, before the command line is parsed."""
 
 
 def resumable_fields() -> tuple[str, ...]:

@@ -26,13 +26,12 @@ import time
 import numpy as np
 import torch
 
-from envs.game import ACTION_SIZE, START_RADIUS, Outcome
-from selfplay.batch import Batch
-from selfplay.config import OPPONENT_KINDS, TrainConfig, parse_opponents
+from envs.game import ACTION_SIZE, Outcome
+from selfplay.batch import Batch, assemble_batch
+from selfplay.config import OPPONENT_KINDS, TrainConfig
 from selfplay.features import input_size, policy_input
 from selfplay.policy import Policy
-from selfplay.rollout import EpisodeStats, curriculum_start_radius, shaping_alpha
-from selfplay.shaping import DENSE_TERMS, DenseWeights, dense_terms
+from selfplay.rollout import CollectorSettings, EpisodeStats
 
 DEVICE_OPPONENTS = ("latest", "still", "random")
 """The opponent kinds the device rollout plays (``history`` needs a snapshot's network per game)."""
@@ -56,37 +55,25 @@ def device_seed(run_seed: int, worker: int, stream: int) -> int:
 class DeviceRolloutCollector:
     """Plays self-play games on the device of a ``WarpSumoAntVectorEnv`` and gathers the batch of one update."""
 
-    def __init__(self, env, *, horizon: int, learn_from: str, total_steps: int, shaping_fraction: float,
-                 run_games: int | None = None, shaping: str = "robosumo", dense_weights: DenseWeights | None = None, features: str = "raw",
-                 opponents: dict[str, float] | None = None, opponent_seed: int = 0,
-                 close_start_radius: float = START_RADIUS):
-        opponents = opponents or {"latest": 1.0}
-        check_device_opponents(opponents)
+    def __init__(self, env, settings: CollectorSettings, opponent_seed: int = 0):
+        check_device_opponents(settings.mixture)
         self.env = env
+        self.settings = settings
         self.device = env.device
-        self.horizon = horizon
-        self.seats = [0, 1] if learn_from == "both" else [0]
-        self.total_steps = total_steps
-        self.shaping_fraction = shaping_fraction
-        self.run_games = run_games or env.num_games
-        """Games of the whole run (all workers): a control step advances the run by this many steps."""
-        self.shaping = shaping
-        self.dense_weights = dense_weights or DenseWeights()
-        self.features = features
-        self.latest_only = list(opponents) == ["latest"]
-        self.kinds = torch.tensor([OPPONENT_KINDS.index(k) for k in opponents], device=self.device)
-        self.probabilities = torch.tensor(list(opponents.values()), dtype=torch.float64, device=self.device)
+        self.seat_slice = slice(0, len(settings.seats))
+        """The learnt-from seats (0, or 0 and 1) as a slice: indexing a tensor with a list would copy the list
+        to the device, waiting for it, at every use."""
+        self.latest_only = list(settings.mixture) == ["latest"]
+        self.kinds = torch.tensor([OPPONENT_KINDS.index(k) for k in settings.mixture], device=self.device)
+        self.probabilities = torch.tensor(list(settings.mixture.values()), dtype=torch.float64, device=self.device)
+        self.plays_random = "random" in settings.mixture
         self.opponent_rng = torch.Generator(device=self.device).manual_seed(opponent_seed)
         """Draws of opponents and the random opponent's actions."""
         self.kind = torch.zeros(env.num_games, dtype=torch.int64, device=self.device)
         """Index into OPPONENT_KINDS of each game's opponent in seat 1."""
-        self.close_start_radius = close_start_radius
         self.obs: torch.Tensor | None = None
         self.main_return = torch.zeros(env.num_games, dtype=torch.float64, device=self.device)
         self.shaping_return = torch.zeros(env.num_games, dtype=torch.float64, device=self.device)
-
-    def start_radius(self, alpha: float) -> float:
-        return curriculum_start_radius(alpha, self.close_start_radius)
 
     def draw_opponents(self, games: torch.Tensor) -> None:
         """New opponents for the games of the mask ``games`` (M,) (drawn for all, kept where the mask is set)."""
@@ -97,7 +84,7 @@ class DeviceRolloutCollector:
         self.kind = torch.where(games, drawn, self.kind)
 
     def reset(self, seed: int, alpha: float = 1.0) -> None:
-        self.env.start_radius = self.start_radius(alpha)
+        self.env.start_radius = self.settings.start_radius(alpha)
         self.obs = self.env.reset(seed=seed)
         self.main_return.zero_()
         self.shaping_return.zero_()
@@ -109,8 +96,9 @@ class DeviceRolloutCollector:
             return action
         seat1 = action[:, 1]
         seat1 = torch.where((self.kind == OPPONENT_KINDS.index("still"))[:, None], 0.0, seat1)
-        uniform = 2.0 * torch.rand(seat1.shape, generator=self.opponent_rng, device=self.device) - 1.0
-        seat1 = torch.where((self.kind == OPPONENT_KINDS.index("random"))[:, None], uniform, seat1)
+        if self.plays_random:
+            uniform = 2.0 * torch.rand(seat1.shape, generator=self.opponent_rng, device=self.device) - 1.0
+            seat1 = torch.where((self.kind == OPPONENT_KINDS.index("random"))[:, None], uniform, seat1)
         return torch.stack([action[:, 0], seat1], dim=1)
 
     @torch.no_grad()
@@ -119,9 +107,10 @@ class DeviceRolloutCollector:
         if self.obs is None:
             raise RuntimeError("call reset(seed) before collect()")
         begin = time.perf_counter()
-        env, seats, T, device = self.env, self.seats, self.horizon, self.device
-        M, S = env.num_games, len(self.seats)
-        in_size = input_size(self.features)
+        env, settings, device = self.env, self.settings, self.device
+        seats, T, features = self.seat_slice, settings.horizon, settings.features
+        M, S = env.num_games, len(settings.seats)
+        in_size = input_size(features)
         zeros = lambda *shape, dtype=torch.float32: torch.zeros(shape, dtype=dtype, device=device)  # noqa: E731
         obs_buf, act_buf = zeros(T, M, S, in_size), zeros(T, M, S, ACTION_SIZE)
         logp_buf, value_buf = zeros(T, M, S), zeros(T, M, S)
@@ -134,18 +123,13 @@ class DeviceRolloutCollector:
         total_main, total_shaping = zeros(dtype=torch.float64), zeros(dtype=torch.float64)
         term_sums = {}
         for t in range(T):
-            alpha[t] = shaping_alpha(start_step + t * self.run_games, self.total_steps, self.shaping_fraction)
-            env.start_radius = self.start_radius(alpha[t])  # for the games that end at this step
-            inputs = policy_input(self.obs, self.features)
+            alpha[t] = settings.alpha(start_step + t * settings.run_games)
+            env.start_radius = settings.start_radius(alpha[t])  # for the games that end at this step
+            inputs = policy_input(self.obs, features)
             action, logp, value = policy.sample(inputs.reshape(M * 2, in_size), generator)
             action = self.opponent_actions(action.reshape(M, 2, ACTION_SIZE))
             step = env.step(action)
-            if self.shaping == "dense":
-                terms = dense_terms(self.dense_weights, self.obs, step.final_obs, action, step.outcome,
-                                    step.episode_length, env.config.max_cycles)
-                shaping = sum(terms[name] for name in DENSE_TERMS)
-            else:
-                terms, shaping = step.shaping_terms, step.shaping_reward
+            terms, shaping = settings.step_shaping(self.obs, step, action, env.config.max_cycles)
             obs_buf[t] = inputs[:, seats]
             act_buf[t] = action[:, seats]
             logp_buf[t] = logp.reshape(M, 2)[:, seats]
@@ -166,24 +150,24 @@ class DeviceRolloutCollector:
             self.shaping_return.masked_fill_(ended, 0.0)
             self.draw_opponents(ended)
             self.obs = step.obs
-        last_value = policy.values(policy_input(self.obs, self.features).reshape(M * 2, in_size))
-        old_mean, old_log_std = policy.distributions(obs_buf.reshape(T * M * S, in_size))
-        alpha_t = torch.as_tensor(alpha, dtype=torch.float32, device=device)[:, None, None]
-        rewards = alpha_t * shaping_buf + (1.0 - alpha_t) * main_buf
-        flat = lambda a: a.reshape((T, M * S) + tuple(a.shape[3:]))  # noqa: E731  (T, games x seats, ...)
-        batch = Batch(
-            obs=flat(obs_buf), actions=flat(act_buf), log_probs=flat(logp_buf), values=flat(value_buf),
-            rewards=flat(rewards), main_rewards=flat(main_buf), shaping_rewards=flat(shaping_buf),
-            dones=flat(done_buf), last_values=last_value.reshape(M, 2)[:, seats].reshape(M * S),
-            old_mean=old_mean.reshape(old_mean.shape[0], T, M * S, ACTION_SIZE), old_log_std=old_log_std,
-        )
+        batch = assemble_batch(policy, policy_input(self.obs, features), seats, obs=obs_buf, actions=act_buf,
+                               log_probs=logp_buf, values=value_buf, main_rewards=main_buf,
+                               shaping_rewards=shaping_buf, dones=done_buf,
+                               alpha=torch.as_tensor(alpha, dtype=torch.float32, device=device))
         stats = self._stats(counts, total_length, total_main, total_shaping, term_sums, M * S * T, float(alpha[-1]))
         stats.seconds = time.perf_counter() - begin
         return batch, stats
 
     def _stats(self, counts, total_length, total_main, total_shaping, term_sums, samples, alpha) -> EpisodeStats:
-        """The collection's ``EpisodeStats`` from the device's counters (the one read of the collection)."""
-        by_kind = counts.reshape(len(OPPONENT_KINDS), OUTCOMES).cpu().numpy()
+        """The collection's ``EpisodeStats`` from the device's counters, read in one copy to the host
+        (as float64: the counts are exact in it)."""
+        names = list(term_sums)
+        read = torch.cat([counts.to(torch.float64), torch.stack([total_length.to(torch.float64), total_main,
+                                                                 total_shaping, *(term_sums[n] for n in names)])])
+        read = read.cpu().numpy()
+        by_kind = read[:counts.numel()].round().astype(np.int64).reshape(len(OPPONENT_KINDS), OUTCOMES)
+        total_length, total_main, total_shaping = read[counts.numel():counts.numel() + 3]
+        term_sums = dict(zip(names, read[counts.numel() + 3:]))
         win, loss, draw, unstable = (int(by_kind[:, o].sum()) for o in
                                      (Outcome.WIN, Outcome.LOSS, Outcome.DRAW, Outcome.UNSTABLE))
         by_opponent = {}
@@ -193,7 +177,7 @@ class DeviceRolloutCollector:
                 by_opponent[kind] = [games, int(by_kind[k, Outcome.WIN]), int(by_kind[k, Outcome.DRAW]),
                                      int(by_kind[k, Outcome.LOSS])]
         return EpisodeStats(games=int(by_kind.sum()), wins=win, draws=draw, losses=loss,
-                            total_length=int(total_length), total_main_return=float(total_main),
+                            total_length=int(round(total_length)), total_main_return=float(total_main),
                             total_shaping_return=float(total_shaping), alpha=alpha, unstable=unstable,
                             by_opponent=by_opponent, term_sums={k: float(v) for k, v in term_sums.items()},
                             samples=samples)
@@ -234,12 +218,8 @@ class DeviceRolloutWorker:
         self.env = WarpSumoAntVectorEnv(num_games, device, check_actions=False, max_cycles=config.max_cycles,
                                         draw_reward=config.draw_reward, fall_z_offset=config.fall_z_offset)
         self.device = self.env.device
-        self.collector = DeviceRolloutCollector(
-            self.env, horizon=config.horizon, learn_from=config.learn_from, total_steps=config.total_steps,
-            shaping_fraction=config.shaping_fraction, run_games=config.num_envs, shaping=config.shaping,
-            dense_weights=DenseWeights.from_config(config), features=config.features,
-            opponents=parse_opponents(config.opponents), opponent_seed=device_seed(config.seed, worker_index, 2),
-            close_start_radius=config.close_start_radius)
+        self.collector = DeviceRolloutCollector(self.env, CollectorSettings.from_config(config),
+                                                opponent_seed=device_seed(config.seed, worker_index, 2))
         self.collector.reset(seed=device_seed(config.seed, worker_index, 0))
         self.policy = Policy.build(config, self.device)
         self.generator = torch.Generator(device=self.device).manual_seed(device_seed(config.seed, worker_index, 1))
@@ -265,8 +245,15 @@ class DeviceRolloutWorker:
     def state_dict(self) -> tuple[dict[str, np.ndarray], dict]:
         arrays = self.collector.state_dict()
         arrays["generator"] = self.generator.get_state().numpy()
-        return arrays, {"backend": "warp"}
+        return arrays, {"backend": "warp", "device": self.device.type}
 
-    def load_state_dict(self, arrays: dict[str, np.ndarray], metadata: dict) -> None:
+    def load_state_dict(self, arrays: dict[str, np.ndarray], metadata: dict) -> str | None:
+        """Continue the saved games; games saved on another kind of device (whose generators' states this
+        one cannot take) are not continued: it keeps new games and returns a note saying so."""
+        saved = metadata.get("device", self.device.type)
+        if saved != self.device.type:
+            return (f"worker {self.worker_index}'s games were saved on {saved} and this run plays on "
+                    f"{self.device.type}: it starts new games")
         self.collector.load_state_dict(arrays)
         self.generator.set_state(torch.from_numpy(np.array(arrays["generator"])))
+        return None

@@ -140,7 +140,8 @@ class RaySampler:
             self.notes.append(f"the saved state holds {len(states)} workers' games and this run has "
                               f"{len(self.workers)} workers: the workers start new games")
             return
-        ray.get([w.load_state_dict.remote(*state) for w, state in zip(self.workers, states)])
+        notes = ray.get([w.load_state_dict.remote(*state) for w, state in zip(self.workers, states)])
+        self.notes += [note for note in notes if note]
 
     def process_ids(self) -> list[int]:
         return ray.get([w.process_id.remote() for w in self.workers])

@@ -22,7 +22,7 @@ import torch
 
 from envs.game import START_RADIUS, Outcome
 from envs.vector import SumoAntVectorEnv
-from selfplay.batch import Batch
+from selfplay.batch import Batch, assemble_batch
 from selfplay.config import OPPONENT_KINDS, TrainConfig, parse_opponents
 from selfplay.features import input_size, policy_input
 from selfplay.policy import Policy
@@ -59,6 +59,64 @@ def worker_seed(run_seed: int, worker: int) -> int:
 def opponent_seed(run_seed: int, worker: int) -> np.random.SeedSequence:
     """Seed of worker ``worker``'s draws of opponents and of the random opponent's actions."""
     return np.random.SeedSequence([run_seed, 2, worker])
+
+
+@dataclasses.dataclass(frozen=True)
+class CollectorSettings:
+    """What a collector plays and pays, from the run's configuration: one object for the C rollout
+    and the device rollout (``selfplay.device_rollout``), so both read every option from one place."""
+
+    horizon: int
+    """Control steps per game per collection."""
+    learn_from: str
+    """``both`` seats, or ``seat0`` only."""
+    total_steps: int
+    """The run's budget, which alpha's schedule is a fraction of."""
+    shaping_fraction: float
+    """Alpha falls from 1 to 0 over this fraction of ``total_steps``."""
+    run_games: int
+    """Games of the whole run (all workers): a control step advances the run by this many steps."""
+    shaping: str = "robosumo"
+    """``robosumo`` (the environment's terms) or ``dense`` (``selfplay.shaping.dense_terms``)."""
+    dense_weights: DenseWeights = DenseWeights()
+    features: str = "raw"
+    """What the policy sees (``selfplay.features.policy_input``)."""
+    opponents: tuple[tuple[str, float], ...] = (("latest", 1.0),)
+    """Seat 1's opponent mixture, as (kind, probability) pairs."""
+    close_start_radius: float = START_RADIUS
+    """Start radius of games reset while alpha is 1; it moves out to the rules' as alpha falls."""
+
+    @classmethod
+    def from_config(cls, config: TrainConfig) -> "CollectorSettings":
+        return cls(horizon=config.horizon, learn_from=config.learn_from, total_steps=config.total_steps,
+                   shaping_fraction=config.shaping_fraction, run_games=config.num_envs, shaping=config.shaping,
+                   dense_weights=DenseWeights.from_config(config), features=config.features,
+                   opponents=tuple(parse_opponents(config.opponents).items()),
+                   close_start_radius=config.close_start_radius)
+
+    @property
+    def seats(self) -> list[int]:
+        """The seats whose experience goes into the batch."""
+        return [0, 1] if self.learn_from == "both" else [0]
+
+    @property
+    def mixture(self) -> dict[str, float]:
+        return dict(self.opponents)
+
+    def alpha(self, run_step: int) -> float:
+        """The shaping weight at env step ``run_step`` of the run."""
+        return shaping_alpha(run_step, self.total_steps, self.shaping_fraction)
+
+    def start_radius(self, alpha: float) -> float:
+        return curriculum_start_radius(alpha, self.close_start_radius)
+
+    def step_shaping(self, obs_before, step, action, max_cycles: int):
+        """The shaping terms of one control step by name, and their sum (M, 2): NumPy or torch, as the step."""
+        if self.shaping != "dense":
+            return step.shaping_terms, step.shaping_reward
+        terms = dense_terms(self.dense_weights, obs_before, step.final_obs, action, step.outcome,
+                            step.episode_length, max_cycles)
+        return terms, sum(terms[name] for name in DENSE_TERMS)
 
 
 @dataclasses.dataclass
@@ -169,34 +227,18 @@ class RolloutCollector:
     (``robosumo``) or ``selfplay.shaping.dense_terms`` (``dense``).
     """
 
-    def __init__(self, env: SumoAntVectorEnv, *, horizon: int, learn_from: str, total_steps: int,
-                 shaping_fraction: float, run_games: int | None = None, shaping: str = "robosumo",
-                 dense_weights: DenseWeights | None = None, features: str = "raw",
-                 opponents: dict[str, float] | None = None, opponent_seed=0, close_start_radius: float = START_RADIUS):
+    def __init__(self, env: SumoAntVectorEnv, settings: CollectorSettings, opponent_seed=0):
         self.env = env
-        self.horizon = horizon
-        self.seats = [0, 1] if learn_from == "both" else [0]
-        self.total_steps = total_steps
-        self.shaping_fraction = shaping_fraction
-        self.run_games = run_games or env.num_games
-        """Games of the whole run (all workers): a control step advances the run by this many steps."""
-        self.shaping = shaping
-        self.dense_weights = dense_weights or DenseWeights()
-        self.features = features
-        self.opponents = OpponentDraw(opponents or {"latest": 1.0}, env.num_games, opponent_seed)
-        self.close_start_radius = close_start_radius
-        """Start radius of games reset while alpha is 1; it moves out to the rules' as alpha falls."""
+        self.settings = settings
+        self.opponents = OpponentDraw(settings.mixture, env.num_games, opponent_seed)
         self.pool: list[Policy] = []
         """Stored snapshots that history opponents are drawn from, oldest first."""
         self.obs: np.ndarray | None = None
         self.main_return = np.zeros(env.num_games)
         self.shaping_return = np.zeros(env.num_games)
 
-    def start_radius(self, alpha: float) -> float:
-        return curriculum_start_radius(alpha, self.close_start_radius)
-
     def reset(self, seed, alpha: float = 1.0) -> None:
-        self.env.games.start_radius = self.start_radius(alpha)
+        self.env.games.start_radius = self.settings.start_radius(alpha)
         self.obs = self.env.reset(seed=seed)
         self.main_return[:] = 0.0
         self.shaping_return[:] = 0.0
@@ -219,9 +261,10 @@ class RolloutCollector:
         if self.obs is None:
             raise RuntimeError("call reset(seed) before collect()")
         begin = time.perf_counter()
-        env, seats, T = self.env, self.seats, self.horizon
-        M, S = env.num_games, len(self.seats)
-        in_size, action_size = input_size(self.features), env.single_action_space.shape[0]
+        env, settings = self.env, self.settings
+        seats, T, features = settings.seats, settings.horizon, settings.features
+        M, S = env.num_games, len(seats)
+        in_size, action_size = input_size(features), env.single_action_space.shape[0]
         obs_buf = np.zeros((T, M, S, in_size), dtype=np.float32)
         act_buf = np.zeros((T, M, S, action_size), dtype=np.float32)
         logp_buf = np.zeros((T, M, S), dtype=np.float32)
@@ -233,20 +276,15 @@ class RolloutCollector:
         stats = EpisodeStats(by_opponent={}, term_sums={})
         max_cycles = env.config.max_cycles
         for t in range(T):
-            alpha[t] = shaping_alpha(start_step + t * self.run_games, self.total_steps, self.shaping_fraction)
-            self.env.games.start_radius = self.start_radius(alpha[t])  # for the games that end at this step
-            inputs = policy_input(self.obs, self.features)
+            alpha[t] = settings.alpha(start_step + t * settings.run_games)
+            env.games.start_radius = settings.start_radius(alpha[t])  # for the games that end at this step
+            inputs = policy_input(self.obs, features)
             action, logp, value = policy.sample(inputs.reshape(M * 2, in_size), generator)
             action = action.numpy().reshape(M, 2, action_size)
             if not self.opponents.latest_only:
                 self.opponent_actions(action, inputs, generator)
             step = env.step(action)
-            if self.shaping == "dense":
-                terms = dense_terms(self.dense_weights, self.obs, step.final_obs, action, step.outcome,
-                                    step.episode_length, max_cycles)
-                shaping = sum(terms[name] for name in DENSE_TERMS)
-            else:
-                terms, shaping = step.shaping_terms, step.shaping_reward
+            terms, shaping = settings.step_shaping(self.obs, step, action, max_cycles)
             obs_buf[t] = inputs[:, seats]
             act_buf[t] = action[:, seats]
             logp_buf[t] = logp.numpy().reshape(M, 2)[:, seats]
@@ -279,16 +317,9 @@ class RolloutCollector:
                 self.opponents.draw(ended, len(self.pool))
             self.obs = step.obs
         stats.alpha = float(alpha[-1])
-        last_value = policy.values(policy_input(self.obs, self.features).reshape(M * 2, in_size))
-        old_mean, old_log_std = policy.distributions(obs_buf.reshape(T * M * S, in_size))
-        rewards = alpha[:, None, None] * shaping_buf + (1.0 - alpha[:, None, None]) * main_buf
-        flat = lambda a: a.reshape((T, M * S) + a.shape[3:])  # noqa: E731  (T, games x seats, ...)
-        batch = Batch(
-            obs=flat(obs_buf), actions=flat(act_buf), log_probs=flat(logp_buf), values=flat(value_buf),
-            rewards=flat(rewards), main_rewards=flat(main_buf), shaping_rewards=flat(shaping_buf),
-            dones=flat(done_buf), last_values=last_value.reshape(M, 2)[:, seats].reshape(M * S),
-            old_mean=old_mean.reshape(old_mean.shape[0], T, M * S, action_size), old_log_std=old_log_std,
-        )
+        batch = assemble_batch(policy, policy_input(self.obs, features), seats, obs=obs_buf, actions=act_buf,
+                               log_probs=logp_buf, values=value_buf, main_rewards=main_buf,
+                               shaping_rewards=shaping_buf, dones=done_buf, alpha=alpha)
         stats.seconds = time.perf_counter() - begin
         return batch, stats
 
@@ -320,13 +351,8 @@ class RolloutWorker:
         self.worker_index = worker_index
         self.env = SumoAntVectorEnv(num_games, max_cycles=config.max_cycles, draw_reward=config.draw_reward,
                                     fall_z_offset=config.fall_z_offset)
-        self.collector = RolloutCollector(self.env, horizon=config.horizon, learn_from=config.learn_from,
-                                          total_steps=config.total_steps, shaping_fraction=config.shaping_fraction,
-                                          run_games=config.num_envs, shaping=config.shaping,
-                                          dense_weights=DenseWeights.from_config(config), features=config.features,
-                                          opponents=parse_opponents(config.opponents),
-                                          opponent_seed=opponent_seed(config.seed, worker_index),
-                                          close_start_radius=config.close_start_radius)
+        self.collector = RolloutCollector(self.env, CollectorSettings.from_config(config),
+                                          opponent_seed=opponent_seed(config.seed, worker_index))
         self.collector.reset(seed=[training_game_seed(config.seed, first_game + m) for m in range(num_games)])
         self.policy = Policy.build(config)
         self.generator = torch.Generator().manual_seed(worker_seed(config.seed, worker_index))

@@ -16,13 +16,14 @@ pytestmark = pytest.mark.multiprocess
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = ["--set", "num_envs=4", "--set", "horizon=16", "--set", "minibatches=4", "--set", "epochs=1",
-        "--set", "save_every=2", "--set", "torch_threads=1", "--set", "max_cycles=30"]
+        "--set", "torch_threads=1", "--set", "max_cycles=30"]
+SAVE_EVERY_2 = ["--set", "save_every=2"]
 
 
-def bench(out, total_steps, **popen):
+def bench(out, total_steps, tiny=TINY + SAVE_EVERY_2, **popen):
     command = [sys.executable, os.path.join(ROOT, "bench", "learning.py"), "--algos", "clip", "--local",
                "--total-steps", str(total_steps), "--games", "2", "--max-steps", "20", "--history-max-steps", "0",
-               "--eval-actions", "deterministic", "--out", str(out), *TINY]
+               "--eval-actions", "deterministic", "--out", str(out), *tiny]
     return subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **popen)
 
 
@@ -47,10 +48,12 @@ def test_a_stopped_bench_continues_exactly_and_a_longer_one_trains_on(tmp_path):
     assert again.returncode == 0 and f"continuing from step {stopped['steps']:,}" in output, output
     assert whole.communicate(timeout=300)[0] and whole.returncode == 0
     a, b = final_weights(tmp_path / "whole"), final_weights(tmp_path / "split")
-    assert all(np.array_equal(a[k], b[k]) for k in a)
+    assert a and a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
     points = json.load(open(curves))["points"]
     assert [p["steps"] for p in points] == [64 * u for u in range(1, 31)]  # every update once
-    longer = bench(tmp_path / "split", 64 * 34)
+    # without --set save_every: the bench's own interval (a tenth of the updates) would now differ
+    # from the stored run's, which the longer run keeps
+    longer = bench(tmp_path / "split", 64 * 34, tiny=TINY)
     output = longer.communicate(timeout=300)[0]
     assert longer.returncode == 0 and "continuing from step 1,920" in output, output
     assert json.load(open(curves))["steps"] == 64 * 34

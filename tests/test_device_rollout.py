@@ -20,7 +20,7 @@ from selfplay.device_rollout import DeviceRolloutCollector
 from selfplay.learner import Learner, compute_gae, explained_variance
 from selfplay.networks import ReturnNormaliser, RunningNormaliser
 from selfplay.policy import Policy
-from selfplay.rollout import RolloutCollector
+from selfplay.rollout import CollectorSettings, RolloutCollector
 from selfplay.shaping import DenseWeights
 from selfplay.trainer import Trainer
 
@@ -59,13 +59,14 @@ class TorchGames:
 
 
 def collectors(shaping: str, features: str, opponents: dict, learn_from: str = "seat0"):
-    kwargs = dict(horizon=24, learn_from=learn_from, total_steps=400, shaping_fraction=0.5, shaping=shaping,
-                  dense_weights=DenseWeights(approach=100, push=100, alive=0.5, ctrl=0.1, centre=0.2),
-                  features=features, opponents=opponents, close_start_radius=0.8)
+    settings = CollectorSettings(horizon=24, learn_from=learn_from, total_steps=400, shaping_fraction=0.5, run_games=3,
+                                 shaping=shaping, features=features, opponents=tuple(opponents.items()),
+                                 dense_weights=DenseWeights(approach=100, push=100, alive=0.5, ctrl=0.1, centre=0.2),
+                                 close_start_radius=0.8)
     c_env = SumoAntVectorEnv(3, max_cycles=30, fall_z_offset=-0.5)
-    c = RolloutCollector(c_env, **kwargs)
+    c = RolloutCollector(c_env, settings)
     c.reset(seed=11)
-    device = DeviceRolloutCollector(TorchGames(3, max_cycles=30, fall_z_offset=-0.5), **kwargs)
+    device = DeviceRolloutCollector(TorchGames(3, max_cycles=30, fall_z_offset=-0.5), settings)
     device.reset(seed=11)
     return c, device
 
@@ -100,8 +101,9 @@ def test_the_device_rollout_collects_the_batch_of_the_c_rollout(shaping, feature
 
 def test_device_opponents_are_drawn_by_the_mixture_and_play_as_their_kind():
     env = TorchGames(64, max_cycles=10)
-    collector = DeviceRolloutCollector(env, horizon=10, learn_from="seat0", total_steps=10_000, shaping_fraction=0.5,
-                                       opponents={"latest": 0.5, "still": 0.3, "random": 0.2}, opponent_seed=4)
+    settings = CollectorSettings(horizon=10, learn_from="seat0", total_steps=10_000, shaping_fraction=0.5, run_games=64,
+                                 opponents=(("latest", 0.5), ("still", 0.3), ("random", 0.2)))
+    collector = DeviceRolloutCollector(env, settings, opponent_seed=4)
     collector.reset(seed=0)
     kinds = collector.kind.numpy()
     assert set(kinds) == {0, 2, 3}  # latest, still, random (OPPONENT_KINDS' indices)
@@ -122,8 +124,9 @@ def test_device_opponents_are_drawn_by_the_mixture_and_play_as_their_kind():
 
 def test_the_device_rollout_refuses_history_opponents():
     with pytest.raises(ValueError, match="history"):
-        DeviceRolloutCollector(TorchGames(2), horizon=4, learn_from="seat0", total_steps=100, shaping_fraction=0.5,
-                               opponents={"latest": 0.5, "history": 0.5})
+        DeviceRolloutCollector(TorchGames(2), CollectorSettings(horizon=4, learn_from="seat0", total_steps=100,
+                                                                shaping_fraction=0.5, run_games=2,
+                                                                opponents=(("latest", 0.5), ("history", 0.5))))
     with pytest.raises(ValueError, match="--opponents"):
         TrainConfig(backend="warp", opponents="latest=0.5,history=0.5").validate()
 
@@ -216,7 +219,9 @@ def test_a_short_training_run_on_warp_learns_saves_and_repeats(tmp_path):
     assert len(reports) == 4
     assert sum(r.games["games"] for r in reports) > 0  # max_cycles 20: every game ends within 3 updates
     assert all(np.isfinite(r.learner.loss) for r in reports)
-    assert reports[0].learner.kl_self[0] > 0  # the policy moved
+    torch.manual_seed(2)  # the run's seed: its networks as they began
+    initial = cascade_arrays(Policy.build(warp_config(tmp_path / "c")))
+    assert any(not np.array_equal(x, y) for x, y in zip(initial, weights))  # the policy moved
     from league.store import LeagueStore
 
     assert [s.step for s in LeagueStore(str(tmp_path / "a")).snapshots("warp")] == [64, 128]
@@ -224,6 +229,23 @@ def test_a_short_training_run_on_warp_learns_saves_and_repeats(tmp_path):
     for x, y in zip(weights, again_weights):
         np.testing.assert_array_equal(x, y)
     assert [r.games for r in again] == [r.games for r in reports]
+
+
+@pytest.mark.warp
+def test_games_saved_on_another_kind_of_device_are_not_continued(tmp_path):
+    from selfplay.device_rollout import DeviceRolloutWorker
+
+    worker = DeviceRolloutWorker(warp_config(tmp_path), "cpu")
+    other = DeviceRolloutWorker(warp_config(tmp_path, seed=5), "cpu")
+    arrays, metadata = other.state_dict()
+    assert metadata["device"] == "cpu"
+    mine = worker.collector.obs.clone()
+    assert not torch.equal(mine, other.collector.obs)
+    note = worker.load_state_dict(arrays, dict(metadata, device="cuda"))
+    assert "saved on cuda" in note and "new games" in note
+    assert torch.equal(worker.collector.obs, mine)  # its own games go on
+    assert worker.load_state_dict(arrays, metadata) is None
+    assert torch.equal(worker.collector.obs, other.collector.obs)
 
 
 @pytest.mark.warp

@@ -78,7 +78,7 @@ def test_one_ray_worker_reproduces_the_local_run(connected, tmp_path):
         distributed.close()
     a = flatten_state(LeagueStore(str(tmp_path / "local" / "league")).load_snapshot("pc-seed5")[0])
     b = flatten_state(LeagueStore(str(tmp_path / "ray" / "league")).load_snapshot("pc-seed5")[0])
-    assert all(np.array_equal(a[k], b[k]) for k in a)
+    assert a and a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
 
 
 @pytest.mark.warp
@@ -90,13 +90,15 @@ def test_warp_rollout_actors_train_and_one_reproduces_the_local_warp_run(connect
     assert sum(r.games["games"] for r in reports) > 0 and all(np.isfinite(r.learner.loss) for r in reports)
     threads = torch.get_num_threads()
     local = Trainer(small_config(tmp_path / "local", num_workers=1, **warp))
-    local.run()
-    local.close()
+    try:
+        local.run()
+    finally:
+        local.close()
     torch.set_num_threads(threads)
     train_on_ray(small_config(tmp_path / "one", num_workers=1, **warp))
     a = flatten_state(LeagueStore(str(tmp_path / "local" / "league")).load_snapshot("pc-seed5")[0])
     b = flatten_state(LeagueStore(str(tmp_path / "one" / "league")).load_snapshot("pc-seed5")[0])
-    assert all(np.array_equal(a[k], b[k]) for k in a)
+    assert a and a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
 
 
 def test_a_killed_worker_is_restarted_and_its_fragment_collected_again(connected, tmp_path, monkeypatch):

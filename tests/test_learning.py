@@ -61,27 +61,27 @@ def test_every_algorithm_moves_its_policy_to_the_best_action(algo):
 
 def test_the_bound_loss_brings_a_mean_beyond_the_motors_range_back():
     """A mean action beyond [-1, 1] is clamped by MuJoCo, so no reward can tell the policy; the bound loss does."""
-    config = TrainConfig(**preset("clip"), lr=1e-2, epochs=4, minibatches=4, num_envs=8, horizon=64, total_steps=512,
-                         action_bound_coef=1.0, seed=0).validate()
-    torch.manual_seed(0)
-    learner = Learner(config, policy=Policy.build(config, obs_size=OBS, action_size=ACT))
-    model = learner.policy
-    with torch.no_grad():
-        model.cascade.policies[0].mean_head.bias += torch.tensor([3.0, -3.0, 0.0])
     probe = np.random.default_rng(1).normal(size=(64, OBS)).astype(np.float32)
-    mean, _ = model.distributions(probe)
-    assert np.abs(mean[0][:, :2]).min() > 2.0
-    generator, rng = torch.Generator().manual_seed(0), np.random.default_rng(0)
-    for _ in range(30):
-        batch = bandit_batch(model, generator, rng, 512)
-        batch.rewards[:] = 0.0  # no reward: only the bound loss can move the mean
-        metrics = learner.update(batch)
-    mean, _ = model.distributions(probe)
-    assert np.abs(mean[0][:, :2]).mean() < 1.0 and (np.abs(mean[0][:, :2]) > 1.2).mean() < 0.05, mean[0][:3]
+
+    def train_out_of_range(coef: float):
+        """30 updates without reward from a policy whose first two mean actions are about +3 and -3."""
+        config = TrainConfig(**preset("clip"), lr=1e-2, epochs=4, minibatches=4, num_envs=8, horizon=64,
+                             total_steps=512, action_bound_coef=coef, seed=0).validate()
+        torch.manual_seed(0)
+        learner = Learner(config, policy=Policy.build(config, obs_size=OBS, action_size=ACT))
+        with torch.no_grad():
+            learner.policy.cascade.policies[0].mean_head.bias += torch.tensor([3.0, -3.0, 0.0])
+        assert np.abs(learner.policy.distributions(probe)[0][0][:, :2]).min() > 2.0
+        generator, rng = torch.Generator().manual_seed(0), np.random.default_rng(0)
+        for _ in range(30):
+            batch = bandit_batch(learner.policy, generator, rng, 512)
+            batch.rewards[:] = 0.0  # no reward: only the bound loss can move the mean
+            metrics = learner.update(batch)
+        return np.abs(learner.policy.distributions(probe)[0][0][:, :2]), metrics
+
+    mean, metrics = train_out_of_range(1.0)
+    assert mean.mean() < 1.0 and (mean > 1.2).mean() < 0.05, mean[:3]
     assert metrics.bound_loss < 0.1
-    unbounded = Learner(dataclasses.replace(config, action_bound_coef=0.0), policy=model.copy())
-    with torch.no_grad():
-        unbounded.policy.cascade.policies[0].mean_head.bias += torch.tensor([3.0, -3.0, 0.0])
-    batch = bandit_batch(unbounded.policy, generator, rng, 512)
-    batch.rewards[:] = 0.0
-    assert unbounded.update(batch).bound_loss > 1.0  # measured (and logged) with the coefficient at 0 too
+    mean, metrics = train_out_of_range(0.0)
+    assert mean.mean() > 2.0, (mean.mean(), mean.min())  # without it the mean stays out (the trunk drifts a little)
+    assert metrics.bound_loss > 1.0  # measured (and logged) with the coefficient at 0 too

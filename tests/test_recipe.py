@@ -280,7 +280,8 @@ def test_close_starts_move_out_to_the_rules_start_as_alpha_falls(tmp_path):
     distance = lambda obs: np.linalg.norm(obs[:, 0, OWN_XY] - obs[:, 0, OPPONENT_XY], axis=-1)  # noqa: E731
     assert np.all(np.abs(distance(worker.collector.obs) - 1.4) < 0.3)  # alpha 1 at the start: 0.7 each
     collector = worker.collector
-    assert collector.start_radius(1.0) == pytest.approx(0.7) and collector.start_radius(0.0) == pytest.approx(1.15)
+    assert collector.settings.start_radius(1.0) == pytest.approx(0.7)
+    assert collector.settings.start_radius(0.0) == pytest.approx(1.15)
     collector.reset(seed=0, alpha=0.0)
     assert np.all(np.abs(distance(collector.obs) - 2.3) < 0.3)
     with pytest.raises(ValueError, match="start_radius"):

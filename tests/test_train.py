@@ -18,7 +18,7 @@ from league.store import LeagueStore, flatten_state
 from selfplay.config import TrainConfig, parse_args, preset
 from selfplay.learner import Learner
 from selfplay.policy import load_policy
-from selfplay.rollout import RolloutCollector, shaping_alpha
+from selfplay.rollout import CollectorSettings, RolloutCollector, shaping_alpha
 from selfplay.trainer import Trainer, TrainingDiverged
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -92,8 +92,8 @@ def test_rewards_are_mixed_by_alpha_and_both_seats_can_be_learnt():
     config = TrainConfig(**preset("clip"), num_envs=2, horizon=64, total_steps=500, minibatches=4,
                          learn_from="both").validate()
     learner = Learner(config)
-    collector = RolloutCollector(SumoAntVectorEnv(2), horizon=64, learn_from="both", total_steps=500,
-                                 shaping_fraction=0.15)
+    collector = RolloutCollector(SumoAntVectorEnv(2), CollectorSettings(horizon=64, learn_from="both", total_steps=500,
+                                                                        shaping_fraction=0.15, run_games=2))
     collector.reset(seed=0)
     batch, stats = collector.collect(learner.policy, 0,
                                      torch.Generator().manual_seed(0))
