@@ -28,6 +28,7 @@ LearnFrom = Literal["seat0", "both"]
 SettingsName = Literal["paper", "small-budget", "fast"]
 PhysicsBackend = Literal["mujoco", "warp"]
 Device = Literal["cpu", "cuda"]
+LrSchedule = Literal["constant", "adaptive"]
 ALGORITHMS = typing.get_args(Algorithm)
 SHAPINGS = typing.get_args(Shaping)
 FEATURES = typing.get_args(Features)
@@ -94,6 +95,10 @@ class TrainConfig:
     """Adam step size of the visible policy; policy k gets omega^(1-k) * lr."""
     adam_eps: float = 1e-8
     """Adam epsilon."""
+    lr_schedule: LrSchedule = "constant"
+    """constant: every policy's step size stays ``lr * omega^(1-k)`` (the paper); adaptive: after each update all of them are divided by 1.5 when the visible policy's KL to its old self (the mean over the update's minibatches) exceeded 2 x --kl-target, and multiplied by 1.5 when it was below half of it (rl_games' rule, as Isaac Gym's sumo ants train): the size of an update in units of the action std stays near the target as the std shrinks."""
+    kl_target: float = 0.008
+    """The KL per update that ``--lr-schedule adaptive`` aims at."""
     max_grad_norm: float = 0.5
     """Gradient-norm clip, applied to each policy of the cascade on its own."""
     vf_coef: float = 0.5
@@ -262,7 +267,7 @@ class TrainConfig:
             bad("init_log_std", "must be finite")
         if not -20.0 <= self.log_std_floor <= self.init_log_std:
             bad("log_std_floor", f"must be in [-20, --init-log-std ({self.init_log_std})]")
-        for name in ("beta", "lr", "adam_eps", "max_grad_norm", "clip_coef", "d_targ", "obs_clip"):
+        for name in ("beta", "lr", "adam_eps", "max_grad_norm", "clip_coef", "d_targ", "obs_clip", "kl_target"):
             if not getattr(self, name) > 0 or not math.isfinite(getattr(self, name)):
                 bad(name, "must be a positive number")
         for name in ("vf_coef", "ent_coef", "omega_12", "action_bound_coef"):

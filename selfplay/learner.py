@@ -96,6 +96,8 @@ class UpdateMetrics:
     """With ``normalise_rewards``: what the rewards were divided by."""
     kl_after_update: float | None = tagged("charts/kl_after_update", None)
     """adaptive_kl: the visible policy's KL to its old self over the whole batch after the update."""
+    learning_rate: float | None = tagged("charts/learning_rate", None)
+    """The visible policy's Adam step size for the next update (``lr_schedule``)."""
 
     LOSSES = ("loss", "policy_loss", "kl_penalty", "value_loss")
     """The terms that must be finite for an update to count."""
@@ -134,6 +136,8 @@ class Learner:
         ]
         self.beta = float(config.beta)
         """The KL coefficient in force (adaptive_kl changes it after each update)."""
+        self.lr_scale = 1.0
+        """Every policy's step size over ``learning_rate(k)`` (``lr_schedule`` adaptive changes it after each update)."""
         self.generator = torch.Generator().manual_seed(config.seed)
         """Random stream of the minibatch order."""
 
@@ -229,6 +233,9 @@ class Learner:
             metrics.reward_scale = self.reward_normaliser.scale
         if c.algo == "adaptive_kl":
             metrics.kl_after_update = self.adapt_beta(obs, old_mean[:1], old_log_std[:1])
+        if c.lr_schedule == "adaptive":
+            self.adapt_learning_rate(float(kl_means[0][0]))
+        metrics.learning_rate = self.learning_rate(0) * self.lr_scale
         metrics.explained_variance = explained_variance(batch.values.reshape(n), returns.reshape(n))
         self.normaliser.update(batch.obs.reshape(n, obs_size))
         metrics.update_seconds = time.perf_counter() - begin
@@ -251,6 +258,22 @@ class Learner:
         elif kl < d / 1.5:
             self.beta /= 2.0
         return kl
+
+    LR_SCALE_RANGE = (1e-3, 1e2)
+    """How far ``lr_scale`` may go: the rule's bounds on the step size, relative to ``lr``."""
+
+    def adapt_learning_rate(self, kl: float) -> None:
+        """rl_games' adaptive rule: step sizes / 1.5 when the update's KL exceeded 2 x kl_target, x 1.5 below half."""
+        target = self.config.kl_target
+        if kl > 2.0 * target:
+            self.lr_scale /= 1.5
+        elif kl < 0.5 * target:
+            self.lr_scale *= 1.5
+        low, high = self.LR_SCALE_RANGE
+        self.lr_scale = min(max(self.lr_scale, low), high)
+        for k, optimiser in enumerate(self.optimisers):
+            for group in optimiser.param_groups:
+                group["lr"] = self.learning_rate(k) * self.lr_scale
 
     def weights(self) -> dict:
         """The policy's state (``Policy.state_dict``), for the rollout workers and snapshots."""
@@ -280,7 +303,7 @@ class Learner:
         state["learner"] = {"generator": self.generator.get_state().numpy()}
         if self.reward_normaliser is not None:
             state["learner"]["reward_normaliser"] = self.reward_normaliser.state_dict()
-        return state, {"optimiser_groups": groups, "beta": self.beta}
+        return state, {"optimiser_groups": groups, "beta": self.beta, "lr_scale": self.lr_scale}
 
     def load_state_dict(self, state: dict, metadata: dict) -> None:
         self.policy.load_state_dict(state)
@@ -292,6 +315,7 @@ class Learner:
                            for pid, values in entries.items()}
             optimiser.load_state_dict({"state": optim_state, "param_groups": metadata["optimiser_groups"][k]})
         self.beta = float(metadata["beta"])
+        self.lr_scale = float(metadata.get("lr_scale", 1.0))  # states saved before the schedule existed: 1
         self.generator.set_state(torch.from_numpy(np.array(state["learner"]["generator"])))
         if self.reward_normaliser is not None:
             self.reward_normaliser.load_state_dict(state["learner"]["reward_normaliser"])

@@ -38,7 +38,8 @@ def progress_line(report, config: TrainConfig) -> str:
         f"len {g['episode_length']:.0f}\n"
         f"  loss {m.loss:.3g}  pg {m.policy_loss:.3g}  kl_pen {m.kl_penalty:.3g}  "
         f"vf {m.value_loss:.3g}  ent {m.entropy:.3g}  beta {m.beta:.3g}"
-        + (f"  bound {m.bound_loss:.3g}" if config.action_bound_coef else "") + "\n"
+        + (f"  bound {m.bound_loss:.3g}" if config.action_bound_coef else "")
+        + (f"  lr {m.learning_rate:.3g}" if config.lr_schedule == "adaptive" else "") + "\n"
         f"  KL self {format_levels(m.kl_self)}"
     )
     if config.num_policies > 1:

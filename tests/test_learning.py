@@ -85,3 +85,38 @@ def test_the_bound_loss_brings_a_mean_beyond_the_motors_range_back():
     mean, metrics = train_out_of_range(0.0)
     assert mean.mean() > 2.0, (mean.mean(), mean.min())  # without it the mean stays out (the trunk drifts a little)
     assert metrics.bound_loss > 1.0  # measured (and logged) with the coefficient at 0 too
+
+
+@pytest.mark.parametrize("algo", ["pc", "clip"])
+def test_the_adaptive_learning_rate_holds_the_kl_per_update_near_its_target(algo):
+    """--lr-schedule adaptive: an update whose KL is beyond 2 x the target divides every step size by 1.5,
+    one below half of it multiplies them; the cascade keeps its omega ratios; a reloaded learner continues."""
+    def learner_for(kl_target: float) -> Learner:
+        config = TrainConfig(**preset(algo), lr=3e-3, epochs=4, minibatches=4, num_envs=8, horizon=64,
+                             total_steps=512, seed=0, lr_schedule="adaptive", kl_target=kl_target).validate()
+        torch.manual_seed(0)
+        return Learner(config, policy=Policy.build(config, obs_size=OBS, action_size=ACT))
+
+    def step_sizes(learner: Learner) -> list[float]:
+        return [optimiser.param_groups[0]["lr"] for optimiser in learner.optimisers]
+
+    for kl_target, factor in ((1e-9, 1 / 1.5), (1e3, 1.5)):  # every update's KL is beyond / below the target
+        learner = learner_for(kl_target)
+        generator, rng = torch.Generator().manual_seed(0), np.random.default_rng(0)
+        first = step_sizes(learner)
+        metrics = [learner.update(bandit_batch(learner.policy, generator, rng, 512)) for _ in range(3)]
+        assert step_sizes(learner) == pytest.approx([lr * factor**3 for lr in first])
+        assert [m.learning_rate for m in metrics] == pytest.approx([first[0] * factor**n for n in (1, 2, 3)])
+    # the step sizes come back with the learner's state (a resumed run continues the schedule)
+    state, metadata = learner.state_dict()
+    again = learner_for(1e3)
+    again.load_state_dict(state, metadata)
+    assert again.lr_scale == learner.lr_scale and step_sizes(again) == step_sizes(learner)
+    # a KL within [target / 2, 2 x target] changes nothing; the scale is bounded
+    learner.adapt_learning_rate(learner.config.kl_target)
+    assert step_sizes(learner) == step_sizes(again)
+    for _ in range(100):
+        learner.adapt_learning_rate(0.0)
+    assert learner.lr_scale == Learner.LR_SCALE_RANGE[1]
+    with pytest.raises(ValueError, match="kl_target|kl-target"):
+        TrainConfig(kl_target=0.0).validate()
