@@ -134,7 +134,7 @@ class TrainConfig:
     total_steps: int = resumable(10 * PAPER_BATCH)
     """Environment steps (games x control steps) of the run; the paper: 600,000,000."""
     shaping_fraction: float = 0.15
-    """Alpha falls linearly from 1 to 0 over this fraction of total_steps; then the main reward alone."""
+    """Alpha falls linearly from 1 to 0 over this fraction of total_steps; then the main reward alone. Above 1 alpha is still 1 - 1/fraction at the end of the run (5: 0.8): the main reward never takes over."""
     learn_from: LearnFrom = "seat0"
     """Whose experience is learnt from: seat0 (the paper) or both seats."""
     max_cycles: int = 500
@@ -284,8 +284,8 @@ class TrainConfig:
         for name in ("gamma", "gae_lambda"):
             if not 0 <= getattr(self, name) <= 1:
                 bad(name, "must be in [0, 1]")
-        if not 0 <= self.shaping_fraction <= 1:
-            bad("shaping_fraction", "must be in [0, 1]")
+        if not 0 <= self.shaping_fraction < math.inf:
+            bad("shaping_fraction", "must be a finite number >= 0")
         if not math.isfinite(self.draw_reward):
             bad("draw_reward", "must be finite")
         samples = self.batch_steps * self.seats_learnt
@@ -328,21 +328,22 @@ a 3x step size, rewards scaled by the std of the return (the value loss shares p
 clip), alpha falling over half the run instead of 15 %, and an initial action std of 0.61 instead of 1."""
 
 FAST = dict(SMALL_BUDGET, total_steps=10_000_000, horizon=128, lr=1e-4, init_log_std=-1.5, log_std_floor=-2.0,
-            shaping_fraction=1.0, save_every=80,
+            shaping_fraction=5.0, action_bound_coef=1.0, save_every=80,
             fall_z_offset=-0.5, shaping="dense", approach_coef=100.0, push_coef=100.0, alive_bonus=0.5,
             opponents="still=0.7,latest=0.1,history=0.1,random=0.1", features="egocentric")
-"""The best measured recipe for a laptop's 10M steps (docs/learning.md, "Screens against a still
-opponent"; it walks up to a still opponent with its mean action within 1M steps, and does not yet
-meet the learning goal): updates of 2,048 steps at the paper's step size (PC's unclipped surrogate
-collapses its entropy at 3e-4), an initial action std of 0.22 (with more noise the policy moves by
-shuffling and its mean stands), a flipped ant loses (fall offset -0.5), the dense shaping with the
-approach and push terms at 100 per metre and survival at 0.5 per step, mostly still opponents (walking
-up and pushing as a single-agent task; self-play holds the approach back) with some latest, history
-and random ones, egocentric inputs, a log-std floor of -2 (an action std of at least 0.14: PC's
-entropy otherwise falls steadily, -2.3 at 0.4M steps to -8.3 at 1.5M, and its KL penalty, measured
-in units of the std, grows with it to dominate the loss), and alpha falling over the whole run (the
-runs with alpha over half of it did worse by 1.5M steps; both later lose their approach as their mean
-actions leave the motors' range, which ``action_bound_coef`` is meant to prevent: not yet measured)."""
+"""The best measured recipe for a laptop's 10M steps (docs/learning.md; it walks up to a still opponent
+and wins some games with its mean action, and does not yet meet the learning goal): updates of 2,048
+steps at the paper's step size (PC's unclipped surrogate collapses its entropy at 3e-4), an initial
+action std of 0.22 (with more noise the policy moves by shuffling and its mean stands), a flipped ant
+loses (fall offset -0.5), the dense shaping with the approach and push terms at 100 per metre and
+survival at 0.5 per step, mostly still opponents (walking up and pushing as a single-agent task;
+self-play holds the approach back) with some latest, history and random ones, egocentric inputs, a
+log-std floor of -2 (an action std of at least 0.14: PC's entropy otherwise falls steadily and its
+KL penalty, measured in units of the std, comes to dominate the loss), the bound loss (mean actions
+stay in the motors' range), and alpha falling slowly, to 0.8 at the end of the run (with alpha
+falling to 0, the approach faded from about 2M steps on, as the main reward's weight grew: the
+value loss grew fivefold and the learnt skills drifted away; with alpha above 0.95 it kept improving)."""
+
 
 SETTINGS = {"paper": {}, "small-budget": SMALL_BUDGET, "fast": FAST}
 """Named presets applied on top of the algorithm's paper preset; flags given on the command line win."""

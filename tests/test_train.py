@@ -2,6 +2,7 @@
 
 import dataclasses
 import glob
+import math
 import os
 import signal
 import subprocess
@@ -323,3 +324,13 @@ def test_overlap_needs_ray(tmp_path):
     with pytest.raises(ValueError, match="--overlap needs Ray"):
         Trainer(tiny_config(tmp_path, overlap=True))
     assert not LeagueStore(str(tmp_path)).runs()  # refused before anything was written
+
+
+def test_a_shaping_fraction_above_one_leaves_alpha_above_zero_at_the_end():
+    config = TrainConfig(shaping_fraction=5.0, total_steps=1_000_000).validate()
+    assert shaping_alpha(0, config.total_steps, 5.0) == 1.0
+    assert shaping_alpha(config.total_steps, config.total_steps, 5.0) == pytest.approx(0.8)
+    assert shaping_alpha(config.total_steps // 2, config.total_steps, 5.0) == pytest.approx(0.9)
+    for bad_value in (-0.1, math.inf, math.nan):
+        with pytest.raises(ValueError, match="shaping_fraction|shaping-fraction"):
+            TrainConfig(shaping_fraction=bad_value).validate()
