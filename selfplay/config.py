@@ -342,7 +342,8 @@ log-std floor of -2 (an action std of at least 0.14: PC's entropy otherwise fall
 KL penalty, measured in units of the std, comes to dominate the loss), the bound loss (mean actions
 stay in the motors' range), and alpha falling slowly, to 0.8 at the end of the run (with alpha
 falling to 0, the approach faded from about 2M steps on, as the main reward's weight grew: the
-value loss grew fivefold and the learnt skills drifted away; with alpha above 0.95 it kept improving)."""
+value loss grew fivefold and the learnt skills drifted away; with alpha above 0.9 the runs reached
+their best yet, and clip's still turned, later and softer, from about 4M steps)."""
 
 
 SETTINGS = {"paper": {}, "small-budget": SMALL_BUDGET, "fast": FAST}
