@@ -89,13 +89,14 @@ def train(algo: str, args, store: LeagueStore, overrides: dict, variant: str = "
     if args.total_steps:
         values["total_steps"] = args.total_steps
     config = TrainConfig(**values).validate()
+    stored = store.has_run(run_id)
     if config.save_every == 10:  # the preset: aim at about ten snapshots for the curves (as the run began,
         # when it continues with more steps: the stored run's interval, which a resumed run keeps)
-        config.save_every = (store.read_run_config(run_id)["save_every"] if store.has_run(run_id)
+        config.save_every = (store.read_run_config(run_id)["save_every"] if stored
                              else max(1, config.num_updates // 10))
     curve_path = os.path.join(args.out, f"{config.run_id}-curves.json")
     saved = {"steps": 0, "points": [], "seconds": 0.0}
-    if store.has_run(config.run_id):
+    if stored:
         if os.path.exists(curve_path):
             with open(curve_path) as handle:
                 saved = json.load(handle)

@@ -61,7 +61,7 @@ def concatenate(fragments: list[Batch]) -> Batch:
     return Batch(**fields)
 
 
-def assemble_batch(policy, last_inputs, seats: list[int], *, obs, actions, log_probs, values, main_rewards,
+def assemble_batch(policy, last_inputs, seats: slice, *, obs, actions, log_probs, values, main_rewards,
                    shaping_rewards, dones, alpha) -> Batch:
     """The ``Batch`` of a collection from its buffers (T, M, S, ...) of M games and the learnt-from ``seats``
     (NumPy arrays or torch tensors, as collected; ``alpha`` (T,) of the same kind).

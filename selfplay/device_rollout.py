@@ -60,10 +60,6 @@ class DeviceRolloutCollector:
         self.env = env
         self.settings = settings
         self.device = env.device
-        self.seat_slice = slice(0, len(settings.seats))
-        """The learnt-from seats (0, or 0 and 1) as a slice: indexing a tensor with a list would copy the list
-        to the device, waiting for it, at every use."""
-        self.latest_only = list(settings.mixture) == ["latest"]
         self.kinds = torch.tensor([OPPONENT_KINDS.index(k) for k in settings.mixture], device=self.device)
         self.probabilities = torch.tensor(list(settings.mixture.values()), dtype=torch.float64, device=self.device)
         self.plays_random = "random" in settings.mixture
@@ -77,7 +73,7 @@ class DeviceRolloutCollector:
 
     def draw_opponents(self, games: torch.Tensor) -> None:
         """New opponents for the games of the mask ``games`` (M,) (drawn for all, kept where the mask is set)."""
-        if self.latest_only:
+        if self.settings.latest_only:
             return
         drawn = self.kinds[torch.multinomial(self.probabilities, self.env.num_games, replacement=True,
                                              generator=self.opponent_rng)]
@@ -92,7 +88,7 @@ class DeviceRolloutCollector:
 
     def opponent_actions(self, action: torch.Tensor) -> torch.Tensor:
         """Seat 1's actions (M, 2, A) replaced in the games whose opponent is not the current policy."""
-        if self.latest_only:
+        if self.settings.latest_only:
             return action
         seat1 = action[:, 1]
         seat1 = torch.where((self.kind == OPPONENT_KINDS.index("still"))[:, None], 0.0, seat1)
@@ -108,8 +104,8 @@ class DeviceRolloutCollector:
             raise RuntimeError("call reset(seed) before collect()")
         begin = time.perf_counter()
         env, settings, device = self.env, self.settings, self.device
-        seats, T, features = self.seat_slice, settings.horizon, settings.features
-        M, S = env.num_games, len(settings.seats)
+        seats, T, features = settings.seats, settings.horizon, settings.features
+        M, S = env.num_games, settings.seats_learnt
         in_size = input_size(features)
         zeros = lambda *shape, dtype=torch.float32: torch.zeros(shape, dtype=dtype, device=device)  # noqa: E731
         obs_buf, act_buf = zeros(T, M, S, in_size), zeros(T, M, S, ACTION_SIZE)

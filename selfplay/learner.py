@@ -1,8 +1,9 @@
 """The learner: GAE, the loss of each algorithm written as named terms, and the update.
 
 ``Learner`` holds the ``Policy`` it learns (the cascade, one policy for the PPO baselines, and the
-observation normaliser), one Adam per policy and the optional return normaliser. It takes a ``Batch`` of experience and updates; it knows nothing of
-environments, processes or files, so the local trainer and a Ray actor use it unchanged.
+observation normaliser), one Adam per policy and the optional return normaliser. It takes a
+``Batch`` of experience and updates; it knows nothing of environments, processes or files, so the
+local trainer and a Ray actor use it unchanged.
 
 The loss minimised on each minibatch (docs/policy-consolidation.md)::
 
@@ -125,8 +126,8 @@ class Learner:
         self.config = config
         self.device = torch.device(device)
         self.policy = policy if policy is not None else Policy.build(config, self.device)
-        self.policy.cascade.to(self.device)  # a policy given on another device is learnt on this one
         """What is learnt: the cascade and the observation normaliser."""
+        self.policy.cascade.to(self.device)  # a policy given on another device is learnt on this one
         self.reward_normaliser = (ReturnNormaliser(config.num_envs * config.seats_learnt, config.gamma)
                                   if config.normalise_rewards else None)
         """Scales the rewards of each batch (``--normalise-rewards``); None: rewards as collected."""

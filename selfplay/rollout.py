@@ -95,13 +95,23 @@ class CollectorSettings:
                    close_start_radius=config.close_start_radius)
 
     @property
-    def seats(self) -> list[int]:
-        """The seats whose experience goes into the batch."""
-        return [0, 1] if self.learn_from == "both" else [0]
+    def seats(self) -> slice:
+        """The seats whose experience goes into the batch (0, or 0 and 1), as a slice: on a device, indexing
+        with a list would copy the list there, waiting for it, at every use."""
+        return slice(0, self.seats_learnt)
+
+    @property
+    def seats_learnt(self) -> int:
+        return 2 if self.learn_from == "both" else 1
 
     @property
     def mixture(self) -> dict[str, float]:
         return dict(self.opponents)
+
+    @property
+    def latest_only(self) -> bool:
+        """Seat 1 is always the current policy (the paper): no opponent is ever drawn."""
+        return list(self.mixture) == ["latest"]
 
     def alpha(self, run_step: int) -> float:
         """The shaping weight at env step ``run_step`` of the run."""
@@ -263,7 +273,7 @@ class RolloutCollector:
         begin = time.perf_counter()
         env, settings = self.env, self.settings
         seats, T, features = settings.seats, settings.horizon, settings.features
-        M, S = env.num_games, len(seats)
+        M, S = env.num_games, settings.seats_learnt
         in_size, action_size = input_size(features), env.single_action_space.shape[0]
         obs_buf = np.zeros((T, M, S, in_size), dtype=np.float32)
         act_buf = np.zeros((T, M, S, action_size), dtype=np.float32)
