@@ -111,6 +111,8 @@ def train(algo: str, args, store: LeagueStore, overrides: dict, variant: str = "
     trainer = Trainer(config, backend=local_backend if args.local else ray_backend)
     if config.resume:
         print(f"{config.run_id}: continuing from step {trainer.steps:,}", flush=True)
+        if trainer.resume_warning:
+            print(f"{config.run_id}: warning: {trainer.resume_warning}", flush=True)
     writer = SummaryWriter(config.logdir)
     points = [p for p in saved["points"] if p["steps"] <= trainer.steps]  # the curve up to the saved state
     begin = time.perf_counter() - saved["seconds"]

@@ -407,3 +407,29 @@ _PRESET_FLAGS.add_argument("--settings")
 def resumable_fields() -> tuple[str, ...]:
     """The fields marked ``resumable``: they may differ when a run is resumed; every other must match the stored run."""
     return tuple(f.name for f in dataclasses.fields(TrainConfig) if f.metadata.get("resumable"))
+
+
+def shaping_span(total_steps: int, shaping_fraction: float) -> float:
+    """The env step at which alpha reaches 0 (``shaping_fraction * total_steps``): alpha's whole schedule."""
+    return shaping_fraction * total_steps
+
+
+def resume_schedule_changes(stored: dict, config: "TrainConfig") -> tuple[tuple[str, ...], str]:
+    """What a resumed run may change of alpha's schedule, and a warning if its schedule moves.
+
+    ``shaping_fraction`` may change when ``total_steps`` changes with it so that alpha's schedule stays
+    the same (a run asked for more, or fewer, steps continues exactly as it would have); asking only
+    for another ``total_steps`` is allowed (the run's budget is resumable) but moves alpha's schedule,
+    which the warning says, with the fraction that would keep it."""
+    if "total_steps" not in stored or "shaping_fraction" not in stored:
+        return (), ""
+    before = shaping_span(stored["total_steps"], stored["shaping_fraction"])
+    after = shaping_span(config.total_steps, config.shaping_fraction)
+    if math.isclose(before, after, rel_tol=1e-9):
+        return ("shaping_fraction",), ""
+    if config.shaping_fraction != stored["shaping_fraction"]:
+        return (), ""  # the store refuses the changed fraction, naming both values
+    keep = before / config.total_steps
+    return (), (f"--resume with total_steps {config.total_steps:,} (stored {stored['total_steps']:,}) moves alpha's "
+                f"schedule: it reaches 0 at step {after:,.0f} instead of {before:,.0f}; "
+                f"shaping_fraction={keep:.6g} keeps it")

@@ -160,6 +160,8 @@ def run_with_progress(trainer, console: Console, service) -> int:
     console.print(f"[bold]{config.algo}[/] run [bold]{config.run_id}[/]: {config.num_updates} updates of "
                   f"{config.batch_steps:,} steps; snapshots in {where}; TensorBoard: {logdir}"
                   + (f"; resumed at step {trainer.steps:,}" if config.resume else ""))
+    if trainer.resume_warning:
+        console.print(f"[yellow]warning:[/] {trainer.resume_warning}")
     columns = [TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed:,}/{task.total:,} steps"),
                TimeElapsedColumn(), TimeRemainingColumn()]
     with Progress(*columns, console=console, disable=config.quiet) as progress:

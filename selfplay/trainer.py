@@ -23,7 +23,7 @@ import torch
 
 from league.store import CheckpointError, LeagueStore
 from selfplay.backend import Backend, local_backend
-from selfplay.config import TrainConfig, parse_opponents, resumable_fields
+from selfplay.config import TrainConfig, parse_opponents, resumable_fields, resume_schedule_changes
 from selfplay.learner import UpdateMetrics
 
 @dataclasses.dataclass
@@ -57,8 +57,15 @@ class Trainer:
         self.store = store if store is not None else LeagueStore(config.league, config.s3_endpoint)
         if config.torch_threads:
             torch.set_num_threads(config.torch_threads)
+        self.resume_warning = ""
+        """For the caller to print before training: a resumed run's alpha schedule moved (``resume_schedule_changes``)."""
+        may_change = resumable_fields()
+        if config.resume and self.store.has_run(config.run_id):
+            schedule_fields, self.resume_warning = resume_schedule_changes(
+                self.store.read_run_config(config.run_id), config)
+            may_change += schedule_fields
         self.lease, saved_state = self.store.open_run(config.run_id, config.to_dict(), resume=config.resume,
-                                                      may_change=resumable_fields())
+                                                      may_change=may_change)
         """This trainer's right to write the run (``RunBusyError`` here if another trainer holds it)."""
         try:
             self.backend = backend(config)

@@ -188,6 +188,28 @@ def test_runs_are_never_overwritten_and_resume_checks_settings(tmp_path):
     assert more.steps == 1024
 
 
+def test_a_resumed_run_asked_for_more_steps_keeps_alphas_schedule_with_the_fraction_that_keeps_it(tmp_path):
+    """Budget and fraction changed together (same span): the run continues exactly as the longer one would have."""
+    straight = Trainer(tiny_config(tmp_path / "straight", total_steps=4 * 512, shaping_fraction=2.0))
+    alphas_straight = []
+    straight.run(on_update=lambda report, path: alphas_straight.append(report.games["alpha"]))
+    first = Trainer(tiny_config(tmp_path / "split", total_steps=2 * 512, shaping_fraction=4.0))
+    alphas_split = []
+    first.run(on_update=lambda report, path: alphas_split.append(report.games["alpha"]))
+    first.close()
+    with pytest.raises(ValueError, match="shaping_fraction: stored 4.0, asked 3.0"):  # the schedule would move
+        Trainer(tiny_config(tmp_path / "split", total_steps=4 * 512, shaping_fraction=3.0, resume=True))
+    moved = Trainer(tiny_config(tmp_path / "split", total_steps=4 * 512, shaping_fraction=4.0, resume=True))
+    assert "reaches 0 at step 8,192 instead of 4,096; shaping_fraction=2 keeps it" in moved.resume_warning
+    moved.close()
+    kept = Trainer(tiny_config(tmp_path / "split", total_steps=4 * 512, shaping_fraction=2.0, resume=True))
+    assert kept.resume_warning == ""
+    kept.run(on_update=lambda report, path: alphas_split.append(report.games["alpha"]))
+    assert alphas_split == alphas_straight and len(set(alphas_straight)) == 4
+    ws, wk = cascade_arrays(straight), cascade_arrays(kept)
+    assert all(torch.equal(ws[k], wk[k]) for k in ws)
+
+
 def test_a_run_that_died_before_its_first_save_resumes_from_the_beginning(tmp_path):
     dead = Trainer(tiny_config(tmp_path, total_steps=1024))  # wrote run.json, then stopped before saving
     dead.close()
