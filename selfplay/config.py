@@ -23,6 +23,7 @@ import tyro
 Algorithm = Literal["pc", "fixed_kl", "adaptive_kl", "clip"]
 Shaping = Literal["robosumo", "dense"]
 Features = Literal["raw", "egocentric"]
+ValueNet = Literal["shared", "separate"]
 KLDirection = Literal["reverse", "forward"]
 LearnFrom = Literal["seat0", "both"]
 SettingsName = Literal["paper", "small-budget", "fast"]
@@ -119,6 +120,8 @@ class TrainConfig:
     """Width of both hidden layers of every policy."""
     init_log_std: float = 0.0
     """Initial log standard deviation of every policy's actions (0: std 1, as in the paper's code)."""
+    value_net: ValueNet = "shared"
+    """The value head on pi_1's trunk (shared: the paper) or on a trunk of its own, its gradient clipped apart (separate: the value's fit of outcomes it cannot predict then moves neither pi_1's features nor its gradient budget)."""
     log_std_floor: float = -20.0
     """Every policy acts and learns with max(log_std, this floor): exploration that cannot collapse, and PC's KL terms, measured in units of the std, that cannot explode (-20: none)."""
     normalise_rewards: bool = False

@@ -219,7 +219,8 @@ class Learner:
                     optimiser.zero_grad(set_to_none=True)
                 terms["loss"].backward()
                 for policy, optimiser in zip(self.cascade.policies, self.optimisers):
-                    torch.nn.utils.clip_grad_norm_(policy.parameters(), c.max_grad_norm)
+                    for group in policy.clip_groups():
+                        torch.nn.utils.clip_grad_norm_(group, c.max_grad_norm)
                     optimiser.step()
                 steps += 1
                 for name in ("loss", "policy_loss", "kl_penalty", "value_loss", "entropy", "bound_loss", "clip_fraction"):

@@ -2,7 +2,7 @@
 
 Each policy is an MLP with two hidden layers of 64 ReLUs giving the mean of a diagonal Gaussian,
 and a state-independent log standard deviation per action. The value head shares the visible
-policy's trunk. The cascade evaluates all its policies at once (one matrix product per layer
+policy's trunk (the paper's network), or has a trunk of its own (``value_net="separate"``). The cascade evaluates all its policies at once (one matrix product per layer
 over the stacked weights), but every policy keeps its own parameters so that it can have its own
 optimiser and gradient clip.
 """
@@ -133,6 +133,8 @@ class ReturnNormaliser:
         self.returns = np.array(state["returns"], dtype=np.float64)
 
 
+VALUE_NETS = ("shared", "separate")
+"""Where the visible policy's value head sits: on the policy's trunk (the paper), or on its own one."""
 NO_LOG_STD_FLOOR = -20.0
 """The floor when none is asked for: a std of 2e-9, below anything training reaches."""
 
@@ -146,11 +148,15 @@ def _init_linear(layer: nn.Linear, gain: float) -> nn.Linear:
 class GaussianPolicy(nn.Module):
     """One policy of the cascade: obs -> 64 -> 64 -> Gaussian mean, and a free log-std per action.
 
-    Only the visible policy carries the value head, on the same trunk.
+    Only the visible policy carries the value head: on the same trunk (``value_net="shared"``), or on a
+    trunk of its own of the same shape (``"separate"``), so that fitting the value moves neither the
+    policy's features nor, clipped on its own, the policy's gradient budget.
     """
 
     def __init__(self, obs_size: int, action_size: int, hidden: int = 64, with_value: bool = False,
-                 init_log_std: float = 0.0, log_std_floor: float = NO_LOG_STD_FLOOR):
+                 init_log_std: float = 0.0, log_std_floor: float = NO_LOG_STD_FLOOR, value_net: str = "shared"):
+        if value_net not in VALUE_NETS:
+            raise ValueError(f"value_net must be one of {', '.join(VALUE_NETS)}, got {value_net!r}")
         super().__init__()
         self.log_std_floor = float(log_std_floor)
         """The log-std acted and learnt with is max(log_std, floor): exploration that cannot vanish."""
@@ -159,6 +165,10 @@ class GaussianPolicy(nn.Module):
         self.mean_head = _init_linear(nn.Linear(hidden, action_size), 0.01)
         self.log_std = nn.Parameter(torch.full((action_size,), float(init_log_std)))
         self.value_head = _init_linear(nn.Linear(hidden, 1), 1.0) if with_value else None
+        self.value_trunk = nn.Sequential(
+            _init_linear(nn.Linear(obs_size, hidden), math.sqrt(2)), nn.ReLU(),
+            _init_linear(nn.Linear(hidden, hidden), math.sqrt(2)), nn.ReLU(),
+        ) if with_value and value_net == "separate" else None
 
     def trunk(self, obs: torch.Tensor) -> torch.Tensor:
         return torch.relu(self.layer2(torch.relu(self.layer1(obs))))
@@ -166,12 +176,24 @@ class GaussianPolicy(nn.Module):
     def forward(self, obs: torch.Tensor):
         """Mean (B, A), log-std (A,) and, for the visible policy, value (B,)."""
         features = self.trunk(obs)
-        value = self.value_head(features).squeeze(-1) if self.value_head is not None else None
+        value = self.value(obs, features) if self.value_head is not None else None
         return self.mean_head(features), torch.clamp(self.log_std, min=self.log_std_floor), value
 
+    def value(self, obs: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
+        """The value (B,) of ``obs``, given the policy's trunk ``features`` of them (used when shared)."""
+        return self.value_head(self.value_trunk(obs) if self.value_trunk is not None else features).squeeze(-1)
+
     def policy_parameters(self):
-        """The parameters that define the action distribution (not the value head)."""
-        return [p for name, p in self.named_parameters() if not name.startswith("value_head")]
+        """The parameters that define the action distribution (not the value head or trunk)."""
+        return [p for name, p in self.named_parameters() if not name.startswith(("value_head", "value_trunk"))]
+
+    def clip_groups(self) -> list[list[nn.Parameter]]:
+        """The parameter groups whose gradients are clipped each on its own: all of them together, or with a
+        separate value trunk, the value's apart from the policy's."""
+        if self.value_trunk is None:
+            return [list(self.parameters())]
+        value = [p for name, p in self.named_parameters() if name.startswith(("value_head", "value_trunk"))]
+        return [self.policy_parameters(), value]
 
 
 class Cascade(nn.Module):
@@ -181,12 +203,12 @@ class Cascade(nn.Module):
     """
 
     def __init__(self, num_policies: int, obs_size: int, action_size: int, hidden: int = 64,
-                 init_log_std: float = 0.0, log_std_floor: float = NO_LOG_STD_FLOOR):
+                 init_log_std: float = 0.0, log_std_floor: float = NO_LOG_STD_FLOOR, value_net: str = "shared"):
         super().__init__()
         if num_policies < 1:
             raise ValueError(f"a cascade needs at least one policy, got {num_policies}")
         visible = GaussianPolicy(obs_size, action_size, hidden, with_value=True, init_log_std=init_log_std,
-                                 log_std_floor=log_std_floor)
+                                 log_std_floor=log_std_floor, value_net=value_net)
         hidden_policies = []
         for _ in range(num_policies - 1):
             policy = GaussianPolicy(obs_size, action_size, hidden, with_value=False, log_std_floor=log_std_floor)
@@ -196,6 +218,7 @@ class Cascade(nn.Module):
         self.policies = nn.ModuleList([visible] + hidden_policies)
         self.obs_size, self.action_size, self.hidden = obs_size, action_size, hidden
         self.log_std_floor = float(log_std_floor)
+        self.value_net = value_net
 
     @property
     def num_policies(self) -> int:
@@ -222,8 +245,7 @@ class Cascade(nn.Module):
         bm = torch.stack([q.mean_head.bias for q in p]).unsqueeze(1)
         mean = torch.baddbmm(bm, h2, wm)
         log_std = torch.clamp(torch.stack([q.log_std for q in p]), min=self.log_std_floor).unsqueeze(1)
-        value = p[0].value_head(h2[0]).squeeze(-1)
-        return mean, log_std, value
+        return mean, log_std, p[0].value(obs, h2[0])
 
     def copy(self) -> "Cascade":
         return copy.deepcopy(self)

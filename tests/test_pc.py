@@ -104,9 +104,10 @@ def test_penalty_is_zero_when_nothing_moved_and_all_equal():
     assert terms.to_deeper[-1] == 0 and terms.to_shallower[0] == 0
 
 
-def test_stacked_cascade_forward_equals_each_policy():
+@pytest.mark.parametrize("value_net", ["shared", "separate"])
+def test_stacked_cascade_forward_equals_each_policy(value_net):
     torch.manual_seed(0)
-    cascade = Cascade(5, OBS_SIZE, ACTION_SIZE)
+    cascade = Cascade(5, OBS_SIZE, ACTION_SIZE, value_net=value_net)
     for p in cascade.policies[1:]:  # make the hidden policies differ from the visible one
         for q in p.parameters():
             q.data.add_(0.1 * torch.randn_like(q))
@@ -120,6 +121,57 @@ def test_stacked_cascade_forward_equals_each_policy():
             torch.testing.assert_close(value, v)
         else:
             assert v is None and policy.value_head is None
+
+
+def test_a_separate_value_trunk_keeps_the_value_loss_off_the_policy():
+    for value_net, reaches_the_policy in (("shared", True), ("separate", False)):
+        torch.manual_seed(0)
+        cascade = Cascade(3, OBS_SIZE, ACTION_SIZE, value_net=value_net)
+        _, _, value = cascade(torch.randn(16, OBS_SIZE))
+        (1000.0 * value.square().mean()).backward()
+        grads = [p.grad for policy in cascade.policies for p in policy.policy_parameters()]
+        assert any(g is not None and bool(g.abs().sum() > 0) for g in grads) == reaches_the_policy
+        assert cascade.visible.value_head.weight.grad.abs().sum() > 0
+
+
+def test_a_separate_value_trunk_is_clipped_apart_from_the_policy():
+    """A huge value gradient leaves the policy's clipped gradient as it is; on a shared trunk, one clip scales both."""
+    torch.manual_seed(0)
+    obs = torch.randn(16, OBS_SIZE)
+
+    def policy_grads(cascade, value_weight):
+        cascade.zero_grad(set_to_none=True)
+        mean, log_std, value = cascade(obs)
+        (mean.square().sum() + log_std.sum() + value_weight * value.square().mean()).backward()
+        for group in cascade.visible.clip_groups():
+            torch.nn.utils.clip_grad_norm_(group, 0.5)
+        return [p.grad.clone() for p in cascade.visible.policy_parameters()]
+
+    separate, shared = Cascade(1, OBS_SIZE, ACTION_SIZE, value_net="separate"), Cascade(1, OBS_SIZE, ACTION_SIZE)
+    assert len(separate.visible.clip_groups()) == 2 and len(shared.visible.clip_groups()) == 1
+    for a, b in zip(policy_grads(separate, 1e6), policy_grads(separate, 0.0)):
+        torch.testing.assert_close(a, b)
+    with_value, without = policy_grads(shared, 1e6), policy_grads(shared, 0.0)
+    log_std = [name for name, _ in shared.visible.named_parameters()
+               if not name.startswith("value_head")].index("log_std")  # the value does not reach it, its clip does
+    assert with_value[log_std].norm() < 1e-3 * without[log_std].norm()
+
+
+def test_the_value_net_is_part_of_what_describes_a_policy_and_unknown_ones_are_refused():
+    from selfplay.policy import Policy
+
+    policy = Policy.build(TrainConfig(value_net="separate"))
+    assert policy.describe()["value_net"] == "separate"
+    loaded = Policy.from_state(policy.state_dict(), policy.metadata)
+    inputs = torch.randn(4, policy.cascade.obs_size)
+    torch.testing.assert_close(loaded.values(inputs), policy.values(inputs))
+    assert loaded.cascade.visible.value_trunk is not None
+    with pytest.raises(ValueError, match="value_net must be one of shared, separate, got 'deep'"):
+        Policy.from_state(policy.state_dict(), dict(policy.metadata, value_net="deep"))
+    with pytest.raises(ValueError, match="arrays the declared model does not have: cascade/policies.0.value_trunk"):
+        Policy.from_state(policy.state_dict(), dict(policy.metadata, value_net="shared"))
+    with pytest.raises(ValueError, match="--value-net must be one of shared, separate, got 'deep'"):
+        TrainConfig(value_net="deep").validate()
 
 
 def test_hidden_policies_start_as_copies():

@@ -147,7 +147,8 @@ def test_seeded_runs_are_reproducible(tmp_path):
 
 
 @pytest.mark.parametrize("algo, first, options", [("pc", 2, {}), ("adaptive_kl", 1, {}),
-                                                  ("clip", 1, dict(normalise_rewards=True, init_log_std=-0.5))])
+                                                  ("clip", 1, dict(normalise_rewards=True, init_log_std=-0.5)),
+                                                  ("pc", 1, dict(value_net="separate"))])
 def test_resume_continues_exactly(tmp_path, algo, first, options):
     overrides = dict(preset(algo), **options)
     straight = Trainer(tiny_config(tmp_path / "straight", **overrides))
@@ -163,7 +164,7 @@ def test_resume_continues_exactly(tmp_path, algo, first, options):
     assert all(torch.equal(ws[k], wr[k]) for k in ws)
     assert np.array_equal(straight.learner.normaliser.mean, resumed.learner.normaliser.mean)
     assert straight.learner.beta == resumed.learner.beta
-    if options:
+    if options.get("normalise_rewards"):
         assert straight.learner.reward_normaliser.scale == resumed.learner.reward_normaliser.scale
         assert np.array_equal(straight.learner.reward_normaliser.returns, resumed.learner.reward_normaliser.returns)
     a, b = LeagueStore(str(tmp_path / "straight")), LeagueStore(str(tmp_path / "split"))
