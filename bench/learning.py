@@ -183,9 +183,10 @@ def evaluate(config: TrainConfig, store: LeagueStore, args) -> dict:
 
 
 def self_play_draw_rate(points: list[dict]) -> float:
-    """Draw rate of the games against the current policy over the last tenth of the updates."""
+    """Draw rate of the games against the current policy over the last tenth of the updates (of every
+    game where the run has no ``latest`` opponent kind; an update that finished no such game has none)."""
     last = points[-max(1, len(points) // 10):]
-    key = "vs_latest_draw_rate" if "vs_latest_draw_rate" in last[-1] else "draw_rate"
+    key = "vs_latest_draw_rate" if any("vs_latest_draw_rate" in p for p in last) else "draw_rate"
     return float(np.mean([p[key] for p in last if key in p]))
 
 

@@ -334,8 +334,9 @@ FAST = dict(SMALL_BUDGET, total_steps=10_000_000, horizon=128, lr=1e-4, init_log
             shaping_fraction=5.0, action_bound_coef=1.0, save_every=80,
             fall_z_offset=-0.5, shaping="dense", approach_coef=100.0, push_coef=100.0, alive_bonus=0.5,
             opponents="still=0.7,latest=0.1,history=0.1,random=0.1", features="egocentric")
-"""The best measured recipe for a laptop's 10M steps (docs/learning.md; it walks up to a still opponent
-and wins some games with its mean action, and does not yet meet the learning goal): updates of 2,048
+"""The best measured recipe for a laptop's 10M steps (docs/learning.md; PC's final snapshot, with its mean
+action, walks up to a still opponent and pushes it out in 25 of 30 games, and beats its first 3M steps
+but not its last 5M): updates of 2,048
 steps at the paper's step size (PC's unclipped surrogate collapses its entropy at 3e-4), an initial
 action std of 0.22 (with more noise the policy moves by shuffling and its mean stands), a flipped ant
 loses (fall offset -0.5), the dense shaping with the approach and push terms at 100 per metre and

@@ -1,5 +1,6 @@
 """bench/learning.py picks a long bench up again: a run stopped by a signal, or asked for more steps, continues."""
 
+import importlib.util
 import json
 import os
 import signal
@@ -25,6 +26,17 @@ def bench(out, total_steps, tiny=TINY + SAVE_EVERY_2, **popen):
                "--total-steps", str(total_steps), "--games", "2", "--max-steps", "20", "--history-max-steps", "0",
                "--eval-actions", "deterministic", "--out", str(out), *tiny]
     return subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **popen)
+
+
+def test_the_self_play_draw_rate_is_that_of_the_games_against_latest_even_if_the_last_update_had_none():
+    spec = importlib.util.spec_from_file_location("bench_learning", os.path.join(ROOT, "bench", "learning.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    self_play_draw_rate = module.self_play_draw_rate
+
+    points = [{"draw_rate": 0.5, "vs_latest_draw_rate": 0.1}] * 19 + [{"draw_rate": 0.5}]  # the last tenth: 2
+    assert self_play_draw_rate(points) == pytest.approx(0.1)
+    assert self_play_draw_rate([{"draw_rate": 0.25}] * 3) == pytest.approx(0.25)  # no latest kind: every game
 
 
 def final_weights(out):
