@@ -2,9 +2,9 @@
 
 Each policy is an MLP with two hidden layers of 64 ReLUs giving the mean of a diagonal Gaussian,
 and a state-independent log standard deviation per action. The value head shares the visible
-policy's trunk (the paper's network), or has a trunk of its own (``value_net="separate"``). The cascade evaluates all its policies at once (one matrix product per layer
-over the stacked weights), but every policy keeps its own parameters so that it can have its own
-optimiser and gradient clip.
+policy's trunk (the paper's network), or has a trunk of its own (``value_net="separate"``). The
+cascade evaluates all its policies at once (one matrix product per layer over the stacked weights),
+but every policy keeps its own parameters so that it can have its own optimiser and gradient clip.
 """
 
 from __future__ import annotations
