@@ -23,7 +23,7 @@ import torch
 from envs.game import START_RADIUS, Outcome
 from envs.vector import SumoAntVectorEnv
 from selfplay.batch import Batch, assemble_batch
-from selfplay.config import OPPONENT_KINDS, TrainConfig, parse_opponents
+from selfplay.config import OPPONENT_KINDS, TrainConfig, parse_opponents, shaping_span
 from selfplay.features import input_size, policy_input
 from selfplay.policy import Policy
 from selfplay.shaping import DENSE_TERMS, DenseWeights, dense_terms
@@ -33,7 +33,7 @@ def shaping_alpha(step: int, total_steps: int, fraction: float) -> float:
     """Weight of the shaping reward at env step ``step``: 1 falling linearly to 0 at fraction * total."""
     if fraction <= 0:
         return 0.0
-    return max(0.0, 1.0 - step / (fraction * total_steps))
+    return max(0.0, 1.0 - step / shaping_span(total_steps, fraction))
 
 
 def curriculum_start_radius(alpha: float, close_start_radius: float) -> float:
