@@ -132,9 +132,13 @@ class Learner:
                                   if config.normalise_rewards else None)
         """Scales the rewards of each batch (``--normalise-rewards``); None: rewards as collected."""
         self.optimisers = [
-            torch.optim.Adam(policy.parameters(), lr=self.learning_rate(k), eps=config.adam_eps)
+            torch.optim.Adam(policy.parameters(), lr=self.learning_rate(k), eps=config.adam_eps,
+                             fused=self.device.type in ("cpu", "cuda"))
             for k, policy in enumerate(self.cascade.policies)
         ]
+        """One Adam per policy (each its own step size). Fused: one kernel per step instead of a few small
+        ops per parameter; with the small networks and minibatches of ``fast`` the update's time fell by
+        about a third on a CPU (bench/learner_update.py)."""
         self.beta = float(config.beta)
         """The KL coefficient in force (adaptive_kl changes it after each update)."""
         self.lr_scale = 1.0
