@@ -35,6 +35,7 @@ import struct
 import threading
 import time
 import uuid
+from collections.abc import Callable, Collection
 from urllib.parse import urlparse
 
 import numpy as np
@@ -645,11 +646,13 @@ class LeagueStore:
             raise CheckpointError(f"{path}: not a JSON object")
         return config
 
-    def open_run(self, run_id: str, config: dict, *, resume: bool, may_change) -> tuple[RunLease, bool]:
+    def open_run(self, run_id: str, config: dict, *, resume: bool,
+                 may_change: Callable[[dict], Collection[str]]) -> tuple[RunLease, bool]:
         """Check that the run may start (new) or continue (``resume``), then take its lease.
 
         A new run must not exist; a resumed one must exist, with the stored configuration equal to
-        ``config`` but for the fields in ``may_change``, and a training state if it has snapshots.
+        ``config`` but for the fields ``may_change(stored configuration)`` names (some fields may
+        change only together with others), and a training state if it has snapshots.
         Returns the lease and whether a training state is there to continue from.
         """
         saved_state = self.exists(self.training_state_path(run_id))
@@ -657,7 +660,8 @@ class LeagueStore:
             if not self.has_run(run_id):
                 raise FileNotFoundError(f"--resume: run {run_id!r} is not in the league {self.uri!r}")
             stored = self.read_run_config(run_id)
-            changed = [k for k in config if k not in may_change and k in stored and stored[k] != config[k]]
+            allowed = may_change(stored)
+            changed = [k for k in config if k not in allowed and k in stored and stored[k] != config[k]]
             if changed:
                 detail = ", ".join(f"{k}: stored {stored.get(k)!r}, asked {config[k]!r}" for k in changed)
                 raise ValueError(f"--resume: the run {run_id!r} was made with other settings ({detail})")

@@ -59,11 +59,12 @@ class Trainer:
             torch.set_num_threads(config.torch_threads)
         self.resume_warning = ""
         """For the caller to print before training: a resumed run's alpha schedule moved (``resume_schedule_changes``)."""
-        may_change = resumable_fields()
-        if config.resume and self.store.has_run(config.run_id):
-            schedule_fields, self.resume_warning = resume_schedule_changes(
-                self.store.read_run_config(config.run_id), config)
-            may_change += schedule_fields
+
+        def may_change(stored: dict) -> tuple[str, ...]:
+            """The fields a resumed run may change: the resumable ones, and those that keep alpha's schedule."""
+            schedule_fields, self.resume_warning = resume_schedule_changes(stored, config)
+            return resumable_fields() + schedule_fields
+
         self.lease, saved_state = self.store.open_run(config.run_id, config.to_dict(), resume=config.resume,
                                                       may_change=may_change)
         """This trainer's right to write the run (``RunBusyError`` here if another trainer holds it)."""
