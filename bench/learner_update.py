@@ -3,27 +3,33 @@
 Prints, from one run in this process:
 - the time of one full update (131,072 samples, 6 epochs x 32 minibatches) for ``pc`` (8 policies)
   and ``clip`` (1 policy), and their ratio; the old distributions of every cascade level, which
-  the collector computes at the end of a batch, are timed with the update;
+  the collector computes at the end of a batch, are timed with the update; ``pc``'s update again
+  with Adam unfused (a few small ops per parameter, torch's default on a CPU), and the ratio;
 - the trainer's sampling rate (``RolloutCollector`` with 16 games, both seats acted by the policy)
   next to the batched environment's bare rate (``SumoAntVectorEnv(16)`` under random actions);
 - the update's share of the time needed to collect its batch at that sampling rate.
 
 Goals: the update takes <= 15 % of the time to collect its batch; sampling >= 0.85 of bare.
 
-    python bench/learner_update.py [--samples 131072] [--sampling-steps 512]
+``--settings fast`` times the ``fast`` preset instead (its batch of 2,048 samples unless ``--samples``
+says otherwise, its inputs and opponents): 192 minibatches of 64 samples, where the update's cost is
+mostly per-step overhead.
+
+    python bench/learner_update.py [--settings paper|fast] [--samples 131072] [--sampling-steps 512]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 
 import numpy as np
 import torch
 
-from envs.game import ACTION_SIZE, OBS_SIZE
+from envs.game import ACTION_SIZE
 from envs.vector import SumoAntVectorEnv
-from selfplay.config import TrainConfig, preset
+from selfplay.config import SETTINGS, TrainConfig, preset
 from selfplay.batch import Batch
 from selfplay.learner import Learner
 from selfplay.rollout import CollectorSettings, RolloutCollector
@@ -32,9 +38,10 @@ from selfplay.rollout import CollectorSettings, RolloutCollector
 def synthetic_batch(learner: Learner, samples: int, streams: int, rng: np.random.Generator) -> tuple[Batch, float]:
     """A batch shaped like a real one (T x 16 streams); returns it and the seconds spent on old distributions."""
     steps = samples // streams
-    obs = rng.normal(size=(steps, streams, OBS_SIZE)).astype(np.float32)
+    inputs = learner.normaliser.mean.shape[0]  # the policy's input: the observation, or it with features
+    obs = rng.normal(size=(steps, streams, inputs)).astype(np.float32)
     begin = time.perf_counter()
-    old_mean, old_log_std = learner.policy.distributions(obs.reshape(-1, OBS_SIZE))
+    old_mean, old_log_std = learner.policy.distributions(obs.reshape(-1, inputs))
     seconds = time.perf_counter() - begin
     batch = Batch(
         obs=obs, actions=rng.normal(size=(steps, streams, ACTION_SIZE)).astype(np.float32),
@@ -48,10 +55,14 @@ def synthetic_batch(learner: Learner, samples: int, streams: int, rng: np.random
     return batch, seconds
 
 
-def time_update(algo: str, samples: int) -> float:
-    config = TrainConfig(**preset(algo))
+def time_update(algo: str, samples: int, settings: str, fused: bool = True) -> float:
+    """Seconds of one update of ``samples`` synthetic samples; ``fused=False``: Adam as torch's CPU default."""
+    config = TrainConfig(**preset(algo, settings))
     torch.manual_seed(0)
     learner = Learner(config)
+    for optimiser in learner.optimisers:
+        for group in optimiser.param_groups:
+            group["fused"] = fused
     batch, old_seconds = synthetic_batch(learner, samples, 16, np.random.default_rng(0))
     begin = time.perf_counter()
     learner.update(batch)
@@ -68,11 +79,11 @@ def bare_batched_rate(steps: int) -> float:
     return steps * 16 / (time.perf_counter() - begin)
 
 
-def trainer_sampling_rate(steps: int) -> float:
-    config = TrainConfig(**preset("pc"))
+def trainer_sampling_rate(steps: int, settings_name: str) -> float:
+    config = TrainConfig(**preset("pc", settings_name))
     learner = Learner(config)
-    settings = CollectorSettings(horizon=steps, learn_from="seat0", total_steps=config.total_steps,
-                                 shaping_fraction=0.15, run_games=16)
+    settings = dataclasses.replace(CollectorSettings.from_config(config), horizon=steps, learn_from="seat0",
+                                   run_games=16)
     collector = RolloutCollector(SumoAntVectorEnv(16, max_cycles=500), settings)
     collector.reset(seed=0)
     begin = time.perf_counter()
@@ -82,23 +93,32 @@ def trainer_sampling_rate(steps: int) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--samples", type=int, default=16 * 8192, help="samples per update (multiple of 512)")
+    parser.add_argument("--settings", choices=sorted(SETTINGS), default="paper",
+                        help="the preset timed (on top of each algorithm's paper column)")
+    parser.add_argument("--samples", type=int, default=None,
+                        help="samples per update, a multiple of 512 (default: the preset's batch; paper: 131,072)")
     parser.add_argument("--sampling-steps", type=int, default=512, help="control steps of 16 games to time sampling")
     args = parser.parse_args()
+    if args.samples is None:
+        args.samples = 16 * 8192 if args.settings == "paper" else TrainConfig(**preset("pc", args.settings)).batch_steps
     if args.samples < 512 or args.samples % 512:
         parser.error(f"--samples must be a positive multiple of 512, got {args.samples}")
     if args.sampling_steps < 8:
         parser.error(f"--sampling-steps must be >= 8, got {args.sampling_steps}")
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
     bare = bare_batched_rate(args.sampling_steps)
-    sampling = trainer_sampling_rate(args.sampling_steps)
+    sampling = trainer_sampling_rate(args.sampling_steps, args.settings)
     bare_after = bare_batched_rate(args.sampling_steps)
     bare = (bare + bare_after) / 2  # measured before and after, against drift of the machine's load
-    pc = time_update("pc", args.samples)
-    clip = time_update("clip", args.samples)
+    pc = time_update("pc", args.samples, args.settings)
+    pc_unfused = time_update("pc", args.samples, args.settings, fused=False)
+    pc_again = time_update("pc", args.samples, args.settings)
+    pc = (pc + pc_again) / 2  # around the unfused one, against drift
+    clip = time_update("clip", args.samples, args.settings)
     collect_seconds = args.samples / sampling
-    print(f"update of {args.samples:,} samples (6 epochs x 32 minibatches):")
+    print(f"settings {args.settings}: update of {args.samples:,} samples (6 epochs x 32 minibatches):")
     print(f"  pc (8 policies)   {pc:8.2f} s")
+    print(f"  pc, Adam unfused  {pc_unfused:8.2f} s   fused / unfused {pc / pc_unfused:.2f}")
     print(f"  clip (1 policy)   {clip:8.2f} s")
     print(f"  pc / clip         {pc / clip:8.2f}")
     print("sampling, 16 games:")
