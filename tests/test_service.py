@@ -288,7 +288,8 @@ def test_running_jobs_are_capped_and_can_be_cancelled(tmp_path):
     async def steps(client):
         job = (await (await client.post("/api/tournaments", json=endless, headers=AUTH)).json())["job"]
         second = await client.post("/api/tournaments", json=endless, headers=AUTH)
-        assert second.status == 429 and "--limit-jobs 1" in (await second.json())["error"]
+        assert second.status == 429, f"the first job should still run: {index.job(job)}"  # its state, if it ended
+        assert "--limit-jobs 1" in (await second.json())["error"]
         cancelled = await client.delete(f"/api/tournaments/{job}", headers=AUTH)
         assert cancelled.status == 200 and (await cancelled.json())["state"] == "cancelled"
         again = await client.delete(f"/api/tournaments/{job}", headers=AUTH)
