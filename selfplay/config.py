@@ -71,6 +71,17 @@ def parse_opponents(text: str) -> dict[str, float]:
     return {kind: w / total for kind, w in weights.items() if w > 0}
 
 
+def opponent_mixture(early: dict[str, float], late: dict[str, float], late_steps: int, step: int) -> dict[str, float]:
+    """The opponent mixture in force at env step ``step``: ``early``'s weights moving linearly to ``late``'s,
+    reached at ``late_steps`` and kept after (``late`` empty: ``early`` throughout). Its kinds: ``early``'s,
+    then those only ``late`` names, each kept (with weight 0 where it has none), so draws stay aligned."""
+    if not late:
+        return dict(early)
+    f = min(1.0, step / late_steps)
+    kinds = list(early) + [k for k in late if k not in early]
+    return {k: (1.0 - f) * early.get(k, 0.0) + f * late.get(k, 0.0) for k in kinds}
+
+
 @dataclasses.dataclass
 class TrainConfig:
     """Everything a self-play training run depends on. Defaults: the paper's PC self-play preset."""
@@ -164,6 +175,10 @@ class TrainConfig:
     """Training games start with the torsos this far from the centre while alpha is 1, moving out to the rules' 1.15 as alpha falls to 0: contact, hence pushing, happens early (1.15: the rules throughout; at least 0.6)."""
     opponents: str = "latest=1"
     """Who plays seat 1 of each training game, drawn when a game starts: a mixture of latest (the current policy), history (a uniform draw from this run's snapshots), still, random, e.g. latest=0.5,history=0.2,still=0.2,random=0.1."""
+    opponents_late: str = ""
+    """A second mixture like --opponents that the weights move to, linearly in env steps, reaching it at --opponents-late-steps and keeping it after (e.g. mostly still opponents early, to learn to walk up and push, and mostly history late, to learn to beat the pushers it became); empty: --opponents throughout."""
+    opponents_late_steps: int = 0
+    """The env step at which --opponents-late is reached (in steps, not a fraction of the budget, so a resumed run with another budget keeps its schedule)."""
     features: Features = "raw"
     """Policy input: raw (the 120 observed numbers) or egocentric (plus the opponent, the centre and the own velocity in the torso's frame, and distances to the edge: selfplay/features.py)."""
 
@@ -222,6 +237,11 @@ class TrainConfig:
     def seats_learnt(self) -> int:
         return 2 if self.learn_from == "both" else 1
 
+    def drawn_opponents(self) -> set[str]:
+        """Every opponent kind a training game may draw, early or late."""
+        late = parse_opponents(self.opponents_late) if self.opponents_late else {}
+        return set(parse_opponents(self.opponents)) | set(late)
+
     def validate(self) -> "TrainConfig":
         """Raise ``ValueError`` naming the first bad value; return self."""
         def bad(name, rule):
@@ -236,8 +256,18 @@ class TrainConfig:
             mixture = parse_opponents(self.opponents)
         except ValueError as error:
             raise ValueError(f"--opponents {error}") from None
-        if self.learn_from == "both" and mixture != {"latest": 1.0}:
-            bad("learn_from", "must be seat0 when --opponents holds others than latest (seat 1 is then not the learner)")
+        try:
+            late = parse_opponents(self.opponents_late) if self.opponents_late else {}
+        except ValueError as error:
+            raise ValueError(f"--opponents-late {error}") from None
+        if late and self.opponents_late_steps < 1:
+            bad("opponents_late_steps", "must be >= 1 with --opponents-late (the step at which it is reached)")
+        if self.opponents_late_steps and not late:
+            bad("opponents_late_steps", "needs --opponents-late (the mixture reached at that step)")
+        drawn = self.drawn_opponents()
+        if self.learn_from == "both" and drawn != {"latest"}:
+            bad("learn_from", "must be seat0 when --opponents or --opponents-late hold others than latest "
+                              "(seat 1 is then not the learner)")
         for name in ("approach_coef", "push_coef", "alive_bonus", "ctrl_coef", "centre_coef"):
             if not math.isfinite(getattr(self, name)):
                 bad(name, "must be finite")
@@ -261,7 +291,9 @@ class TrainConfig:
         for name in ("learner_gpus", "rollout_gpus"):
             if not getattr(self, name) >= 0 or not math.isfinite(getattr(self, name)):
                 bad(name, "must be a finite number >= 0")
-        if self.backend == "warp" and not set(mixture) <= {"latest", "still", "random"}:
+        if self.backend == "warp" and late:
+            bad("opponents_late", "is not played by --backend warp (its opponents' weights are fixed)")
+        if self.backend == "warp" and not drawn <= {"latest", "still", "random"}:
             bad("opponents", "must name only latest, still and random with --backend warp (a history opponent "
                              "needs its own network per game on the device)")
         if self.algo != "pc" and self.num_policies != 1:

@@ -57,6 +57,8 @@ class DeviceRolloutCollector:
 
     def __init__(self, env, settings: CollectorSettings, opponent_seed: int = 0):
         check_device_opponents(settings.mixture)
+        if settings.opponents_late:
+            raise ValueError("--backend warp plays one opponent mixture (no --opponents-late)")
         self.env = env
         self.settings = settings
         self.device = env.device
@@ -226,9 +228,11 @@ class DeviceRolloutWorker:
             self.policy.load_state_dict(weights)
         return self.collector.collect(self.policy, start_step, self.generator)
 
-    def restart_games(self, generation: int, first_game: int = 0) -> None:
-        """New games after a restart of this worker, seeded apart from the ones it played before."""
-        self.collector.reset(seed=device_seed(self.config.seed, self.worker_index, 3 + generation))
+    def restart_games(self, generation: int, first_game: int = 0, run_step: int = 0) -> None:
+        """New games after a restart of this worker, seeded apart from the ones it played before; their
+        start radius as at env step ``run_step`` of the run."""
+        self.collector.reset(seed=device_seed(self.config.seed, self.worker_index, 3 + generation),
+                             alpha=self.collector.settings.alpha(run_step))
 
     def add_opponent(self, weights: dict) -> None:
         raise ValueError("--backend warp plays no history opponents")  # TrainConfig.validate refuses them first

@@ -49,10 +49,11 @@ class RolloutWorkerActor(RolloutWorker, ActorProcess):
         set_torch_threads(config, 1)  # one CPU per worker
         super().__init__(config, worker_index, first_game, num_games)
 
-    def restart_games(self, generation: int, first_game: int) -> None:
-        """New games after a restart, seeded apart from the ones the dead process played."""
+    def restart_games(self, generation: int, first_game: int, run_step: int = 0) -> None:
+        """New games after a restart, seeded apart from the ones the dead process played; their start
+        radius and opponents as at env step ``run_step`` of the run."""
         seeds = [restart_game_seed(self.config.seed, generation, first_game + m) for m in range(self.env.num_games)]
-        self.collector.reset(seed=seeds)
+        self.collector.reset(seed=seeds, alpha=self.collector.settings.alpha(run_step), run_step=run_step)
 
 
 class DeviceRolloutWorkerActor(DeviceRolloutWorker, ActorProcess):
@@ -124,7 +125,7 @@ class RaySampler:
         while True:
             try:
                 ray.get(worker.set_opponent_pool.remote(*self.opponent_refs))  # the pool before the games' draws
-                ray.get(worker.restart_games.remote(self.generations[w], self.shares[w][0]))
+                ray.get(worker.restart_games.remote(self.generations[w], self.shares[w][0], pending["start_step"]))
                 break
             except ActorUnavailableError:  # still restarting
                 if time.monotonic() > deadline:

@@ -23,7 +23,7 @@ import torch
 from envs.game import START_RADIUS, Outcome
 from envs.vector import SumoAntVectorEnv
 from selfplay.batch import Batch, assemble_batch
-from selfplay.config import OPPONENT_KINDS, TrainConfig, parse_opponents, shaping_span
+from selfplay.config import OPPONENT_KINDS, TrainConfig, opponent_mixture, parse_opponents, shaping_span
 from selfplay.features import input_size, policy_input
 from selfplay.policy import Policy
 from selfplay.shaping import DENSE_TERMS, DenseWeights, dense_terms
@@ -83,6 +83,9 @@ class CollectorSettings:
     """What the policy sees (``selfplay.features.policy_input``)."""
     opponents: tuple[tuple[str, float], ...] = (("latest", 1.0),)
     """Seat 1's opponent mixture, as (kind, probability) pairs."""
+    opponents_late: tuple[tuple[str, float], ...] = ()
+    """The mixture that ``opponents`` moves to, reached at env step ``opponents_late_steps``; empty: none."""
+    opponents_late_steps: int = 0
     close_start_radius: float = START_RADIUS
     """Start radius of games reset while alpha is 1; it moves out to the rules' as alpha falls."""
 
@@ -92,6 +95,8 @@ class CollectorSettings:
                    shaping_fraction=config.shaping_fraction, run_games=config.num_envs, shaping=config.shaping,
                    dense_weights=DenseWeights.from_config(config), features=config.features,
                    opponents=tuple(parse_opponents(config.opponents).items()),
+                   opponents_late=tuple(parse_opponents(config.opponents_late).items()) if config.opponents_late else (),
+                   opponents_late_steps=config.opponents_late_steps,
                    close_start_radius=config.close_start_radius)
 
     @property
@@ -106,12 +111,17 @@ class CollectorSettings:
 
     @property
     def mixture(self) -> dict[str, float]:
+        """The mixture at the run's start."""
         return dict(self.opponents)
+
+    def opponent_draw(self, num_games: int, seed) -> "OpponentDraw":
+        return OpponentDraw(self.mixture, num_games, seed, late=dict(self.opponents_late),
+                            late_steps=self.opponents_late_steps)
 
     @property
     def latest_only(self) -> bool:
         """Seat 1 is always the current policy (the paper): no opponent is ever drawn."""
-        return list(self.mixture) == ["latest"]
+        return set(self.mixture) | set(dict(self.opponents_late)) == {"latest"}
 
     def alpha(self, run_step: int) -> float:
         """The shaping weight at env step ``run_step`` of the run."""
@@ -194,24 +204,33 @@ class OpponentDraw:
 
     ``history`` picks one of ``pool_size`` stored snapshots uniformly; while the pool is empty it
     falls back to ``latest``. Draws come from this object's own generator, so a run with only
-    ``latest`` opponents consumes no randomness here and plays as it always did.
+    ``latest`` opponents consumes no randomness here and plays as it always did. With ``late``, the
+    kind is drawn from the mixture in force at the run's step (``selfplay.config.opponent_mixture``).
     """
 
-    def __init__(self, mixture: dict[str, float], num_games: int, seed):
-        self.kinds = np.array([OPPONENT_KINDS.index(k) for k in mixture])
-        self.probabilities = np.array(list(mixture.values()))
-        self.latest_only = list(mixture) == ["latest"]
+    def __init__(self, mixture: dict[str, float], num_games: int, seed, *, late: dict[str, float] | None = None,
+                 late_steps: int = 0):
+        self.early, self.late, self.late_steps = dict(mixture), dict(late or {}), late_steps
+        kinds = list(opponent_mixture(self.early, self.late, late_steps, 0))
+        self.kinds = np.array([OPPONENT_KINDS.index(k) for k in kinds])
+        self.latest_only = kinds == ["latest"]
         self.rng = np.random.default_rng(seed)
         self.kind = np.zeros(num_games, dtype=np.int64)
         """Index into OPPONENT_KINDS of each game's opponent."""
         self.index = np.full(num_games, -1, dtype=np.int64)
         """For history opponents: the snapshot's place in the pool; else -1."""
 
-    def draw(self, games, pool_size: int) -> None:
+    def probabilities(self, step: int) -> np.ndarray:
+        """Each of ``kinds``' probability at env step ``step`` of the run."""
+        return np.array(list(opponent_mixture(self.early, self.late, self.late_steps, step).values()))
+
+    def draw(self, games, pool_size: int, step: int = 0) -> None:
+        """New opponents for ``games``, drawn from the mixture at env step ``step`` of the run."""
         if self.latest_only:
             return
+        probabilities = self.probabilities(step)
         for m in np.atleast_1d(games):
-            kind = int(self.kinds[self.rng.choice(len(self.kinds), p=self.probabilities)])
+            kind = int(self.kinds[self.rng.choice(len(self.kinds), p=probabilities)])
             index = -1
             if OPPONENT_KINDS[kind] == "history":
                 if pool_size:
@@ -240,19 +259,21 @@ class RolloutCollector:
     def __init__(self, env: SumoAntVectorEnv, settings: CollectorSettings, opponent_seed=0):
         self.env = env
         self.settings = settings
-        self.opponents = OpponentDraw(settings.mixture, env.num_games, opponent_seed)
+        self.opponents = settings.opponent_draw(env.num_games, opponent_seed)
         self.pool: list[Policy] = []
         """Stored snapshots that history opponents are drawn from, oldest first."""
         self.obs: np.ndarray | None = None
         self.main_return = np.zeros(env.num_games)
         self.shaping_return = np.zeros(env.num_games)
 
-    def reset(self, seed, alpha: float = 1.0) -> None:
+    def reset(self, seed, alpha: float = 1.0, run_step: int = 0) -> None:
+        """New games; ``alpha`` and ``run_step``: the run's shaping weight and env step, which choose
+        the games' start radius and opponents."""
         self.env.games.start_radius = self.settings.start_radius(alpha)
         self.obs = self.env.reset(seed=seed)
         self.main_return[:] = 0.0
         self.shaping_return[:] = 0.0
-        self.opponents.draw(range(self.env.num_games), len(self.pool))
+        self.opponents.draw(range(self.env.num_games), len(self.pool), run_step)
 
     def opponent_actions(self, action: np.ndarray, inputs: np.ndarray, generator: torch.Generator) -> None:
         """Replace seat 1's actions (M, 2, A) of the games whose opponent is not the current policy."""
@@ -324,7 +345,7 @@ class RolloutCollector:
                 self.main_return[m] = 0.0
                 self.shaping_return[m] = 0.0
             if len(ended):
-                self.opponents.draw(ended, len(self.pool))
+                self.opponents.draw(ended, len(self.pool), start_step + t * settings.run_games)
             self.obs = step.obs
         stats.alpha = float(alpha[-1])
         batch = assemble_batch(policy, policy_input(self.obs, features), seats, obs=obs_buf, actions=act_buf,

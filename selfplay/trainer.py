@@ -23,7 +23,7 @@ import torch
 
 from league.store import CheckpointError, LeagueStore
 from selfplay.backend import Backend, local_backend
-from selfplay.config import TrainConfig, parse_opponents, resumable_fields, resume_schedule_changes
+from selfplay.config import TrainConfig, resumable_fields, resume_schedule_changes
 from selfplay.learner import UpdateMetrics
 
 @dataclasses.dataclass
@@ -78,7 +78,7 @@ class Trainer:
         self.updates = 0
         self._pending = None
         """With ``overlap``: the collection under way for the next update."""
-        self.uses_history = "history" in parse_opponents(config.opponents)
+        self.uses_history = "history" in config.drawn_opponents()
         """Whether each snapshot joins the pool of history opponents of the rollout workers."""
         if config.resume and saved_state:
             try:

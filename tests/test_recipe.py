@@ -4,6 +4,7 @@ Each option changes what the learner is paid, whom it meets or what it sees; the
 the paper's, and a run with the options resumes exactly.
 """
 
+import dataclasses
 import math
 import os
 import subprocess
@@ -20,7 +21,8 @@ from envs.vector import SumoAntVectorEnv
 from league.match import PlayerSpec, play_match
 from league.store import LeagueStore
 from league.tournament import plan_vs_history, plan_vs_reference, results_table
-from selfplay.config import FAST, OPPONENT_KINDS, SETTINGS, TrainConfig, parse_args, parse_opponents, preset
+from selfplay.config import (FAST, OPPONENT_KINDS, SETTINGS, TrainConfig, opponent_mixture, parse_args,
+                             parse_opponents, preset)
 from selfplay.policy import load_policy
 from selfplay.features import egocentric, input_size, policy_input, to_body_frame
 from selfplay.rollout import OpponentDraw, RolloutWorker
@@ -57,6 +59,10 @@ def test_opponent_mixtures_are_parsed_and_normalised():
     (["--approach-coef", "inf"], "--approach-coef"),
     (["--fall-z-offset", "nan"], "--fall-z-offset"),
     (["--settings", "fastest"], "--settings"),
+    (["--opponents-late", "best=1", "--opponents-late-steps", "10"], "--opponents-late"),
+    (["--opponents-late", "still=1"], "--opponents-late-steps"),
+    (["--opponents-late-steps", "100"], "--opponents-late-steps"),
+    (["--opponents-late", "still=1", "--opponents-late-steps", "9", "--learn-from", "both"], "--learn-from"),
 ])
 def test_bad_recipe_flags_are_refused_with_a_message_naming_them(argv, named, capsys):
     with pytest.raises(SystemExit) as exit_info:
@@ -93,6 +99,37 @@ def test_opponents_are_drawn_by_their_weights_and_history_needs_a_pool():
     state = only_latest.rng.bit_generator.state
     only_latest.draw(range(4), pool_size=5)
     assert only_latest.rng.bit_generator.state == state  # the paper's setting consumes no randomness
+
+
+def test_the_opponent_mixture_moves_linearly_to_the_late_one_and_stays():
+    early, late = {"still": 1.0}, {"history": 0.5, "latest": 0.5}
+    assert opponent_mixture(early, late, 1000, 0) == {"still": 1.0, "history": 0.0, "latest": 0.0}
+    assert opponent_mixture(early, late, 1000, 250) == pytest.approx({"still": 0.75, "history": 0.125, "latest": 0.125})
+    assert opponent_mixture(early, late, 1000, 5000) == {"still": 0.0, "history": 0.5, "latest": 0.5}
+    assert opponent_mixture(early, {}, 0, 5000) == early
+    draw = OpponentDraw(early, 8000, seed=1, late=late, late_steps=1000)
+    for step, expected in ((0, early), (500, {"still": 0.5, "history": 0.25, "latest": 0.25}), (1000, late)):
+        draw.draw(range(8000), pool_size=3, step=step)
+        counts = np.bincount(draw.kind, minlength=4) / 8000
+        for kind in OPPONENT_KINDS:
+            assert abs(counts[OPPONENT_KINDS.index(kind)] - expected.get(kind, 0.0)) < 0.02, (step, kind)
+    mixture = {"latest": 0.4, "still": 0.6}  # without a late mixture: the same draws as before it existed
+    plain, scheduled = OpponentDraw(mixture, 50, seed=3), OpponentDraw(mixture, 50, seed=3, late={}, late_steps=0)
+    plain.draw(range(50), 2)
+    scheduled.draw(range(50), 2, step=10**6)
+    assert np.array_equal(plain.kind, scheduled.kind)
+
+
+def test_games_started_later_draw_from_the_late_mixture(tmp_path):
+    config = small_config(tmp_path, opponents="still=1", opponents_late="random=1", opponents_late_steps=1000,
+                          max_cycles=5)
+    worker = RolloutWorker(config, 0, 0, 4)
+    opponents = worker.collector.opponents
+    assert np.all(opponents.kind == OPPONENT_KINDS.index("still"))  # drawn at step 0
+    _, stats = worker.collect(None, 1000)  # every game ends within 5 steps and draws again, past step 1000
+    assert stats.by_opponent["still"][0] > 0 and np.all(opponents.kind == OPPONENT_KINDS.index("random"))
+    assert TrainConfig(**dict(dataclasses.asdict(config), opponents_late="history=1")).drawn_opponents() == {
+        "still", "history"}
 
 
 def test_each_kind_of_opponent_plays_seat_1(tmp_path):
@@ -223,14 +260,16 @@ def test_egocentric_features_of_a_turned_ant():
 
 
 # --- runs, resume, evaluation under the run's rules ----------------------------------------------
-def test_resume_continues_exactly_with_opponents_and_dense_shaping(tmp_path):
-    straight = Trainer(small_config(tmp_path / "straight"))
+@pytest.mark.parametrize("late", [{}, dict(opponents="still=1", opponents_late="history=0.6,latest=0.2,random=0.2",
+                                                opponents_late_steps=512)], ids=["fixed", "late-mixture"])
+def test_resume_continues_exactly_with_opponents_and_dense_shaping(tmp_path, late):
+    straight = Trainer(small_config(tmp_path / "straight", **late))
     straight.run()
-    split = Trainer(small_config(tmp_path / "split"))
+    split = Trainer(small_config(tmp_path / "split", **late))
     split.run(stop_after=2)
     assert len(split.sampler.worker.collector.pool) == 2
     split.close()
-    resumed = Trainer(small_config(tmp_path / "split", resume=True))
+    resumed = Trainer(small_config(tmp_path / "split", resume=True, **late))
     assert len(resumed.sampler.worker.collector.pool) == 2  # the pool rebuilt from the stored snapshots
     resumed.run()
     ws, wr = cascade_arrays(straight), cascade_arrays(resumed)
