@@ -121,7 +121,7 @@ class CollectorSettings:
     @property
     def latest_only(self) -> bool:
         """Seat 1 is always the current policy (the paper): no opponent is ever drawn."""
-        return set(self.mixture) | set(dict(self.opponents_late)) == {"latest"}
+        return list(opponent_mixture(self.mixture, dict(self.opponents_late), self.opponents_late_steps, 0)) == ["latest"]
 
     def alpha(self, run_step: int) -> float:
         """The shaping weight at env step ``run_step`` of the run."""
@@ -213,6 +213,7 @@ class OpponentDraw:
         self.early, self.late, self.late_steps = dict(mixture), dict(late or {}), late_steps
         kinds = list(opponent_mixture(self.early, self.late, late_steps, 0))
         self.kinds = np.array([OPPONENT_KINDS.index(k) for k in kinds])
+        self._early_probabilities = np.array(list(self.early.values()))
         self.latest_only = kinds == ["latest"]
         self.rng = np.random.default_rng(seed)
         self.kind = np.zeros(num_games, dtype=np.int64)
@@ -221,7 +222,9 @@ class OpponentDraw:
         """For history opponents: the snapshot's place in the pool; else -1."""
 
     def probabilities(self, step: int) -> np.ndarray:
-        """Each of ``kinds``' probability at env step ``step`` of the run."""
+        """Each of ``kinds``' probability at env step ``step`` of the run (one array throughout without ``late``)."""
+        if not self.late:
+            return self._early_probabilities
         return np.array(list(opponent_mixture(self.early, self.late, self.late_steps, step).values()))
 
     def draw(self, games, pool_size: int, step: int = 0) -> None:
