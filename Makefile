@@ -29,12 +29,15 @@ test: $(STAMP) render-deps
 test-fast: $(STAMP) render-deps
 	MUJOCO_GL=$(TEST_GL) $(VPY) -m pytest -q -m "$(FAST)"
 
-# The main job: PC with the fast recipe (10M steps) on Ray, one rollout worker per core (at most 16),
+# The main job: PC with the fast recipe (10M steps) on Ray, one rollout worker per core but one (at
+# least 1, at most 15) collecting the next batch while the learner updates on the core left over
+# (--overlap: with fast, PC's update takes about as long as collecting its batch, so on 2 cores one
+# worker and the learner side by side beat two workers waiting for the update; docs/benchmarks.md),
 # then the final snapshot against still and random and a GIF of it (docs/learning.md).
 # Extra flags: make train ARGS="--algo clip --run-id clip-fast"; continue with ARGS="--run-id pc-seed0 --resume".
-NUM_WORKERS ?= $(shell n=$$(nproc); [ $$n -gt 16 ] && n=16; echo $$n)
+NUM_WORKERS ?= $(shell n=$$(($$(nproc) - 1)); [ $$n -lt 1 ] && n=1; [ $$n -gt 15 ] && n=15; echo $$n)
 train: $(STAMP)
-	$(VPY) selfplay/train.py --settings fast --num-workers $(NUM_WORKERS) --final-eval $(ARGS)
+	$(VPY) selfplay/train.py --settings fast --num-workers $(NUM_WORKERS) --overlap --final-eval $(ARGS)
 
 # Debian's OSMesa, for headless rendering on the CPU (MUJOCO_GL=osmesa); needs root.
 system-deps:
