@@ -82,6 +82,11 @@ def opponent_mixture(early: dict[str, float], late: dict[str, float], late_steps
     return {k: (1.0 - f) * early.get(k, 0.0) + f * late.get(k, 0.0) for k in kinds}
 
 
+def plays_latest_only(early: dict[str, float], late: dict[str, float], late_steps: int) -> bool:
+    """Seat 1 is the current policy throughout (the paper): no mixture in force ever names another kind."""
+    return list(opponent_mixture(early, late, late_steps, 0)) == ["latest"]
+
+
 @dataclasses.dataclass
 class TrainConfig:
     """Everything a self-play training run depends on. Defaults: the paper's PC self-play preset."""
@@ -404,7 +409,11 @@ class TrainCommand:
     local: bool = False
     """Run in this one process (no Ray)."""
     final_eval: bool = False
-    """After training: the final snapshot against still and random (30 games, 500 steps) and a GIF of a game against still."""
+    """After training: the final snapshot against still and random (deterministic actions) and a GIF of a game against still."""
+    final_eval_games: int = 30
+    """Games of each of --final-eval's matches (30: the learning goal's count)."""
+    final_eval_max_steps: int = 500
+    """Step limit of --final-eval's games and of its replay (500: the learning goal's)."""
     settings: SettingsName = "paper"
     """Named preset on top of --algo's paper preset: paper (none), small-budget, or fast (the recipe that learns within 10M steps; see docs/learning.md)."""
 
@@ -428,6 +437,10 @@ def parse_args(argv=None) -> tuple[TrainConfig, TrainCommand]:
                        description="Self-play training of sumo ants with policy consolidation or a PPO baseline.")
     try:
         command.config.validate()
+        for flag, value in (("--final-eval-games", command.final_eval_games),
+                            ("--final-eval-max-steps", command.final_eval_max_steps)):
+            if value < 1:
+                raise ValueError(f"{flag} must be at least 1, got {value}")
     except ValueError as error:
         print(f"usage: {PROG} [-h] [OPTIONS]\n{PROG}: error: {error}", file=sys.stderr)
         raise SystemExit(2) from None

@@ -23,7 +23,7 @@ import torch
 from envs.game import START_RADIUS, Outcome
 from envs.vector import SumoAntVectorEnv
 from selfplay.batch import Batch, assemble_batch
-from selfplay.config import OPPONENT_KINDS, TrainConfig, opponent_mixture, parse_opponents, shaping_span
+from selfplay.config import OPPONENT_KINDS, TrainConfig, opponent_mixture, parse_opponents, plays_latest_only, shaping_span
 from selfplay.features import input_size, policy_input
 from selfplay.policy import Policy
 from selfplay.shaping import DENSE_TERMS, DenseWeights, dense_terms
@@ -121,7 +121,7 @@ class CollectorSettings:
     @property
     def latest_only(self) -> bool:
         """Seat 1 is always the current policy (the paper): no opponent is ever drawn."""
-        return list(opponent_mixture(self.mixture, dict(self.opponents_late), self.opponents_late_steps, 0)) == ["latest"]
+        return plays_latest_only(self.mixture, dict(self.opponents_late), self.opponents_late_steps)
 
     def alpha(self, run_step: int) -> float:
         """The shaping weight at env step ``run_step`` of the run."""
@@ -214,7 +214,7 @@ class OpponentDraw:
         kinds = list(opponent_mixture(self.early, self.late, late_steps, 0))
         self.kinds = np.array([OPPONENT_KINDS.index(k) for k in kinds])
         self._early_probabilities = np.array(list(self.early.values()))
-        self.latest_only = kinds == ["latest"]
+        self.latest_only = plays_latest_only(self.early, self.late, late_steps)
         self.rng = np.random.default_rng(seed)
         self.kind = np.zeros(num_games, dtype=np.int64)
         """Index into OPPONENT_KINDS of each game's opponent."""
