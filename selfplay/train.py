@@ -87,7 +87,8 @@ class StopRequest:
 
 def final_evaluation(config: TrainConfig, console: Console, games: int = 30, max_steps: int = 500) -> None:
     """The final snapshot against still and random (deterministic actions, the run's fall rule), and a GIF
-    of one game against still beside the run's snapshots (``--final-eval``: 30 games, 500-step limit)."""
+    of one game against still beside the run's snapshots (``--final-eval``; by default 30 games, 500-step limit,
+    as the learning goal counts)."""
     from league.replay import record_game, write_video
     from league.match import PlayerSpec, load_player
     from league.store import LeagueStore
@@ -209,7 +210,7 @@ def main(argv=None) -> int:
     try:
         status = train(config, use_ray=not args.local)
         if status == 0 and args.final_eval:
-            final_evaluation(config, Console(soft_wrap=True))
+            final_evaluation(config, Console(soft_wrap=True), args.final_eval_games, args.final_eval_max_steps)
         return status
     except (FileExistsError, FileNotFoundError, ValueError, CheckpointError, RunBusyError) as error:
         print(f"error: {error}", file=sys.stderr)

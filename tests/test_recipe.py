@@ -303,12 +303,21 @@ def test_train_command_ends_with_the_final_scores_and_a_replay(tmp_path):
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     command = [sys.executable, os.path.join(root, "selfplay", "train.py"), "--local", "--settings", "fast",
                "--num-envs", "2", "--horizon", "64", "--minibatches", "2", "--epochs", "1", "--total-steps", "128",
-               "--league", str(tmp_path), "--run-id", "fast-cli", "--final-eval", "--quiet"]
+               "--league", str(tmp_path), "--run-id", "fast-cli", "--final-eval", "--final-eval-games", "3",
+               "--final-eval-max-steps", "60", "--quiet"]
     done = subprocess.run(command, capture_output=True, text=True, timeout=600, cwd=tmp_path)
     assert done.returncode == 0, done.stderr
     assert "fast-cli@128 vs still: score" in done.stdout and "fast-cli@128 vs random: score" in done.stdout
+    assert "losses of 3; closest approach" in done.stdout
     gif = tmp_path / "fast-cli" / "final-vs-still.gif"
     assert "replay of the final policy against still" in done.stdout and gif.stat().st_size > 1000
+
+
+@pytest.mark.parametrize("flag", ["--final-eval-games", "--final-eval-max-steps"])
+def test_a_final_evaluation_of_no_games_is_refused_before_training(flag, capsys):
+    with pytest.raises(SystemExit) as stopped:
+        parse_args(["--local", "--final-eval", flag, "0"])
+    assert stopped.value.code == 2 and f"{flag} must be at least 1, got 0" in capsys.readouterr().err
 
 
 def test_close_starts_move_out_to_the_rules_start_as_alpha_falls(tmp_path):
