@@ -10,6 +10,9 @@ STAMP := $(VENV)/.installed
 # chose another backend. FAST: every test but the Ray, compose, multi-process and MuJoCo Warp ones.
 TEST_GL := $(or $(MUJOCO_GL),osmesa)
 FAST := not ray and not compose and not multiprocess and not warp
+# Test processes side by side (pytest-xdist): many tests wait on processes they start (Ray, servers,
+# fresh interpreters), so two share a 2-core machine well (make test: 12.6 min with two here, about 20 with one).
+TEST_JOBS ?= 2
 # Exit status 0 when the OSMesa library is missing (PyOpenGL looks it up the same way).
 OSMESA_MISSING := $(PYTHON) -c "import ctypes.util, sys; sys.exit(ctypes.util.find_library('OSMesa') is not None)"
 
@@ -21,13 +24,13 @@ $(STAMP): pyproject.toml
 	$(VPY) -m pip install -e '.[test]'
 	touch $(STAMP)
 
-# Everything (about 6 minutes here); installs OSMesa first when it is missing.
+# Everything (about 13 minutes here); installs OSMesa first when it is missing.
 test: $(STAMP) render-deps
-	MUJOCO_GL=$(TEST_GL) $(VPY) -m pytest -q
+	MUJOCO_GL=$(TEST_GL) $(VPY) -m pytest -q -n $(TEST_JOBS)
 
 # The edit loop: no Ray, no compose, no other processes (about a minute here).
 test-fast: $(STAMP) render-deps
-	MUJOCO_GL=$(TEST_GL) $(VPY) -m pytest -q -m "$(FAST)"
+	MUJOCO_GL=$(TEST_GL) $(VPY) -m pytest -q -n $(TEST_JOBS) -m "$(FAST)"
 
 # The main job: PC with the fast recipe (10M steps) on Ray, one rollout worker per core but one (at
 # least 1, at most 15) collecting the next batch while the learner updates on the core left over
