@@ -176,6 +176,8 @@ class TrainConfig:
     """dense: cost per unit of the squared action clamped to [-1, 1], summed over the motors."""
     centre_coef: float = 0.0
     """dense: cost per metre of the agent's own max(|x|, |y|), per step (stay near the centre)."""
+    loss_penalty: float = 0.0
+    """dense: cost paid once, on the step the agent loses (falls, steps out): without it a loss only ends the survival bonus."""
     close_start_radius: float = 1.15
     """Training games start with the torsos this far from the centre while alpha is 1, moving out to the rules' 1.15 as alpha falls to 0: contact, hence pushing, happens early (1.15: the rules throughout; at least 0.6)."""
     opponents: str = "latest=1"
@@ -273,7 +275,7 @@ class TrainConfig:
         if self.learn_from == "both" and drawn != {"latest"}:
             bad("learn_from", "must be seat0 when --opponents or --opponents-late hold others than latest "
                               "(seat 1 is then not the learner)")
-        for name in ("approach_coef", "push_coef", "alive_bonus", "ctrl_coef", "centre_coef"):
+        for name in ("approach_coef", "push_coef", "alive_bonus", "ctrl_coef", "centre_coef", "loss_penalty"):
             if not math.isfinite(getattr(self, name)):
                 bad(name, "must be finite")
         if not math.isfinite(self.fall_z_offset):

@@ -15,9 +15,12 @@ the actions and the outcome. Its terms, each with its weight in ``TrainConfig``:
 | alive | alive_bonus while the agent has not lost; on a win, also alive_bonus * (steps left to the limit) |
 | ctrl | -ctrl_coef * sum of clamp(action, -1, 1)^2 over the motors |
 | centre | -centre_coef * own max(abs(x), abs(y)) |
+| loss | -loss_penalty on the step the agent loses (it fell or stepped out), else 0 |
 
 The alive bonus pays survival the way the survival bonus of Bansal et al. (2018) does, and the
 remaining steps of a won game keep winning early from costing the bonus it would have earned.
+A loss only ends the bonus (worth at most alive_bonus / (1 - gamma) ahead): ``loss_penalty`` makes
+falling or stepping out cost more than that, while alpha keeps the main reward's -2000 small.
 """
 
 from __future__ import annotations
@@ -26,23 +29,24 @@ import dataclasses
 
 from envs.game import OPPONENT_XY, OWN_XY, Outcome, array_namespace
 
-DENSE_TERMS = ("approach", "push", "alive", "ctrl", "centre")
+DENSE_TERMS = ("approach", "push", "alive", "ctrl", "centre", "loss")
 
 
 @dataclasses.dataclass(frozen=True)
 class DenseWeights:
-    """The weights of the dense terms (``TrainConfig``'s approach_coef ... centre_coef)."""
+    """The weights of the dense terms (``TrainConfig``'s approach_coef ... centre_coef, loss_penalty)."""
 
     approach: float = 20.0
     push: float = 20.0
     alive: float = 1.0
     ctrl: float = 0.1
     centre: float = 0.0
+    loss: float = 0.0
 
     @classmethod
     def from_config(cls, config) -> "DenseWeights":
         return cls(approach=config.approach_coef, push=config.push_coef, alive=config.alive_bonus,
-                   ctrl=config.ctrl_coef, centre=config.centre_coef)
+                   ctrl=config.ctrl_coef, centre=config.centre_coef, loss=config.loss_penalty)
 
 
 def dense_terms(weights: DenseWeights, obs_before, obs_after, actions, outcome, steps,
@@ -69,4 +73,5 @@ def dense_terms(weights: DenseWeights, obs_before, obs_after, actions, outcome, 
     alive = weights.alive * xp.where(lost, 0.0, 1.0 + xp.where(won, xp.astype(remaining, approach.dtype), 0.0))
     ctrl = -weights.ctrl * xp.sum(xp.square(xp.clip(actions, -1.0, 1.0)), axis=-1)
     centre = -weights.centre * xp.max(xp.abs(own_after), axis=-1)
-    return dict(zip(DENSE_TERMS, (approach, push, alive, ctrl, centre)))
+    loss = -weights.loss * xp.astype(lost, approach.dtype)
+    return dict(zip(DENSE_TERMS, (approach, push, alive, ctrl, centre, loss)))

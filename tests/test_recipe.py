@@ -172,7 +172,7 @@ def test_a_collection_meets_every_kind_and_reports_scores_per_kind(tmp_path):
 
 # --- dense shaping ------------------------------------------------------------------------------
 def test_dense_terms_match_their_formulas_on_a_constructed_step():
-    w = DenseWeights(approach=20.0, push=10.0, alive=1.0, ctrl=0.1, centre=2.0)
+    w = DenseWeights(approach=20.0, push=10.0, alive=1.0, ctrl=0.1, centre=2.0, loss=50.0)
     before = np.zeros((1, 2, 120))
     after = np.zeros((1, 2, 120))
     before[0, 0, OWN_XY], before[0, 0, OPPONENT_XY] = (0.0, 0.0), (1.0, 0.0)
@@ -190,14 +190,16 @@ def test_dense_terms_match_their_formulas_on_a_constructed_step():
     assert terms["alive"][0, 0] == pytest.approx(1.0 + 400.0) and terms["alive"][0, 1] == 0.0
     assert terms["ctrl"][0, 0] == pytest.approx(-0.1 * (1.0 + 0.25)) and terms["ctrl"][0, 1] == 0.0
     assert terms["centre"][0, 0] == pytest.approx(-2.0 * 0.1) and terms["centre"][0, 1] == pytest.approx(-2.0 * 1.2)
+    assert terms["loss"][0, 0] == 0.0 and terms["loss"][0, 1] == -50.0  # paid by the loser only
 
 
 def test_dense_terms_match_their_formulas_on_recorded_states():
     """Recorded random games, each term recomputed game by game with scalar arithmetic."""
-    w = DenseWeights(approach=3.0, push=5.0, alive=0.5, ctrl=0.2, centre=0.7)
+    w = DenseWeights(approach=3.0, push=5.0, alive=0.5, ctrl=0.2, centre=0.7, loss=4.0)
     env = SumoAntVectorEnv(3, max_cycles=30, fall_z_offset=-0.5)
     obs = env.reset(seed=11)
     rng = np.random.default_rng(0)
+    losses = 0
     for _ in range(60):
         actions = rng.normal(0, 1.5, (3, 2, 8))
         step = env.step(actions)
@@ -214,9 +216,13 @@ def test_dense_terms_match_their_formulas_on_recorded_states():
                     1 + (30 - step.episode_length[m] if outcome == Outcome.WIN else 0))
                 ctrl = -w.ctrl * sum(min(1.0, max(-1.0, x)) ** 2 for x in actions[m, seat])
                 centre = -w.centre * max(abs(a[0]), abs(a[1]))
-                for name, value in dict(approach=approach, push=push, alive=alive, ctrl=ctrl, centre=centre).items():
+                loss = -w.loss if outcome == Outcome.LOSS else 0.0
+                losses += outcome == Outcome.LOSS
+                for name, value in dict(approach=approach, push=push, alive=alive, ctrl=ctrl, centre=centre,
+                                        loss=loss).items():
                     assert terms[name][m, seat] == pytest.approx(value, abs=1e-9), name
         obs = step.obs
+    assert losses > 0  # the loss term was met, not only its zeros
 
 
 def test_a_dense_batch_pays_the_sum_of_the_dense_terms(tmp_path):
