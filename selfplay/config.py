@@ -278,6 +278,8 @@ class TrainConfig:
         for name in ("approach_coef", "push_coef", "alive_bonus", "ctrl_coef", "centre_coef", "loss_penalty"):
             if not math.isfinite(getattr(self, name)):
                 bad(name, "must be finite")
+        if self.loss_penalty < 0:
+            bad("loss_penalty", "must be >= 0 (a negative penalty would pay for losing)")
         if not math.isfinite(self.fall_z_offset):
             bad("fall_z_offset", "must be finite")
         if not 0.6 <= self.close_start_radius <= 1.15:

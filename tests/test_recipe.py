@@ -58,6 +58,8 @@ def test_opponent_mixtures_are_parsed_and_normalised():
     (["--opponents", "still=1", "--learn-from", "both"], "--learn-from"),
     (["--approach-coef", "inf"], "--approach-coef"),
     (["--fall-z-offset", "nan"], "--fall-z-offset"),
+    (["--loss-penalty", "-1"], "--loss-penalty"),
+    (["--loss-penalty", "inf"], "--loss-penalty"),
     (["--settings", "fastest"], "--settings"),
     (["--opponents-late", "best=1", "--opponents-late-steps", "10"], "--opponents-late"),
     (["--opponents-late", "still=1"], "--opponents-late-steps"),
