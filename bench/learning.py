@@ -167,8 +167,8 @@ def evaluate(config: TrainConfig, store: LeagueStore, args) -> dict:
             if mode == args.modes[0]:
                 last = results[-1]
             else:
-                final = plan_vs_reference(store, config.run_id, opponent, stochastic=mode == "stochastic", **rules)
-                final.pairings = final.pairings[-1:]
+                final = plan_vs_reference(store, config.run_id, opponent, at=results[-1].player.step,
+                                          stochastic=mode == "stochastic", **rules)
                 last = play_tournament(store, final, use_ray=use_ray, progress=False)[0]
             out["final"][(opponent, mode)] = last.score
             out["approach"][(opponent, mode)] = last.closest_approach

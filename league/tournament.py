@@ -132,13 +132,21 @@ def plan_cross(store: LeagueStore, run_a: str, run_b: str, policy_index: int = 0
                           **_rules(store, [run_a, run_b], rules))
 
 
-def plan_vs_reference(store: LeagueStore, run: str, opponent: str, policy_index: int = 0, **rules) -> TournamentPlan:
+def plan_vs_reference(store: LeagueStore, run: str, opponent: str, policy_index: int = 0, at: int | None = None,
+                      **rules) -> TournamentPlan:
+    """Every snapshot of ``run`` against a reference opponent, or only the one at step ``at``."""
     if opponent not in ("random", "still"):
         raise TournamentError(f"--opponent must be random or still, got {opponent!r}")
-    pairings = [(PlayerSpec(run, s, policy_index), PlayerSpec(opponent)) for s in _steps(store, run)]
+    steps = _steps(store, run)
+    if at is not None:
+        if at not in steps:
+            raise TournamentError(f"run {run!r} has no snapshot at step {at} (it has {steps})")
+        steps = [at]
+    pairings = [(PlayerSpec(run, s, policy_index), PlayerSpec(opponent)) for s in steps]
     suffix = f"-pi{policy_index + 1}" if policy_index else ""
-    return TournamentPlan(f"vs-{opponent}_{run}{suffix}_seed{rules.get('seed', 0)}", f"vs_{opponent}", pairings,
-                          **_rules(store, [run], rules))
+    only = f"_at{at}" if at is not None else ""
+    return TournamentPlan(f"vs-{opponent}_{run}{only}{suffix}_seed{rules.get('seed', 0)}", f"vs_{opponent}",
+                          pairings, **_rules(store, [run], rules))
 
 
 def run_match(store: LeagueStore, player: PlayerSpec, opponent: PlayerSpec, plan: TournamentPlan,
@@ -323,7 +331,11 @@ def build_parser() -> argparse.ArgumentParser:
     kind.add_argument("--cross", nargs=2, metavar=("RUN_A", "RUN_B"), help="A against B at equal steps")
     kind.add_argument("--opponent", choices=("random", "still"), help="every snapshot of --run against a reference")
     parser.add_argument("--run", help="the run under test (--vs-history, --opponent)")
-    parser.add_argument("--at", type=int, help="--vs-history: the snapshot step to test (default: the last)")
+    parser.add_argument("--at", type=int, help="the snapshot step to test (--vs-history: default the last; "
+                        "--opponent: default every snapshot)")
+    parser.add_argument("--history-sample", type=int, default=None,
+                        help="--vs-history: play only this many earlier snapshots, spread evenly (default: all; "
+                        "the learning bench plays 20)")
     add_store_arguments(parser)
     parser.add_argument("--games", type=int, default=MatchRules.games, help="games per match (default %(default)s)")
     parser.add_argument("--max-steps", type=int, default=MatchRules.max_steps,
@@ -346,6 +358,12 @@ def main(argv=None) -> int:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if args.policy_index < 0:
         parser.error(f"--policy-index must be >= 0, got {args.policy_index}")
+    if args.history_sample is not None and args.history_sample < 1:
+        parser.error(f"--history-sample must be >= 1, got {args.history_sample}")
+    if args.history_sample is not None and not args.vs_history:
+        parser.error("--history-sample goes with --vs-history only")
+    if args.at is not None and args.cross:
+        parser.error("--at goes with --vs-history or --opponent, not --cross (it plays every common step)")
     if (args.vs_history or args.opponent) and not args.run:
         parser.error("--run RUN is needed with --vs-history and --opponent")
     console = Console()
@@ -354,11 +372,11 @@ def main(argv=None) -> int:
         rules = dict(games=args.games, max_steps=args.max_steps, seed=args.seed, stochastic=args.stochastic,
                      fall_z_offset=args.fall_z_offset)
         if args.vs_history:
-            plan = plan_vs_history(store, args.run, args.at, args.policy_index, **rules)
+            plan = plan_vs_history(store, args.run, args.at, args.policy_index, args.history_sample, **rules)
         elif args.cross:
             plan = plan_cross(store, *args.cross, args.policy_index, **rules)
         else:
-            plan = plan_vs_reference(store, args.run, args.opponent, args.policy_index, **rules)
+            plan = plan_vs_reference(store, args.run, args.opponent, args.policy_index, args.at, **rules)
         # Refuse a damaged snapshot, or a policy index the run's cascade does not have, before any game is played.
         for player in {p for pairing in plan.pairings for p in pairing}:
             load_player(store, player)

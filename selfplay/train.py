@@ -95,14 +95,14 @@ def final_evaluation(config: TrainConfig, console: Console, games: int = 30, max
     from league.tournament import plan_vs_reference, play_tournament
 
     store = LeagueStore(config.league, config.s3_endpoint)
+    final = store.snapshots(config.run_id)[-1]
     for opponent in ("still", "random"):
-        plan = plan_vs_reference(store, config.run_id, opponent, games=games, max_steps=max_steps, seed=config.seed)
-        plan.pairings = plan.pairings[-1:]
+        plan = plan_vs_reference(store, config.run_id, opponent, at=final.step, games=games, max_steps=max_steps,
+                                 seed=config.seed)
         result = play_tournament(store, plan, progress=False)[0]
         console.print(f"final snapshot {result.player.label} vs {opponent}: score {result.score:.2f} "
                       f"({result.wins} wins, {result.draws} draws, {result.losses} losses of {games}; "
                       f"closest approach {result.closest_approach:.2f})")
-    final = store.snapshots(config.run_id)[-1]
     path = os.path.join(config.league, config.run_id, "final-vs-still.gif") if store.is_local else "final-vs-still.gif"
     try:
         frames, outcome, steps = record_game(load_player(store, PlayerSpec(config.run_id, final.step)),

@@ -103,6 +103,30 @@ def test_cross_and_hidden_policy_and_reference_tournaments(league):
     tournament.run_tournament(league, still, progress=False)
 
 
+def test_one_snapshot_against_a_reference_and_a_sampled_history_from_the_command_line(league, capsys):
+    one = tournament.plan_vs_reference(league, "pc-a", "still", at=300, **RULES)
+    assert [(a.step, b.run) for a, b in one.pairings] == [(300, "still")]
+    assert one.tournament_id != tournament.plan_vs_reference(league, "pc-a", "still", **RULES).tournament_id
+    sampled = tournament.plan_vs_history(league, "pc-a", history_sample=2, **RULES)
+    assert [b.step for _, b in sampled.pairings] == [100, 300]  # spread evenly, keeping the latest
+    assert tournament.main(["--opponent", "still", "--run", "pc-a", "--at", "200", "--league", league.uri,
+                            "--games", "2", "--max-steps", "20", "--quiet"]) == 0
+    assert "pc-a@200" in capsys.readouterr().out
+    assert tournament.main(["--vs-history", "--run", "pc-a", "--history-sample", "1", "--league", league.uri,
+                            "--games", "2", "--max-steps", "20", "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert "pc-a@300" in out and "pc-a@100" not in out and "pc-a@200" not in out
+    assert tournament.main(["--opponent", "still", "--run", "pc-a", "--at", "250", "--league", league.uri,
+                            "--quiet"]) == 2
+    assert "no snapshot at step 250" in capsys.readouterr().err
+    for flags, named in [(["--vs-history", "--run", "pc-a", "--history-sample", "0"], "--history-sample must be >= 1"),
+                         (["--opponent", "still", "--run", "pc-a", "--history-sample", "2"], "--vs-history only"),
+                         (["--cross", "pc-a", "clip-b", "--at", "100"], "not --cross")]:
+        with pytest.raises(SystemExit):
+            tournament.main([*flags, "--league", league.uri])
+        assert named in capsys.readouterr().err
+
+
 def test_refusals(league):
     with pytest.raises(tournament.TournamentError, match="unknown run 'nope'"):
         tournament.plan_vs_history(league, "nope", **RULES)
