@@ -7,7 +7,8 @@ For each algorithm (the paper's self-play preset, on Ray with ``--num-workers`` 
 and ``still`` (``--games`` games, ``--max-steps`` 500), the final one in each ``--eval-actions``
 mode, noting how close it came to ``still`` (the mean closest approach of the torsos, 2.3 at the
 start); run the vs-history tournament of the final snapshot. Writes into ``--out``: ``report.md``
-(the table of figures, budget and wall time), PNG plots (learning curves of the main return and
+(the table of figures, budget and wall time, and how the final snapshot's games ended badly: its losses
+by falling or stepping out, its draws frozen standing), PNG plots (learning curves of the main return and
 of win/draw rates against steps; score against random and still over the snapshots; the
 vs-history curve), the curves as JSON, and the league holding runs and results. It ends by
 printing one line per algorithm: ``ALGO vs_random=X.XX vs_still=Y.YY`` (the first eval mode).
@@ -158,7 +159,7 @@ def evaluate(config: TrainConfig, store: LeagueStore, args) -> dict:
     """Scores of every snapshot against random and still, the final one in each mode, and vs-history."""
     rules = dict(games=args.games, max_steps=args.max_steps, seed=args.seed)  # fall rule: the run's own
     use_ray = not args.local
-    out = {"curves": {}, "final": {}, "approach": {}}
+    out = {"curves": {}, "final": {}, "approach": {}, "faults": {}}
     for opponent in ("random", "still"):
         plan = plan_vs_reference(store, config.run_id, opponent, stochastic=args.modes[0] == "stochastic", **rules)
         results, _, _ = run_tournament(store, plan, use_ray=use_ray, progress=False)
@@ -172,6 +173,7 @@ def evaluate(config: TrainConfig, store: LeagueStore, args) -> dict:
                 last = play_tournament(store, final, use_ray=use_ray, progress=False)[0]
             out["final"][(opponent, mode)] = last.score
             out["approach"][(opponent, mode)] = last.closest_approach
+            out["faults"][(opponent, mode)] = faults([last])
     out["history"] = []
     if args.history_max_steps and len(store.snapshots(config.run_id)) > 1:
         history = plan_vs_history(store, config.run_id, stochastic=args.modes[0] == "stochastic",
@@ -179,7 +181,16 @@ def evaluate(config: TrainConfig, store: LeagueStore, args) -> dict:
                                   **dict(rules, max_steps=args.history_max_steps))
         results, _, _ = run_tournament(store, history, use_ray=use_ray, progress=False)
         out["history"] = [(r.opponent.step, r.score) for r in results]
+        out["faults"]["history"] = faults(results)
     return out
+
+
+def faults(results) -> str:
+    """How the player's games ended badly over ``results``: its losses by falling and by stepping out, its frozen
+    draws (it stood still to the end), e.g. ``fell 2 + out 1 of 3 losses, 6 of 6 draws frozen``."""
+    falls, outs, losses, frozen, draws = (sum(getattr(r, name) for r in results)
+                                          for name in ("falls", "outs", "losses", "frozen_draws", "draws"))
+    return f"fell {falls} + out {outs} of {losses} losses, {frozen} of {draws} draws frozen"
 
 
 def self_play_draw_rate(points: list[dict]) -> float:
@@ -227,23 +238,26 @@ def row_line(row: dict, modes: list[str]) -> str:
     approach = " / ".join(f"{e['approach'][('still', m)]:.2f}" for m in modes)
     history = np.mean([s for _, s in e["history"]]) if e["history"] else float("nan")
     last = row["points"][-1]
+    ends = f"still: {e['faults'][('still', modes[0])]}" + (f"; history: {e['faults']['history']}"
+                                                             if "history" in e["faults"] else "")
     return (f"| {row['label']} | {row['steps']:,} | {row['seconds'] / 60:.1f} min | {rand} | {still} | {approach} | "
-            f"{history:.2f} | {last['episode_length']:.0f} | {self_play_draw_rate(row['points']):.2f} |")
+            f"{history:.2f} | {last['episode_length']:.0f} | {self_play_draw_rate(row['points']):.2f} | {ends} |")
 
 
 def write_report(args, rows: list[dict], ablation: list[dict], cross: list | None) -> None:
     modes = ", ".join(args.modes)
     header = (f"| run | steps | train wall | vs random ({modes}) | vs still ({modes}) | closest approach to still "
-              f"({modes}) | vs own history (mean) | last episode length | self-play draw rate (last 10 %) |")
+              f"({modes}) | vs own history (mean) | last episode length | self-play draw rate (last 10 %) | "
+              f"final snapshot's bad ends ({args.modes[0]}) |")
     lines = [f"# Learning benchmark: seed {args.seed}", "",
              f"Settings: {settings_note(args)}; {'one process' if args.local else f'Ray with {args.num_workers} workers'}; "
              f"evaluation: {args.games} games a match, {args.max_steps}-step limit against the references, "
              f"{args.history_max_steps}-step limit against the history, under the fall rule each run trained with.",
-             "", header, "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "", header, "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     lines += [row_line(row, args.modes) for row in rows]
     if ablation:
         lines += ["", "## Ablation: each knob reverted to the paper's value", "", header,
-                  "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+                  "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
         lines += [row_line(row, args.modes) for row in ablation]
     if cross:
         lines += ["", "## Cross-play at equal stages", "",

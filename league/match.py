@@ -3,7 +3,10 @@
 A match plays ``games`` games at once (one ``envs.game.SumoAntGames`` batch, one forward pass for
 all games of a side), the player in seat 0 of the even games and seat 1 of the odd ones, each game
 ending at a win, a loss or the draw at ``max_steps`` (the paper's tests: 5000). The player scores
-1 for a win, 0.5 for a draw, 0 for a loss. Game g starts from ``match_game_seed(seed, g)``, so every
+1 for a win, 0.5 for a draw, 0 for a loss. How the player's games ended is counted too: of its
+losses, those by falling and those by stepping out of the ring; of its draws, those in which it
+stood frozen (its torso moved less than ``FROZEN_DISTANCE`` over the game's last tenth), the mark
+of a mean policy that has reached a fixed point. Game g starts from ``match_game_seed(seed, g)``, so every
 match of a tournament starts from the same positions, and a match is reproducible wherever it
 runs (in this process or as a Ray task).
 
@@ -21,10 +24,13 @@ import numpy as np
 import torch
 
 from envs.game import ACTION_SIZE, OPPONENT_XY, OWN_XY, GameConfig, Outcome, SumoAntGames
+from envs.scene import OUT_OF_BOUNDS
 from league.store import LeagueStore
 from selfplay.policy import load_policy
 
 REFERENCE_PLAYERS = ("random", "still")
+FROZEN_DISTANCE = 0.05
+"""A drawn game counts as frozen when the player's torso moved less than this (x, y) over its last tenth."""
 
 
 class MatchCancelled(Exception):
@@ -113,6 +119,13 @@ class MatchResult:
     about 2.3 (the start) when nobody walks to the other, 0.5 when the torso spheres touch."""
     unstable: int = 0
     """Games MuJoCo found unstable and reset: no result, not in the score."""
+    falls: int = 0
+    """Of the losses, games the player lost by falling (its torso too low) inside the ring."""
+    outs: int = 0
+    """Of the losses, games the player lost by stepping (or being pushed) out of the ring."""
+    frozen_draws: int = 0
+    """Of the draws, games in which the player's torso moved less than ``FROZEN_DISTANCE`` over the last
+    tenth of the step limit (it stood still to the end: a fixed point of the mean policy, or a still player)."""
 
     @property
     def score(self) -> float:
@@ -142,7 +155,10 @@ def play_match(player, opponent, *, games: int = MatchRules.games, max_steps: in
     generator = torch.Generator().manual_seed(seed)
     actions = np.zeros((games, 2, ACTION_SIZE))
     closest = torso_distance(obs)
-    wins = draws = losses = unstable = steps = 0
+    last_tenth = max_steps - max(1, max_steps // 10)  # the game step from which a draw's stillness is measured
+    xy_at_last_tenth = obs[np.arange(games), player_seat][:, OWN_XY].copy()
+    wins = draws = losses = unstable = falls = outs = frozen_draws = steps = 0
+    game_step = 0
     while active.any():
         if should_stop is not None and should_stop():
             raise MatchCancelled(f"match cancelled after {steps} game steps")
@@ -154,17 +170,27 @@ def play_match(player, opponent, *, games: int = MatchRules.games, max_steps: in
         obs[idx] = result.obs[idx]
         closest[idx] = np.minimum(closest[idx], torso_distance(obs[idx]))
         steps += len(idx)
+        game_step += 1
+        if game_step == last_tenth:
+            xy_at_last_tenth[idx] = obs[idx, seat][:, OWN_XY]
         for g in idx[result.terminated[idx]]:
             outcome = result.outcome[g, player_seat[g]]
+            own_xy = obs[g, player_seat[g], OWN_XY]
             wins += int(outcome == Outcome.WIN)
             draws += int(outcome == Outcome.DRAW)
             losses += int(outcome == Outcome.LOSS)
             unstable += int(outcome == Outcome.UNSTABLE)
+            if outcome == Outcome.LOSS:
+                out = bool(np.max(np.abs(own_xy)) >= OUT_OF_BOUNDS)
+                outs += int(out)
+                falls += int(not out)
+            if outcome == Outcome.DRAW and game_step >= max_steps:  # a draw at the step limit
+                frozen_draws += int(np.linalg.norm(own_xy - xy_at_last_tenth[g]) < FROZEN_DISTANCE)
             active[g] = False
             if on_game_end is not None:
                 on_game_end()
     return MatchResult(player_spec or PlayerSpec("?"), opponent_spec or PlayerSpec("?"), games, wins, draws,
-                       losses, steps, seed, max_steps, float(closest.mean()), unstable)
+                       losses, steps, seed, max_steps, float(closest.mean()), unstable, falls, outs, frozen_draws)
 
 
 def torso_distance(obs: np.ndarray) -> np.ndarray:

@@ -37,13 +37,15 @@ from league.store import CheckpointError, LeagueStore, add_store_arguments
 
 RESULT_COLUMNS = ("tournament", "kind", "player_run", "player_step", "player_policy_index", "opponent_run",
                   "opponent_step", "opponent_policy_index", "games", "wins", "draws", "losses", "score",
-                  "closest_approach", "seed", "max_steps", "stochastic", "created_at", "unstable", "fall_z_offset")
+                  "closest_approach", "seed", "max_steps", "stochastic", "created_at", "unstable", "fall_z_offset",
+                  "falls", "outs", "frozen_draws")
 _RESULT_TYPES = {"score": pa.float64(), "closest_approach": pa.float64(), "stochastic": pa.bool_(),
                  "fall_z_offset": pa.float64(),
                  **{name: pa.string() for name in ("tournament", "kind", "player_run", "opponent_run", "created_at")}}
 """Types of the result columns that are not int64."""
-_RESULT_DEFAULTS = {"closest_approach": float("nan"), "unstable": 0, "fall_z_offset": 0.0}
-"""Columns a table stored by an earlier version may lack, and their value there."""
+_RESULT_DEFAULTS = {"closest_approach": float("nan"), "unstable": 0, "fall_z_offset": 0.0,
+                    "falls": -1, "outs": -1, "frozen_draws": -1}
+"""Columns a table stored by an earlier version may lack, and their value there (-1: not recorded)."""
 
 
 @dataclasses.dataclass
@@ -212,7 +214,7 @@ def results_table(plan: TournamentPlan, results: list[MatchResult]) -> pa.Table:
                       losses=r.losses, score=r.score, closest_approach=r.closest_approach, seed=r.seed,
                       max_steps=r.max_steps,
                       stochastic=plan.rules.stochastic, created_at=created, unstable=r.unstable,
-                      fall_z_offset=plan.fall_z_offset)
+                      fall_z_offset=plan.fall_z_offset, falls=r.falls, outs=r.outs, frozen_draws=r.frozen_draws)
         for name in RESULT_COLUMNS:
             rows[name].append(values[name])
     return pa.table(rows)
@@ -267,10 +269,12 @@ def load_all_results(store: LeagueStore, problems: list[str] | None = None) -> p
 
 def print_results(plan: TournamentPlan, results: list[MatchResult], console: Console) -> None:
     table = Table(title=f"{plan.tournament_id}: {plan.rules.games} games a match, {plan.rules.max_steps}-step limit")
-    for column in ("player", "opponent", "wins", "draws", "losses", "score"):
-        table.add_column(column, justify="right" if column in ("wins", "draws", "losses", "score") else "left")
+    columns = ("player", "opponent", "wins", "draws", "frozen", "losses", "fell", "out", "score")
+    for column in columns:
+        table.add_column(column, justify="left" if column in ("player", "opponent") else "right")
     for r in results:
-        table.add_row(r.player.label, r.opponent.label, str(r.wins), str(r.draws), str(r.losses), f"{r.score:.3f}")
+        table.add_row(r.player.label, r.opponent.label, str(r.wins), str(r.draws), str(r.frozen_draws), str(r.losses),
+                      str(r.falls), str(r.outs), f"{r.score:.3f}")
     console.print(table)
 
 

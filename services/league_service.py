@@ -297,7 +297,8 @@ class LeagueIndex:
                                                             should_stop=self._cancel[job].is_set)
             update = {"state": "done", "results": [
                 {"player": r.player.label, "opponent": r.opponent.label, "wins": r.wins, "draws": r.draws,
-                 "losses": r.losses, "unstable": r.unstable, "score": r.score} for r in results],
+                 "losses": r.losses, "unstable": r.unstable, "score": r.score, "falls": r.falls, "outs": r.outs,
+                 "frozen_draws": r.frozen_draws} for r in results],
                 "table": table_path, "plot": plot_path}
             self._plot_ratings()
         except MatchCancelled as error:

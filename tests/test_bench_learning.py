@@ -59,6 +59,8 @@ def test_a_stopped_bench_continues_exactly_and_a_longer_one_trains_on(tmp_path):
     output = again.communicate(timeout=300)[0]
     assert again.returncode == 0 and f"continuing from step {stopped['steps']:,}" in output, output
     assert whole.communicate(timeout=300)[0] and whole.returncode == 0
+    report = (tmp_path / "whole" / "report.md").read_text()
+    assert "| still: fell " in report and " draws frozen |" in report  # how the final snapshot's games ended
     a, b = final_weights(tmp_path / "whole"), final_weights(tmp_path / "split")
     assert a and a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
     points = json.load(open(curves))["points"]

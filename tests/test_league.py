@@ -68,11 +68,33 @@ def test_seats_alternate_and_every_game_is_counted():
 def test_a_match_is_reproducible_and_the_draw_fires_at_max_steps():
     a = play_match(StillPlayer(), StillPlayer(), games=3, max_steps=15, seed=1)
     assert (a.wins, a.draws, a.losses, a.steps) == (0, 3, 0, 45)  # nobody moves: three draws at the limit
+    assert a.frozen_draws == 3 and a.falls == a.outs == 0
     assert abs(a.closest_approach - 2 * 1.15) < 0.25  # they start 2.3 apart and stay there
     r1 = play_match(RandomPlayer(), StillPlayer(), games=6, max_steps=200, seed=4)
     r2 = play_match(RandomPlayer(), StillPlayer(), games=6, max_steps=200, seed=4)
     assert (r1.wins, r1.draws, r1.losses, r1.steps) == (r2.wins, r2.draws, r2.losses, r2.steps)
     assert r1.losses > 0  # a random ant walks off the mat, the still one stays
+
+
+def test_losses_are_told_apart_as_falls_and_steps_out():
+    # Under the lowest fall rule a random ant falls inside the ring in one game of these and walks out in others.
+    r = play_match(RandomPlayer(), StillPlayer(), games=6, max_steps=200, seed=0, fall_z_offset=-0.5)
+    assert r.losses == 6 and r.falls >= 1 and r.outs >= 1 and r.falls + r.outs == r.losses
+    assert r.frozen_draws == 0
+    still = play_match(StillPlayer(), RandomPlayer(), games=6, max_steps=200, seed=1)
+    assert still.losses == still.falls == still.outs == 0 and still.wins > 0
+    assert 0 < still.frozen_draws <= still.draws  # a bumped still ant moved in some of its draws, not all
+
+
+def test_tables_stored_before_game_ends_were_counted_load_with_them_unknown(league):
+    plan = tournament.plan_vs_reference(league, "clip-b", "still", **RULES)
+    results, table_path, _ = tournament.run_tournament(league, plan, progress=False)
+    table = pq.read_table(io.BytesIO(league.read_bytes(table_path)))
+    assert table.column("frozen_draws").to_pylist() == [r.frozen_draws for r in results]
+    older = table.drop_columns(["falls", "outs", "frozen_draws"])
+    loaded = tournament.checked_results(older)
+    assert loaded.column_names == list(tournament.RESULT_COLUMNS)
+    assert set(loaded.column("falls").to_pylist()) == {-1}  # not recorded, not zero
 
 
 def test_vs_history_tournament_stores_results_and_plot(league):
