@@ -30,6 +30,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from rich.console import Console
 from rich.progress import Progress
+from rich import box
 from rich.table import Table
 
 from league.match import MatchCancelled, MatchResult, MatchRules, PlayerSpec, load_player, play_match
@@ -268,10 +269,13 @@ def load_all_results(store: LeagueStore, problems: list[str] | None = None) -> p
 
 
 def print_results(plan: TournamentPlan, results: list[MatchResult], console: Console) -> None:
-    table = Table(title=f"{plan.tournament_id}: {plan.rules.games} games a match, {plan.rules.max_steps}-step limit")
-    columns = ("player", "opponent", "wins", "draws", "frozen", "losses", "fell", "out", "score")
-    for column in columns:
-        table.add_column(column, justify="left" if column in ("player", "opponent") else "right")
+    table = Table(title=f"{plan.tournament_id}: {plan.rules.games} games a match, {plan.rules.max_steps}-step limit",
+                  box=box.SIMPLE_HEAD, show_edge=False, pad_edge=False, collapse_padding=True)
+    columns = ("player", "opponent", "won", "drawn", "frozen", "lost", "fell", "out", "score")
+    labels = {"player": max(len(r.player.label) for r in results), "opponent": max(len(r.opponent.label) for r in results)}
+    for column in columns:  # every label and header whole, even on an 80-column pipe
+        table.add_column(column, justify="left" if column in labels else "right", no_wrap=True,
+                         min_width=labels.get(column, len(column)))
     for r in results:
         table.add_row(r.player.label, r.opponent.label, str(r.wins), str(r.draws), str(r.frozen_draws), str(r.losses),
                       str(r.falls), str(r.outs), f"{r.score:.3f}")

@@ -138,6 +138,7 @@ def test_one_snapshot_against_a_reference_and_a_sampled_history_from_the_command
                             "--games", "2", "--max-steps", "20", "--quiet"]) == 0
     out = capsys.readouterr().out
     assert "pc-a@300" in out and "pc-a@100" not in out and "pc-a@200" not in out
+    assert all(header in out for header in ("won", "drawn", "frozen", "lost", "fell", "out", "score"))  # 80 columns
     assert tournament.main(["--opponent", "still", "--run", "pc-a", "--at", "250", "--league", league.uri,
                             "--quiet"]) == 2
     assert "no snapshot at step 250" in capsys.readouterr().err
