@@ -2,7 +2,13 @@
 
 ``tests/data/main-f805fa7`` was written by ``tests/data/make_checkpoint.py`` run on commit f805fa7
 (before the nested state dicts and the one ``Policy``): a tiny PC run stopped after 2 of its 3
-updates, and the SHA-256 of every array of the snapshot that code saved when it continued to the end.
+updates, and the SHA-256 of every array of the snapshot that code saved when it continued to the end,
+on the CPU that wrote it and (``--continuation``) on others: bytes differ between CPUs, so the exact
+check is against the digests of this CPU's kind where they were recorded. On a CPU with none, the
+continuation is compared with the arrays recorded on another, within a tolerance wide enough for
+other float roundings in the one update it replays (Adam turns a near-zero gradient's rounding into
+a step of up to lr) and narrow enough to catch a resume that lost the observation normaliser or
+loaded other networks; lost optimizer or random state shows only in the exact check.
 """
 
 import json
@@ -17,7 +23,7 @@ from selfplay.config import TrainConfig
 from selfplay.policy import load_policy
 from selfplay.trainer import Trainer
 
-from data.make_checkpoint import digests
+from data.make_checkpoint import digests, flat
 
 OLD = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "main-f805fa7")
 
@@ -38,7 +44,15 @@ def test_a_run_saved_by_earlier_code_continues_bit_for_bit(old_league):
     expected = json.load(open(os.path.join(OLD, "expected.json")))
     arrays, metadata = LeagueStore(str(old_league)).load_snapshot("old-run")
     assert metadata["step"] == expected["step"] == 192
-    assert digests(arrays) == expected["sha256"]
+    recorded = [expected["sha256"], *expected.get("sha256_by_cpu", {}).values()]
+    if digests(arrays) in recorded:
+        return  # bit for bit, as the old code continued it on a CPU of this kind
+    other = json.load(open(os.path.join(OLD, "expected-arrays.json")))["arrays"]
+    got = flat(arrays)
+    assert got.keys() == other.keys()
+    for name, value in got.items():
+        np.testing.assert_allclose(np.asarray(value, dtype=np.float64), np.asarray(other[name]), atol=5e-3, rtol=1e-3,
+                                   err_msg=f"{name}: no recorded digests match this CPU's, and the arrays differ")
 
 
 def test_snapshots_written_by_earlier_code_load_and_act(old_league):
