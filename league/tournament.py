@@ -28,9 +28,9 @@ import sys
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+from rich import box
 from rich.console import Console
 from rich.progress import Progress
-from rich import box
 from rich.table import Table
 
 from league.match import MatchCancelled, MatchResult, MatchRules, PlayerSpec, load_player, play_match
