@@ -11,7 +11,7 @@ STAMP := $(VENV)/.installed
 TEST_GL := $(or $(MUJOCO_GL),osmesa)
 FAST := not ray and not compose and not multiprocess and not warp
 # Test processes side by side (pytest-xdist): many tests wait on processes they start (Ray, servers,
-# fresh interpreters), so two share a 2-core machine well (make test: 12 min with two here, about 20 with one).
+# fresh interpreters), so two share a 2-core machine well (make test: 6-12 min with two here, by the day's speed; about 20 with one on a slow day).
 TEST_JOBS ?= 2
 # Exit status 0 when the OSMesa library is missing (PyOpenGL looks it up the same way).
 OSMESA_MISSING := $(PYTHON) -c "import ctypes.util, sys; sys.exit(ctypes.util.find_library('OSMesa') is not None)"
@@ -24,7 +24,7 @@ $(STAMP): pyproject.toml
 	$(VPY) -m pip install -e '.[test]'
 	touch $(STAMP)
 
-# Everything (about 12 minutes here); installs OSMesa first when it is missing.
+# Everything (6-12 minutes here, by the day's speed); installs OSMesa first when it is missing.
 test: $(STAMP) render-deps
 	MUJOCO_GL=$(TEST_GL) $(VPY) -m pytest -q -n $(TEST_JOBS)
 
