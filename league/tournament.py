@@ -107,13 +107,18 @@ def sample_evenly(items: list, count: int | None) -> list:
     return [items[i] for i in picks]
 
 
+def _check_step(steps: list[int], run: str, step: int) -> int:
+    """``step``, if ``run`` has a snapshot there (``TournamentError`` naming the steps it has if not)."""
+    if step not in steps:
+        raise TournamentError(f"run {run!r} has no snapshot at step {step} (it has {steps})")
+    return step
+
+
 def plan_vs_history(store: LeagueStore, run: str, at: int | None = None, policy_index: int = 0,
                     history_sample: int | None = None, **rules) -> TournamentPlan:
     """``history_sample``: play only that many earlier snapshots, spread evenly (default: all of them)."""
     steps = _steps(store, run)
-    final = steps[-1] if at is None else at
-    if final not in steps:
-        raise TournamentError(f"run {run!r} has no snapshot at step {final} (it has {steps})")
+    final = steps[-1] if at is None else _check_step(steps, run, at)
     history = sample_evenly([s for s in steps if s < final], history_sample)
     if not history:
         raise TournamentError(f"run {run!r} has no snapshot before step {final}: its history is empty")
@@ -142,9 +147,7 @@ def plan_vs_reference(store: LeagueStore, run: str, opponent: str, policy_index:
         raise TournamentError(f"--opponent must be random or still, got {opponent!r}")
     steps = _steps(store, run)
     if at is not None:
-        if at not in steps:
-            raise TournamentError(f"run {run!r} has no snapshot at step {at} (it has {steps})")
-        steps = [at]
+        steps = [_check_step(steps, run, at)]
     pairings = [(PlayerSpec(run, s, policy_index), PlayerSpec(opponent)) for s in steps]
     suffix = f"-pi{policy_index + 1}" if policy_index else ""
     only = f"_at{at}" if at is not None else ""
