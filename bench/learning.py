@@ -22,7 +22,8 @@ paper's rules and shaping); ``--set KEY=VALUE`` overrides any training field (e.
 horizon=2048``). Matches are played under the fall rule each run trained with.
 
 ``--ablate KNOB,...`` also trains the settings with each knob reverted to the paper's value in turn
-(``ABLATION_KNOBS`` names the fields of each knob) and adds a table of the final scores.
+(``ABLATION_KNOBS`` names the fields of each knob) and adds a table of the final scores; a knob the
+settings leave at the paper's value (``lr`` under ``fast``) is refused, as it would train the same run again.
 """
 
 from __future__ import annotations
@@ -57,6 +58,7 @@ ABLATION_KNOBS = {
     "shaping_fraction": ("shaping_fraction",),
     "init_log_std": ("init_log_std",),
     "log_std_floor": ("log_std_floor",),
+    "bound_loss": ("action_bound_coef",),
 }
 """Each knob of the ablation and the training fields it reverts to the paper's values together."""
 
@@ -350,6 +352,11 @@ def main() -> int:
             TrainConfig(**dict(preset(algo), **args.overrides)).validate()
     except ValueError as error:
         parser.error(str(error))
+    for knob in knobs:  # a knob the settings leave at the paper's value would train the same run twice
+        trained = dict(preset(algos[0]), **args.overrides)
+        if all(trained.get(f, paper_value(algos[0], f)) == paper_value(algos[0], f) for f in ABLATION_KNOBS[knob]):
+            parser.error(f"--ablate {knob}: the settings already use the paper's value ("
+                         + ", ".join(f"{f}={paper_value(algos[0], f)!r}" for f in ABLATION_KNOBS[knob]) + ")")
     os.makedirs(args.out, exist_ok=True)
     store = LeagueStore(os.path.join(os.path.abspath(args.out), "league"))
     if not args.local:

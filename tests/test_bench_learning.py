@@ -28,15 +28,36 @@ def bench(out, total_steps, tiny=TINY + SAVE_EVERY_2, **popen):
     return subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **popen)
 
 
-def test_the_self_play_draw_rate_is_that_of_the_games_against_latest_even_if_the_last_update_had_none():
+def load_bench():
     spec = importlib.util.spec_from_file_location("bench_learning", os.path.join(ROOT, "bench", "learning.py"))
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    self_play_draw_rate = module.self_play_draw_rate
+    return module
+
+
+def test_the_self_play_draw_rate_is_that_of_the_games_against_latest_even_if_the_last_update_had_none():
+    self_play_draw_rate = load_bench().self_play_draw_rate
 
     points = [{"draw_rate": 0.5, "vs_latest_draw_rate": 0.1}] * 19 + [{"draw_rate": 0.5}]  # the last tenth: 2
     assert self_play_draw_rate(points) == pytest.approx(0.1)
     assert self_play_draw_rate([{"draw_rate": 0.25}] * 3) == pytest.approx(0.25)  # no latest kind: every game
+
+
+def test_each_ablation_knob_but_lr_reverts_something_the_fast_settings_change_and_lr_is_refused(tmp_path):
+    from selfplay.config import SETTINGS, preset
+
+    bench_module = load_bench()
+    fast = preset("pc", "fast")
+    changed = {knob for knob, fields in bench_module.ABLATION_KNOBS.items()
+               if any(fast.get(f, bench_module.paper_value("pc", f)) != bench_module.paper_value("pc", f)
+                      for f in fields)}
+    assert changed == set(bench_module.ABLATION_KNOBS) - {"lr"}  # fast keeps the paper's step size
+    assert "action_bound_coef" in SETTINGS["fast"] and bench_module.paper_value("pc", "action_bound_coef") == 0.0
+    command = [sys.executable, os.path.join(ROOT, "bench", "learning.py"), "--algos", "pc", "--settings", "fast",
+               "--ablate", "opponents,lr", "--out", str(tmp_path / "out")]
+    done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and "--ablate lr: the settings already use the paper's value (lr=0.0001)" in done.stderr
+    assert not (tmp_path / "out").exists()  # refused before anything was written
 
 
 def final_weights(out):
