@@ -226,7 +226,7 @@ def plot(path: str, title: str, xlabel: str, ylabel: str, series: dict, ylim=Non
 
 
 def settings_note(args) -> str:
-    overrides = args.overrides
+    overrides = dict(args.overrides, **({"total_steps": args.total_steps} if args.total_steps else {}))
     if not overrides:
         return "the paper's self-play presets"
     return f"`--settings {args.settings}`: " + ", ".join(f"`{k}={v}`" for k, v in overrides.items()

@@ -60,6 +60,14 @@ def test_each_ablation_knob_but_lr_reverts_something_the_fast_settings_change_an
     assert not (tmp_path / "out").exists()  # refused before anything was written
 
 
+def test_the_reports_settings_line_shows_the_budget_trained_not_the_settings_default():
+    import argparse
+
+    note = load_bench().settings_note(argparse.Namespace(settings="fast", total_steps=3_000_000,
+                                                         overrides={"total_steps": 10_000_000, "lr": 1e-4}))
+    assert "`total_steps=3000000`" in note and "10000000" not in note and "`lr=0.0001`" in note
+
+
 def final_weights(out):
     return flatten_state(LeagueStore(os.path.join(str(out), "league")).load_snapshot("clip-seed0")[0])
 
