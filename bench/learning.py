@@ -10,12 +10,13 @@ start); run the vs-history tournament of the final snapshot. Writes into ``--out
 (the table of figures, budget and wall time, and how the final snapshot's games ended badly: its losses
 by falling or stepping out, its draws frozen standing), PNG plots (learning curves of the main return and
 of win/draw rates against steps; score against random and still over the snapshots; the
-vs-history curve), the curves as JSON, and the league holding runs and results. It ends by
+vs-history curve), the curves and each run's evaluation as JSON, and the league holding runs and results. It ends by
 printing one line per algorithm: ``ALGO vs_random=X.XX vs_still=Y.YY`` (the first eval mode).
 
 A run already complete in the league is not trained again (delete it, or pass another --seed); one
 that stopped before its budget (Ctrl-C or SIGTERM save its state and its curve first), or that is asked
-for more ``--total-steps``, continues where it stopped: the same command picks a long bench up again.
+for more ``--total-steps``, continues where it stopped: the same command picks a long bench up again
+(a complete run's evaluation is reused too while its snapshots and the match settings are the same).
 ``--settings NAME`` applies one of ``selfplay.config.SETTINGS`` on top of every preset (``fast``:
 the recipe that learns within 10M steps; ``small-budget``: what learnt best in 2M steps with the
 paper's rules and shaping); ``--set KEY=VALUE`` overrides any training field (e.g. ``--set
@@ -184,6 +185,39 @@ def evaluate(config: TrainConfig, store: LeagueStore, args) -> dict:
         results, _, _ = run_tournament(store, history, use_ray=use_ray, progress=False)
         out["history"] = [(r.opponent.step, r.score) for r in results]
         out["faults"]["history"] = faults(results)
+    return out
+
+
+def evaluation_settings(config: TrainConfig, store: LeagueStore, args) -> dict:
+    """What an evaluation depends on: the snapshots played (their steps) and the bench's match settings."""
+    return {"snapshots": [s.step for s in store.snapshots(config.run_id)], "games": args.games,
+            "max_steps": args.max_steps, "history_max_steps": args.history_max_steps,
+            "history_sample": args.history_sample, "modes": args.modes, "seed": args.seed}
+
+
+def stored_evaluation(config: TrainConfig, store: LeagueStore, args) -> dict:
+    """``evaluate``'s figures, reused from ``--out`` when the run's snapshots and the match settings are those they
+    were measured with (a bench picked up again does not replay the tournaments of its complete runs), else
+    measured and stored there (atomically)."""
+    path = os.path.join(args.out, f"{config.run_id}-evaluation.json")
+    settings = evaluation_settings(config, store, args)
+    if os.path.exists(path):
+        with open(path) as handle:
+            stored = json.load(handle)
+        if stored["settings"] == settings:
+            print(f"{config.run_id}: reusing its evaluation ({path})", flush=True)
+            e = stored["evaluation"]
+            by_pair = {name: {(o, m): v for o, m, v in e[name]} for name in ("final", "approach")}
+            return {"curves": {o: [tuple(p) for p in points] for o, points in e["curves"].items()},
+                    **by_pair, "faults": dict({(o, m): v for o, m, v in e["faults"]}, **e["faults_history"]),
+                    "history": [tuple(p) for p in e["history"]]}
+    out = evaluate(config, store, args)
+    pairs = {name: [[o, m, v] for (o, m), v in out[name].items()] for name in ("final", "approach")}
+    encoded = {"curves": out["curves"], **pairs, "history": out["history"],
+               "faults": [[*k, v] for k, v in out["faults"].items() if k != "history"],
+               "faults_history": {k: v for k, v in out["faults"].items() if k == "history"}}
+    write_file_atomically(path, json.dumps({"settings": settings, "evaluation": encoded},
+                                           default=lambda number: number.item()).encode())  # numpy scalars
     return out
 
 
@@ -367,7 +401,7 @@ def main() -> int:
 
     def run(algo: str, overrides: dict, variant: str, into: list) -> None:
         config, points, seconds = train(algo, args, store, overrides, variant)
-        evaluation = evaluate(config, store, args)
+        evaluation = stored_evaluation(config, store, args)
         into.append({"label": config.run_id, "algo": algo, "steps": config.num_updates * config.batch_steps,
                      "seconds": seconds, "points": points, "eval": evaluation})
         write_report(args, rows, ablation, cross)  # after each run, so a long bench shows what it has

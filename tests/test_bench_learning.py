@@ -100,3 +100,25 @@ def test_a_stopped_bench_continues_exactly_and_a_longer_one_trains_on(tmp_path):
     output = longer.communicate(timeout=300)[0]
     assert longer.returncode == 0 and "continuing from step 1,920" in output, output
     assert json.load(open(curves))["steps"] == 64 * 34
+
+
+def test_a_complete_runs_evaluation_is_reused_while_its_settings_hold_and_measured_again_when_they_change(tmp_path):
+    history = TINY + SAVE_EVERY_2 + ["--history-max-steps", "20", "--history-sample", "2"]
+    first = bench(tmp_path, 64 * 4, tiny=history)
+    output = first.communicate(timeout=300)[0]
+    assert first.returncode == 0 and "reusing its evaluation" not in output, output
+    path = tmp_path / "clip-seed0-evaluation.json"
+    stored = json.load(open(path))
+    assert stored["settings"]["snapshots"] == [128, 256] and stored["evaluation"]["history"]
+    for entry in stored["evaluation"]["final"]:
+        if entry[0] == "random":
+            entry[2] = 0.123  # a figure no tiny bench measures: seen again only if reused
+    path.write_text(json.dumps(stored))
+    again = bench(tmp_path, 64 * 4, tiny=history)
+    output = again.communicate(timeout=300)[0]
+    assert again.returncode == 0 and "reusing its evaluation" in output and "vs_random=0.12 " in output, output
+    assert "vs_history=" in output and "vs_history=nan" not in output
+    more_games = bench(tmp_path, 64 * 4, tiny=history + ["--games", "3"])
+    output = more_games.communicate(timeout=300)[0]
+    assert more_games.returncode == 0 and "reusing its evaluation" not in output and "vs_random=0.12 " not in output
+    assert json.load(open(path))["settings"]["games"] == 3
