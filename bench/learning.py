@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import io
 import json
 import os
@@ -189,8 +190,13 @@ def evaluate(config: TrainConfig, store: LeagueStore, args) -> dict:
 
 
 def evaluation_settings(config: TrainConfig, store: LeagueStore, args) -> dict:
-    """What an evaluation depends on: the snapshots played (their steps) and the bench's match settings."""
-    return {"snapshots": [s.step for s in store.snapshots(config.run_id)], "games": args.games,
+    """What an evaluation depends on: the snapshots played (their steps and bytes: a run deleted and trained again
+    is measured again) and the bench's match settings."""
+    snapshots = store.snapshots(config.run_id)
+    digest = hashlib.sha256()
+    for snapshot in snapshots:
+        digest.update(store.read_bytes(snapshot.path))
+    return {"snapshots": [s.step for s in snapshots], "snapshots_sha256": digest.hexdigest(), "games": args.games,
             "max_steps": args.max_steps, "history_max_steps": args.history_max_steps,
             "history_sample": args.history_sample, "modes": args.modes, "seed": args.seed}
 

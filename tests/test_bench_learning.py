@@ -118,7 +118,13 @@ def test_a_complete_runs_evaluation_is_reused_while_its_settings_hold_and_measur
     output = again.communicate(timeout=300)[0]
     assert again.returncode == 0 and "reusing its evaluation" in output and "vs_random=0.12 " in output, output
     assert "vs_history=" in output and "vs_history=nan" not in output
+    stored["settings"]["snapshots_sha256"] = "0" * 64  # as if the run had been deleted and trained again
+    path.write_text(json.dumps(stored))
+    retrained = bench(tmp_path, 64 * 4, tiny=history)
+    output = retrained.communicate(timeout=300)[0]
+    assert retrained.returncode == 0 and "reusing its evaluation" not in output and "vs_random=0.12 " not in output
+    assert json.load(open(path))["settings"]["snapshots_sha256"] != "0" * 64
     more_games = bench(tmp_path, 64 * 4, tiny=history + ["--games", "3"])
     output = more_games.communicate(timeout=300)[0]
-    assert more_games.returncode == 0 and "reusing its evaluation" not in output and "vs_random=0.12 " not in output
+    assert more_games.returncode == 0 and "reusing its evaluation" not in output, output
     assert json.load(open(path))["settings"]["games"] == 3
