@@ -201,6 +201,10 @@ def evaluation_settings(config: TrainConfig, store: LeagueStore, args) -> dict:
             "history_sample": args.history_sample, "modes": args.modes, "seed": args.seed}
 
 
+KEYED = ("final", "approach", "faults")
+"""The parts of an evaluation keyed by (opponent, mode) (and, for faults, "history"): pairs in its JSON."""
+
+
 def stored_evaluation(config: TrainConfig, store: LeagueStore, args) -> dict:
     """``evaluate``'s figures, reused from ``--out`` when the run's snapshots and the match settings are those they
     were measured with (a bench picked up again does not replay the tournaments of its complete runs), else
@@ -213,15 +217,12 @@ def stored_evaluation(config: TrainConfig, store: LeagueStore, args) -> dict:
         if stored["settings"] == settings:
             print(f"{config.run_id}: reusing its evaluation ({path})", flush=True)
             e = stored["evaluation"]
-            by_pair = {name: {(o, m): v for o, m, v in e[name]} for name in ("final", "approach")}
             return {"curves": {o: [tuple(p) for p in points] for o, points in e["curves"].items()},
-                    **by_pair, "faults": dict({(o, m): v for o, m, v in e["faults"]}, **e["faults_history"]),
-                    "history": [tuple(p) for p in e["history"]]}
+                    "history": [tuple(p) for p in e["history"]],
+                    **{name: {tuple(k) if isinstance(k, list) else k: v for k, v in e[name]} for name in KEYED}}
     out = evaluate(config, store, args)
-    pairs = {name: [[o, m, v] for (o, m), v in out[name].items()] for name in ("final", "approach")}
-    encoded = {"curves": out["curves"], **pairs, "history": out["history"],
-               "faults": [[*k, v] for k, v in out["faults"].items() if k != "history"],
-               "faults_history": {k: v for k, v in out["faults"].items() if k == "history"}}
+    encoded = {"curves": out["curves"], "history": out["history"],  # keys (opponent, mode) or "history": pairs
+               **{name: [[list(k) if isinstance(k, tuple) else k, v] for k, v in out[name].items()] for name in KEYED}}
     write_file_atomically(path, json.dumps({"settings": settings, "evaluation": encoded},
                                            default=lambda number: number.item()).encode())  # numpy scalars
     return out
@@ -392,8 +393,8 @@ def main() -> int:
             TrainConfig(**dict(preset(algo), **args.overrides)).validate()
     except ValueError as error:
         parser.error(str(error))
+    trained = dict(preset(algos[0]), **args.overrides)
     for knob in knobs:  # a knob the settings leave at the paper's value would train the same run twice
-        trained = dict(preset(algos[0]), **args.overrides)
         if all(trained.get(f, paper_value(algos[0], f)) == paper_value(algos[0], f) for f in ABLATION_KNOBS[knob]):
             parser.error(f"--ablate {knob}: the settings already use the paper's value ("
                          + ", ".join(f"{f}={paper_value(algos[0], f)!r}" for f in ABLATION_KNOBS[knob]) + ")")

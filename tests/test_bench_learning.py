@@ -110,9 +110,9 @@ def test_a_complete_runs_evaluation_is_reused_while_its_settings_hold_and_measur
     path = tmp_path / "clip-seed0-evaluation.json"
     stored = json.load(open(path))
     assert stored["settings"]["snapshots"] == [128, 256] and stored["evaluation"]["history"]
-    for entry in stored["evaluation"]["final"]:
-        if entry[0] == "random":
-            entry[2] = 0.123  # a figure no tiny bench measures: seen again only if reused
+    for pair in stored["evaluation"]["final"]:  # [[opponent, mode], score]
+        if pair[0][0] == "random":
+            pair[1] = 0.123  # a figure no tiny bench measures: seen again only if reused
     path.write_text(json.dumps(stored))
     again = bench(tmp_path, 64 * 4, tiny=history)
     output = again.communicate(timeout=300)[0]
