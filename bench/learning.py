@@ -23,7 +23,9 @@ paper's rules and shaping); ``--set KEY=VALUE`` overrides any training field (e.
 horizon=2048``). Matches are played under the fall rule each run trained with.
 
 ``--ablate KNOB,...`` also trains the settings with each knob reverted to the paper's value in turn
-(``ABLATION_KNOBS`` names the fields of each knob) and adds a table of the final scores; a knob the
+(``ABLATION_KNOBS`` names the fields of each knob) and adds a table of the final scores, with each such
+run's final snapshot played against the settings' own final one (a direct measure of what the knob is
+worth: each run's vs-history score is against a history of its own); a knob the
 settings leave at the paper's value (``lr`` under ``fast``) is refused, as it would train the same run again.
 """
 
@@ -41,7 +43,7 @@ import time
 import numpy as np
 
 from league.store import LeagueStore, write_file_atomically
-from league.tournament import plan_cross, plan_vs_history, plan_vs_reference, play_tournament, run_tournament
+from league.tournament import plan_cross, plan_finals, plan_vs_history, plan_vs_reference, play_tournament, run_tournament
 from selfplay.config import ALGORITHMS, OPPONENT_KINDS, SETTINGS, TrainConfig, preset
 from selfplay.backend import local_backend
 from selfplay.distributed import ray_backend
@@ -159,8 +161,9 @@ def train(algo: str, args, store: LeagueStore, overrides: dict, variant: str = "
     return config, points, time.perf_counter() - begin
 
 
-def evaluate(config: TrainConfig, store: LeagueStore, args) -> dict:
-    """Scores of every snapshot against random and still, the final one in each mode, and vs-history."""
+def evaluate(config: TrainConfig, store: LeagueStore, args, against: str | None = None) -> dict:
+    """Scores of every snapshot against random and still, the final one in each mode, and vs-history; with
+    ``against`` (a run of the ablation: the settings' own run), its final snapshot against that run's final one."""
     rules = dict(games=args.games, max_steps=args.max_steps, seed=args.seed)  # fall rule: the run's own
     use_ray = not args.local
     out = {"curves": {}, "final": {}, "approach": {}, "faults": {}}
@@ -186,31 +189,43 @@ def evaluate(config: TrainConfig, store: LeagueStore, args) -> dict:
         results, _, _ = run_tournament(store, history, use_ray=use_ray, progress=False)
         out["history"] = [(r.opponent.step, r.score) for r in results]
         out["faults"]["history"] = faults(results)
+    if against:
+        finals = plan_finals(store, config.run_id, against, stochastic=args.modes[0] == "stochastic",
+                             **dict(rules, max_steps=args.history_max_steps or args.max_steps))
+        results, _, _ = run_tournament(store, finals, use_ray=use_ray, progress=False)
+        out["vs_settings"] = results[0].score
+        out["faults"]["settings"] = faults(results)
     return out
 
 
-def evaluation_settings(config: TrainConfig, store: LeagueStore, args) -> dict:
-    """What an evaluation depends on: the snapshots played (their steps and bytes: a run deleted and trained again
-    is measured again) and the bench's match settings."""
-    snapshots = store.snapshots(config.run_id)
+def snapshots_digest(store: LeagueStore, run: str) -> str:
+    """SHA-256 of all the run's snapshot bytes, in step order (a run deleted and trained again has another)."""
     digest = hashlib.sha256()
-    for snapshot in snapshots:
+    for snapshot in store.snapshots(run):
         digest.update(store.read_bytes(snapshot.path))
-    return {"snapshots": [s.step for s in snapshots], "snapshots_sha256": digest.hexdigest(), "games": args.games,
+    return digest.hexdigest()
+
+
+def evaluation_settings(config: TrainConfig, store: LeagueStore, args, against: str | None = None) -> dict:
+    """What an evaluation depends on: the snapshots played (their steps and bytes), those of the run it is
+    compared with (``against``), and the bench's match settings."""
+    return {"snapshots": [s.step for s in store.snapshots(config.run_id)],
+            "snapshots_sha256": snapshots_digest(store, config.run_id), "games": args.games,
             "max_steps": args.max_steps, "history_max_steps": args.history_max_steps,
-            "history_sample": args.history_sample, "modes": args.modes, "seed": args.seed}
+            "history_sample": args.history_sample, "modes": args.modes, "seed": args.seed,
+            **({"against": against, "against_sha256": snapshots_digest(store, against)} if against else {})}
 
 
 KEYED = ("final", "approach", "faults")
 """The parts of an evaluation keyed by (opponent, mode) (and, for faults, "history"): pairs in its JSON."""
 
 
-def stored_evaluation(config: TrainConfig, store: LeagueStore, args) -> dict:
+def stored_evaluation(config: TrainConfig, store: LeagueStore, args, against: str | None = None) -> dict:
     """``evaluate``'s figures, reused from ``--out`` when the run's snapshots and the match settings are those they
     were measured with (a bench picked up again does not replay the tournaments of its complete runs), else
     measured and stored there (atomically)."""
     path = os.path.join(args.out, f"{config.run_id}-evaluation.json")
-    settings = evaluation_settings(config, store, args)
+    settings = evaluation_settings(config, store, args, against)
     if os.path.exists(path):
         with open(path) as handle:
             stored = json.load(handle)
@@ -219,9 +234,11 @@ def stored_evaluation(config: TrainConfig, store: LeagueStore, args) -> dict:
             e = stored["evaluation"]
             return {"curves": {o: [tuple(p) for p in points] for o, points in e["curves"].items()},
                     "history": [tuple(p) for p in e["history"]],
+                    **({"vs_settings": e["vs_settings"]} if "vs_settings" in e else {}),
                     **{name: {tuple(k) if isinstance(k, list) else k: v for k, v in e[name]} for name in KEYED}}
-    out = evaluate(config, store, args)
-    encoded = {"curves": out["curves"], "history": out["history"],  # keys (opponent, mode) or "history": pairs
+    out = evaluate(config, store, args, against)
+    encoded = {"curves": out["curves"], "history": out["history"],  # keys (opponent, mode), "history"...: pairs
+               **({"vs_settings": out["vs_settings"]} if "vs_settings" in out else {}),
                **{name: [[list(k) if isinstance(k, tuple) else k, v] for k, v in out[name].items()] for name in KEYED}}
     write_file_atomically(path, json.dumps({"settings": settings, "evaluation": encoded},
                                            default=lambda number: number.item()).encode())  # numpy scalars
@@ -281,26 +298,37 @@ def row_line(row: dict, modes: list[str]) -> str:
     approach = " / ".join(f"{e['approach'][('still', m)]:.2f}" for m in modes)
     history = np.mean([s for _, s in e["history"]]) if e["history"] else float("nan")
     last = row["points"][-1]
-    ends = f"still: {e['faults'][('still', modes[0])]}" + (f"; history: {e['faults']['history']}"
-                                                             if "history" in e["faults"] else "")
+    ends = "; ".join(f"{name}: {e['faults'][key]}" for name, key in
+                     (("still", ("still", modes[0])), ("history", "history"), ("settings' run", "settings"))
+                     if key in e["faults"])
+    versus = f" {e['vs_settings']:.2f} |" if "vs_settings" in e else ""
     return (f"| {row['label']} | {row['steps']:,} | {row['seconds'] / 60:.1f} min | {rand} | {still} | {approach} | "
-            f"{history:.2f} | {last['episode_length']:.0f} | {self_play_draw_rate(row['points']):.2f} | {ends} |")
+            f"{history:.2f} |{versus} {last['episode_length']:.0f} | {self_play_draw_rate(row['points']):.2f} | "
+            f"{ends} |")
+
+
+def table_header(modes: list[str], versus: bool = False) -> list[str]:
+    """The report's table head; ``versus``: with the column of a run of the ablation against the settings' run."""
+    joined = ", ".join(modes)
+    columns = (["run", "steps", "train wall", f"vs random ({joined})", f"vs still ({joined})",
+                f"closest approach to still ({joined})", "vs own history (mean)"]
+               + (["final vs the settings' final"] if versus else [])
+               + ["last episode length", "self-play draw rate (last 10 %)", f"final snapshot's bad ends ({modes[0]})"])
+    return ["| " + " | ".join(columns) + " |", "|" + " --- |" * len(columns)]
 
 
 def write_report(args, rows: list[dict], ablation: list[dict], cross: list | None) -> None:
-    modes = ", ".join(args.modes)
-    header = (f"| run | steps | train wall | vs random ({modes}) | vs still ({modes}) | closest approach to still "
-              f"({modes}) | vs own history (mean) | last episode length | self-play draw rate (last 10 %) | "
-              f"final snapshot's bad ends ({args.modes[0]}) |")
     lines = [f"# Learning benchmark: seed {args.seed}", "",
              f"Settings: {settings_note(args)}; {'one process' if args.local else f'Ray with {args.num_workers} workers'}; "
              f"evaluation: {args.games} games a match, {args.max_steps}-step limit against the references, "
              f"{args.history_max_steps}-step limit against the history, under the fall rule each run trained with.",
-             "", header, "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "", *table_header(args.modes)]
     lines += [row_line(row, args.modes) for row in rows]
     if ablation:
-        lines += ["", "## Ablation: each knob reverted to the paper's value", "", header,
-                  "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+        lines += ["", "## Ablation: each knob reverted to the paper's value", "",
+                  f"Each run's final snapshot also plays the final one of {rows[0]['label']} (the settings as they "
+                  f"are), {args.games} games of {args.history_max_steps or args.max_steps} steps at most: below 0.5, "
+                  "reverting the knob made a weaker wrestler.", "", *table_header(args.modes, versus=True)]
         lines += [row_line(row, args.modes) for row in ablation]
     if cross:
         lines += ["", "## Cross-play at equal stages", "",
@@ -344,7 +372,8 @@ def headline(row: dict, modes: list[str]) -> str:
     history = np.mean([s for _, s in e["history"]]) if e["history"] else float("nan")
     return (f"{row['label']} vs_random={f[('random', modes[0])]:.2f} vs_still={f[('still', modes[0])]:.2f} "
             f"approach={e['approach'][('still', modes[0])]:.2f} vs_history={history:.2f} "
-            f"self_play_draws={self_play_draw_rate(row['points']):.2f}")
+            f"self_play_draws={self_play_draw_rate(row['points']):.2f}"
+            + (f" vs_settings={e['vs_settings']:.2f}" if "vs_settings" in e else ""))
 
 
 def main() -> int:
@@ -406,9 +435,9 @@ def main() -> int:
         ray.init(log_to_driver=False)
     rows, ablation, cross = [], [], None
 
-    def run(algo: str, overrides: dict, variant: str, into: list) -> None:
+    def run(algo: str, overrides: dict, variant: str, into: list, against: str | None = None) -> None:
         config, points, seconds = train(algo, args, store, overrides, variant)
-        evaluation = stored_evaluation(config, store, args)
+        evaluation = stored_evaluation(config, store, args, against)
         into.append({"label": config.run_id, "algo": algo, "steps": config.num_updates * config.batch_steps,
                      "seconds": seconds, "points": points, "eval": evaluation})
         write_report(args, rows, ablation, cross)  # after each run, so a long bench shows what it has
@@ -418,7 +447,7 @@ def main() -> int:
         run(algo, args.overrides, "", rows)
     for knob in knobs:
         reverted = {field: paper_value(algos[0], field) for field in ABLATION_KNOBS[knob]}
-        run(algos[0], dict(args.overrides, **reverted), f"no-{knob.replace('_', '-')}", ablation)
+        run(algos[0], dict(args.overrides, **reverted), f"no-{knob.replace('_', '-')}", ablation, rows[0]["label"])
     if args.cross:
         plan = plan_cross(store, rows[0]["label"], rows[1]["label"], games=args.games, seed=args.seed,
                           max_steps=args.history_max_steps or args.max_steps,

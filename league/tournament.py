@@ -3,10 +3,12 @@
     python -m league.tournament --vs-history --run RUN [--at STEP] [--league URI]
     python -m league.tournament --cross RUN_A RUN_B [--league URI]
     python -m league.tournament --run RUN --opponent random|still
+    python -m league.tournament --finals RUN_A RUN_B [--league URI]
 
 ``--vs-history``: the final snapshot of RUN (or the one at ``--at``) against every earlier snapshot
 (figure 5a). ``--cross``: each snapshot of A against B's snapshot at the same step (figure 5b).
-``--opponent``: every snapshot of RUN against a reference player. ``--policy-index K`` plays
+``--opponent``: every snapshot of RUN against a reference player. ``--finals``: A's final snapshot against
+B's, one match, whatever their steps (an ablated run against the recipe it reverts a knob of). ``--policy-index K`` plays
 policy K of the cascade (0 the visible one; the paper's section 4.3.1) for the run under test.
 Every match uses the tournament's seed, so all start from the same positions.
 
@@ -137,6 +139,16 @@ def plan_cross(store: LeagueStore, run_a: str, run_b: str, policy_index: int = 0
     pairings = [(PlayerSpec(run_a, s, policy_index), PlayerSpec(run_b, s)) for s in common]
     suffix = f"-pi{policy_index + 1}" if policy_index else ""
     return TournamentPlan(f"cross_{run_a}_vs_{run_b}{suffix}_seed{rules.get('seed', 0)}", "cross", pairings,
+                          **_rules(store, [run_a, run_b], rules))
+
+
+def plan_finals(store: LeagueStore, run_a: str, run_b: str, policy_index: int = 0, **rules) -> TournamentPlan:
+    """The final snapshot of ``run_a`` against the final snapshot of ``run_b``: one match comparing where two runs
+    ended, whatever their steps (a run of an ablation, its batch size changed, ends at another step)."""
+    final_a, final_b = _steps(store, run_a)[-1], _steps(store, run_b)[-1]
+    suffix = f"-pi{policy_index + 1}" if policy_index else ""
+    return TournamentPlan(f"finals_{run_a}_at{final_a}_vs_{run_b}_at{final_b}{suffix}_seed{rules.get('seed', 0)}",
+                          "finals", [(PlayerSpec(run_a, final_a, policy_index), PlayerSpec(run_b, final_b))],
                           **_rules(store, [run_a, run_b], rules))
 
 
@@ -312,6 +324,9 @@ def plot_results(plan: TournamentPlan, results: list[MatchResult], window: int =
     elif plan.kind == "cross":
         ax.set_xlabel("training step (both runs)")
         ax.set_title(f"{first.player.run} against {first.opponent.run} at equal steps")
+    elif plan.kind == "finals":
+        ax.set_xlabel(f"training step of {first.player.run}")
+        ax.set_title(f"{first.player.label} against {first.opponent.label}")
     else:
         ax.set_xlabel("training step of the snapshot")
         ax.set_title(f"{first.player.run} against {first.opponent.run}")
@@ -340,6 +355,7 @@ def build_parser() -> argparse.ArgumentParser:
     kind = parser.add_mutually_exclusive_group(required=True)
     kind.add_argument("--vs-history", action="store_true", help="the run's final snapshot against its history")
     kind.add_argument("--cross", nargs=2, metavar=("RUN_A", "RUN_B"), help="A against B at equal steps")
+    kind.add_argument("--finals", nargs=2, metavar=("RUN_A", "RUN_B"), help="A's final snapshot against B's")
     kind.add_argument("--opponent", choices=("random", "still"), help="every snapshot of --run against a reference")
     parser.add_argument("--run", help="the run under test (--vs-history, --opponent)")
     parser.add_argument("--at", type=int, help="the snapshot step to test (--vs-history: default the last; "
@@ -373,8 +389,9 @@ def main(argv=None) -> int:
         parser.error(f"--history-sample must be >= 1, got {args.history_sample}")
     if args.history_sample is not None and not args.vs_history:
         parser.error("--history-sample goes with --vs-history only")
-    if args.at is not None and args.cross:
-        parser.error("--at goes with --vs-history or --opponent, not --cross (it plays every common step)")
+    if args.at is not None and (args.cross or args.finals):
+        parser.error("--at goes with --vs-history or --opponent, not --cross (it plays every common step) or "
+                     "--finals (it plays the last ones)")
     if (args.vs_history or args.opponent) and not args.run:
         parser.error("--run RUN is needed with --vs-history and --opponent")
     console = Console()
@@ -386,6 +403,8 @@ def main(argv=None) -> int:
             plan = plan_vs_history(store, args.run, args.at, args.policy_index, args.history_sample, **rules)
         elif args.cross:
             plan = plan_cross(store, *args.cross, args.policy_index, **rules)
+        elif args.finals:
+            plan = plan_finals(store, *args.finals, args.policy_index, **rules)
         else:
             plan = plan_vs_reference(store, args.run, args.opponent, args.policy_index, args.at, **rules)
         # Refuse a damaged snapshot, or a policy index the run's cascade does not have, before any game is played.

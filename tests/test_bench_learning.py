@@ -9,6 +9,7 @@ import sys
 import time
 
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
 
 from league.store import LeagueStore, flatten_state
@@ -128,3 +129,26 @@ def test_a_complete_runs_evaluation_is_reused_while_its_settings_hold_and_measur
     output = more_games.communicate(timeout=300)[0]
     assert more_games.returncode == 0 and "reusing its evaluation" not in output, output
     assert json.load(open(path))["settings"]["games"] == 3
+
+
+def test_a_run_of_the_ablation_plays_the_settings_final_snapshot_and_the_report_shows_the_score(tmp_path):
+    tiny = TINY + SAVE_EVERY_2 + ["--set", "init_log_std=-1.0", "--ablate", "init_log_std"]
+    done = bench(tmp_path, 64 * 4, tiny=tiny)
+    output = done.communicate(timeout=300)[0]
+    assert done.returncode == 0 and " vs_settings=" in output, output
+    stored = json.load(open(tmp_path / "clip-seed0-no-init-log-std-evaluation.json"))
+    assert stored["settings"]["against"] == "clip-seed0" and len(stored["settings"]["against_sha256"]) == 64
+    assert "vs_settings" not in json.load(open(tmp_path / "clip-seed0-evaluation.json"))["evaluation"]
+    [finals] = (tmp_path / "league" / "tournaments").glob("finals_*.parquet")
+    table = pq.read_table(finals).to_pylist()
+    assert [(r["player_run"], r["player_step"], r["opponent_run"], r["opponent_step"]) for r in table] == [
+        ("clip-seed0-no-init-log-std", 256, "clip-seed0", 256)]
+    assert stored["evaluation"]["vs_settings"] == table[0]["score"]
+    report = (tmp_path / "report.md").read_text()
+    ablation = report.split("## Ablation")[1]
+    assert "| final vs the settings' final |" in ablation and "| final vs the settings' final |" not in report.split(
+        "## Ablation")[0]
+    row = next(line for line in ablation.splitlines() if line.startswith("| clip-seed0-no-init-log-std |"))
+    header = next(line for line in ablation.splitlines() if line.startswith("| run |"))
+    assert row.count("|") == header.count("|")
+    assert f"| {table[0]['score']:.2f} |" in row and "settings' run: fell " in row

@@ -144,10 +144,25 @@ def test_one_snapshot_against_a_reference_and_a_sampled_history_from_the_command
     assert "no snapshot at step 250" in capsys.readouterr().err
     for flags, named in [(["--vs-history", "--run", "pc-a", "--history-sample", "0"], "--history-sample must be >= 1"),
                          (["--opponent", "still", "--run", "pc-a", "--history-sample", "2"], "--vs-history only"),
-                         (["--cross", "pc-a", "clip-b", "--at", "100"], "not --cross")]:
+                         (["--cross", "pc-a", "clip-b", "--at", "100"], "not --cross"),
+                         (["--finals", "pc-a", "clip-b", "--at", "100"], "--finals (it plays the last ones)")]:
         with pytest.raises(SystemExit):
             tournament.main([*flags, "--league", league.uri])
         assert named in capsys.readouterr().err
+
+
+def test_the_finals_of_two_runs_ending_at_different_steps_play_one_match(league, capsys):
+    make_run(league, "late", [500, 999], seed=3)
+    plan = tournament.plan_finals(league, "late", "pc-a", **RULES)
+    assert plan.kind == "finals" and [(a.run, a.step, b.run, b.step) for a, b in plan.pairings] == [
+        ("late", 999, "pc-a", 400)]
+    assert plan.tournament_id != tournament.plan_finals(league, "pc-a", "late", **RULES).tournament_id
+    assert tournament.main(["--finals", "late", "pc-a", "--league", league.uri, "--games", "2", "--max-steps", "20",
+                            "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert "late@999" in out and "pc-a@400" in out and "finals_late_at999_vs_pc-a_at400" in out
+    with pytest.raises(tournament.TournamentError, match="unknown run 'nope'"):
+        tournament.plan_finals(league, "pc-a", "nope", **RULES)
 
 
 def test_refusals(league):
