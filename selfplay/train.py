@@ -32,7 +32,7 @@ def progress_line(report, config: TrainConfig) -> str:
     seconds = report.collect_seconds + report.update_seconds
     line = (
         f"update {report.update}/{config.num_updates}  steps {report.steps:,}  "
-        f"{config.batch_steps / seconds:,.0f} steps/s (sampling {config.batch_steps / report.collect_seconds:,.0f}, "
+        f"{config.batch_steps / seconds:,.0f} steps/s (sampling {config.batch_steps / report.sampling_seconds:,.0f}, "
         f"update {report.update_seconds:.1f}s)  alpha {g['alpha']:.2f}  "
         f"games {g['games']}: win {g['win_rate']:.2f} draw {g['draw_rate']:.2f} loss {g['loss_rate']:.2f} "
         f"len {g['episode_length']:.0f}\n"

@@ -41,6 +41,12 @@ class UpdateReport:
     notes: list[str] = dataclasses.field(default_factory=list)
     """Events worth a line in the log (a worker restarted, a fragment collected again)."""
 
+    @property
+    def sampling_seconds(self) -> float:
+        """How long the batch took to collect: the slowest worker's own time when it was measured, since with
+        ``overlap`` ``collect_seconds`` is only what the learner waited for a batch collected during its update."""
+        return self.worker_seconds or self.collect_seconds
+
 
 class TrainingDiverged(RuntimeError):
     """An update gave a non-finite loss: training stops, and nothing of that update is saved."""
@@ -210,7 +216,7 @@ def report_scalars(report: UpdateReport, batch_steps: int) -> dict[str, float]:
     seconds = report.collect_seconds + report.update_seconds
     scalars = {
         "charts/steps_per_second": batch_steps / seconds,
-        "charts/sampling_steps_per_second": batch_steps / report.collect_seconds,
+        "charts/sampling_steps_per_second": batch_steps / report.sampling_seconds,
         "time/collect_seconds": report.collect_seconds,
         "time/update_seconds": report.update_seconds,
     }

@@ -349,6 +349,22 @@ def test_overlap_needs_ray(tmp_path):
     assert not LeagueStore(str(tmp_path)).runs()  # refused before anything was written
 
 
+def test_the_sampling_rate_is_the_workers_own_when_the_learner_barely_waited_for_an_overlapped_batch(tmp_path):
+    from selfplay.train import progress_line
+    from selfplay.trainer import report_scalars
+
+    config = tiny_config(tmp_path)
+    trainer = Trainer(config)
+    report = trainer.train_one_update()
+    trainer.close()
+    assert report.worker_seconds > 0 and report.sampling_seconds == report.worker_seconds
+    overlapped = dataclasses.replace(report, collect_seconds=1e-6, worker_seconds=2.0)  # the batch was waiting
+    assert report_scalars(overlapped, config.batch_steps)["charts/sampling_steps_per_second"] == config.batch_steps / 2
+    assert f"(sampling {config.batch_steps / 2:,.0f}, " in progress_line(overlapped, config)
+    unmeasured = dataclasses.replace(report, collect_seconds=4.0, worker_seconds=0.0)
+    assert f"(sampling {config.batch_steps / 4:,.0f}, " in progress_line(unmeasured, config)
+
+
 def test_a_shaping_fraction_above_one_leaves_alpha_above_zero_at_the_end():
     config = TrainConfig(shaping_fraction=5.0, total_steps=1_000_000).validate()
     assert shaping_alpha(0, config.total_steps, 5.0) == 1.0
