@@ -43,7 +43,8 @@ import time
 import numpy as np
 
 from league.store import LeagueStore, write_file_atomically
-from league.tournament import plan_cross, plan_finals, plan_vs_history, plan_vs_reference, play_tournament, run_tournament
+from league.tournament import (plan_cross, plan_finals, plan_vs_history, plan_vs_reference, play_tournament,
+                               run_tournament)
 from selfplay.config import ALGORITHMS, OPPONENT_KINDS, SETTINGS, TrainConfig, preset
 from selfplay.backend import local_backend
 from selfplay.distributed import ray_backend
@@ -217,7 +218,8 @@ def evaluation_settings(config: TrainConfig, store: LeagueStore, args, against: 
 
 
 KEYED = ("final", "approach", "faults")
-"""The parts of an evaluation keyed by (opponent, mode) (and, for faults, "history"): pairs in its JSON."""
+"""The parts of an evaluation keyed by (opponent, mode) (and, for faults, "history" and "settings"): pairs in its
+JSON."""
 
 
 def stored_evaluation(config: TrainConfig, store: LeagueStore, args, against: str | None = None) -> dict:

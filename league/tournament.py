@@ -7,10 +7,11 @@
 
 ``--vs-history``: the final snapshot of RUN (or the one at ``--at``) against every earlier snapshot
 (figure 5a). ``--cross``: each snapshot of A against B's snapshot at the same step (figure 5b).
-``--opponent``: every snapshot of RUN against a reference player. ``--finals``: A's final snapshot against
-B's, one match, whatever their steps (an ablated run against the recipe it reverts a knob of). ``--policy-index K`` plays
-policy K of the cascade (0 the visible one; the paper's section 4.3.1) for the run under test.
-Every match uses the tournament's seed, so all start from the same positions.
+``--opponent``: every snapshot of RUN against a reference player. ``--finals``: A's final snapshot
+against B's, one match, whatever their steps (an ablated run against the recipe it reverts a knob
+of). ``--policy-index K`` plays policy K of the cascade (0 the visible one; the paper's section
+4.3.1) for the run under test. Every match uses the tournament's seed, so all start from the same
+positions.
 
 Results go to the league as a Parquet table (``<league>/tournaments/<id>.parquet``: both players,
 games, wins, draws, losses, score, closest approach, seed), are printed as a table and drawn as a
