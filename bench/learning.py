@@ -11,7 +11,8 @@ start); run the vs-history tournament of the final snapshot. Writes into ``--out
 by falling or stepping out, its draws frozen standing), PNG plots (learning curves of the main return and
 of win/draw rates against steps; score against random and still over the snapshots; the
 vs-history curve), the curves and each run's evaluation as JSON, and the league holding runs and results. It ends by
-printing one line per algorithm: ``ALGO vs_random=X.XX vs_still=Y.YY`` (the first eval mode).
+printing one line per algorithm: ``ALGO vs_random=X.XX vs_still=Y.YY ...`` (the first eval mode; then the mean
+score of the last five snapshots against still, steadier than the final one's, the approach and the rest).
 
 A run already complete in the league is not trained again (delete it, or pass another --seed); one
 that stopped before its budget (Ctrl-C or SIGTERM save its state and its curve first), or that is asked
@@ -293,18 +294,29 @@ def settings_note(args) -> str:
                                                          if k != "torch_threads")
 
 
+RECENT_SNAPSHOTS = 5
+"""How many of a run's last snapshots the steadier score against still averages: one snapshot's score moves by
++-0.1 from one snapshot to the next (0.52 to 0.72 over the last five of the 3M reference run)."""
+
+
+def recent_score(curve: list[tuple[int, float]], count: int = RECENT_SNAPSHOTS) -> float:
+    """Mean score of the last ``count`` snapshots of a curve of (step, score), the final one among them."""
+    return float(np.mean([score for _, score in sorted(curve)[-count:]]))
+
+
 def row_line(row: dict, modes: list[str]) -> str:
     f, e = row["eval"]["final"], row["eval"]
     rand = " / ".join(f"{f[('random', m)]:.2f}" for m in modes)
     still = " / ".join(f"{f[('still', m)]:.2f}" for m in modes)
     approach = " / ".join(f"{e['approach'][('still', m)]:.2f}" for m in modes)
     history = np.mean([s for _, s in e["history"]]) if e["history"] else float("nan")
+    recent = recent_score(e["curves"]["still"])
     last = row["points"][-1]
     ends = "; ".join(f"{name}: {e['faults'][key]}" for name, key in
                      (("still", ("still", modes[0])), ("history", "history"), ("settings' run", "settings"))
                      if key in e["faults"])
     versus = f" {e['vs_settings']:.2f} |" if "vs_settings" in e else ""
-    return (f"| {row['label']} | {row['steps']:,} | {row['seconds'] / 60:.1f} min | {rand} | {still} | {approach} | "
+    return (f"| {row['label']} | {row['steps']:,} | {row['seconds'] / 60:.1f} min | {rand} | {still} | {recent:.2f} | {approach} | "
             f"{history:.2f} |{versus} {last['episode_length']:.0f} | {self_play_draw_rate(row['points']):.2f} | "
             f"{ends} |")
 
@@ -313,6 +325,7 @@ def table_header(modes: list[str], versus: bool = False) -> list[str]:
     """The report's table head; ``versus``: with the column of a run of the ablation against the settings' run."""
     joined = ", ".join(modes)
     columns = (["run", "steps", "train wall", f"vs random ({joined})", f"vs still ({joined})",
+                f"vs still, last {RECENT_SNAPSHOTS} snapshots ({modes[0]}, mean)",
                 f"closest approach to still ({joined})", "vs own history (mean)"]
                + (["final vs the settings' final"] if versus else [])
                + ["last episode length", "self-play draw rate (last 10 %)", f"final snapshot's bad ends ({modes[0]})"])
@@ -373,6 +386,7 @@ def headline(row: dict, modes: list[str]) -> str:
     f, e = row["eval"]["final"], row["eval"]
     history = np.mean([s for _, s in e["history"]]) if e["history"] else float("nan")
     return (f"{row['label']} vs_random={f[('random', modes[0])]:.2f} vs_still={f[('still', modes[0])]:.2f} "
+            f"vs_still_last{RECENT_SNAPSHOTS}={recent_score(e['curves']['still']):.2f} "
             f"approach={e['approach'][('still', modes[0])]:.2f} vs_history={history:.2f} "
             f"self_play_draws={self_play_draw_rate(row['points']):.2f}"
             + (f" vs_settings={e['vs_settings']:.2f}" if "vs_settings" in e else ""))

@@ -92,14 +92,24 @@ def training_fall_z_offset(store: LeagueStore, runs: list[str]) -> float:
     return next(iter(offsets.values()))
 
 
-def _rules(store: LeagueStore, runs: list[str], rules: dict) -> dict:
-    """``TournamentPlan``'s fields from the keywords of a plan: the ``MatchRules`` fields asked for (the rest
-    the defaults), and the fall rule asked for, else the one the runs trained with."""
+def _plan(store: LeagueStore, name: str, kind: str, pairings: list, runs: list[str], policy_index: int,
+          rules: dict) -> TournamentPlan:
+    """A plan from the keywords of a plan function: the ``MatchRules`` fields asked for (the rest the defaults) and
+    the fall rule asked for, else the one the runs trained with. Its id is ``name`` plus whatever else decides
+    its games (the hidden policy played, sampled actions, games per match and step limit where they are not the
+    defaults, a fall rule asked for, the seed), so a tournament played under other rules is stored beside the
+    first one, not over it."""
     rules = dict(rules)
-    fall_z_offset = rules.pop("fall_z_offset", None)
-    if fall_z_offset is None:
-        fall_z_offset = training_fall_z_offset(store, runs)
-    return {"rules": MatchRules(**rules), "fall_z_offset": fall_z_offset}
+    asked_fall_z_offset = rules.pop("fall_z_offset", None)
+    match = MatchRules(**rules)
+    default = MatchRules()
+    name += f"-pi{policy_index + 1}" if policy_index else ""
+    name += "-stochastic" if match.stochastic else ""
+    name += f"_{match.games}games" if match.games != default.games else ""
+    name += f"_max{match.max_steps}" if match.max_steps != default.max_steps else ""
+    name += f"_fall{asked_fall_z_offset:g}" if asked_fall_z_offset is not None else ""
+    fall_z_offset = training_fall_z_offset(store, runs) if asked_fall_z_offset is None else asked_fall_z_offset
+    return TournamentPlan(f"{name}_seed{match.seed}", kind, pairings, match, fall_z_offset)
 
 
 def sample_evenly(items: list, count: int | None) -> list:
@@ -127,9 +137,7 @@ def plan_vs_history(store: LeagueStore, run: str, at: int | None = None, policy_
         raise TournamentError(f"run {run!r} has no snapshot before step {final}: its history is empty")
     player = PlayerSpec(run, final, policy_index)
     pairings = [(player, PlayerSpec(run, s)) for s in history]
-    suffix = f"-pi{policy_index + 1}" if policy_index else ""
-    return TournamentPlan(f"vs-history_{run}_at{final}{suffix}_seed{rules.get('seed', 0)}", "vs_history",
-                          pairings, **_rules(store, [run], rules))
+    return _plan(store, f"vs-history_{run}_at{final}", "vs_history", pairings, [run], policy_index, rules)
 
 
 def plan_cross(store: LeagueStore, run_a: str, run_b: str, policy_index: int = 0, **rules) -> TournamentPlan:
@@ -138,19 +146,16 @@ def plan_cross(store: LeagueStore, run_a: str, run_b: str, policy_index: int = 0
     if not common:
         raise TournamentError(f"runs {run_a!r} and {run_b!r} have no snapshot at the same step")
     pairings = [(PlayerSpec(run_a, s, policy_index), PlayerSpec(run_b, s)) for s in common]
-    suffix = f"-pi{policy_index + 1}" if policy_index else ""
-    return TournamentPlan(f"cross_{run_a}_vs_{run_b}{suffix}_seed{rules.get('seed', 0)}", "cross", pairings,
-                          **_rules(store, [run_a, run_b], rules))
+    return _plan(store, f"cross_{run_a}_vs_{run_b}", "cross", pairings, [run_a, run_b], policy_index, rules)
 
 
 def plan_finals(store: LeagueStore, run_a: str, run_b: str, policy_index: int = 0, **rules) -> TournamentPlan:
     """The final snapshot of ``run_a`` against the final snapshot of ``run_b``: one match comparing where two runs
     ended, whatever their steps (a run of an ablation, its batch size changed, ends at another step)."""
     final_a, final_b = _steps(store, run_a)[-1], _steps(store, run_b)[-1]
-    suffix = f"-pi{policy_index + 1}" if policy_index else ""
-    return TournamentPlan(f"finals_{run_a}_at{final_a}_vs_{run_b}_at{final_b}{suffix}_seed{rules.get('seed', 0)}",
-                          "finals", [(PlayerSpec(run_a, final_a, policy_index), PlayerSpec(run_b, final_b))],
-                          **_rules(store, [run_a, run_b], rules))
+    return _plan(store, f"finals_{run_a}_at{final_a}_vs_{run_b}_at{final_b}", "finals",
+                 [(PlayerSpec(run_a, final_a, policy_index), PlayerSpec(run_b, final_b))], [run_a, run_b],
+                 policy_index, rules)
 
 
 def plan_vs_reference(store: LeagueStore, run: str, opponent: str, policy_index: int = 0, at: int | None = None,
@@ -162,10 +167,8 @@ def plan_vs_reference(store: LeagueStore, run: str, opponent: str, policy_index:
     if at is not None:
         steps = [_check_step(steps, run, at)]
     pairings = [(PlayerSpec(run, s, policy_index), PlayerSpec(opponent)) for s in steps]
-    suffix = f"-pi{policy_index + 1}" if policy_index else ""
     only = f"_at{at}" if at is not None else ""
-    return TournamentPlan(f"vs-{opponent}_{run}{only}{suffix}_seed{rules.get('seed', 0)}", f"vs_{opponent}",
-                          pairings, **_rules(store, [run], rules))
+    return _plan(store, f"vs-{opponent}_{run}{only}", f"vs_{opponent}", pairings, [run], policy_index, rules)
 
 
 def run_match(store: LeagueStore, player: PlayerSpec, opponent: PlayerSpec, plan: TournamentPlan,

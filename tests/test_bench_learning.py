@@ -152,3 +152,18 @@ def test_a_run_of_the_ablation_plays_the_settings_final_snapshot_and_the_report_
     header = next(line for line in ablation.splitlines() if line.startswith("| run |"))
     assert row.count("|") == header.count("|")
     assert f"| {table[0]['score']:.2f} |" in row and "settings' run: fell " in row
+
+
+def test_the_recent_score_averages_the_last_snapshots_and_the_row_has_a_cell_for_each_column():
+    bench_module = load_bench()
+    still = [(step, 0.5) for step in range(1, 6)] + [(6, 0.6), (7, 0.7), (8, 0.8), (9, 0.9), (10, 1.0)]
+    assert bench_module.recent_score(list(reversed(still))) == pytest.approx(0.8)  # steps 6-10, whatever the order
+    assert bench_module.recent_score(still[:2]) == pytest.approx(0.5)  # fewer snapshots than five: all of them
+    keyed = {(o, m): 0.5 for o in ("random", "still") for m in ("deterministic",)}
+    row = {"label": "pc-seed0", "steps": 10, "seconds": 60.0, "points": [{"episode_length": 300, "draw_rate": 0.2}],
+           "eval": {"final": keyed, "approach": keyed, "faults": {}, "history": [(1, 0.6)],
+                    "curves": {"random": still, "still": still}}}
+    line, [header, _] = bench_module.row_line(row, ["deterministic"]), bench_module.table_header(["deterministic"])
+    assert "| 0.50 | 0.80 |" in line and "| vs still (deterministic) | vs still, last 5 snapshots" in header
+    assert line.count("|") == header.count("|")
+    assert " vs_still_last5=0.80 " in bench_module.headline(row, ["deterministic"])

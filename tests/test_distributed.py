@@ -81,6 +81,19 @@ def test_one_ray_worker_reproduces_the_local_run(connected, tmp_path):
     assert a and a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
 
 
+def test_an_overlapped_run_reproduces_itself(connected, tmp_path):
+    """With --overlap the next batch is collected with the weights from before each update, whatever the
+    timing: two seeded runs end with the same weights."""
+    threads, finals = torch.get_num_threads(), []
+    for name in ("first", "second"):
+        config = small_config(tmp_path / name, overlap=True, num_workers=1, torch_threads=1, total_steps=4 * 512)
+        train_on_ray(config)
+        torch.set_num_threads(threads)
+        finals.append(flatten_state(LeagueStore(config.league).load_snapshot(config.run_id)[0]))
+    a, b = finals
+    assert a and a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
+
+
 @pytest.mark.warp
 def test_warp_rollout_actors_train_and_one_reproduces_the_local_warp_run(connected, tmp_path):
     """--backend warp on Ray: rollout actors with their games on Warp's (CPU) device, fragments of tensors."""

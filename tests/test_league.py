@@ -125,6 +125,26 @@ def test_cross_and_hidden_policy_and_reference_tournaments(league):
     tournament.run_tournament(league, still, progress=False)
 
 
+def test_a_tournament_played_under_other_rules_is_stored_beside_the_first_not_over_it(league):
+    """Sampled actions, another step limit, another number of games or an asked-for fall rule is another
+    tournament: its Parquet table and plot must not replace the deterministic one's."""
+    plan = tournament.plan_vs_reference(league, "pc-a", "still", at=300, **RULES)
+    assert tournament.plan_vs_reference(league, "pc-a", "still", at=300, **RULES).tournament_id == plan.tournament_id
+    variants = [dict(RULES, stochastic=True), dict(RULES, max_steps=RULES["max_steps"] + 1),
+                dict(RULES, games=RULES["games"] + 1), dict(RULES, fall_z_offset=-0.5), dict(RULES, seed=9)]
+    ids = {tournament.plan_vs_reference(league, "pc-a", "still", at=300, **v).tournament_id for v in variants}
+    assert len(ids) == len(variants) and plan.tournament_id not in ids
+    for plan_of in (lambda **r: tournament.plan_vs_history(league, "pc-a", **r),
+                    lambda **r: tournament.plan_cross(league, "pc-a", "clip-b", **r),
+                    lambda **r: tournament.plan_finals(league, "pc-a", "clip-b", **r)):
+        assert plan_of(**RULES).tournament_id != plan_of(**dict(RULES, stochastic=True)).tournament_id
+    deterministic, _, _ = tournament.run_tournament(league, plan, progress=False)
+    stochastic = tournament.plan_vs_reference(league, "pc-a", "still", at=300, **dict(RULES, stochastic=True))
+    tournament.run_tournament(league, stochastic, progress=False)
+    for name in (plan.tournament_id, stochastic.tournament_id):
+        assert league.exists(tournament.tournament_path(league, name, "parquet"))
+
+
 def test_one_snapshot_against_a_reference_and_a_sampled_history_from_the_command_line(league, capsys):
     one = tournament.plan_vs_reference(league, "pc-a", "still", at=300, **RULES)
     assert [(a.step, b.run) for a, b in one.pairings] == [(300, "still")]
