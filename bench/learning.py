@@ -316,9 +316,9 @@ def row_line(row: dict, modes: list[str]) -> str:
                      (("still", ("still", modes[0])), ("history", "history"), ("settings' run", "settings"))
                      if key in e["faults"])
     versus = f" {e['vs_settings']:.2f} |" if "vs_settings" in e else ""
-    return (f"| {row['label']} | {row['steps']:,} | {row['seconds'] / 60:.1f} min | {rand} | {still} | {recent:.2f} | {approach} | "
-            f"{history:.2f} |{versus} {last['episode_length']:.0f} | {self_play_draw_rate(row['points']):.2f} | "
-            f"{ends} |")
+    return (f"| {row['label']} | {row['steps']:,} | {row['seconds'] / 60:.1f} min | {rand} | {still} | "
+            f"{recent:.2f} | {approach} | {history:.2f} |{versus} {last['episode_length']:.0f} | "
+            f"{self_play_draw_rate(row['points']):.2f} | {ends} |")
 
 
 def table_header(modes: list[str], versus: bool = False) -> list[str]:
