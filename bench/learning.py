@@ -304,12 +304,16 @@ def recent_score(curve: list[tuple[int, float]], count: int = RECENT_SNAPSHOTS) 
     return float(np.mean([score for _, score in sorted(curve)[-count:]]))
 
 
+def history_score(evaluation: dict) -> float:
+    """Mean score of the final snapshot against its history (NaN when the tournament was not played)."""
+    return float(np.mean([score for _, score in evaluation["history"]])) if evaluation["history"] else float("nan")
+
+
 def row_line(row: dict, modes: list[str]) -> str:
     f, e = row["eval"]["final"], row["eval"]
     rand = " / ".join(f"{f[('random', m)]:.2f}" for m in modes)
     still = " / ".join(f"{f[('still', m)]:.2f}" for m in modes)
     approach = " / ".join(f"{e['approach'][('still', m)]:.2f}" for m in modes)
-    history = np.mean([s for _, s in e["history"]]) if e["history"] else float("nan")
     recent = recent_score(e["curves"]["still"])
     last = row["points"][-1]
     ends = "; ".join(f"{name}: {e['faults'][key]}" for name, key in
@@ -317,7 +321,7 @@ def row_line(row: dict, modes: list[str]) -> str:
                      if key in e["faults"])
     versus = f" {e['vs_settings']:.2f} |" if "vs_settings" in e else ""
     return (f"| {row['label']} | {row['steps']:,} | {row['seconds'] / 60:.1f} min | {rand} | {still} | "
-            f"{recent:.2f} | {approach} | {history:.2f} |{versus} {last['episode_length']:.0f} | "
+            f"{recent:.2f} | {approach} | {history_score(e):.2f} |{versus} {last['episode_length']:.0f} | "
             f"{self_play_draw_rate(row['points']):.2f} | {ends} |")
 
 
@@ -384,10 +388,9 @@ def write_report(args, rows: list[dict], ablation: list[dict], cross: list | Non
 
 def headline(row: dict, modes: list[str]) -> str:
     f, e = row["eval"]["final"], row["eval"]
-    history = np.mean([s for _, s in e["history"]]) if e["history"] else float("nan")
     return (f"{row['label']} vs_random={f[('random', modes[0])]:.2f} vs_still={f[('still', modes[0])]:.2f} "
             f"vs_still_last{RECENT_SNAPSHOTS}={recent_score(e['curves']['still']):.2f} "
-            f"approach={e['approach'][('still', modes[0])]:.2f} vs_history={history:.2f} "
+            f"approach={e['approach'][('still', modes[0])]:.2f} vs_history={history_score(e):.2f} "
             f"self_play_draws={self_play_draw_rate(row['points']):.2f}"
             + (f" vs_settings={e['vs_settings']:.2f}" if "vs_settings" in e else ""))
 
