@@ -7,7 +7,6 @@ it is missing); run bare, pytest lets ``envs.render`` choose the backend.
 import os
 import secrets
 import shutil
-import signal
 import subprocess
 import sys
 import tempfile
@@ -15,7 +14,7 @@ import tempfile
 import pytest
 import torch
 
-from servers import free_port, node_ports, wait_for_http
+from servers import free_port, node_ports, stop_process, wait_for_http, wait_for_port
 
 BIN = os.path.dirname(sys.executable)
 
@@ -34,27 +33,44 @@ def pytest_collection_modifyitems(config, items):
                                 + ", ".join(unmarked))
 
 
+HEAD_START_TRIES = 3
+"""How many times the Ray head is started before its tests fail (see ``head``)."""
+
+
 @pytest.fixture(scope="session")
 def head():
-    """A Ray head on 127.0.0.1 with token authentication, started and stopped (by its process id) here."""
-    port, dashboard = free_port(), free_port()
-    temp_dir = tempfile.mkdtemp(prefix="ray", dir="/tmp")
+    """A Ray head on 127.0.0.1 with token authentication, started and stopped (by its process id) here.
+
+    The head is ready once its dashboard answers and its Ray Client server listens. That server
+    starts beside the raylet and exits when the raylet has not registered within 30 s, which happens
+    on a loaded machine; ``ray start --block`` then takes the whole head down, and a driver connected
+    to it dies with it (it once crashed a pytest-xdist worker). A head that goes down while starting
+    is started again, up to ``HEAD_START_TRIES`` times.
+    """
     env = dict(os.environ, RAY_AUTH_TOKEN=secrets.token_hex(32), PATH=BIN + os.pathsep + os.environ["PATH"])
     env.pop("RAY_ADDRESS", None)
-    process = subprocess.Popen(
-        [os.path.join(BIN, "ray"), "start", "--head", "--block", "--node-ip-address", "127.0.0.1",
-         "--port", str(port), "--dashboard-host", "127.0.0.1", "--dashboard-port", str(dashboard),
-         "--num-cpus", "4", "--temp-dir", temp_dir, "--disable-usage-stats", *node_ports()],
-        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    for attempt in range(HEAD_START_TRIES):
+        port, dashboard, client = free_port(), free_port(), free_port()
+        temp_dir = tempfile.mkdtemp(prefix="ray", dir="/tmp")
+        process = subprocess.Popen(
+            [os.path.join(BIN, "ray"), "start", "--head", "--block", "--node-ip-address", "127.0.0.1",
+             "--port", str(port), "--dashboard-host", "127.0.0.1", "--dashboard-port", str(dashboard),
+             "--ray-client-server-port", str(client), "--num-cpus", "4", "--temp-dir", temp_dir,
+             "--disable-usage-stats", *node_ports()],
+            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        try:
+            wait_for_http(f"http://127.0.0.1:{dashboard}/api/version", process, 120, "the Ray head")
+            wait_for_port(client, process, 120, "the Ray head's client server")
+            break
+        except RuntimeError:
+            stop_process(process)
+            shutil.rmtree(temp_dir, ignore_errors=True)
+            if attempt == HEAD_START_TRIES - 1:
+                raise
     try:
-        wait_for_http(f"http://127.0.0.1:{dashboard}/api/version", process, 120, "the Ray head")
         yield {"address": f"127.0.0.1:{port}", "dashboard": f"http://127.0.0.1:{dashboard}", "env": env}
     finally:
-        process.send_signal(signal.SIGTERM)
-        try:
-            process.wait(timeout=60)
-        except subprocess.TimeoutExpired:
-            process.kill()
+        stop_process(process)
         shutil.rmtree(temp_dir, ignore_errors=True)
 
 

@@ -1,5 +1,6 @@
 """Helpers for tests that start servers on 127.0.0.1 (and stop them by their own process ids)."""
 
+import signal
 import socket
 import subprocess
 import time
@@ -23,6 +24,16 @@ def node_ports() -> list[str]:
     return ["--dashboard-agent-listen-port", str(free_port())]
 
 
+def stop_process(process: subprocess.Popen, timeout: float = 60) -> None:
+    """SIGTERM to a process this test started, then SIGKILL if it has not exited within ``timeout``."""
+    process.send_signal(signal.SIGTERM)
+    try:
+        process.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait()
+
+
 def wait_for_http(url: str, process: subprocess.Popen, timeout: float, what: str) -> None:
     """Return once ``url`` answers (any HTTP status); fail if ``process`` exits or time runs out."""
     deadline = time.monotonic() + timeout
@@ -32,6 +43,19 @@ def wait_for_http(url: str, process: subprocess.Popen, timeout: float, what: str
             return
         except urllib.error.HTTPError:
             return  # it answers, if only to ask for credentials: it is up
+        except OSError:
+            if time.monotonic() > deadline or process.poll() is not None:
+                raise RuntimeError(f"{what} did not start")
+            time.sleep(0.3)
+
+
+def wait_for_port(port: int, process: subprocess.Popen, timeout: float, what: str) -> None:
+    """Return once 127.0.0.1:``port`` accepts a connection; fail if ``process`` exits or time runs out."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=2).close()
+            return
         except OSError:
             if time.monotonic() > deadline or process.poll() is not None:
                 raise RuntimeError(f"{what} did not start")

@@ -24,7 +24,7 @@ import pytest
 import yaml
 
 from league.store import LeagueStore
-from servers import free_port, node_ports, run_ray_job, wait_for_http
+from servers import free_port, node_ports, run_ray_job, wait_for_http, wait_for_port
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BIN = os.path.dirname(sys.executable)
@@ -119,10 +119,13 @@ def test_compose_commands_run_a_cluster_that_trains_and_plays(tmp_path):
                      {})
         wait_for_http(f"http://127.0.0.1:{variables['MINIO_PORT']}/", moto, 60, "moto (MinIO's place)")
         head_env = environment(compose["ray-head"], variables)
-        head_argv = command(compose["ray-head"], variables) + ["--temp-dir", temp_dir, *node_ports()]
+        client_port = free_port()  # the Ray Client server's, 10001 by default: apart from other heads here
+        head_argv = command(compose["ray-head"], variables) + ["--temp-dir", temp_dir, *node_ports(),
+                                                              "--ray-client-server-port", str(client_port)]
         head = start("ray-head", head_argv, head_env)
         dashboard = f"http://127.0.0.1:{variables['RAY_DASHBOARD_PORT']}"
         wait_for_http(f"{dashboard}/api/version", head, 120, "the Ray head")
+        wait_for_port(client_port, head, 120, "the Ray head's client server")  # its start can take the head down
         # Two nodes on one machine need their own temp dirs and agent ports (containers have theirs).
         start("ray-worker", command(compose["ray-worker"], variables) + ["--temp-dir", worker_temp_dir, *node_ports()],
               environment(compose["ray-worker"], variables))
