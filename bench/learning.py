@@ -49,7 +49,7 @@ from league.tournament import (plan_cross, plan_finals, plan_vs_history, plan_vs
 from selfplay.config import ALGORITHMS, OPPONENT_KINDS, SETTINGS, TrainConfig, preset
 from selfplay.backend import local_backend
 from selfplay.distributed import ray_backend
-from selfplay.train import StopRequest
+from selfplay.train import StopRequest, format_levels
 from selfplay.trainer import Trainer
 
 
@@ -143,8 +143,10 @@ def train(algo: str, args, store: LeagueStore, overrides: dict, variant: str = "
             writer.add_scalar(tag, value, report.steps)
         scores = "".join(f" vs_{k} {g[f'vs_{k}_score']:.2f}" for k in OPPONENT_KINDS if f"vs_{k}_score" in g)
         print(f"{config.run_id}: update {report.update}/{config.num_updates} steps {report.steps:,} "
+              f"{config.batch_steps / report.sampling_seconds:,.0f} steps/s alpha {g['alpha']:.2f} "
               f"len {g['episode_length']:.0f} draw {g['draw_rate']:.2f}{scores} ent {m.entropy:.2f} "
-              f"vf {m.value_loss:.3g} ({time.perf_counter() - begin:.0f} s)", flush=True)
+              f"vf {m.value_loss:.3g} KL self {format_levels(m.kl_self)} ({time.perf_counter() - begin:.0f} s)",
+              flush=True)
         if path is not None:  # a snapshot, and the training state beside it
             save_curves(report.steps)
 

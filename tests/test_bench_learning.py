@@ -3,6 +3,7 @@
 import importlib.util
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -88,7 +89,11 @@ def test_a_stopped_bench_continues_exactly_and_a_longer_one_trains_on(tmp_path):
     again = bench(tmp_path / "split", 64 * 30)
     output = again.communicate(timeout=300)[0]
     assert again.returncode == 0 and f"continuing from step {stopped['steps']:,}" in output, output
-    assert whole.communicate(timeout=300)[0] and whole.returncode == 0
+    output = whole.communicate(timeout=300)[0]
+    assert whole.returncode == 0, output
+    # a line per update: the sampling rate, alpha, and the KL of each cascade level (clip: the one policy)
+    assert re.search(r"^clip-seed0: update 1/30 steps 64 [\d,]+ steps/s alpha [\d.]+ len .* KL self \[[^ \]]+\] \(",
+                     output, re.MULTILINE), output
     report = (tmp_path / "whole" / "report.md").read_text()
     assert "| still: fell " in report and " draws frozen |" in report  # how the final snapshot's games ended
     a, b = final_weights(tmp_path / "whole"), final_weights(tmp_path / "split")
