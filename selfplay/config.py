@@ -30,6 +30,7 @@ SettingsName = Literal["paper", "small-budget", "fast"]
 PhysicsBackend = Literal["mujoco", "warp"]
 Device = Literal["cpu", "cuda"]
 LrSchedule = Literal["constant", "adaptive"]
+HistoryWeighting = Literal["uniform", "pfsp"]
 ALGORITHMS = typing.get_args(Algorithm)
 SHAPINGS = typing.get_args(Shaping)
 FEATURES = typing.get_args(Features)
@@ -181,11 +182,13 @@ class TrainConfig:
     close_start_radius: float = 1.15
     """Training games start with the torsos this far from the centre while alpha is 1, moving out to the rules' 1.15 as alpha falls to 0: contact, hence pushing, happens early (1.15: the rules throughout; at least 0.6)."""
     opponents: str = "latest=1"
-    """Who plays seat 1 of each training game, drawn when a game starts: a mixture of latest (the current policy), history (a uniform draw from this run's snapshots), still, random, e.g. latest=0.5,history=0.2,still=0.2,random=0.1."""
+    """Who plays seat 1 of each training game, drawn when a game starts: a mixture of latest (the current policy), history (one of this run's snapshots, drawn as --history-weighting says), still, random, e.g. latest=0.5,history=0.2,still=0.2,random=0.1."""
     opponents_late: str = ""
     """A second mixture like --opponents that the weights move to, linearly in env steps, reaching it at --opponents-late-steps and keeping it after (e.g. mostly still opponents early, to learn to walk up and push, and mostly history late, to learn to beat the pushers it became); empty: --opponents throughout."""
     opponents_late_steps: int = 0
     """The env step at which --opponents-late is reached (in steps, not a fraction of the budget, so a resumed run with another budget keeps its schedule)."""
+    history_weighting: HistoryWeighting = "uniform"
+    """How a history opponent is drawn from the run's snapshots: uniform (every snapshot alike; Bansal et al.'s best for Ant), or pfsp (prioritised fictitious self-play: a snapshot is drawn with weight (1 - s)^2 + 0.02, s the rollout worker's running score against it, so that the games go to the past selves it does not beat yet, the ones a vs-history tournament counts against it)."""
     features: Features = "raw"
     """Policy input: raw (the 120 observed numbers) or egocentric (plus the opponent, the centre and the own velocity in the torso's frame, and distances to the edge: selfplay/features.py)."""
 
@@ -272,6 +275,8 @@ class TrainConfig:
         if self.opponents_late_steps and not late:
             bad("opponents_late_steps", "needs --opponents-late (the mixture reached at that step)")
         drawn = self.drawn_opponents()
+        if self.history_weighting != "uniform" and "history" not in drawn:
+            bad("history_weighting", "needs history opponents in --opponents or --opponents-late")
         if self.learn_from == "both" and drawn != {"latest"}:
             bad("learn_from", "must be seat0 when --opponents or --opponents-late hold others than latest "
                               "(seat 1 is then not the learner)")

@@ -25,7 +25,7 @@ from selfplay.config import (FAST, OPPONENT_KINDS, SETTINGS, TrainConfig, oppone
                              parse_opponents, preset)
 from selfplay.policy import load_policy
 from selfplay.features import egocentric, input_size, policy_input, to_body_frame
-from selfplay.rollout import OpponentDraw, RolloutWorker
+from selfplay.rollout import HISTORY_SCORE_PRIOR, HISTORY_SCORE_RATE, OpponentDraw, RolloutWorker
 from selfplay.shaping import DENSE_TERMS, DenseWeights, dense_terms
 from selfplay.trainer import Trainer
 
@@ -64,6 +64,8 @@ def test_opponent_mixtures_are_parsed_and_normalised():
     (["--opponents-late", "best=1", "--opponents-late-steps", "10"], "--opponents-late"),
     (["--opponents-late", "still=1"], "--opponents-late-steps"),
     (["--opponents-late-steps", "100"], "--opponents-late-steps"),
+    (["--history-weighting", "pfsp"], "--history-weighting"),  # the paper's latest=1 draws no history
+    (["--opponents", "still=1,history=1", "--history-weighting", "hardest"], "--history-weighting"),
     (["--opponents-late", "still=1", "--opponents-late-steps", "9", "--learn-from", "both"], "--learn-from"),
 ])
 def test_bad_recipe_flags_are_refused_with_a_message_naming_them(argv, named, capsys):
@@ -101,6 +103,41 @@ def test_opponents_are_drawn_by_their_weights_and_history_needs_a_pool():
     state = only_latest.rng.bit_generator.state
     only_latest.draw(range(4), pool_size=5)
     assert only_latest.rng.bit_generator.state == state  # the paper's setting consumes no randomness
+
+
+def test_pfsp_sends_the_history_games_to_the_snapshots_not_yet_beaten():
+    draw = OpponentDraw({"history": 1.0}, 8000, seed=2, history_weighting="pfsp")
+    draw.record(0, 1.0)
+    assert draw.history_score.tolist() == [pytest.approx(0.5 + HISTORY_SCORE_RATE * 0.5)]  # the running score
+    for _ in range(200):
+        draw.record(0, 1.0)  # always beaten
+        draw.record(1, 0.0)  # never beaten
+    probabilities = draw.history_probabilities(3)  # snapshot 2: new to the pool, at the prior
+    weights = (1.0 - np.array([draw.history_score[0], draw.history_score[1], HISTORY_SCORE_PRIOR])) ** 2 + 0.02
+    np.testing.assert_allclose(probabilities, weights / weights.sum())
+    draw.draw(range(8000), pool_size=3)
+    counts = np.bincount(draw.index, minlength=3) / 8000
+    np.testing.assert_allclose(counts, probabilities, atol=0.02)
+    assert counts[1] > counts[2] > counts[0] > 0  # the unbeaten most, the beaten still now and then
+    uniform = OpponentDraw({"history": 1.0}, 8000, seed=2)
+    uniform.record(0, 1.0)  # scores kept, draws unchanged by them
+    np.testing.assert_allclose(uniform.history_probabilities(3), 1 / 3)
+    uniform.draw(range(8000), pool_size=3)
+    np.testing.assert_allclose(np.bincount(uniform.index, minlength=3) / 8000, 1 / 3, atol=0.02)
+
+
+def test_a_collection_keeps_a_running_score_against_each_snapshot_it_meets(tmp_path):
+    config = small_config(tmp_path, max_cycles=10, opponents="history=1", history_weighting="pfsp")
+    worker = RolloutWorker(config, 0, 0, 4)
+    for _ in range(3):
+        worker.add_opponent(worker.policy.state_dict())
+    opponents = worker.collector.opponents
+    opponents.history_score = np.ones(3)  # as if every snapshot had been beaten each time
+    _, stats = worker.collect(None, 0)
+    history = stats.by_opponent["history"]
+    assert history[0] > 0 and history[1] < history[0]  # games ended against the pool, not all won
+    scores = opponents.history_score
+    assert len(scores) == 3 and np.any(scores < 1.0) and np.all((0 <= scores) & (scores <= 1))
 
 
 def test_the_opponent_mixture_moves_linearly_to_the_late_one_and_stays():
@@ -269,7 +306,9 @@ def test_egocentric_features_of_a_turned_ant():
 
 # --- runs, resume, evaluation under the run's rules ----------------------------------------------
 @pytest.mark.parametrize("late", [{}, dict(opponents="still=1", opponents_late="history=0.6,latest=0.2,random=0.2",
-                                                opponents_late_steps=512)], ids=["fixed", "late-mixture"])
+                                                opponents_late_steps=512),
+                                  dict(opponents="history=0.8,latest=0.2", history_weighting="pfsp", max_cycles=12)],
+                         ids=["fixed", "late-mixture", "pfsp"])
 def test_resume_continues_exactly_with_opponents_and_dense_shaping(tmp_path, late):
     straight = Trainer(small_config(tmp_path / "straight", **late))
     straight.run()
@@ -285,6 +324,7 @@ def test_resume_continues_exactly_with_opponents_and_dense_shaping(tmp_path, lat
     a = straight.sampler.worker.collector.opponents
     b = resumed.sampler.worker.collector.opponents
     assert np.array_equal(a.kind, b.kind) and a.rng.bit_generator.state == b.rng.bit_generator.state
+    assert len(a.history_score) and np.array_equal(a.history_score, b.history_score)  # the running scores too
     assert len(resumed.sampler.worker.collector.pool) == 4
 
 
