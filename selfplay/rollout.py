@@ -15,6 +15,7 @@ of an update is the concatenation of the workers' fragments (``selfplay.batch.co
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 
 import numpy as np
@@ -164,6 +165,9 @@ class EpisodeStats:
     """Each shaping term summed over the learnt-from steps of the collection, by name."""
     samples: int = 0
     """Learnt-from steps of the collection (the term sums' count)."""
+    history_hardest: float = math.nan
+    """The lowest running score against a snapshot of the history pool (``OpponentDraw.history_score``) at
+    the end of the collection, NaN without a pool; merged: the lowest of the workers'."""
 
     def merge(self, other: "EpisodeStats") -> "EpisodeStats":
         merged = {}
@@ -177,6 +181,7 @@ class EpisodeStats:
             else:
                 merged[f.name] = mine + theirs
         merged["alpha"] = other.alpha
+        merged["history_hardest"] = float(np.fmin(self.history_hardest, other.history_hardest))
         merged["seconds"] = max(self.seconds, other.seconds)
         return EpisodeStats(**merged)
 
@@ -198,6 +203,8 @@ class EpisodeStats:
             summary[f"vs_{kind}_draw_rate"] = draws / max(games, 1)
         for name, total in self.term_sums.items():
             summary[f"shaping_{name}"] = total / max(self.samples, 1)
+        if not math.isnan(self.history_hardest):
+            summary["vs_history_hardest_score"] = self.history_hardest
         return summary
 
 
@@ -253,15 +260,15 @@ class OpponentDraw:
         """The probability of each of the pool's ``pool_size`` snapshots when a history opponent is drawn."""
         if self.history_weighting == "uniform":
             return np.full(pool_size, 1.0 / pool_size)
-        weights = (1.0 - self._scores(pool_size)) ** PFSP_POWER + PFSP_FLOOR
+        weights = (1.0 - self.scores(pool_size)) ** PFSP_POWER + PFSP_FLOOR
         return weights / weights.sum()
 
     def record(self, snapshot: int, score: float) -> None:
         """A game against the pool's snapshot ``snapshot`` ended with seat 0's ``score`` (1, 0.5 or 0)."""
-        scores = self._scores(snapshot + 1)
+        scores = self.scores(snapshot + 1)
         scores[snapshot] += HISTORY_SCORE_RATE * (score - scores[snapshot])
 
-    def _scores(self, pool_size: int) -> np.ndarray:
+    def scores(self, pool_size: int) -> np.ndarray:
         """The running scores of the pool's first ``pool_size`` snapshots (those new to it at the prior)."""
         if len(self.history_score) < pool_size:
             grown = np.full(pool_size - len(self.history_score), HISTORY_SCORE_PRIOR)
@@ -400,6 +407,8 @@ class RolloutCollector:
                 self.opponents.draw(ended, len(self.pool), start_step + t * settings.run_games)
             self.obs = step.obs
         stats.alpha = float(alpha[-1])
+        if self.pool:
+            stats.history_hardest = float(self.opponents.scores(len(self.pool)).min())
         batch = assemble_batch(policy, policy_input(self.obs, features), seats, obs=obs_buf, actions=act_buf,
                                log_probs=logp_buf, values=value_buf, main_rewards=main_buf,
                                shaping_rewards=shaping_buf, dones=done_buf, alpha=alpha)

@@ -47,8 +47,11 @@ def progress_line(report, config: TrainConfig) -> str:
     kinds = [k for k in OPPONENT_KINDS if f"vs_{k}_games" in g]
     if kinds and kinds != ["latest"]:  # after the first line: seat 0's score against each kind met
         first, rest = line.split("\n", 1)
-        line = first + "\n  opponents: " + "  ".join(
-            f"{k} {g[f'vs_{k}_score']:.2f} (draw {g[f'vs_{k}_draw_rate']:.2f}, {g[f'vs_{k}_games']})" for k in kinds) + "\n" + rest
+        opponents = "  ".join(
+            f"{k} {g[f'vs_{k}_score']:.2f} (draw {g[f'vs_{k}_draw_rate']:.2f}, {g[f'vs_{k}_games']})" for k in kinds)
+        if "vs_history_hardest_score" in g:  # the running score against the snapshot it beats least
+            opponents += f"  hardest past self {g['vs_history_hardest_score']:.2f}"
+        line = first + "\n  opponents: " + opponents + "\n" + rest
     terms = {k[len("shaping_"):]: v for k, v in g.items() if k.startswith("shaping_") and k != "shaping_return"}
     if terms and config.shaping == "dense":
         line += "\n  shaping per step: " + "  ".join(f"{k} {v:.3g}" for k, v in terms.items())

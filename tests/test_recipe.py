@@ -25,7 +25,7 @@ from selfplay.config import (FAST, OPPONENT_KINDS, SETTINGS, TrainConfig, oppone
                              parse_opponents, preset)
 from selfplay.policy import load_policy
 from selfplay.features import egocentric, input_size, policy_input, to_body_frame
-from selfplay.rollout import HISTORY_SCORE_PRIOR, HISTORY_SCORE_RATE, OpponentDraw, RolloutWorker
+from selfplay.rollout import HISTORY_SCORE_PRIOR, HISTORY_SCORE_RATE, EpisodeStats, OpponentDraw, RolloutWorker
 from selfplay.shaping import DENSE_TERMS, DenseWeights, dense_terms
 from selfplay.trainer import Trainer
 
@@ -138,6 +138,25 @@ def test_a_collection_keeps_a_running_score_against_each_snapshot_it_meets(tmp_p
     assert history[0] > 0 and history[1] < history[0]  # games ended against the pool, not all won
     scores = opponents.history_score
     assert len(scores) == 3 and np.any(scores < 1.0) and np.all((0 <= scores) & (scores <= 1))
+    assert stats.summary()["vs_history_hardest_score"] == scores.min()  # TensorBoard's opponents/history_hardest_score
+    other = EpisodeStats(history_hardest=0.125)
+    assert stats.merge(other).history_hardest == 0.125 and other.merge(stats).history_hardest == 0.125
+    assert EpisodeStats().merge(stats).history_hardest == scores.min()  # a worker without a pool: NaN, ignored
+    assert "vs_history_hardest_score" not in EpisodeStats().summary()
+
+
+def test_the_progress_line_and_tensorboard_show_the_hardest_past_self(tmp_path):
+    from selfplay.train import progress_line
+    from selfplay.trainer import report_scalars
+
+    config = small_config(tmp_path, opponents="history=0.5,latest=0.5", history_weighting="pfsp")
+    trainer, reports = Trainer(config), []
+    trainer.run(stop_after=2, on_update=lambda report, path: reports.append(report))
+    trainer.close()
+    assert "hardest past self" not in progress_line(reports[0], config)  # no snapshot in the pool yet
+    hardest = trainer.sampler.worker.collector.opponents.scores(1).min()
+    assert f"hardest past self {hardest:.2f}" in progress_line(reports[1], config)
+    assert report_scalars(reports[1], config.batch_steps)["opponents/history_hardest_score"] == hardest
 
 
 def test_the_opponent_mixture_moves_linearly_to_the_late_one_and_stays():
