@@ -212,7 +212,7 @@ PFSP_POWER = 2.0
 """pfsp weighs a snapshot by (1 - score)^PFSP_POWER: the "hard" weighting of prioritised fictitious
 self-play (Vinyals et al. 2019, AlphaStar), which sends the games to the opponents not yet beaten."""
 PFSP_FLOOR = 0.02
-"""Added to every snapshot's pfsp weight: one beaten every time is still met now and then (a twelfth as
+"""Added to every snapshot's pfsp weight: one beaten every time is still met now and then (a thirteenth as
 often as an even one), so that a skill forgotten shows in its running score."""
 HISTORY_SCORE_RATE = 0.05
 """Step of the running score against a snapshot per game finished against it: about its last 20 games count."""
