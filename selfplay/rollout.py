@@ -396,8 +396,9 @@ class RolloutCollector:
                 stats.total_main_return += float(self.main_return[m])
                 stats.total_shaping_return += float(self.shaping_return[m])
                 kind = OPPONENT_KINDS[self.opponents.kind[m]]
-                if kind == "history" and Outcome(int(outcome)) in GAME_SCORE:
-                    self.opponents.record(int(self.opponents.index[m]), GAME_SCORE[Outcome(int(outcome))])
+                score = GAME_SCORE.get(Outcome(int(outcome)))
+                if kind == "history" and score is not None:
+                    self.opponents.record(int(self.opponents.index[m]), score)
                 counts = stats.by_opponent.setdefault(kind, [0, 0, 0, 0])
                 for i, hit in enumerate((True, outcome == Outcome.WIN, outcome == Outcome.DRAW, outcome == Outcome.LOSS)):
                     counts[i] += int(hit)
