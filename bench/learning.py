@@ -45,7 +45,7 @@ import numpy as np
 
 from league.store import LeagueStore, write_file_atomically
 from league.tournament import (plan_cross, plan_finals, plan_vs_history, plan_vs_reference, play_tournament,
-                               run_tournament)
+                               run_tournament, training_fall_z_offset)
 from selfplay.config import ALGORITHMS, OPPONENT_KINDS, SETTINGS, TrainConfig, preset
 from selfplay.backend import local_backend
 from selfplay.distributed import ray_backend
@@ -193,9 +193,10 @@ def evaluate(config: TrainConfig, store: LeagueStore, args, against: str | None 
         results, _, _ = run_tournament(store, history, use_ray=use_ray, progress=False)
         out["history"] = [(r.opponent.step, r.score) for r in results]
         out["faults"]["history"] = faults(results)
-    if against:
+    if against:  # under the settings' fall rule: the `fall_rule` knob's run trained under another
         finals = plan_finals(store, config.run_id, against, stochastic=args.modes[0] == "stochastic",
-                             **dict(rules, max_steps=args.history_max_steps or args.max_steps))
+                             **dict(rules, max_steps=args.history_max_steps or args.max_steps,
+                                    fall_z_offset=training_fall_z_offset(store, [against])))
         results, _, _ = run_tournament(store, finals, use_ray=use_ray, progress=False)
         out["vs_settings"] = results[0].score
         out["faults"]["settings"] = faults(results)
@@ -348,8 +349,8 @@ def write_report(args, rows: list[dict], ablation: list[dict], cross: list | Non
     if ablation:
         lines += ["", "## Ablation: each knob reverted to the paper's value", "",
                   f"Each run's final snapshot also plays the final one of {rows[0]['label']} (the settings as they "
-                  f"are), {args.games} games of {args.history_max_steps or args.max_steps} steps at most: below 0.5, "
-                  "reverting the knob made a weaker wrestler.", "", *table_header(args.modes, versus=True)]
+                  f"are), {args.games} games of {args.history_max_steps or args.max_steps} steps at most, under "
+                  f"{rows[0]['label']}'s fall rule: below 0.5, reverting the knob made a weaker wrestler.", "", *table_header(args.modes, versus=True)]
         lines += [row_line(row, args.modes) for row in ablation]
     if cross:
         lines += ["", "## Cross-play at equal stages", "",

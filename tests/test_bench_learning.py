@@ -159,6 +159,24 @@ def test_a_run_of_the_ablation_plays_the_settings_final_snapshot_and_the_report_
     assert f"| {table[0]['score']:.2f} |" in row and "settings' run: fell " in row
 
 
+def test_the_fall_rule_knobs_run_plays_the_settings_final_under_the_settings_fall_rule(tmp_path):
+    """The `fall_rule` row trained under another fall rule than the settings' run: its final-against-final
+    match is played under the settings' (a tournament of runs of two rules is otherwise refused)."""
+    tiny = TINY + SAVE_EVERY_2 + ["--set", "fall_z_offset=-0.5", "--ablate", "fall_rule"]
+    done = bench(tmp_path, 32 * 4, tiny=tiny)
+    output = done.communicate(timeout=300)[0]
+    assert done.returncode == 0 and " vs_settings=" in output, output
+    store = LeagueStore(str(tmp_path / "league"))
+    assert store.read_run_config("clip-seed0-no-fall-rule")["fall_z_offset"] == 0.0
+    [finals] = (tmp_path / "league" / "tournaments").glob("finals_*.parquet")
+    [row] = pq.read_table(finals).to_pylist()
+    assert (row["player_run"], row["opponent_run"], row["fall_z_offset"]) == ("clip-seed0-no-fall-rule", "clip-seed0", -0.5)
+    # its matches against the references keep the rule it trained with
+    still = [pq.read_table(p).to_pylist() for p in (tmp_path / "league" / "tournaments").glob("vs-still_clip-seed0-no-fall-rule_*.parquet")]
+    assert still and all(r["fall_z_offset"] == 0.0 for table in still for r in table)
+    assert "under clip-seed0's fall rule" in (tmp_path / "report.md").read_text()
+
+
 def test_the_recent_score_averages_the_last_snapshots_and_the_row_has_a_cell_for_each_column():
     bench_module = load_bench()
     still = [(step, 0.5) for step in range(1, 6)] + [(6, 0.6), (7, 0.7), (8, 0.8), (9, 0.9), (10, 1.0)]
