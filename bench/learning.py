@@ -350,7 +350,8 @@ def write_report(args, rows: list[dict], ablation: list[dict], cross: list | Non
         lines += ["", "## Ablation: each knob reverted to the paper's value", "",
                   f"Each run's final snapshot also plays the final one of {rows[0]['label']} (the settings as they "
                   f"are), {args.games} games of {args.history_max_steps or args.max_steps} steps at most, under "
-                  f"{rows[0]['label']}'s fall rule: below 0.5, reverting the knob made a weaker wrestler.", "", *table_header(args.modes, versus=True)]
+                  f"{rows[0]['label']}'s fall rule: below 0.5, reverting the knob made a weaker wrestler.", "",
+                  *table_header(args.modes, versus=True)]
         lines += [row_line(row, args.modes) for row in ablation]
     if cross:
         lines += ["", "## Cross-play at equal stages", "",
