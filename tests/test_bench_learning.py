@@ -168,12 +168,12 @@ def test_the_fall_rule_knobs_run_plays_the_settings_final_under_the_settings_fal
     assert done.returncode == 0 and " vs_settings=" in output, output
     store = LeagueStore(str(tmp_path / "league"))
     assert store.read_run_config("clip-seed0-no-fall-rule")["fall_z_offset"] == 0.0
-    [finals] = (tmp_path / "league" / "tournaments").glob("finals_*.parquet")
+    tournaments = tmp_path / "league" / "tournaments"
+    [finals] = tournaments.glob("finals_*.parquet")
     [row] = pq.read_table(finals).to_pylist()
     assert (row["player_run"], row["opponent_run"], row["fall_z_offset"]) == (
         "clip-seed0-no-fall-rule", "clip-seed0", -0.5)
     # its matches against the references keep the rule it trained with
-    tournaments = tmp_path / "league" / "tournaments"
     still = [pq.read_table(p).to_pylist() for p in tournaments.glob("vs-still_clip-seed0-no-fall-rule_*.parquet")]
     assert still and all(r["fall_z_offset"] == 0.0 for table in still for r in table)
     assert "under clip-seed0's fall rule" in (tmp_path / "report.md").read_text()
