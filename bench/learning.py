@@ -28,6 +28,9 @@ horizon=2048``). Matches are played under the fall rule each run trained with.
 run's final snapshot played against the settings' own final one (a direct measure of what the knob is
 worth: each run's vs-history score is against a history of its own); a knob the
 settings leave at the paper's value (``lr`` under ``fast``) is refused, as it would train the same run again.
+Two benches with the same ``--out`` may share the ablation's rows (one core each, the knobs in another order):
+a row the other one is training (its lease held) is skipped and named at the end, and the rows after it go on;
+the same command run again once both are done writes the report with every row.
 """
 
 from __future__ import annotations
@@ -43,7 +46,7 @@ import time
 
 import numpy as np
 
-from league.store import LeagueStore, write_file_atomically
+from league.store import LeagueStore, RunBusyError, write_file_atomically
 from league.tournament import (plan_cross, plan_finals, plan_vs_history, plan_vs_reference, play_tournament,
                                run_tournament, training_fall_z_offset)
 from selfplay.config import ALGORITHMS, OPPONENT_KINDS, SETTINGS, TrainConfig, preset
@@ -456,10 +459,17 @@ def main() -> int:
         import ray
 
         ray.init(log_to_driver=False)
-    rows, ablation, cross = [], [], None
+    rows, ablation, cross, skipped = [], [], None, []
 
     def run(algo: str, overrides: dict, variant: str, into: list, against: str | None = None) -> None:
-        config, points, seconds = train(algo, args, store, overrides, variant)
+        try:
+            config, points, seconds = train(algo, args, store, overrides, variant)
+        except RunBusyError as busy:
+            if against is None:  # the settings' own run: every row of the ablation is measured against it
+                raise SystemExit(f"{busy}: this bench needs it complete; run the same command once it is done")
+            skipped.append(busy.run_id)  # another bench is training this row: go on with the others
+            print(f"skipped: {busy}", flush=True)
+            return
         evaluation = stored_evaluation(config, store, args, against)
         into.append({"label": config.run_id, "algo": algo, "steps": config.num_updates * config.batch_steps,
                      "seconds": seconds, "points": points, "eval": evaluation})
@@ -483,6 +493,9 @@ def main() -> int:
               f"{np.mean([r.score for r in results]):.2f} over {len(results)} stages")
     for row in rows + ablation:
         print(headline(row, args.modes))
+    if skipped:
+        print(f"skipped, being trained by another process: {', '.join(skipped)}; the report lacks them until "
+              "the same command runs again once they are done", flush=True)
     return 0
 
 

@@ -413,6 +413,14 @@ def check_run_id(run_id) -> str:
 class RunBusyError(RuntimeError):
     """Another process holds the run's lease: it is training the run now."""
 
+    def __init__(self, message: str, run_id: str):
+        super().__init__(message)
+        self.run_id = run_id
+        """The run another process holds."""
+
+    def __reduce__(self):  # so that it crosses a process boundary (Ray) whole
+        return RunBusyError, (str(self), self.run_id)
+
 
 LEASE_SECONDS = 60.0
 """A lease not renewed for this long has lapsed (its holder renews it every quarter of this)."""
@@ -481,7 +489,7 @@ class RunLease:
         return RunBusyError(
             f"run {self.run_id!r} {what} another trainer (process {holder.get('pid')} on {holder.get('host')}, "
             f"lease renewed {age:.0f} s ago, in {self.path}); wait for it to stop, or choose another --run-id "
-            f"(a lease not renewed for {self.seconds:.0f} s lapses)")
+            f"(a lease not renewed for {self.seconds:.0f} s lapses)", self.run_id)
 
     def acquire(self) -> "RunLease":
         holder = self._holder()

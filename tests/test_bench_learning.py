@@ -179,6 +179,38 @@ def test_the_fall_rule_knobs_run_plays_the_settings_final_under_the_settings_fal
     assert "under clip-seed0's fall rule" in (tmp_path / "report.md").read_text()
 
 
+def test_a_row_another_process_is_training_is_skipped_and_named_and_the_rows_after_it_go_on(tmp_path):
+    """Two benches with one --out share the ablation's rows: a row whose lease is held is left to its holder."""
+    held = LeagueStore(str(tmp_path / "league")).lease_run("clip-seed0-no-init-log-std")
+    try:
+        tiny = TINY + SAVE_EVERY_2 + ["--set", "init_log_std=-1.0", "--set", "fall_z_offset=-0.5",
+                                      "--ablate", "init_log_std,fall_rule"]
+        done = bench(tmp_path, 32 * 4, tiny=tiny)
+        output = done.communicate(timeout=300)[0]
+    finally:
+        held.release()
+    assert done.returncode == 0, output
+    assert "skipped: run 'clip-seed0-no-init-log-std' is being trained by another trainer" in output
+    assert output.rstrip().endswith("skipped, being trained by another process: clip-seed0-no-init-log-std; the "
+                                    "report lacks them until the same command runs again once they are done")
+    store = LeagueStore(str(tmp_path / "league"))
+    assert not store.has_run("clip-seed0-no-init-log-std") and store.has_run("clip-seed0-no-fall-rule")
+    ablation = (tmp_path / "report.md").read_text().split("## Ablation")[1]
+    assert "| clip-seed0-no-fall-rule |" in ablation and "clip-seed0-no-init-log-std" not in ablation
+
+
+def test_a_bench_whose_settings_run_another_process_is_training_stops_before_the_ablation(tmp_path):
+    held = LeagueStore(str(tmp_path / "league")).lease_run("clip-seed0")
+    try:
+        done = bench(tmp_path, 32 * 4, tiny=TINY + ["--set", "init_log_std=-1.0", "--ablate", "init_log_std"])
+        output = done.communicate(timeout=300)[0]
+    finally:
+        held.release()
+    assert done.returncode == 1, output
+    assert "run 'clip-seed0' is being trained by another trainer" in output and "needs it complete" in output
+    assert not LeagueStore(str(tmp_path / "league")).has_run("clip-seed0-no-init-log-std")
+
+
 def test_the_recent_score_averages_the_last_snapshots_and_the_row_has_a_cell_for_each_column():
     bench_module = load_bench()
     still = [(step, 0.5) for step in range(1, 6)] + [(6, 0.6), (7, 0.7), (8, 0.8), (9, 0.9), (10, 1.0)]
