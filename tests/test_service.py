@@ -277,13 +277,19 @@ def test_deep_json_and_long_names_get_4xx(index):
     call(make_app(index, TOKEN), steps)
 
 
+LONG_JOB = {"kind": "vs_still", "run": "pc-a", "games": 200, "max_steps": 20_000}
+"""A tournament that runs for minutes, for the tests that must find it running: make_run's random player steps
+out after about 1,300 steps a game, so two games end in seconds (on a loaded machine, before the test's next
+request; 200 games, the most a request may ask, take about a hundred times as long); the tests cancel it."""
+
+
 def test_running_jobs_are_capped_and_can_be_cancelled(tmp_path):
     from services.league_service import Limits
 
     store = LeagueStore(str(tmp_path / "league"))
     make_run(store, "pc-a", [100], seed=1)
     index = LeagueIndex(store.uri, limits=Limits(jobs=1))
-    endless = {"kind": "vs_still", "run": "pc-a", "games": 2, "max_steps": 20_000}  # still players: every game to the limit
+    endless = LONG_JOB
 
     async def steps(client):
         job = (await (await client.post("/api/tournaments", json=endless, headers=AUTH)).json())["job"]
@@ -318,7 +324,7 @@ def test_registering_a_snapshot_again_starts_nothing_new(tmp_path):
 
     busy = LeagueIndex(store.uri, auto_tournaments=True, history_sample=2, limits=Limits(jobs=1),
                        auto_rules={"games": 2, "max_steps": 20_000})
-    busy.start_tournament({"kind": "vs_still", "run": "pc-a", "games": 2, "max_steps": 20_000})
+    busy.start_tournament(LONG_JOB)
     registered = busy.register_snapshot("pc-a", 300)  # the league is busy: the training run is not refused
     assert registered["job"] is None and "--limit-jobs 1" in registered["tournament_skipped"]
     for job in busy.tournaments()["jobs"]:
