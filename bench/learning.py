@@ -90,18 +90,29 @@ def parse_overrides(pairs: list[str]) -> dict:
     return values
 
 
+def ablation_save_every(row: TrainConfig, settings: TrainConfig) -> int:
+    """The save interval, in updates, that stores a row of the ablation's snapshots as far apart in steps as
+    the settings' own: a knob that changes the batch (the paper's horizon, 64 times `fast`'s) would otherwise
+    save its final snapshot only, leaving it no curve and no history to play."""
+    return max(1, round(settings.save_every * settings.batch_steps / row.batch_steps))
+
+
 def train(algo: str, args, store: LeagueStore, overrides: dict, variant: str = "") -> tuple[TrainConfig, list[dict], float]:
     """Train one algorithm (or reuse its complete run); its config, curve points and wall seconds.
 
     ``variant`` names a run of the ablation (the knob reverted); empty for the settings as they are."""
     run_id = f"{algo}-seed{args.seed}" + (f"-{variant}" if variant else "")
-    values = dict(preset(algo), total_steps=2_000_000, seed=args.seed, league=store.uri, run_id=run_id,
-                  num_workers=args.num_workers, quiet=True, logdir=os.path.join(args.out, "tensorboard", run_id))
-    values.update(overrides)
+    base = dict(preset(algo), total_steps=2_000_000, seed=args.seed, league=store.uri, run_id=run_id,
+                num_workers=args.num_workers, quiet=True, logdir=os.path.join(args.out, "tensorboard", run_id))
+    if args.total_steps:
+        base["total_steps"] = args.total_steps
+    values = dict(base, **overrides)
     if args.total_steps:
         values["total_steps"] = args.total_steps
     config = TrainConfig(**values).validate()
     stored = store.has_run(run_id)
+    if variant and not stored:
+        config.save_every = ablation_save_every(config, TrainConfig(**dict(base, **args.overrides)))
     if config.save_every == 10:  # the preset: aim at about ten snapshots for the curves (as the run began,
         # when it continues with more steps: the stored run's interval, which a resumed run keeps)
         config.save_every = (store.read_run_config(run_id)["save_every"] if stored

@@ -224,3 +224,18 @@ def test_the_recent_score_averages_the_last_snapshots_and_the_row_has_a_cell_for
     assert "| 0.50 | 0.80 |" in line and "| vs still (deterministic) | vs still, last 5 snapshots" in header
     assert line.count("|") == header.count("|")
     assert " vs_still_last5=0.80 " in bench_module.headline(row, ["deterministic"])
+
+
+def test_an_ablation_row_of_another_batch_saves_its_snapshots_as_far_apart_in_steps_as_the_settings():
+    from selfplay.config import SETTINGS, TrainConfig, preset
+
+    module = load_bench()
+    settings = dict(preset("pc"), **dict(SETTINGS["fast"], total_steps=3_000_000))
+    fast = TrainConfig(**settings)
+    paper_batch = TrainConfig(**dict(settings, horizon=8192))
+    every = module.ablation_save_every(paper_batch, fast)
+    assert (fast.save_every, fast.batch_steps, paper_batch.batch_steps, every) == (80, 2048, 131072, 1)
+    assert paper_batch.num_updates // every >= 10  # a curve and a history to play, not the final snapshot only
+    assert module.ablation_save_every(fast, fast) == fast.save_every  # a row of the same batch: unchanged
+    half = TrainConfig(**dict(settings, horizon=64))
+    assert module.ablation_save_every(half, fast) == 160
