@@ -104,15 +104,14 @@ def train(algo: str, args, store: LeagueStore, overrides: dict, variant: str = "
     run_id = f"{algo}-seed{args.seed}" + (f"-{variant}" if variant else "")
     base = dict(preset(algo), total_steps=2_000_000, seed=args.seed, league=store.uri, run_id=run_id,
                 num_workers=args.num_workers, quiet=True, logdir=os.path.join(args.out, "tensorboard", run_id))
-    if args.total_steps:
-        base["total_steps"] = args.total_steps
     values = dict(base, **overrides)
     if args.total_steps:
         values["total_steps"] = args.total_steps
     config = TrainConfig(**values).validate()
     stored = store.has_run(run_id)
     if variant and not stored:
-        config.save_every = ablation_save_every(config, TrainConfig(**dict(base, **args.overrides)))
+        settings = TrainConfig(**dict(base, **args.overrides))  # only its save interval and batch are read
+        config.save_every = ablation_save_every(config, settings)
     if config.save_every == 10:  # the preset: aim at about ten snapshots for the curves (as the run began,
         # when it continues with more steps: the stored run's interval, which a resumed run keeps)
         config.save_every = (store.read_run_config(run_id)["save_every"] if stored
