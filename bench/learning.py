@@ -97,6 +97,22 @@ def ablation_save_every(row: TrainConfig, settings: TrainConfig) -> int:
     return max(1, round(settings.save_every * settings.batch_steps / row.batch_steps))
 
 
+def save_interval(config: TrainConfig, settings: TrainConfig | None, stored: dict | None) -> int:
+    """The save interval, in updates, a bench run trains with (``stored``: the stored run's config, if any).
+
+    A row of the ablation (``settings`` given) saves as far apart in steps as the settings' run
+    (`ablation_save_every`), and keeps its interval when it continues. The preset's interval aims at about
+    ten snapshots for the curves, as the run began (when it continues with more steps: the stored run's
+    interval, which a resumed run keeps). An interval asked with --set stays."""
+    if settings is not None:
+        if stored:
+            return stored["save_every"]
+        return ablation_save_every(config, dataclasses.replace(settings, save_every=save_interval(settings, None, None)))
+    if config.save_every == 10:  # the preset's
+        return stored["save_every"] if stored else max(1, config.num_updates // 10)
+    return config.save_every
+
+
 def train(algo: str, args, store: LeagueStore, overrides: dict, variant: str = "") -> tuple[TrainConfig, list[dict], float]:
     """Train one algorithm (or reuse its complete run); its config, curve points and wall seconds.
 
@@ -109,13 +125,9 @@ def train(algo: str, args, store: LeagueStore, overrides: dict, variant: str = "
         values["total_steps"] = args.total_steps
     config = TrainConfig(**values).validate()
     stored = store.has_run(run_id)
-    if variant and not stored:
-        settings = TrainConfig(**dict(base, **args.overrides))  # only its save interval and batch are read
-        config.save_every = ablation_save_every(config, settings)
-    if config.save_every == 10:  # the preset: aim at about ten snapshots for the curves (as the run began,
-        # when it continues with more steps: the stored run's interval, which a resumed run keeps)
-        config.save_every = (store.read_run_config(run_id)["save_every"] if stored
-                             else max(1, config.num_updates // 10))
+    settings = (TrainConfig(**dict(base, **args.overrides) | {"total_steps": values["total_steps"]}) if variant
+                else None)  # the settings' own run, whose snapshot spacing a row of the ablation keeps
+    config.save_every = save_interval(config, settings, store.read_run_config(run_id) if stored else None)
     curve_path = os.path.join(args.out, f"{config.run_id}-curves.json")
     saved = {"steps": 0, "points": [], "seconds": 0.0}
     if stored:

@@ -239,3 +239,23 @@ def test_an_ablation_row_of_another_batch_saves_its_snapshots_as_far_apart_in_st
     assert module.ablation_save_every(fast, fast) == fast.save_every  # a row of the same batch: unchanged
     half = TrainConfig(**dict(settings, horizon=64))
     assert module.ablation_save_every(half, fast) == 160
+
+
+def test_a_bench_run_keeps_its_save_interval_when_it_continues():
+    from selfplay.config import SETTINGS, TrainConfig, preset
+
+    module = load_bench()
+    fast = TrainConfig(**dict(preset("pc"), **dict(SETTINGS["fast"], total_steps=3_000_000)))
+    paper_batch = TrainConfig(**dict(fast.to_dict(), horizon=8192))
+    # a row of the ablation: the settings' spacing when it begins, its stored interval when it continues
+    # (a resumed run refuses another interval: the batch row stopped midway once could not continue)
+    assert module.save_interval(paper_batch, fast, None) == 1
+    assert module.save_interval(paper_batch, fast, {"save_every": 1}) == 1
+    assert module.save_interval(fast, fast, {"save_every": 80}) == 80
+    # the preset's interval: about ten snapshots, as the stored run began when it continues with more steps
+    plain = TrainConfig(**dict(preset("pc"), total_steps=131072 * 30))  # the paper's batch: 30 updates
+    assert plain.save_every == 10 and module.save_interval(plain, None, None) == 3
+    assert module.save_interval(plain, None, {"save_every": 2}) == 2
+    # a row of the ablation of settings at the preset's interval keeps the settings' run's ten snapshots
+    assert module.save_interval(TrainConfig(**dict(plain.to_dict(), horizon=plain.horizon * 3)), plain, None) == 1
+    assert module.save_interval(TrainConfig(**dict(fast.to_dict(), save_every=7)), None, None) == 7  # asked
