@@ -108,7 +108,7 @@ def save_interval(config: TrainConfig, settings: TrainConfig | None, stored: dic
         if stored:
             return stored["save_every"]
         return ablation_save_every(config, dataclasses.replace(settings, save_every=save_interval(settings, None, None)))
-    if config.save_every == 10:  # the preset's
+    if config.save_every == TrainConfig.save_every:  # the preset's default
         return stored["save_every"] if stored else max(1, config.num_updates // 10)
     return config.save_every
 
