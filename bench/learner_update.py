@@ -3,13 +3,15 @@
 Prints, from one run in this process:
 - the time of one full update (131,072 samples, 6 epochs x 32 minibatches) for ``pc`` (8 policies)
   and ``clip`` (1 policy), and their ratio; the old distributions of every cascade level, which
-  the collector computes at the end of a batch, are timed with the update; ``pc``'s update again
-  with Adam unfused (a few small ops per parameter, torch's default on a CPU), and the ratio;
-- the trainer's sampling rate (``RolloutCollector`` with 16 games, both seats acted by the policy)
-  next to the batched environment's bare rate (``SumoAntVectorEnv(16)`` under random actions);
+  the collector computes at the end of a batch, are timed with the update; each learner's first
+  update (which compiles its loss, ``--compile``) is not timed; ``pc``'s update again with the loss
+  in eager PyTorch (``--no-compile``), and the ratio;
+- the trainer's sampling rate (``RolloutCollector`` with 16 games, both seats acted by the policy,
+  one torch thread as in a rollout worker) next to the batched environment's bare rate
+  (``SumoAntVectorEnv(16)`` under random actions);
 - the update's share of the time needed to collect its batch at that sampling rate.
 
-Goals: the update takes <= 15 % of the time to collect its batch; sampling >= 0.85 of bare.
+Goals: the update takes <= 15 % of the time to collect its batch (fast; paper: <= 5 %); sampling >= 0.92 of bare.
 
 ``--settings fast`` times the ``fast`` preset instead (its batch of 2,048 samples unless ``--samples``
 says otherwise, its inputs and opponents): 192 minibatches of 64 samples, where the update's cost is
@@ -55,15 +57,14 @@ def synthetic_batch(learner: Learner, samples: int, streams: int, rng: np.random
     return batch, seconds
 
 
-def time_update(algo: str, samples: int, settings: str, fused: bool = True) -> float:
-    """Seconds of one update of ``samples`` synthetic samples; ``fused=False``: Adam as torch's CPU default."""
-    config = TrainConfig(**preset(algo, settings))
+def time_update(algo: str, samples: int, settings: str, compiled: bool = True) -> float:
+    """Seconds of one update of ``samples`` synthetic samples (its second: the first compiles the loss);
+    ``compiled=False``: the loss in eager PyTorch (``--no-compile``)."""
+    config = TrainConfig(**preset(algo, settings), compile=compiled)
     torch.manual_seed(0)
     learner = Learner(config)
-    for optimiser in learner.optimisers:
-        for group in optimiser.param_groups:
-            group["fused"] = fused
     batch, old_seconds = synthetic_batch(learner, samples, 16, np.random.default_rng(0))
+    learner.update(batch)  # the first update compiles (once per learner process): not what is timed
     begin = time.perf_counter()
     learner.update(batch)
     return old_seconds + time.perf_counter() - begin
@@ -80,6 +81,16 @@ def bare_batched_rate(steps: int) -> float:
 
 
 def trainer_sampling_rate(steps: int, settings_name: str) -> float:
+    """One rollout worker's rate, as a worker runs: one torch thread (a worker has one core)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _sampling_rate(steps, settings_name)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _sampling_rate(steps: int, settings_name: str) -> float:
     config = TrainConfig(**preset("pc", settings_name))
     learner = Learner(config)
     settings = dataclasses.replace(CollectorSettings.from_config(config), horizon=steps, learn_from="seat0",
@@ -111,14 +122,16 @@ def main() -> None:
     bare_after = bare_batched_rate(args.sampling_steps)
     bare = (bare + bare_after) / 2  # measured before and after, against drift of the machine's load
     pc = time_update("pc", args.samples, args.settings)
-    pc_unfused = time_update("pc", args.samples, args.settings, fused=False)
+    pc_eager = time_update("pc", args.samples, args.settings, compiled=False)
     pc_again = time_update("pc", args.samples, args.settings)
-    pc = (pc + pc_again) / 2  # around the unfused one, against drift
+    pc = (pc + pc_again) / 2  # around the eager one, against drift
     clip = time_update("clip", args.samples, args.settings)
     collect_seconds = args.samples / sampling
-    print(f"settings {args.settings}: update of {args.samples:,} samples (6 epochs x 32 minibatches):")
+    minibatches = TrainConfig(**preset("pc", args.settings)).minibatches
+    print(f"settings {args.settings}: update of {args.samples:,} samples ({minibatches} minibatches per epoch), "
+          f"{torch.get_num_threads()} torch threads:")
     print(f"  pc (8 policies)   {pc:8.2f} s")
-    print(f"  pc, Adam unfused  {pc_unfused:8.2f} s   fused / unfused {pc / pc_unfused:.2f}")
+    print(f"  pc, eager loss    {pc_eager:8.2f} s   compiled / eager {pc / pc_eager:.2f}")
     print(f"  clip (1 policy)   {clip:8.2f} s")
     print(f"  pc / clip         {pc / clip:8.2f}")
     print("sampling, 16 games:")

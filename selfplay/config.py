@@ -209,6 +209,8 @@ class TrainConfig:
     """TensorBoard folder; empty: <league>/<run_id>/tensorboard for a local league, else runs/<run_id>/tensorboard."""
     torch_threads: int = resumable(0)
     """Threads of torch's CPU kernels; 0: torch's default."""
+    compile: bool = resumable(True)
+    """Compile the learner's minibatch loss, forward and backward, with torch.compile: its many small operations fused into a few kernels (the update about twice as fast on a CPU, docs/benchmarks.md), at a one-off cost of about 20 s per learner process (seconds once torch's cache in /tmp holds the graph). --no-compile: eager PyTorch."""
     quiet: bool = resumable(False)
     """Print no progress lines (TensorBoard still gets the metrics)."""
 
@@ -417,6 +419,8 @@ class TrainCommand:
     config: Annotated[TrainConfig, tyro.conf.OmitArgPrefixes, tyro.conf.arg(name="")]
     local: bool = False
     """Run in this one process (no Ray)."""
+    dashboard: bool = False
+    """When this command starts Ray itself (no RAY_ADDRESS): start Ray's dashboard too (on 127.0.0.1). Off by default: a laptop run pays for none of its processes."""
     final_eval: bool = False
     """After training: the final snapshot against still and random (deterministic actions) and a GIF of a game against still."""
     final_eval_games: int = 30

@@ -36,6 +36,7 @@ from selfplay.batch import Batch
 from selfplay.config import TrainConfig
 from selfplay.gaussian import gaussian_entropy, gaussian_kl, gaussian_log_prob
 from selfplay.networks import Cascade, ReturnNormaliser, RunningNormaliser
+from selfplay.optim import CascadeAdam
 from selfplay.pc import CascadeKL, cascade_kl_terms, penalty_from_terms
 from selfplay.policy import Policy
 
@@ -131,20 +132,19 @@ class Learner:
         self.reward_normaliser = (ReturnNormaliser(config.num_envs * config.seats_learnt, config.gamma)
                                   if config.normalise_rewards else None)
         """Scales the rewards of each batch (``--normalise-rewards``); None: rewards as collected."""
-        self.optimisers = [
-            torch.optim.Adam(policy.parameters(), lr=self.learning_rate(k), eps=config.adam_eps,
-                             fused=self.device.type in ("cpu", "cuda"))
-            for k, policy in enumerate(self.cascade.policies)
-        ]
-        """One Adam per policy (each its own step size). Fused: one kernel per step instead of a few small
-        ops per parameter; with the small networks and minibatches of ``fast`` the update's time fell by
-        about a third on a CPU (bench/learner_update.py)."""
+        self.optimiser = CascadeAdam(self.cascade, self.learning_rate(0),
+                                     [config.omega ** (-k) for k in range(self.cascade.num_policies)],
+                                     eps=config.adam_eps, max_grad_norm=config.max_grad_norm,
+                                     fused=self.device.type in ("cpu", "cuda"))
+        """Adam over the stacked cascade: policy k at step size ``learning_rate(k - 1)``, clipped on its own."""
         self.beta = float(config.beta)
         """The KL coefficient in force (adaptive_kl changes it after each update)."""
         self.lr_scale = 1.0
         """Every policy's step size over ``learning_rate(k)`` (``lr_schedule`` adaptive changes it after each update)."""
         self.generator = torch.Generator().manual_seed(config.seed)
         """Random stream of the minibatch order."""
+        self.minibatch_loss = torch.compile(self.loss_terms, dynamic=False) if config.compile else self.loss_terms
+        """``loss_terms``, compiled with ``config.compile`` (on the first minibatch of each shape)."""
 
     @property
     def cascade(self) -> Cascade:
@@ -162,9 +162,12 @@ class Learner:
     def kl_terms(self, mean, log_std, old_mean, old_log_std) -> CascadeKL:
         return cascade_kl_terms(mean, log_std, old_mean, old_log_std, reverse=self.config.kl_direction == "reverse")
 
-    def loss_terms(self, obs, actions, old_log_probs, advantages, returns, old_mean, old_log_std) -> dict:
-        """The named terms of the loss on one minibatch of normalised observations."""
+    def loss_terms(self, obs, actions, old_log_probs, advantages, returns, old_mean, old_log_std, beta=None) -> dict:
+        """The named terms of the loss on one minibatch of normalised observations; ``beta`` the KL coefficient
+        (default: the one in force; the update passes it as a tensor, so that a compiled loss is not
+        recompiled when adaptive_kl changes it)."""
         c = self.config
+        beta = self.beta if beta is None else beta
         mean, log_std, value = self.cascade(obs)
         log_probs = gaussian_log_prob(mean[0], log_std[0], actions)
         ratio = torch.exp(log_probs - old_log_probs)
@@ -178,7 +181,7 @@ class Learner:
         if c.algo == "clip":
             kl_penalty = torch.zeros((), dtype=mean.dtype)
         else:
-            kl_penalty = penalty_from_terms(terms, beta=self.beta, omega=c.omega, omega_12=c.omega_12)
+            kl_penalty = penalty_from_terms(terms, beta=beta, omega=c.omega, omega_12=c.omega_12)
         value_loss = ((value - returns) ** 2).mean()
         entropy = gaussian_entropy(log_std[0]).mean()
         bound_loss = torch.square(torch.clamp(mean[0].abs() - MOTOR_RANGE, min=0.0)).sum(dim=-1).mean()
@@ -210,6 +213,7 @@ class Learner:
         old_mean = tensor(batch.old_mean.reshape(batch.old_mean.shape[0], n, -1))
         old_log_std = tensor(batch.old_log_std)
         size = n // c.minibatches
+        beta = torch.tensor(self.beta, dtype=torch.float32, device=self.device)
         sums: dict[str, torch.Tensor] = {}
         kl_sums = None
         steps = 0
@@ -217,15 +221,11 @@ class Learner:
             order = torch.randperm(n, generator=generator).to(self.device)
             for start in range(0, size * c.minibatches, size):
                 index = order[start:start + size]
-                terms = self.loss_terms(obs[index], actions[index], old_log_probs[index], adv[index], ret[index],
-                                        old_mean[:, index], old_log_std)
-                for optimiser in self.optimisers:
-                    optimiser.zero_grad(set_to_none=True)
+                terms = self.minibatch_loss(obs[index], actions[index], old_log_probs[index], adv[index], ret[index],
+                                            old_mean[:, index], old_log_std, beta)
+                self.optimiser.zero_grad()
                 terms["loss"].backward()
-                for policy, optimiser in zip(self.cascade.policies, self.optimisers):
-                    for group in policy.clip_groups():
-                        torch.nn.utils.clip_grad_norm_(group, c.max_grad_norm)
-                    optimiser.step()
+                self.optimiser.step()
                 steps += 1
                 for name in ("loss", "policy_loss", "kl_penalty", "value_loss", "entropy", "bound_loss", "clip_fraction"):
                     sums[name] = sums.get(name, 0.0) + terms[name].detach()  # no device sync per minibatch
@@ -277,9 +277,7 @@ class Learner:
             self.lr_scale *= 1.5
         low, high = self.LR_SCALE_RANGE
         self.lr_scale = min(max(self.lr_scale, low), high)
-        for k, optimiser in enumerate(self.optimisers):
-            for group in optimiser.param_groups:
-                group["lr"] = self.learning_rate(k) * self.lr_scale
+        self.optimiser.lr = self.learning_rate(0) * self.lr_scale
 
     def weights(self) -> dict:
         """The policy's state (``Policy.state_dict``), for the rollout workers and snapshots."""
@@ -295,33 +293,24 @@ class Learner:
     def state_dict(self) -> tuple[dict, dict]:
         """Nested arrays and JSON metadata that let ``load_state_dict`` continue this learner exactly.
 
-        The arrays: the policy's, each Adam's state by policy and parameter (``optim``), the
-        minibatch generator and the reward normaliser (``learner``).
+        The arrays: the policy's, Adam's state by policy and parameter (``optim``, in the per-level format
+        of ``CascadeAdam.state_arrays``), the minibatch generator and the reward normaliser (``learner``).
         """
         state = self.policy.state_dict()
-        state["optim"], groups = {}, []
-        for k, optimiser in enumerate(self.optimisers):
-            saved = optimiser.state_dict()
-            state["optim"][str(k)] = {str(pid): {key: torch.as_tensor(value).cpu().numpy().copy()
-                                                 for key, value in entries.items()}
-                                      for pid, entries in saved["state"].items()}
-            groups.append(saved["param_groups"])
+        state["optim"] = self.optimiser.state_arrays()
         state["learner"] = {"generator": self.generator.get_state().numpy()}
         if self.reward_normaliser is not None:
             state["learner"]["reward_normaliser"] = self.reward_normaliser.state_dict()
-        return state, {"optimiser_groups": groups, "beta": self.beta, "lr_scale": self.lr_scale}
+        return state, {"beta": self.beta, "lr_scale": self.lr_scale}
 
     def load_state_dict(self, state: dict, metadata: dict) -> None:
+        """Restore ``state_dict`` output, or a state written by earlier code (one Adam per level, its groups in
+        the metadata: their settings are the configuration's, so only their states are read)."""
         self.policy.load_state_dict(state)
-        for k, optimiser in enumerate(self.optimisers):
-            entries = state.get("optim", {}).get(str(k), {})
-            optim_state = {int(pid): {key: torch.from_numpy(np.array(value)) if key == "step"
-                                      else torch.from_numpy(np.array(value)).to(self.device)
-                                      for key, value in values.items()}
-                           for pid, values in entries.items()}
-            optimiser.load_state_dict({"state": optim_state, "param_groups": metadata["optimiser_groups"][k]})
+        self.optimiser.load_state_arrays(state.get("optim", {}))
         self.beta = float(metadata["beta"])
         self.lr_scale = float(metadata.get("lr_scale", 1.0))  # states saved before the schedule existed: 1
+        self.optimiser.lr = self.learning_rate(0) * self.lr_scale
         self.generator.set_state(torch.from_numpy(np.array(state["learner"]["generator"])))
         if self.reward_normaliser is not None:
             self.reward_normaliser.load_state_dict(state["learner"]["reward_normaliser"])

@@ -1,16 +1,21 @@
-"""The networks: Gaussian MLP policies, the cascade of them, and running observation normalisation.
+"""The networks: the cascade of Gaussian MLP policies, and running normalisation of inputs and returns.
 
 Each policy is an MLP with two hidden layers of 64 ReLUs giving the mean of a diagonal Gaussian,
 and a state-independent log standard deviation per action. The value head shares the visible
-policy's trunk (the paper's network), or has a trunk of its own (``value_net="separate"``). The
-cascade evaluates all its policies at once (one matrix product per layer over the stacked weights),
-but every policy keeps its own parameters so that it can have its own optimiser and gradient clip.
+policy's trunk (the paper's network), or has a trunk of its own (``value_net="separate"``).
+
+The cascade's N policies are stored stacked: one ``(N, out, in)`` weight and one ``(N, out)`` bias
+per layer (``StackedMLP``), so that all levels are evaluated by one matrix product per layer and
+updated by one optimiser step, with nothing gathered per call. Stored files keep one array per
+level under the names a per-level network had (``Cascade.level_arrays``), so snapshots and
+training states of every earlier run still load.
 """
 
 from __future__ import annotations
 
 import copy
 import math
+from collections.abc import Iterator
 
 import numpy as np
 import torch
@@ -139,67 +144,50 @@ NO_LOG_STD_FLOOR = -20.0
 """The floor when none is asked for: a std of 2e-9, below anything training reaches."""
 
 
-def _init_linear(layer: nn.Linear, gain: float) -> nn.Linear:
-    nn.init.orthogonal_(layer.weight, gain)
-    nn.init.zeros_(layer.bias)
-    return layer
+class StackedMLP(nn.Module):
+    """``levels`` MLPs of one shape evaluated at once: layer i is a ``(levels, out, in)`` weight and a
+    ``(levels, out)`` bias, ReLU between layers (and after the last with ``relu_last``).
 
-
-class GaussianPolicy(nn.Module):
-    """One policy of the cascade: obs -> 64 -> 64 -> Gaussian mean, and a free log-std per action.
-
-    Only the visible policy carries the value head: on the same trunk (``value_net="shared"``), or on a
-    trunk of its own of the same shape (``"separate"``), so that fitting the value moves neither the
-    policy's features nor, clipped on its own, the policy's gradient budget.
+    Every level starts as the same orthogonally initialised network (gain ``gains[i]`` for layer i,
+    zero biases): the cascade's hidden policies start as copies of the visible one.
     """
 
-    def __init__(self, obs_size: int, action_size: int, hidden: int = 64, with_value: bool = False,
-                 init_log_std: float = 0.0, log_std_floor: float = NO_LOG_STD_FLOOR, value_net: str = "shared"):
-        if value_net not in VALUE_NETS:
-            raise ValueError(f"value_net must be one of {', '.join(VALUE_NETS)}, got {value_net!r}")
+    def __init__(self, levels: int, sizes: list[int], gains: list[float], relu_last: bool = False):
         super().__init__()
-        self.log_std_floor = float(log_std_floor)
-        """The log-std acted and learnt with is max(log_std, floor): exploration that cannot vanish."""
-        self.layer1 = _init_linear(nn.Linear(obs_size, hidden), math.sqrt(2))
-        self.layer2 = _init_linear(nn.Linear(hidden, hidden), math.sqrt(2))
-        self.mean_head = _init_linear(nn.Linear(hidden, action_size), 0.01)
-        self.log_std = nn.Parameter(torch.full((action_size,), float(init_log_std)))
-        self.value_head = _init_linear(nn.Linear(hidden, 1), 1.0) if with_value else None
-        self.value_trunk = nn.Sequential(
-            _init_linear(nn.Linear(obs_size, hidden), math.sqrt(2)), nn.ReLU(),
-            _init_linear(nn.Linear(hidden, hidden), math.sqrt(2)), nn.ReLU(),
-        ) if with_value and value_net == "separate" else None
+        if len(gains) != len(sizes) - 1:
+            raise ValueError(f"one gain per layer: {len(sizes) - 1} layers, got {len(gains)} gains")
+        self.levels, self.relu_last = int(levels), bool(relu_last)
+        weights, biases = [], []
+        for fan_in, fan_out, gain in zip(sizes[:-1], sizes[1:], gains):
+            weight = nn.init.orthogonal_(torch.empty(fan_out, fan_in), gain)
+            weights.append(nn.Parameter(weight.expand(levels, fan_out, fan_in).clone()))
+            biases.append(nn.Parameter(torch.zeros(levels, fan_out)))
+        self.weights = nn.ParameterList(weights)
+        self.biases = nn.ParameterList(biases)
 
-    def trunk(self, obs: torch.Tensor) -> torch.Tensor:
-        return torch.relu(self.layer2(torch.relu(self.layer1(obs))))
+    def _activate(self, i: int, x: torch.Tensor) -> torch.Tensor:
+        return torch.relu(x) if i < len(self.weights) - 1 or self.relu_last else x
 
-    def forward(self, obs: torch.Tensor):
-        """Mean (B, A), log-std (A,) and, for the visible policy, value (B,)."""
-        features = self.trunk(obs)
-        value = self.value(obs, features) if self.value_head is not None else None
-        return self.mean_head(features), torch.clamp(self.log_std, min=self.log_std_floor), value
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Every level on the same inputs ``x`` (B, in), or each on its own (levels, B, in): (levels, B, out)."""
+        if x.dim() == 2:
+            x = x.expand(self.levels, *x.shape)  # a view: the inputs are not copied per level
+        for i, (weight, bias) in enumerate(zip(self.weights, self.biases)):
+            x = self._activate(i, torch.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2)))
+        return x
 
-    def value(self, obs: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
-        """The value (B,) of ``obs``, given the policy's trunk ``features`` of them (used when shared)."""
-        return self.value_head(self.value_trunk(obs) if self.value_trunk is not None else features).squeeze(-1)
-
-    def policy_parameters(self):
-        """The parameters that define the action distribution (not the value head or trunk)."""
-        return [p for name, p in self.named_parameters() if not name.startswith(("value_head", "value_trunk"))]
-
-    def clip_groups(self) -> list[list[nn.Parameter]]:
-        """The parameter groups whose gradients are clipped each on its own: all of them together, or with a
-        separate value trunk, the value's apart from the policy's."""
-        if self.value_trunk is None:
-            return [list(self.parameters())]
-        value = [p for name, p in self.named_parameters() if name.startswith(("value_head", "value_trunk"))]
-        return [self.policy_parameters(), value]
+    def level(self, k: int, x: torch.Tensor) -> torch.Tensor:
+        """Level ``k`` alone on inputs ``x`` (B, in): (B, out)."""
+        for i, (weight, bias) in enumerate(zip(self.weights, self.biases)):
+            x = self._activate(i, torch.nn.functional.linear(x, weight[k], bias[k]))
+        return x
 
 
 class Cascade(nn.Module):
-    """N policies: ``policies[0]`` is the visible pi_1 (it acts, it has the value head), the rest hidden.
+    """N Gaussian policies stored stacked: level 0 is the visible pi_1 (it acts, it has the value head), the
+    rest hidden, all starting as exact copies of the visible one.
 
-    Hidden policies start as exact copies of the visible one.
+    ``forward`` evaluates every level; ``visible`` and ``level`` one of them, reading the same weights.
     """
 
     def __init__(self, num_policies: int, obs_size: int, action_size: int, hidden: int = 64,
@@ -207,45 +195,91 @@ class Cascade(nn.Module):
         super().__init__()
         if num_policies < 1:
             raise ValueError(f"a cascade needs at least one policy, got {num_policies}")
-        visible = GaussianPolicy(obs_size, action_size, hidden, with_value=True, init_log_std=init_log_std,
-                                 log_std_floor=log_std_floor, value_net=value_net)
-        hidden_policies = []
-        for _ in range(num_policies - 1):
-            policy = GaussianPolicy(obs_size, action_size, hidden, with_value=False, log_std_floor=log_std_floor)
-            for mine, theirs in zip(policy.policy_parameters(), visible.policy_parameters()):
-                mine.data.copy_(theirs.data)
-            hidden_policies.append(policy)
-        self.policies = nn.ModuleList([visible] + hidden_policies)
-        self.obs_size, self.action_size, self.hidden = obs_size, action_size, hidden
+        if value_net not in VALUE_NETS:
+            raise ValueError(f"value_net must be one of {', '.join(VALUE_NETS)}, got {value_net!r}")
+        root2 = math.sqrt(2)
+        self.trunk = StackedMLP(num_policies, [obs_size, hidden, hidden], [root2, root2], relu_last=True)
+        self.mean_head = StackedMLP(num_policies, [hidden, action_size], [0.01])
+        self.log_std = nn.Parameter(torch.full((num_policies, action_size), float(init_log_std)))
+        self.value_head = StackedMLP(1, [hidden, 1], [1.0])
+        self.value_trunk = (StackedMLP(1, [obs_size, hidden, hidden], [root2, root2], relu_last=True)
+                            if value_net == "separate" else None)
+        """The visible policy's own value trunk (``value_net="separate"``), so that fitting the value moves
+        neither the policy's features nor, clipped on its own, the policy's gradient budget."""
+        self.num_policies, self.obs_size, self.action_size, self.hidden = num_policies, obs_size, action_size, hidden
         self.log_std_floor = float(log_std_floor)
+        """The log-std acted and learnt with is max(log_std, floor): exploration that cannot vanish."""
         self.value_net = value_net
-
-    @property
-    def num_policies(self) -> int:
-        return len(self.policies)
-
-    @property
-    def visible(self) -> GaussianPolicy:
-        return self.policies[0]
 
     def forward(self, obs: torch.Tensor):
         """All policies on the same states: mean (N, B, A), log-std (N, 1, A), value (B,)."""
-        p = self.policies
-        if len(p) == 1:
-            mean, log_std, value = p[0](obs)
-            return mean.unsqueeze(0), log_std.view(1, 1, -1), value
-        w1 = torch.cat([q.layer1.weight for q in p])  # (N * H, obs)
-        b1 = torch.cat([q.layer1.bias for q in p])
-        h1 = torch.relu(torch.addmm(b1, obs, w1.t()))  # (B, N * H)
-        h1 = h1.view(obs.shape[0], len(p), self.hidden).transpose(0, 1)  # (N, B, H)
-        w2 = torch.stack([q.layer2.weight for q in p]).transpose(1, 2)  # (N, H, H)
-        b2 = torch.stack([q.layer2.bias for q in p]).unsqueeze(1)
-        h2 = torch.relu(torch.baddbmm(b2, h1, w2))
-        wm = torch.stack([q.mean_head.weight for q in p]).transpose(1, 2)  # (N, H, A)
-        bm = torch.stack([q.mean_head.bias for q in p]).unsqueeze(1)
-        mean = torch.baddbmm(bm, h2, wm)
-        log_std = torch.clamp(torch.stack([q.log_std for q in p]), min=self.log_std_floor).unsqueeze(1)
-        return mean, log_std, p[0].value(obs, h2[0])
+        features = self.trunk(obs)
+        return self.mean_head(features), self._log_std().unsqueeze(1), self.value(obs, features[0])
+
+    def visible(self, obs: torch.Tensor):
+        """The visible policy alone: mean (B, A), log-std (A,), value (B,)."""
+        features = self.trunk.level(0, obs)
+        return self.mean_head.level(0, features), self._log_std()[0], self.value(obs, features)
+
+    def level(self, k: int, obs: torch.Tensor):
+        """Policy ``k`` (0 the visible one) alone: mean (B, A), log-std (A,)."""
+        return self.mean_head.level(k, self.trunk.level(k, obs)), self._log_std()[k]
+
+    def value(self, obs: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
+        """The value (B,) of ``obs``, given the visible policy's trunk ``features`` of them (used when shared)."""
+        if self.value_trunk is not None:
+            features = self.value_trunk.level(0, obs)
+        return self.value_head.level(0, features).squeeze(-1)
+
+    def _log_std(self) -> torch.Tensor:
+        return torch.clamp(self.log_std, min=self.log_std_floor)
+
+    def policy_parameters(self) -> list[nn.Parameter]:
+        """The stacked parameters that define the action distributions, each (N, ...): level k at index k."""
+        return [self.log_std, *self.trunk.parameters(), *self.mean_head.parameters()]
+
+    def value_parameters(self) -> list[nn.Parameter]:
+        """The value head's parameters (and the separate trunk's): the visible policy's alone, (1, ...)."""
+        return [*self.value_head.parameters(), *(self.value_trunk.parameters() if self.value_trunk is not None else ())]
+
+    def level_arrays(self) -> Iterator[tuple[str, nn.Parameter, int]]:
+        """(stored name, stacked parameter, level) of every level's parameters, in the stored format: level k's
+        arrays under ``policies.{k}.`` and the names a per-level network had, in its parameter order (which
+        numbered the Adam states of earlier training states). The array is ``parameter[level]``."""
+        layers = (("layer1", self.trunk, 0), ("layer2", self.trunk, 1), ("mean_head", self.mean_head, 0))
+        for k in range(self.num_policies):
+            yield f"policies.{k}.log_std", self.log_std, k
+            for name, mlp, i in layers:
+                yield f"policies.{k}.{name}.weight", mlp.weights[i], k
+                yield f"policies.{k}.{name}.bias", mlp.biases[i], k
+            if k == 0:
+                yield "policies.0.value_head.weight", self.value_head.weights[0], 0
+                yield "policies.0.value_head.bias", self.value_head.biases[0], 0
+                if self.value_trunk is not None:
+                    for stored, i in (("0", 0), ("2", 1)):
+                        yield f"policies.0.value_trunk.{stored}.weight", self.value_trunk.weights[i], 0
+                        yield f"policies.0.value_trunk.{stored}.bias", self.value_trunk.biases[i], 0
+
+    def array_shapes(self) -> dict[str, tuple[int, ...]]:
+        """The stored format's array names and shapes (computed on torch's meta device too)."""
+        return {name: tuple(parameter.shape[1:]) for name, parameter, _ in self.level_arrays()}
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Every level's parameters as arrays in the stored format (copies)."""
+        return {name: parameter[k].detach().cpu().numpy().copy() for name, parameter, k in self.level_arrays()}
+
+    @torch.no_grad()
+    def load_arrays(self, arrays: dict) -> None:
+        """Copy arrays in the stored format (``arrays`` output) into the stacked parameters; every name must fit."""
+        expected = self.array_shapes()
+        if set(arrays) != set(expected):
+            missing, unknown = sorted(set(expected) - set(arrays)), sorted(set(arrays) - set(expected))
+            raise ValueError(f"the cascade's arrays do not fit: missing {missing[:5]}, unknown {unknown[:5]}")
+        for name, parameter, k in self.level_arrays():
+            value = torch.as_tensor(np.asarray(arrays[name]))
+            if tuple(value.shape) != expected[name]:
+                raise ValueError(f"array {name} has shape {tuple(value.shape)}, the cascade's is {expected[name]}")
+            parameter[k].copy_(value)
 
     def copy(self) -> "Cascade":
         return copy.deepcopy(self)

@@ -46,7 +46,7 @@ def check_model(state: dict, metadata: dict) -> None:
         raise ValueError(f"log_std_floor must be a finite number, got {str(floor)[:40]!r}")
     if metadata.get("value_net", "shared") not in VALUE_NETS:
         raise ValueError(f"value_net must be one of {', '.join(VALUE_NETS)}, got {str(metadata['value_net'])[:40]!r}")
-    shapes = {("cascade", name): tuple(t.shape) for name, t in _declared_cascade(metadata).state_dict().items()}
+    shapes = {("cascade", name): shape for name, shape in _declared_cascade(metadata).array_shapes().items()}
     shapes.update({("normaliser", name): (metadata["obs_size"],) for name in ("mean", "var")})
     shapes.update({("normaliser", name): () for name in ("count", "clip", "eps")})
     for part in ("cascade", "normaliser"):
@@ -146,13 +146,11 @@ class Policy:
     # --- saving -------------------------------------------------------------------------------
     def state_dict(self) -> dict:
         """The cascade's parameters and the normaliser's statistics, as nested arrays (copies)."""
-        return {"cascade": {name: t.detach().cpu().numpy().copy() for name, t in self.cascade.state_dict().items()},
-                "normaliser": self.normaliser.state_dict()}
+        return {"cascade": self.cascade.arrays(), "normaliser": self.normaliser.state_dict()}
 
     def load_state_dict(self, state: dict) -> None:
         """Copy ``state_dict`` output into this policy (of the same shape)."""
-        self.cascade.load_state_dict({name: torch.from_numpy(np.array(v))
-                                      for name, v in state["cascade"].items()}, strict=True)
+        self.cascade.load_arrays(state["cascade"])
         self.normaliser.load_state_dict(state["normaliser"])
 
     def copy(self) -> "Policy":
@@ -208,7 +206,7 @@ class Policy:
             raise ValueError(f"policy_index must be in [0, {self.cascade.num_policies}), got {policy_index}")
         obs = policy_input(obs, self.features)
         x = self.normaliser.normalise(torch.from_numpy(obs.reshape(-1, obs.shape[-1])))
-        mean, log_std, _ = self.cascade.policies[policy_index](x)
+        mean, log_std = self.cascade.level(policy_index, x)
         if not deterministic:
             mean = mean + torch.exp(log_std) * torch.randn(mean.shape, generator=generator)
         return mean.numpy().reshape(obs.shape[:-1] + (mean.shape[-1],))

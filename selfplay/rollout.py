@@ -169,6 +169,23 @@ class EpisodeStats:
     """The lowest running score against a snapshot of the history pool (``OpponentDraw.history_score``) at
     the end of the collection, NaN without a pool; merged: the lowest of the workers'."""
 
+    def count_games(self, outcomes, lengths, main_returns, shaping_returns, kinds) -> None:
+        """Seat 0's games that ended at one step: their ``Outcome`` codes, lengths, returns and the index in
+        ``OPPONENT_KINDS`` of each one's opponent (arrays over those games)."""
+        self.games += len(outcomes)
+        self.wins += int(np.count_nonzero(outcomes == Outcome.WIN))
+        self.draws += int(np.count_nonzero(outcomes == Outcome.DRAW))
+        self.losses += int(np.count_nonzero(outcomes == Outcome.LOSS))
+        self.unstable += int(np.count_nonzero(outcomes == Outcome.UNSTABLE))
+        self.total_length += int(np.sum(lengths))
+        self.total_main_return += float(np.sum(main_returns))
+        self.total_shaping_return += float(np.sum(shaping_returns))
+        for kind in np.unique(kinds):
+            against = outcomes[kinds == kind]
+            counts = self.by_opponent.setdefault(OPPONENT_KINDS[kind], [0, 0, 0, 0])
+            for i, code in enumerate((None, Outcome.WIN, Outcome.DRAW, Outcome.LOSS)):
+                counts[i] += len(against) if code is None else int(np.count_nonzero(against == code))
+
     def merge(self, other: "EpisodeStats") -> "EpisodeStats":
         merged = {}
         for f in dataclasses.fields(self):
@@ -385,26 +402,16 @@ class RolloutCollector:
             self.main_return += step.main_reward[:, 0]
             self.shaping_return += shaping[:, 0]
             ended = np.flatnonzero(step.terminated)
-            for m in ended:
-                outcome = step.outcome[m, 0]
-                stats.games += 1
-                stats.wins += int(outcome == Outcome.WIN)
-                stats.draws += int(outcome == Outcome.DRAW)
-                stats.losses += int(outcome == Outcome.LOSS)
-                stats.unstable += int(outcome == Outcome.UNSTABLE)
-                stats.total_length += int(step.episode_length[m])
-                stats.total_main_return += float(self.main_return[m])
-                stats.total_shaping_return += float(self.shaping_return[m])
-                kind = OPPONENT_KINDS[self.opponents.kind[m]]
-                score = GAME_SCORE.get(Outcome(int(outcome)))
-                if kind == "history" and score is not None:
-                    self.opponents.record(int(self.opponents.index[m]), score)
-                counts = stats.by_opponent.setdefault(kind, [0, 0, 0, 0])
-                for i, hit in enumerate((True, outcome == Outcome.WIN, outcome == Outcome.DRAW, outcome == Outcome.LOSS)):
-                    counts[i] += int(hit)
-                self.main_return[m] = 0.0
-                self.shaping_return[m] = 0.0
             if len(ended):
+                kinds = self.opponents.kind[ended]
+                stats.count_games(step.outcome[ended, 0], step.episode_length[ended], self.main_return[ended],
+                                  self.shaping_return[ended], kinds)
+                for m in ended[kinds == OPPONENT_KINDS.index("history")]:
+                    score = GAME_SCORE.get(Outcome(int(step.outcome[m, 0])))
+                    if score is not None:
+                        self.opponents.record(int(self.opponents.index[m]), score)
+                self.main_return[ended] = 0.0
+                self.shaping_return[ended] = 0.0
                 self.opponents.draw(ended, len(self.pool), start_step + t * settings.run_games)
             self.obs = step.obs
         stats.alpha = float(alpha[-1])

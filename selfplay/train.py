@@ -205,8 +205,11 @@ def main(argv=None) -> int:
     if not args.local:
         import ray
 
-        # Joins the cluster of RAY_ADDRESS (set by `ray job submit`), else starts Ray on this machine.
-        ray.init(log_to_driver=False)
+        if os.environ.get("RAY_ADDRESS"):  # the cluster of `ray job submit` (or one the user named)
+            ray.init(log_to_driver=False)
+        else:  # Ray of its own on this machine, listening on no network interface
+            ray.init(address="local", log_to_driver=False, include_dashboard=args.dashboard,
+                     _node_ip_address="127.0.0.1")
     from league.store import CheckpointError, RunBusyError
     from selfplay.trainer import TrainingDiverged
 

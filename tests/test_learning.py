@@ -70,7 +70,7 @@ def test_the_bound_loss_brings_a_mean_beyond_the_motors_range_back():
         torch.manual_seed(0)
         learner = Learner(config, policy=Policy.build(config, obs_size=OBS, action_size=ACT))
         with torch.no_grad():
-            learner.policy.cascade.policies[0].mean_head.bias += torch.tensor([3.0, -3.0, 0.0])
+            learner.policy.cascade.mean_head.biases[0][0] += torch.tensor([3.0, -3.0, 0.0])
         assert np.abs(learner.policy.distributions(probe)[0][0][:, :2]).min() > 2.0
         generator, rng = torch.Generator().manual_seed(0), np.random.default_rng(0)
         for _ in range(30):
@@ -98,7 +98,7 @@ def test_the_adaptive_learning_rate_holds_the_kl_per_update_near_its_target(algo
         return Learner(config, policy=Policy.build(config, obs_size=OBS, action_size=ACT))
 
     def step_sizes(learner: Learner) -> list[float]:
-        return [optimiser.param_groups[0]["lr"] for optimiser in learner.optimisers]
+        return learner.optimiser.step_sizes()
 
     for kl_target, factor in ((1e-9, 1 / 1.5), (1e3, 1.5)):  # every update's KL is beyond / below the target
         learner = learner_for(kl_target)

@@ -13,6 +13,7 @@ from selfplay.batch import Batch
 from selfplay.gaussian import gaussian_entropy, gaussian_log_prob
 from selfplay.learner import Learner
 from selfplay.networks import Cascade
+from selfplay.optim import CascadeAdam
 from selfplay.pc import cascade_kl_penalty, cascade_kl_terms, gaussian_kl
 
 
@@ -104,23 +105,56 @@ def test_penalty_is_zero_when_nothing_moved_and_all_equal():
     assert terms.to_deeper[-1] == 0 and terms.to_shallower[0] == 0
 
 
+def perturbed_cascade(num_policies, value_net="shared", seed=0):
+    """A cascade whose levels all differ (a fresh one holds copies of the visible policy)."""
+    torch.manual_seed(seed)
+    cascade = Cascade(num_policies, OBS_SIZE, ACTION_SIZE, value_net=value_net)
+    with torch.no_grad():
+        for p in cascade.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    return cascade
+
+
+def reference_policy(arrays, k, obs):
+    """Level k from its stored arrays, as the per-level network of earlier code computed it."""
+    a = {name.removeprefix(f"policies.{k}."): torch.from_numpy(v) for name, v in arrays.items()
+         if name.startswith(f"policies.{k}.")}
+    trunk = torch.relu(torch.nn.functional.linear(torch.relu(torch.nn.functional.linear(
+        obs, a["layer1.weight"], a["layer1.bias"])), a["layer2.weight"], a["layer2.bias"]))
+    mean = torch.nn.functional.linear(trunk, a["mean_head.weight"], a["mean_head.bias"])
+    return mean, a["log_std"], trunk
+
+
 @pytest.mark.parametrize("value_net", ["shared", "separate"])
-def test_stacked_cascade_forward_equals_each_policy(value_net):
-    torch.manual_seed(0)
-    cascade = Cascade(5, OBS_SIZE, ACTION_SIZE, value_net=value_net)
-    for p in cascade.policies[1:]:  # make the hidden policies differ from the visible one
-        for q in p.parameters():
-            q.data.add_(0.1 * torch.randn_like(q))
+def test_the_stacked_cascade_computes_each_stored_policy(value_net):
+    """All levels at once, one level alone, and the per-level network of the stored arrays agree."""
+    cascade = perturbed_cascade(5, value_net)
+    arrays = cascade.arrays()
+    assert arrays["policies.3.layer1.weight"].shape == (64, OBS_SIZE) and "policies.3.value_head.weight" not in arrays
     obs = torch.randn(7, OBS_SIZE)
     mean, log_std, value = cascade(obs)
-    for k, policy in enumerate(cascade.policies):
-        m, ls, v = policy(obs)
-        torch.testing.assert_close(mean[k], m)
-        torch.testing.assert_close(log_std[k, 0], ls)
+    for k in range(5):
+        expected_mean, expected_log_std, trunk = reference_policy(arrays, k, obs)
+        torch.testing.assert_close(mean[k], expected_mean)
+        torch.testing.assert_close(log_std[k, 0], expected_log_std)
+        level_mean, level_log_std = cascade.level(k, obs)
+        torch.testing.assert_close(level_mean, expected_mean)
+        torch.testing.assert_close(level_log_std, expected_log_std)
         if k == 0:
-            torch.testing.assert_close(value, v)
-        else:
-            assert v is None and policy.value_head is None
+            if value_net == "separate":
+                w = {n: torch.from_numpy(v) for n, v in arrays.items()}
+                trunk = torch.relu(torch.nn.functional.linear(torch.relu(torch.nn.functional.linear(
+                    obs, w["policies.0.value_trunk.0.weight"], w["policies.0.value_trunk.0.bias"])),
+                    w["policies.0.value_trunk.2.weight"], w["policies.0.value_trunk.2.bias"]))
+            expected_value = torch.nn.functional.linear(trunk, torch.from_numpy(arrays["policies.0.value_head.weight"]),
+                                                        torch.from_numpy(arrays["policies.0.value_head.bias"])).squeeze(-1)
+            torch.testing.assert_close(value, expected_value)
+            torch.testing.assert_close(cascade.visible(obs)[2], expected_value)
+    again = Cascade(5, OBS_SIZE, ACTION_SIZE, value_net=value_net)
+    again.load_arrays(arrays)
+    torch.testing.assert_close(again(obs)[0], mean)
+    with pytest.raises(ValueError, match="missing \\['policies.4.log_std'\\]"):
+        again.load_arrays({n: v for n, v in arrays.items() if n != "policies.4.log_std"})
 
 
 def test_a_separate_value_trunk_keeps_the_value_loss_off_the_policy():
@@ -129,9 +163,14 @@ def test_a_separate_value_trunk_keeps_the_value_loss_off_the_policy():
         cascade = Cascade(3, OBS_SIZE, ACTION_SIZE, value_net=value_net)
         _, _, value = cascade(torch.randn(16, OBS_SIZE))
         (1000.0 * value.square().mean()).backward()
-        grads = [p.grad for policy in cascade.policies for p in policy.policy_parameters()]
+        grads = [p.grad for p in cascade.policy_parameters()]
         assert any(g is not None and bool(g.abs().sum() > 0) for g in grads) == reaches_the_policy
-        assert cascade.visible.value_head.weight.grad.abs().sum() > 0
+        assert cascade.value_head.weights[0].grad.abs().sum() > 0
+
+
+def cascade_adam(cascade, max_grad_norm=0.5, lr=1e-3, omega=4.0):
+    return CascadeAdam(cascade, lr, [omega ** -k for k in range(cascade.num_policies)], eps=1e-8,
+                       max_grad_norm=max_grad_norm, fused=True)
 
 
 def test_a_separate_value_trunk_is_clipped_apart_from_the_policy():
@@ -139,22 +178,20 @@ def test_a_separate_value_trunk_is_clipped_apart_from_the_policy():
     torch.manual_seed(0)
     obs = torch.randn(16, OBS_SIZE)
 
-    def policy_grads(cascade, value_weight):
-        cascade.zero_grad(set_to_none=True)
+    def policy_grads(cascade, optimiser, value_weight):
+        optimiser.zero_grad()
         mean, log_std, value = cascade(obs)
         (mean.square().sum() + log_std.sum() + value_weight * value.square().mean()).backward()
-        for group in cascade.visible.clip_groups():
-            torch.nn.utils.clip_grad_norm_(group, 0.5)
-        return [p.grad.clone() for p in cascade.visible.policy_parameters()]
+        optimiser.clip_grads()
+        return [p.grad.clone() for p in cascade.policy_parameters()]
 
     separate, shared = Cascade(1, OBS_SIZE, ACTION_SIZE, value_net="separate"), Cascade(1, OBS_SIZE, ACTION_SIZE)
-    assert len(separate.visible.clip_groups()) == 2 and len(shared.visible.clip_groups()) == 1
-    for a, b in zip(policy_grads(separate, 1e6), policy_grads(separate, 0.0)):
+    separate_adam, shared_adam = cascade_adam(separate), cascade_adam(shared)
+    for a, b in zip(policy_grads(separate, separate_adam, 1e6), policy_grads(separate, separate_adam, 0.0)):
         torch.testing.assert_close(a, b)
-    with_value, without = policy_grads(shared, 1e6), policy_grads(shared, 0.0)
-    log_std = [name for name, _ in shared.visible.named_parameters()
-               if not name.startswith("value_head")].index("log_std")  # the value does not reach it, its clip does
-    assert with_value[log_std].norm() < 1e-3 * without[log_std].norm()
+    with_value, without = policy_grads(shared, shared_adam, 1e6), policy_grads(shared, shared_adam, 0.0)
+    assert shared.policy_parameters()[0] is shared.log_std  # the value does not reach it, its clip does
+    assert with_value[0].norm() < 1e-3 * without[0].norm()
 
 
 def test_the_value_net_is_part_of_what_describes_a_policy_and_unknown_ones_are_refused():
@@ -165,7 +202,7 @@ def test_the_value_net_is_part_of_what_describes_a_policy_and_unknown_ones_are_r
     loaded = Policy.from_state(policy.state_dict(), policy.metadata)
     inputs = torch.randn(4, policy.cascade.obs_size)
     torch.testing.assert_close(loaded.values(inputs), policy.values(inputs))
-    assert loaded.cascade.visible.value_trunk is not None
+    assert loaded.cascade.value_trunk is not None
     with pytest.raises(ValueError, match="value_net must be one of shared, separate, got 'deep'"):
         Policy.from_state(policy.state_dict(), dict(policy.metadata, value_net="deep"))
     with pytest.raises(ValueError, match="arrays the declared model does not have: cascade/policies.0.value_trunk"):
@@ -177,21 +214,77 @@ def test_the_value_net_is_part_of_what_describes_a_policy_and_unknown_ones_are_r
 def test_hidden_policies_start_as_copies():
     torch.manual_seed(0)
     cascade = Cascade(8, OBS_SIZE, ACTION_SIZE)
-    visible = cascade.visible.policy_parameters()
-    for policy in cascade.policies[1:]:
-        for a, b in zip(policy.policy_parameters(), visible):
-            assert torch.equal(a, b) and a.data_ptr() != b.data_ptr()
+    arrays = cascade.arrays()
+    for name, value in arrays.items():
+        if not name.startswith("policies.0."):
+            assert np.array_equal(value, arrays["policies.0." + name.split(".", 2)[2]])
 
 
-def test_each_policy_has_its_own_adam_with_scaled_learning_rate():
-    config = TrainConfig(**preset("pc"), lr=3e-4)
-    learner = Learner(config)
-    assert len(learner.optimisers) == 8
-    for k, (policy, optimiser) in enumerate(zip(learner.cascade.policies, learner.optimisers)):
-        assert isinstance(optimiser, torch.optim.Adam)
-        assert optimiser.param_groups[0]["lr"] == pytest.approx(3e-4 * 4.0 ** (1 - (k + 1)))
-        owned = {id(p) for p in optimiser.param_groups[0]["params"]}
-        assert owned == {id(p) for p in policy.parameters()}
+@pytest.mark.parametrize("value_net", ["shared", "separate"])
+def test_one_adam_over_the_stacked_cascade_steps_as_one_adam_and_one_clip_per_level(value_net):
+    """The paper's optimiser: policy k has its own Adam at omega^(1-k) * lr and its own gradient clip (the value
+    head clipped with the visible policy on a shared trunk, on its own with a separate one)."""
+    levels, lr, omega, max_norm = 4, 1e-3, 4.0, 0.5
+    cascade = perturbed_cascade(levels, value_net)
+    optimiser = cascade_adam(cascade, max_norm, lr, omega)
+    assert optimiser.step_sizes() == pytest.approx([lr * omega ** -k for k in range(levels)])
+    start = cascade.arrays()
+    names = [name for name, _, _ in cascade.level_arrays()]
+    level_of = {name: int(name.split(".")[1]) for name in names}
+    value_names = [n for n in names if ".value_" in n]
+    groups = [[n for n in names if level_of[n] == k and n not in value_names] for k in range(levels)]
+    if value_net == "shared":
+        groups[0] += value_names
+    else:
+        groups.append(value_names)
+    reference = {n: torch.nn.Parameter(torch.from_numpy(start[n].copy())) for n in names}
+    adams = [torch.optim.Adam([reference[n] for n in group], lr=lr * omega ** -min(level_of[group[0]], levels - 1)
+                              if group is not groups[-1] or value_net == "shared" else lr, eps=1e-8)
+             for group in groups]
+    g = torch.Generator().manual_seed(1)
+    for step in range(3):
+        grads = {n: torch.randn(start[n].shape, generator=g) * (10.0 if step == 1 else 0.01) for n in names}
+        optimiser.zero_grad()
+        for name, parameter, k in cascade.level_arrays():
+            parameter.grad[k] += grads[name]
+        optimiser.step()
+        for group, adam in zip(groups, adams):
+            for n in group:
+                reference[n].grad = grads[n].clone()
+            torch.nn.utils.clip_grad_norm_([reference[n] for n in group], max_norm)
+            adam.step()
+        got = cascade.arrays()
+        for n in names:
+            torch.testing.assert_close(torch.from_numpy(got[n]), reference[n].detach(), rtol=1e-5, atol=1e-8,
+                                       msg=f"{n} after step {step}")
+    state = optimiser.state_arrays()
+    assert sorted(state, key=int) == [str(k) for k in range(levels)]
+    for group, adam in zip(groups, adams):
+        for n in group:
+            number = [m for m in names if level_of[m] == level_of[n]].index(n)
+            np.testing.assert_allclose(state[str(level_of[n])][str(number)]["exp_avg_sq"],
+                                       adam.state[reference[n]]["exp_avg_sq"].numpy(), rtol=1e-5)
+    again = perturbed_cascade(levels, value_net, seed=5)
+    reloaded = cascade_adam(again, max_norm, lr, omega)
+    again.load_arrays(cascade.arrays())
+    reloaded.load_state_arrays(state)
+    for other in (optimiser, reloaded):  # the same next step from the saved state
+        other.zero_grad()
+        for name, parameter, k in other.cascade.level_arrays():
+            parameter.grad[k] += grads[name]
+        other.step()
+    for n, value in cascade.arrays().items():
+        np.testing.assert_array_equal(again.arrays()[n], value)
+
+
+def test_a_gradient_set_outside_the_optimiser_is_refused_not_ignored():
+    cascade = perturbed_cascade(2)
+    optimiser = cascade_adam(cascade)
+    optimiser.zero_grad()
+    cascade.zero_grad()  # torch's default: gradients set to None, the next backward makes new ones
+    cascade(torch.randn(4, OBS_SIZE))[0].sum().backward()
+    with pytest.raises(RuntimeError, match="not in the optimiser's buffer"):
+        optimiser.step()
 
 
 def random_batch(seed=0, steps=64, streams=4, num_policies=1, learner=None):
@@ -216,7 +309,7 @@ def updated_parameters(config):
     learner = Learner(config)
     batch = random_batch(learner=learner, num_policies=config.num_policies)
     learner.update(batch)
-    return [p.detach().clone() for p in learner.cascade.visible.parameters()], learner
+    return [p[0].detach().clone() for p in learner.cascade.parameters()], learner
 
 
 def test_pc_with_one_policy_and_no_history_equals_fixed_kl():
@@ -235,14 +328,14 @@ def test_history_flows_one_level_deeper_per_update():
     config = TrainConfig(**preset("pc"), epochs=2, minibatches=4, num_envs=4, horizon=64, total_steps=256).validate()
     torch.manual_seed(0)
     learner = Learner(config)
-    initial = [[p.detach().clone() for p in policy.parameters()] for policy in learner.cascade.policies]
+    levels = lambda: [[p[k].detach().clone() for p in learner.cascade.policy_parameters()] for k in range(8)]  # noqa: E731
+    initial = levels()
     for update in range(1, 4):
         batch = random_batch(seed=update, learner=learner, num_policies=8)
         old = batch.old_mean.copy()
         metrics = learner.update(batch)
         assert np.array_equal(batch.old_mean, old)  # the old distributions stay fixed during an update
-        moved = [any(not torch.equal(a, b) for a, b in zip(policy.parameters(), initial[k]))
-                 for k, policy in enumerate(learner.cascade.policies)]
+        moved = [any(not torch.equal(a, b) for a, b in zip(now, before)) for now, before in zip(levels(), initial)]
         assert moved == [k < update for k in range(8)]
         assert metrics.kl_self.shape == (8,) and np.all(np.isfinite(metrics.kl_self))
 

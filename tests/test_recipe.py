@@ -408,8 +408,7 @@ def test_close_starts_move_out_to_the_rules_start_as_alpha_falls(tmp_path):
 def test_a_log_std_floor_bounds_exploration_in_acting_learning_and_snapshots(tmp_path):
     config = small_config(tmp_path, log_std_floor=-1.0, init_log_std=-0.5, total_steps=256)
     trainer = Trainer(config)
-    for policy in trainer.learner.cascade.policies:
-        policy.log_std.data.fill_(-3.0)  # as if training had driven the std far down
+    trainer.learner.cascade.log_std.data.fill_(-3.0)  # as if training had driven every level's std far down
     mean, log_std, _ = trainer.learner.cascade(torch.zeros(5, 132))
     assert torch.all(log_std == -1.0)
     assert torch.all(trainer.learner.cascade.visible(torch.zeros(5, 132))[1] == -1.0)

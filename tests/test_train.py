@@ -82,8 +82,7 @@ def test_bad_flags_are_refused_with_a_message_naming_them(argv, named, capsys):
 def test_initial_log_std_and_reward_scaling_are_set_from_the_flags():
     config, _ = parse_args(["--local", "--init-log-std", "-0.5", "--normalise-rewards"])
     learner = Learner(config)
-    for policy in learner.cascade.policies:
-        assert torch.all(policy.log_std == -0.5)
+    assert learner.cascade.log_std.shape == (8, 8) and torch.all(learner.cascade.log_std == -0.5)
     assert learner.reward_normaliser is not None and learner.reward_normaliser.returns.shape == (16,)
     plain, _ = parse_args(["--local"])
     assert Learner(plain).reward_normaliser is None
