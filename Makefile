@@ -38,7 +38,7 @@ test-fast: $(STAMP) render-deps
 # worker and the learner side by side beat two workers waiting for the update; docs/benchmarks.md),
 # then the final snapshot against still and random and a GIF of it (docs/learning.md).
 # Extra flags: make train ARGS="--algo clip --run-id clip-fast"; continue with ARGS="--run-id pc-seed0 --resume".
-NUM_WORKERS ?= $(shell n=$$(($$(nproc) - 1)); [ $$n -lt 1 ] && n=1; [ $$n -gt 15 ] && n=15; echo $$n)
+NUM_WORKERS ?= $(shell n=$$(nproc); [ $$n -gt 15 ] && n=15; echo $$n)
 train: $(STAMP)
 	$(VPY) selfplay/train.py --settings fast --num-workers $(NUM_WORKERS) --overlap --final-eval $(ARGS)
 

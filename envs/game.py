@@ -52,6 +52,23 @@ _INSTABILITY_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjW
                          mujoco.mjtWarning.mjWARN_BADQACC)
 """MuJoCo's warnings of a simulation it found unstable and reset to the model's initial state."""
 _log = logging.getLogger(__name__)
+_mujoco_log = logging.getLogger("mujoco")
+"""Where MuJoCo's own warnings go (``route_mujoco_warnings``)."""
+
+
+def route_mujoco_warnings() -> None:
+    """Send MuJoCo's warnings to Python's ``logging`` (logger ``mujoco``, level WARNING) in this process.
+
+    MuJoCo's default handler prints them and appends them to ``MUJOCO_LOG.TXT`` in whatever folder
+    the process runs in (a user's checkout, a Ray worker's folder); with this one they reach the run's
+    log and no file is written. The handler is global to the process: every ``SumoAntGames`` installs
+    it (installing it again changes nothing).
+    """
+    mujoco.set_mju_user_warning(_log_mujoco_warning)
+
+
+def _log_mujoco_warning(message: str) -> None:
+    _mujoco_log.warning("%s", message)
 
 CTRL_COST = 0.1
 PUSH_COEF = 10.0
@@ -301,6 +318,7 @@ class SumoAntGames:
     def __init__(self, num_games: int, config: GameConfig | None = None, model: mujoco.MjModel | None = None):
         if isinstance(num_games, bool) or not isinstance(num_games, (int, np.integer)) or num_games < 1:
             raise ValueError(f"num_games must be a positive integer, got {num_games!r}")
+        route_mujoco_warnings()
         self.config = config if config is not None else GameConfig()
         self.model = model if model is not None else scene.compile_scene()
         self.datas = [mujoco.MjData(self.model) for _ in range(num_games)]

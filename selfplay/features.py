@@ -44,19 +44,22 @@ def _einsum(xp):
     return np.einsum if xp is np else torch.einsum
 
 
-def to_body_frame(quat, vectors):
-    """World vectors (..., 3) in the frame of bodies with unit quaternions (..., 4) (MuJoCo order w, x, y, z).
+def body_rotation(quat):
+    """(..., 3, 3) rotation matrices R (body -> world) of unit quaternions (..., 4) (MuJoCo order w, x, y, z).
 
     NumPy arrays or torch tensors: the rollout on a GPU computes features where its games are."""
     xp = array_namespace(quat)
     w, x, y, z = (quat[..., i] for i in range(4))
-    # Rows of the rotation matrix R (body -> world); R^T v gives body coordinates.
-    r = xp.stack([
+    return xp.stack([
         xp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], axis=-1),
         xp.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], axis=-1),
         xp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=-1),
     ], axis=-2)
-    return _einsum(xp)("...ji,...j->...i", r, vectors)
+
+
+def to_body_frame(quat, vectors):
+    """World vectors (..., 3) in the frame of bodies with unit quaternions (..., 4): R^T v."""
+    return _einsum(array_namespace(quat))("...ji,...j->...i", body_rotation(quat), vectors)
 
 
 def egocentric(obs):
@@ -69,11 +72,11 @@ def egocentric(obs):
     own = obs[..., _OWN_POS]
     to_opponent = obs[..., _OPP_POS] - own
     to_centre = xp.concat([-own[..., :2], xp.zeros_like(own[..., :1])], axis=-1)
+    world = xp.stack([to_opponent, to_centre, obs[..., _OWN_VEL]], axis=-2)  # (..., 3 vectors, 3)
+    local = _einsum(xp)("...ji,...kj->...ki", body_rotation(quat), world)  # all three rotated at once
     own_xy, opp_xy = obs[..., OWN_XY], obs[..., OPPONENT_XY]
     return xp.concat([
-        to_body_frame(quat, to_opponent),
-        to_body_frame(quat, to_centre),
-        to_body_frame(quat, obs[..., _OWN_VEL]),
+        xp.reshape(local, local.shape[:-2] + (9,)),
         xp.linalg.vector_norm(own_xy - opp_xy, axis=-1, keepdims=True),
         OUT_OF_BOUNDS - xp.max(xp.abs(own_xy), axis=-1, keepdims=True),
         OUT_OF_BOUNDS - xp.max(xp.abs(opp_xy), axis=-1, keepdims=True),

@@ -289,7 +289,7 @@ def test_draw_at_the_step_limit():
 
 
 def test_a_simulation_mujoco_resets_as_unstable_ends_with_no_result(caplog, tmp_path, monkeypatch):
-    monkeypatch.chdir(tmp_path)  # MuJoCo writes its own warning to MUJOCO_LOG.TXT there
+    monkeypatch.chdir(tmp_path)  # where MuJoCo's default handler would write MUJOCO_LOG.TXT
     env = sumo_ant_v0.parallel_env()
     env.reset(seed=0)
     env.data.qvel[:] = 1e12  # MuJoCo finds the velocities bad, warns and resets the whole scene
@@ -299,6 +299,9 @@ def test_a_simulation_mujoco_resets_as_unstable_ends_with_no_result(caplog, tmp_
     assert infos["ant_0"]["main_reward"] == infos["ant_1"]["main_reward"] == 0.0
     assert infos["ant_0"]["shaping_reward"] == 0.0 and env.agents == []
     assert "unstable" in caplog.text
+    # MuJoCo's own warning reaches the log, not a file in the working folder
+    assert any(r.name == "mujoco" and "Nan, Inf or huge value in QVEL" in r.getMessage() for r in caplog.records)
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
     from league.match import MatchResult, PlayerSpec
 
     result = MatchResult(PlayerSpec("a", 1), PlayerSpec("b", 1), games=4, wins=1, draws=1, losses=1, steps=0,
