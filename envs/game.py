@@ -274,36 +274,35 @@ def judge(config: GameConfig, actions, xy_before, xy, torso_z, steps, unstable) 
     ``fall_z_offset``; ``steps`` (G,) control steps played, this one included; ``unstable`` (G,)
     bool, games whose physics failed (no result, no shaping).
     """
+    # Few array operations, and reductions over the short axes written as vecdot or a pair of slices:
+    # for one game every call costs more than its arithmetic (the PettingZoo form's step).
     xp = array_namespace(xy)
+    stable = ~unstable[:, None]  # (G, 1): a game whose physics failed gets no shaping and no result
     # Shaping: control cost, pushing the opponent away from the centre, moving towards it.
     opp_xy = xp.flip(xy, axis=1)
-    ctrl = -CTRL_COST * xp.sum(actions * actions, axis=-1)
-    push = -PUSH_COEF * xp.exp(-xp.linalg.vector_norm(opp_xy, axis=-1))
-    velocity = (xy - xy_before) / scene.CONTROL_DT
-    direction = opp_xy - xy_before
-    direction = direction / xp.maximum(xp.linalg.vector_norm(direction, axis=-1, keepdims=True), 1e-12)
-    move = MOVE_COEF * xp.maximum(xp.sum(velocity * direction, axis=-1), 0.0)
+    ctrl = -CTRL_COST * xp.vecdot(actions, actions)
+    push = -PUSH_COEF * xp.exp(-xp.sqrt(xp.vecdot(opp_xy, opp_xy)))
+    direction = opp_xy - xy_before  # towards the opponent, whose speed along it is paid
+    distance = xp.sqrt(xp.vecdot(direction, direction))
+    speed = xp.vecdot(xy - xy_before, direction) / (scene.CONTROL_DT * xp.clip(distance, min=1e-12))
+    move = MOVE_COEF * xp.clip(speed, min=0.0)
     zero = xp.zeros_like(ctrl)
-    ctrl, push, move = (xp.where(unstable[:, None], zero, term) for term in (ctrl, push, move))  # no result
+    ctrl, push, move = (xp.where(stable, term, zero) for term in (ctrl, push, move))
     shaping = ctrl + push + move
 
     # The end of a game: out of bounds or fallen loses; both at once, or the step limit, draws.
-    lost = (torso_z < FALL_Z) | (xp.max(xp.abs(xy), axis=-1) >= scene.OUT_OF_BOUNDS)
-    one_lost = xp.any(lost, axis=1, keepdims=True)
-    both_lost = xp.all(lost, axis=1, keepdims=True)
+    out = xp.maximum(xp.abs(xy[..., 0]), xp.abs(xy[..., 1])) >= scene.OUT_OF_BOUNDS
+    lost = (torso_z < FALL_Z) | out  # (G, 2)
+    one_lost, both_lost = lost[:, :1] | lost[:, 1:], lost[:, :1] & lost[:, 1:]  # (G, 1)
     timeout = (steps >= config.max_cycles)[:, None]
-
-    def code(value: Outcome):
-        return xp.full_like(lost, int(value), dtype=xp.int8)
-
-    outcome = xp.where(lost, code(Outcome.LOSS), code(Outcome.WIN))
-    outcome = xp.where(both_lost | (~one_lost & timeout), code(Outcome.DRAW), outcome)
-    outcome = xp.where(one_lost | timeout, outcome, code(Outcome.NONE))
-    outcome = xp.where(unstable[:, None], code(Outcome.UNSTABLE), outcome)
-    main = zero
-    for value, reward in ((Outcome.WIN, config.win_reward), (Outcome.LOSS, config.lose_reward),
-                          (Outcome.DRAW, config.draw_reward)):
-        main = xp.where(outcome == int(value), xp.full_like(zero, reward), main)
+    draw = (both_lost | (timeout & ~one_lost)) & stable
+    decided = one_lost & ~draw & stable  # one of the two lost
+    # The codes as sums of masks: WIN 1 (+1 for the one who lost: LOSS 2), DRAW 3, UNSTABLE 4, NONE 0.
+    outcome = xp.astype(decided * (int(Outcome.WIN) + lost) + draw * int(Outcome.DRAW)
+                        + ~stable * int(Outcome.UNSTABLE), xp.int8)
+    as_float = lambda mask: xp.astype(mask, ctrl.dtype)  # noqa: E731
+    main = (as_float(decided) * (config.win_reward + as_float(lost) * (config.lose_reward - config.win_reward))
+            + as_float(draw) * config.draw_reward)
     return Judgement(shaping_terms=dict(zip(SHAPING_TERMS, (ctrl, push, move))), shaping=shaping,
                      outcome=outcome, main=main)
 

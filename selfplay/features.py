@@ -40,26 +40,18 @@ def input_size(features: str) -> int:
     return FEATURE_SIZES[features]
 
 
-def _einsum(xp):
-    return np.einsum if xp is np else torch.einsum
-
-
-def body_rotation(quat):
-    """(..., 3, 3) rotation matrices R (body -> world) of unit quaternions (..., 4) (MuJoCo order w, x, y, z).
+def to_body_frame(quat, vectors):
+    """World vectors (..., 3), or (..., K, 3) for K vectors per body, in the frame of bodies with unit
+    quaternions (..., 4) (MuJoCo order w, x, y, z): the rotation by the conjugate quaternion,
+    ``v - w t + u x t`` with ``u`` the quaternion's vector part and ``t = 2 u x v``.
 
     NumPy arrays or torch tensors: the rollout on a GPU computes features where its games are."""
     xp = array_namespace(quat)
-    w, x, y, z = (quat[..., i] for i in range(4))
-    return xp.stack([
-        xp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], axis=-1),
-        xp.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], axis=-1),
-        xp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=-1),
-    ], axis=-2)
-
-
-def to_body_frame(quat, vectors):
-    """World vectors (..., 3) in the frame of bodies with unit quaternions (..., 4): R^T v."""
-    return _einsum(array_namespace(quat))("...ji,...j->...i", body_rotation(quat), vectors)
+    w, u = quat[..., :1], quat[..., 1:]
+    if vectors.ndim == quat.ndim + 1:  # several vectors per body
+        w, u = w[..., None, :], u[..., None, :]
+    t = 2.0 * xp.linalg.cross(u, vectors)
+    return vectors - w * t + xp.linalg.cross(u, t)
 
 
 def egocentric(obs):
@@ -73,7 +65,7 @@ def egocentric(obs):
     to_opponent = obs[..., _OPP_POS] - own
     to_centre = xp.concat([-own[..., :2], xp.zeros_like(own[..., :1])], axis=-1)
     world = xp.stack([to_opponent, to_centre, obs[..., _OWN_VEL]], axis=-2)  # (..., 3 vectors, 3)
-    local = _einsum(xp)("...ji,...kj->...ki", body_rotation(quat), world)  # all three rotated at once
+    local = to_body_frame(quat, world)  # all three rotated at once
     own_xy, opp_xy = obs[..., OWN_XY], obs[..., OPPONENT_XY]
     return xp.concat([
         xp.reshape(local, local.shape[:-2] + (9,)),
