@@ -158,6 +158,9 @@ class Learner:
         """Adam step size of policy k = index + 1: omega^(1-k) * lr."""
         return self.config.lr * self.config.omega ** (-index)
 
+    SUMMED = ("loss", "policy_loss", "kl_penalty", "value_loss", "entropy", "bound_loss", "clip_fraction")
+    """The loss terms an update reports as means over its minibatch steps (``UpdateMetrics``)."""
+
     # --- the loss -------------------------------------------------------------------------
     def kl_terms(self, mean, log_std, old_mean, old_log_std) -> CascadeKL:
         return cascade_kl_terms(mean, log_std, old_mean, old_log_std, reverse=self.config.kl_direction == "reverse")
@@ -188,8 +191,12 @@ class Learner:
         loss = policy_loss + kl_penalty + c.vf_coef * value_loss - c.ent_coef * entropy + c.action_bound_coef * bound_loss
         with torch.no_grad():
             clip_fraction = ((ratio - 1.0).abs() > c.clip_coef).float().mean()
-        return dict(loss=loss, policy_loss=policy_loss, kl_penalty=kl_penalty, value_loss=value_loss,
-                    entropy=entropy, bound_loss=bound_loss, kl=terms, clip_fraction=clip_fraction)
+        named = dict(loss=loss, policy_loss=policy_loss, kl_penalty=kl_penalty, value_loss=value_loss,
+                     entropy=entropy, bound_loss=bound_loss, clip_fraction=clip_fraction)
+        # the figures the update averages, stacked here (in the compiled graph: no extra operations per step)
+        summed = torch.stack([named[name].to(torch.float32) for name in self.SUMMED])
+        kl_stacked = torch.stack([terms.self_kl, terms.to_deeper, terms.to_shallower]).to(torch.float32)
+        return dict(named, kl=terms, summed=summed, kl_stacked=kl_stacked)
 
     # --- the update -----------------------------------------------------------------------
     def update(self, batch: Batch) -> UpdateMetrics:
@@ -214,25 +221,26 @@ class Learner:
         old_log_std = tensor(batch.old_log_std)
         size = n // c.minibatches
         beta = torch.tensor(self.beta, dtype=torch.float32, device=self.device)
-        sums: dict[str, torch.Tensor] = {}
-        kl_sums = None
+        sums = torch.zeros(len(self.SUMMED), dtype=torch.float32, device=self.device)
+        kl_sums = torch.zeros((3, self.cascade.num_policies), dtype=torch.float32, device=self.device)
         steps = 0
         for _ in range(c.epochs):
             order = torch.randperm(n, generator=generator).to(self.device)
+            # The epoch's samples in its order, once: each minibatch is then a slice (no gather per minibatch).
+            epoch = [t[order] for t in (obs, actions, old_log_probs, adv, ret)]
+            epoch_old_mean = old_mean[:, order]
             for start in range(0, size * c.minibatches, size):
-                index = order[start:start + size]
-                terms = self.minibatch_loss(obs[index], actions[index], old_log_probs[index], adv[index], ret[index],
-                                            old_mean[:, index], old_log_std, beta)
+                part = slice(start, start + size)
+                terms = self.minibatch_loss(*(t[part] for t in epoch), epoch_old_mean[:, part], old_log_std, beta)
                 self.optimiser.zero_grad()
                 terms["loss"].backward()
                 self.optimiser.step()
                 steps += 1
-                for name in ("loss", "policy_loss", "kl_penalty", "value_loss", "entropy", "bound_loss", "clip_fraction"):
-                    sums[name] = sums.get(name, 0.0) + terms[name].detach()  # no device sync per minibatch
-                kl = torch.stack([terms["kl"].self_kl, terms["kl"].to_deeper, terms["kl"].to_shallower]).detach()
-                kl_sums = kl if kl_sums is None else kl_sums + kl
+                sums += terms["summed"].detach()  # no device sync per minibatch
+                kl_sums += terms["kl_stacked"].detach()
         kl_means = (kl_sums / steps).cpu().numpy()
-        metrics = UpdateMetrics(**{name: float(total) / steps for name, total in sums.items()},
+        means = (sums / steps).cpu().numpy()
+        metrics = UpdateMetrics(**{name: float(mean) for name, mean in zip(self.SUMMED, means)},
                                 kl_self=kl_means[0], kl_to_deeper=kl_means[1], kl_to_shallower=kl_means[2],
                                 beta=self.beta, samples=n, explained_variance=0.0, update_seconds=0.0)
         if self.reward_normaliser is not None:

@@ -312,6 +312,26 @@ def updated_parameters(config):
     return [p[0].detach().clone() for p in learner.cascade.parameters()], learner
 
 
+@pytest.mark.parametrize("algo", ["pc", "clip"])
+def test_the_compiled_loss_updates_as_the_eager_one(algo):
+    """--compile changes how the loss is computed, not what: an update on the same batch moves the networks
+    the same (within float32 rounding of differently fused arithmetic)."""
+    config = dict(epochs=2, minibatches=4, num_envs=4, horizon=64, total_steps=256)
+    results = []
+    for compiled in (True, False):
+        learner_config = TrainConfig(**preset(algo), **config, compile=compiled).validate()
+        torch.manual_seed(0)
+        learner = Learner(learner_config)
+        metrics = [learner.update(random_batch(seed=s, learner=learner, num_policies=learner_config.num_policies))
+                   for s in range(2)]
+        results.append((learner.cascade.arrays(), metrics[-1]))
+    (compiled, compiled_metrics), (eager, eager_metrics) = results
+    for name in eager:
+        np.testing.assert_allclose(compiled[name], eager[name], rtol=1e-4, atol=1e-6, err_msg=name)
+    assert compiled_metrics.loss == pytest.approx(eager_metrics.loss, rel=1e-3, abs=1e-5)
+    assert compiled_metrics.kl_self == pytest.approx(eager_metrics.kl_self, rel=1e-3, abs=1e-7)
+
+
 def test_pc_with_one_policy_and_no_history_equals_fixed_kl():
     common = dict(beta=0.7, epochs=2, minibatches=4, num_envs=4, horizon=64, total_steps=256)
     pc, _ = updated_parameters(TrainConfig(algo="pc", num_policies=1, omega_12=0.0, **common).validate())

@@ -372,3 +372,30 @@ def test_a_shaping_fraction_above_one_leaves_alpha_above_zero_at_the_end():
     for bad_value in (-0.1, math.inf, math.nan):
         with pytest.raises(ValueError, match="shaping_fraction|shaping-fraction"):
             TrainConfig(shaping_fraction=bad_value).validate()
+
+
+@pytest.mark.multiprocess
+def test_the_command_starts_a_ray_of_its_own_without_the_dashboard(tmp_path):
+    """Without RAY_ADDRESS the command starts Ray on this machine, and a laptop run pays for none of the
+    dashboard's processes unless --dashboard asks for them."""
+    sys.path.insert(0, os.path.join(ROOT, "bench"))
+    from train_throughput import descendants
+
+    command = [sys.executable, os.path.join(ROOT, "selfplay", "train.py"), "--algo", "clip", "--num-workers", "1",
+               "--num-envs", "2", "--horizon", "64", "--minibatches", "2", "--epochs", "1", "--total-steps", "256",
+               "--league", str(tmp_path), "--run-id", "own-ray", "--quiet", "--no-compile"]
+    env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
+    process = subprocess.Popen(command, cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    seen = set()
+    while process.poll() is None:
+        for pid in descendants(process.pid):
+            try:
+                with open(f"/proc/{pid}/cmdline") as f:
+                    seen.add(f.read().replace("\0", " ")[:80])
+            except OSError:
+                pass
+        time.sleep(0.2)
+    assert process.returncode == 0, process.stderr.read()
+    assert any(name.startswith("ray::RolloutWorkerActor") for name in seen), seen  # it did run on Ray
+    assert not [name for name in seen if name.startswith("ray-dashboard-")], seen
+    assert [s.step for s in LeagueStore(str(tmp_path)).snapshots("own-ray")] == [256]
