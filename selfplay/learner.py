@@ -232,9 +232,7 @@ class Learner:
             for start in range(0, size * c.minibatches, size):
                 part = slice(start, start + size)
                 terms = self.minibatch_loss(*(t[part] for t in epoch), epoch_old_mean[:, part], old_log_std, beta)
-                self.optimiser.zero_grad()
-                terms["loss"].backward()
-                self.optimiser.step()
+                self.optimiser.step(terms["loss"])
                 steps += 1
                 sums += terms["summed"].detach()  # no device sync per minibatch
                 kl_sums += terms["kl_stacked"].detach()

@@ -12,18 +12,16 @@ Adams would; what differs per level is kept exact around it:
 - the step size: Adam steps every level at the visible policy's step size, then the steps of the
   deeper levels are scaled by ``omega^(1-k)`` (Adam's step is proportional to its step size).
 
-The stacked parameters of all levels live in one ``(N, P)`` buffer, level k's in row k, and
-their gradients in another (``LevelBuffer``: each parameter's data and gradient are views into
-them), so that a minibatch step is a handful of operations on two tensors whatever the number of
-parameters: the per-level norms one reduction over rows, the clip one product, Adam one fused
-step over the buffer and the value head's, the step sizes one product over rows 1..N-1. Level 0
-and the value head take torch's Adam step (bit for bit for one-policy baselines); the deeper
-levels the same step within float32 rounding.
+The stacked parameters of all levels live in one ``(N, P)`` buffer, level k's in row k
+(``LevelBuffer``: each parameter's data is a view into it), and the gradients of a loss are
+written into a second one by a single concatenation, so that a minibatch step is a handful of
+operations on two tensors whatever the number of parameters: the per-level norms one reduction
+over rows, the clip one product, Adam one fused step over the buffer and the value head's, the step
+sizes one product over rows 1..N-1. Level 0 and the value head take torch's Adam step (bit for
+bit for one-policy baselines); the deeper levels the same step within float32 rounding.
 """
 
 from __future__ import annotations
-
-import warnings
 
 import numpy as np
 import torch
@@ -33,29 +31,22 @@ from selfplay.networks import Cascade
 CLIP_EPS = 1e-6
 """Added to the norm before dividing, as ``torch.nn.utils.clip_grad_norm_`` does."""
 
-# A parameter that is a row-strided view of its buffer gets its gradient as the same kind of view; torch
-# warns that such a layout "may impair performance" (the gradient is accumulated in place; measured no
-# slower in bench/learner_update.py).
-warnings.filterwarnings("ignore", message="grad and param do not obey the gradient layout contract")
-
 
 class LevelBuffer:
-    """Stacked parameters ``(L, ...)`` moved into one ``(L, P)`` buffer, and their gradients into another.
-
-    Each parameter's data becomes the view of its columns, so the module that owns it computes
-    with it as before; ``attach_grads`` makes each parameter's gradient the view of its columns of
-    ``grad`` (backward then accumulates into the buffer in place).
-    """
+    """Stacked parameters ``(L, ...)`` moved into one ``(L, P)`` buffer, with a buffer of the same shape for
+    their gradients: each parameter's data becomes the view of its columns, so the module that owns it
+    computes with it as before, and Adam updates the buffer."""
 
     def __init__(self, parameters: list[torch.nn.Parameter], levels: int):
         self.parameters = parameters
+        self.levels = levels
         self.columns: dict[torch.nn.Parameter, slice] = {}
         widths = [p[0].numel() for p in parameters]
         first = parameters[0]
         self.data = torch.empty(levels, sum(widths), dtype=first.dtype, device=first.device, requires_grad=True)
         """The leaf Adam updates; the parameters are views of it."""
         self.grad = torch.zeros_like(self.data, requires_grad=False)
-        self._grad_views = []
+        self.data.grad = self.grad
         start = 0
         with torch.no_grad():
             for p, width in zip(parameters, widths):
@@ -65,29 +56,24 @@ class LevelBuffer:
                 view = self.data[:, columns].view(p.shape)
                 view.copy_(p)
                 p.data = view
-                self._grad_views.append(self.grad[:, columns].view(p.shape))
                 self.columns[p] = columns
                 start += width
-        self.data.grad = self.grad
 
-    def zero_grad(self) -> None:
-        """Zero the gradients and make every parameter's gradient its view again."""
-        self.grad.zero_()
-        for p, view in zip(self.parameters, self._grad_views):
-            p.grad = view
+    def set_grads(self, grads) -> None:
+        """Each parameter's gradient (its shape, in ``parameters`` order) into the buffer, in one copy."""
+        torch.cat([g.reshape(self.levels, -1) for g in grads], dim=1, out=self.grad)
 
-    def check_grads(self) -> None:
-        """Refuse a step when a parameter's gradient is not its view (set elsewhere: it would be ignored)."""
-        for p, view in zip(self.parameters, self._grad_views):
-            if p.grad is None or p.grad.data_ptr() != view.data_ptr():
-                raise RuntimeError("a cascade parameter's gradient is not in the optimiser's buffer (was it reset "
-                                   "outside CascadeAdam.zero_grad?): the step would ignore it")
+    def grad_of(self, parameter: torch.nn.Parameter) -> torch.Tensor:
+        """The view of ``parameter``'s gradient in the buffer."""
+        return self.grad[:, self.columns[parameter]].view(parameter.shape)
 
 
 class CascadeAdam:
     """Adam over a cascade's stacked parameters: level k steps at ``lr * level_scales[k]``, clipped on its own.
 
     Built before the cascade is moved or copied: it moves the cascade's parameters into its buffers.
+    ``step(loss)`` takes the gradients of ``loss`` itself (``torch.autograd.grad``, straight into the
+    buffer: nothing accumulates in the parameters' ``.grad``), clips and steps.
     """
 
     def __init__(self, cascade: Cascade, lr: float, level_scales, *, eps: float, max_grad_norm: float,
@@ -96,6 +82,7 @@ class CascadeAdam:
         self.levels = cascade.num_policies
         self.policy = LevelBuffer(cascade.policy_parameters(), self.levels)
         self.value = LevelBuffer(cascade.value_parameters(), 1)
+        self.parameters = self.policy.parameters + self.value.parameters
         self.max_grad_norm = float(max_grad_norm)
         self.adam = torch.optim.Adam([self.policy.data, self.value.data], lr=lr, eps=eps, fused=fused)
         """Fused: one kernel for both buffers instead of a few small ops per parameter."""
@@ -118,9 +105,19 @@ class CascadeAdam:
         """Each level's step size, the visible policy's first."""
         return [self.lr] + [self.lr * float(s) for s in self._deeper_scale.flatten()]
 
-    def zero_grad(self) -> None:
-        self.policy.zero_grad()
-        self.value.zero_grad()
+    def set_grads(self, grads) -> None:
+        """The gradient of every parameter (``parameters`` order, each of its parameter's shape)."""
+        count = len(self.policy.parameters)
+        self.policy.set_grads(grads[:count])
+        self.value.set_grads(grads[count:])
+
+    def grad_of(self, parameter: torch.nn.Parameter) -> torch.Tensor:
+        buffer = self.policy if parameter in self.policy.columns else self.value
+        return buffer.grad_of(parameter)
+
+    def backward(self, loss: torch.Tensor) -> None:
+        """The gradients of ``loss`` into the buffers (a parameter it does not reach gets zeros)."""
+        self.set_grads(torch.autograd.grad(loss, self.parameters, allow_unused=True, materialize_grads=True))
 
     @torch.no_grad()
     def clip_grads(self) -> None:
@@ -135,10 +132,8 @@ class CascadeAdam:
             grad.mul_(torch.clamp(self.max_grad_norm / (level_norms + CLIP_EPS), max=1.0).unsqueeze(1))
 
     @torch.no_grad()
-    def step(self) -> None:
-        """Clip, then one Adam step of every level at its own step size."""
-        self.policy.check_grads()
-        self.value.check_grads()
+    def apply(self) -> None:
+        """Clip the gradients in the buffers, then one Adam step of every level at its own step size."""
         self.clip_grads()
         deeper = self.levels > 1
         if deeper:
@@ -146,6 +141,11 @@ class CascadeAdam:
         self.adam.step()
         if deeper:  # level k's step scaled from the visible's step size to its own
             self.policy.data[1:].sub_(self._before).mul_(self._deeper_scale).add_(self._before)
+
+    def step(self, loss: torch.Tensor) -> None:
+        """One minibatch step on ``loss``: its gradients, the clip, the Adam step."""
+        self.backward(loss)
+        self.apply()
 
     # --- saving, in the per-level format of the stored files -------------------------------------
     def _entries(self):

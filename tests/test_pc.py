@@ -179,11 +179,10 @@ def test_a_separate_value_trunk_is_clipped_apart_from_the_policy():
     obs = torch.randn(16, OBS_SIZE)
 
     def policy_grads(cascade, optimiser, value_weight):
-        optimiser.zero_grad()
         mean, log_std, value = cascade(obs)
-        (mean.square().sum() + log_std.sum() + value_weight * value.square().mean()).backward()
+        optimiser.backward(mean.square().sum() + log_std.sum() + value_weight * value.square().mean())
         optimiser.clip_grads()
-        return [p.grad.clone() for p in cascade.policy_parameters()]
+        return [optimiser.grad_of(p).clone() for p in cascade.policy_parameters()]
 
     separate, shared = Cascade(1, OBS_SIZE, ACTION_SIZE, value_net="separate"), Cascade(1, OBS_SIZE, ACTION_SIZE)
     separate_adam, shared_adam = cascade_adam(separate), cascade_adam(shared)
@@ -244,10 +243,8 @@ def test_one_adam_over_the_stacked_cascade_steps_as_one_adam_and_one_clip_per_le
     g = torch.Generator().manual_seed(1)
     for step in range(3):
         grads = {n: torch.randn(start[n].shape, generator=g) * (10.0 if step == 1 else 0.01) for n in names}
-        optimiser.zero_grad()
-        for name, parameter, k in cascade.level_arrays():
-            parameter.grad[k] += grads[name]
-        optimiser.step()
+        set_level_grads(optimiser, grads)
+        optimiser.apply()
         for group, adam in zip(groups, adams):
             for n in group:
                 reference[n].grad = grads[n].clone()
@@ -269,22 +266,30 @@ def test_one_adam_over_the_stacked_cascade_steps_as_one_adam_and_one_clip_per_le
     again.load_arrays(cascade.arrays())
     reloaded.load_state_arrays(state)
     for other in (optimiser, reloaded):  # the same next step from the saved state
-        other.zero_grad()
-        for name, parameter, k in other.cascade.level_arrays():
-            parameter.grad[k] += grads[name]
-        other.step()
+        set_level_grads(other, grads)
+        other.apply()
     for n, value in cascade.arrays().items():
         np.testing.assert_array_equal(again.arrays()[n], value)
 
 
-def test_a_gradient_set_outside_the_optimiser_is_refused_not_ignored():
+def set_level_grads(optimiser, grads):
+    """Gradients given per level in the stored format, stacked into the optimiser's buffers."""
+    stacked = {p: torch.zeros_like(p) for p in optimiser.parameters}
+    for name, parameter, k in optimiser.cascade.level_arrays():
+        stacked[parameter][k] = grads[name]
+    optimiser.set_grads([stacked[p] for p in optimiser.parameters])
+
+
+def test_a_parameter_the_loss_does_not_reach_gets_a_zero_gradient():
     cascade = perturbed_cascade(2)
     optimiser = cascade_adam(cascade)
-    optimiser.zero_grad()
-    cascade.zero_grad()  # torch's default: gradients set to None, the next backward makes new ones
-    cascade(torch.randn(4, OBS_SIZE))[0].sum().backward()
-    with pytest.raises(RuntimeError, match="not in the optimiser's buffer"):
-        optimiser.step()
+    optimiser.backward(cascade(torch.randn(4, OBS_SIZE))[2].sum())  # the value only
+    assert optimiser.grad_of(cascade.log_std).abs().sum() == 0 and optimiser.grad_of(cascade.value_head.weights[0]).abs().sum() > 0
+    before = cascade.arrays()
+    optimiser.apply()
+    after = cascade.arrays()
+    assert np.array_equal(after["policies.1.log_std"], before["policies.1.log_std"])
+    assert not np.array_equal(after["policies.0.value_head.weight"], before["policies.0.value_head.weight"])
 
 
 def random_batch(seed=0, steps=64, streams=4, num_policies=1, learner=None):
