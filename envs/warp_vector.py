@@ -29,7 +29,6 @@ It needs the ``gpu`` extra (``pip install -e '.[gpu]'``); Warp's CPU device runs
 from __future__ import annotations
 
 import contextlib
-import logging
 import math
 
 import numpy as np
@@ -53,7 +52,6 @@ except ImportError as error:  # the CPU install has no Warp
         "(docs/gpu.md)"
     ) from error
 
-_log = logging.getLogger(__name__)
 
 NCONMAX = 24
 """Contacts allocated per world (games seen so far used at most 6)."""
@@ -74,6 +72,8 @@ def warp_device(device: torch.device) -> "wp.context.Device":
     wp.init()
     if device.type == "cuda" and not torch.cuda.is_available():
         raise ValueError(f"device {device} asked for, but this torch has no CUDA (docs/gpu.md: install a CUDA torch)")
+    if device.type == "cuda" and device.index is None:  # "cuda": torch's current GPU (Warp needs the index)
+        device = torch.device("cuda", torch.cuda.current_device())
     return wp.device_from_torch(device)
 
 
@@ -180,8 +180,10 @@ class WarpSumoAntVectorEnv:
         A first reset and step, launched kernel by kernel from a valid start, compile and load
         every kernel (a capture executes nothing); ``reset`` overwrites the state they leave. On
         CUDA the capture runs on a stream of its own (torch's default stream cannot be captured),
-        and ``_run`` launches the graphs on torch's current stream. A part whose capture fails is
-        launched kernel by kernel, with a warning.
+        and ``_run`` launches the graphs on torch's current stream. A capture that fails raises,
+        naming the part and why: launched kernel by kernel instead, MuJoCo Warp's solver reads its
+        loop condition from the host at every iteration (10-100 x slower on a GPU); ``graphs=False``
+        asks for that explicitly.
         """
         self.generator.manual_seed(0)
         self._reset_worlds(torch.ones(self.num_games, dtype=torch.bool, device=self.device))
@@ -198,10 +200,10 @@ class WarpSumoAntVectorEnv:
                 try:
                     with wp.ScopedCapture() as capture:
                         launch(self)
-                except Exception as error:  # noqa: BLE001 - the part still runs, only slower
-                    _log.warning("MuJoCo Warp's %s could not be recorded as a graph (%s); it is launched "
-                                 "kernel by kernel", name, error)
-                    continue
+                except Exception as error:
+                    raise RuntimeError(f"MuJoCo Warp's {name} could not be recorded as a graph on {self.device} "
+                                       f"({type(error).__name__}: {error}); graphs=False launches it kernel by "
+                                       "kernel, much slower") from error
             self._graphs[name] = capture.graph
 
     def _run(self, part: str) -> None:

@@ -203,6 +203,38 @@ def test_recorded_graphs_play_as_kernel_by_kernel_launches():
     _assert_identical(results[0], results[1])
 
 
+def test_a_graph_that_cannot_be_recorded_stops_the_env_naming_why(monkeypatch):
+    """Kernel by kernel, MuJoCo Warp's solver syncs with the host at every iteration: no silent fallback."""
+    import warp as wp
+
+    class FailingCapture:
+        def __enter__(self):
+            raise RuntimeError("capture refused by the driver")
+
+        def __exit__(self, *exc):
+            return False
+
+    monkeypatch.setattr(wp, "ScopedCapture", FailingCapture)
+    with pytest.raises(RuntimeError, match="physics could not be recorded as a graph on cpu .*capture refused"):
+        WarpSumoAntVectorEnv(1, "cpu")
+    WarpSumoAntVectorEnv(1, "cpu", graphs=False)  # asked for explicitly: no capture, no error
+
+
+def test_cuda_without_an_index_is_torchs_current_gpu(monkeypatch):
+    """torch.device("cuda") has no index; Warp's device needs one (it raised TypeError for every "cuda")."""
+    import warp as wp
+
+    from envs import warp_vector
+
+    asked = []
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "current_device", lambda: 3)
+    monkeypatch.setattr(wp, "device_from_torch", lambda device: asked.append(device) or "warp-device")
+    assert warp_vector.warp_device(torch.device("cuda")) == "warp-device"
+    assert warp_vector.warp_device(torch.device("cuda", 1)) == "warp-device"
+    assert asked == [torch.device("cuda", 3), torch.device("cuda", 1)]
+
+
 def test_a_world_alone_equals_the_same_world_in_a_batch():
     batch = WarpSumoAntVectorEnv(3, "cpu", max_cycles=1000, start_radius=0.6)
     batch.reset(seed=2)
