@@ -32,11 +32,10 @@ test: $(STAMP) render-deps
 test-fast: $(STAMP) render-deps
 	MUJOCO_GL=$(TEST_GL) $(VPY) -m pytest -q -n $(TEST_JOBS) -m "$(FAST)"
 
-# The main job: PC with the fast recipe (10M steps) on Ray, one rollout worker per core but one (at
-# least 1, at most 15) collecting the next batch while the learner updates on the core left over
-# (--overlap: with fast, PC's update takes about as long as collecting its batch, so on 2 cores one
-# worker and the learner side by side beat two workers waiting for the update; docs/benchmarks.md),
-# then the final snapshot against still and random and a GIF of it (docs/learning.md).
+# The main job: PC with the fast recipe (10M steps) on Ray, one rollout worker per core (at most 15),
+# collecting the next batch while the learner updates beside them (--overlap): on 2 cores the fastest
+# layout (bench/train_throughput.py, docs/benchmarks.md), then the final snapshot against still and
+# random and a GIF of it (docs/learning.md).
 # Extra flags: make train ARGS="--algo clip --run-id clip-fast"; continue with ARGS="--run-id pc-seed0 --resume".
 NUM_WORKERS ?= $(shell n=$$(nproc); [ $$n -gt 15 ] && n=15; echo $$n)
 train: $(STAMP)
@@ -60,6 +59,7 @@ bench: $(STAMP)
 	$(VPY) bench/learner_update.py
 	$(VPY) bench/distributed_throughput.py
 	$(VPY) bench/tournament_throughput.py
+	$(VPY) bench/train_throughput.py
 
 # Each algorithm trained for 2M steps and evaluated (about 40 minutes here).
 bench-learning: $(STAMP)

@@ -8,7 +8,10 @@ Prints, from one run in this process:
   in eager PyTorch (``--no-compile``), and the ratio;
 - the trainer's sampling rate (``RolloutCollector`` with 16 games, both seats acted by the policy,
   one torch thread as in a rollout worker) next to the batched environment's bare rate
-  (``SumoAntVectorEnv(16)`` under random actions);
+  (``SumoAntVectorEnv(16)`` under random actions); the physics' speed depends on the actions (ants
+  standing still, as ``fast``'s still opponents do, step slower than ants under random actions), so
+  it also prints the share of the trainer's time spent inside the env's ``step`` on its own
+  actions: what the collector itself costs, whatever the games;
 - the update's share of the time needed to collect its batch at that sampling rate.
 
 Goals: the update takes <= 15 % of the time to collect its batch (fast; paper: <= 5 %); sampling >= 0.92 of bare.
@@ -80,8 +83,9 @@ def bare_batched_rate(steps: int) -> float:
     return steps * 16 / (time.perf_counter() - begin)
 
 
-def trainer_sampling_rate(steps: int, settings_name: str) -> float:
-    """One rollout worker's rate, as a worker runs: one torch thread (a worker has one core)."""
+def trainer_sampling_rate(steps: int, settings_name: str) -> tuple[float, float]:
+    """One rollout worker's rate, as a worker runs (one torch thread: a worker has one core), and the share
+    of its time inside the batched env's ``step`` (physics and rules: the rest is the collector's own)."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
@@ -90,16 +94,28 @@ def trainer_sampling_rate(steps: int, settings_name: str) -> float:
         torch.set_num_threads(threads)
 
 
-def _sampling_rate(steps: int, settings_name: str) -> float:
+def _sampling_rate(steps: int, settings_name: str) -> tuple[float, float]:
     config = TrainConfig(**preset("pc", settings_name))
     learner = Learner(config)
     settings = dataclasses.replace(CollectorSettings.from_config(config), horizon=steps, learn_from="seat0",
                                    run_games=16)
-    collector = RolloutCollector(SumoAntVectorEnv(16, max_cycles=500), settings)
+    env = SumoAntVectorEnv(16, max_cycles=500)
+    inside = [0.0]
+    step = env.step
+
+    def timed_step(actions):
+        begin = time.perf_counter()
+        result = step(actions)
+        inside[0] += time.perf_counter() - begin
+        return result
+
+    env.step = timed_step
+    collector = RolloutCollector(env, settings)
     collector.reset(seed=0)
     begin = time.perf_counter()
     collector.collect(learner.policy, 0, torch.Generator().manual_seed(0))
-    return steps * 16 / (time.perf_counter() - begin)
+    seconds = time.perf_counter() - begin
+    return steps * 16 / seconds, inside[0] / seconds
 
 
 def main() -> None:
@@ -118,7 +134,7 @@ def main() -> None:
         parser.error(f"--sampling-steps must be >= 8, got {args.sampling_steps}")
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
     bare = bare_batched_rate(args.sampling_steps)
-    sampling = trainer_sampling_rate(args.sampling_steps, args.settings)
+    sampling, env_share = trainer_sampling_rate(args.sampling_steps, args.settings)
     bare_after = bare_batched_rate(args.sampling_steps)
     bare = (bare + bare_after) / 2  # measured before and after, against drift of the machine's load
     pc = time_update("pc", args.samples, args.settings)
@@ -137,6 +153,7 @@ def main() -> None:
     print("sampling, 16 games:")
     print(f"  batched env, random actions  {bare:8.0f} steps/s")
     print(f"  trainer (policy acts)        {sampling:8.0f} steps/s   ratio {sampling / bare:.3f}")
+    print(f"  the env's share of the trainer's time (its own step, the same actions)   {env_share:.3f}")
     print(f"collecting {args.samples:,} samples at the trainer's rate: {collect_seconds:.1f} s")
     print(f"  pc update / collection       {pc / collect_seconds:8.3f}")
     print(f"  clip update / collection     {clip / collect_seconds:8.3f}")

@@ -8,11 +8,14 @@ Prints, from one run on this machine:
   ``--final-eval``) for ``--total-steps`` steps, timed from the command's start to its end (Ray's
   start and shutdown included): steps per second and the ratio to the bare rate;
 - the peak PSS of each run's processes (the command, the Ray processes it starts, its actors),
-  read from ``/proc/<pid>/smaps_rollup`` every half second.
+  read from ``/proc/<pid>/smaps_rollup`` every half second;
+- with ``--other DIR``: another checkout's command too (its ``selfplay/train.py``, its code first on
+  ``PYTHONPATH``), with ``--other-workers`` workers: a before and after in one run.
 
 Goals on 2 cores: the ratio >= 0.8; peak PSS <= 1,000 MB.
 
     python bench/train_throughput.py [--total-steps 204800] [--layouts 1,2] [--seconds 20]
+                                     [--other DIR --other-workers 1]
 """
 
 from __future__ import annotations
@@ -90,14 +93,16 @@ def pss_mb(pids: list[int]) -> float:
     return total / 1024
 
 
-def timed_training(workers: int, total_steps: int, league: str) -> tuple[float, float]:
-    """Wall seconds and peak PSS (MB) of make train's command with ``workers`` rollout workers."""
-    command = [sys.executable, os.path.join(ROOT, "selfplay", "train.py"), "--settings", "fast", "--num-workers",
+def timed_training(workers: int, total_steps: int, league: str, root: str = ROOT) -> tuple[float, float]:
+    """Wall seconds and peak PSS (MB) of make train's command with ``workers`` rollout workers, from the
+    checkout at ``root``."""
+    command = [sys.executable, os.path.join(root, "selfplay", "train.py"), "--settings", "fast", "--num-workers",
                str(workers), "--overlap", "--total-steps", str(total_steps), "--league", league,
-               "--run-id", f"bench-{workers}", "--quiet"]
+               "--run-id", f"bench-{workers}-{abs(hash(root)) % 10_000}", "--quiet"]
     env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}  # Ray of its own, as make train
+    env["PYTHONPATH"] = os.pathsep.join([root] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
     begin = time.perf_counter()
-    process = subprocess.Popen(command, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    process = subprocess.Popen(command, cwd=root, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     peak = 0.0
     while process.poll() is None:
         peak = max(peak, pss_mb(descendants(process.pid)))
@@ -115,7 +120,11 @@ def main() -> None:
     parser.add_argument("--layouts", default="", help="rollout workers of each run, e.g. 1,2 "
                         "(default: make train's choice, one per core)")
     parser.add_argument("--seconds", type=float, default=20.0, help="length of each bare-physics measurement")
+    parser.add_argument("--other", default="", help="another checkout whose command is timed too (before/after)")
+    parser.add_argument("--other-workers", type=int, default=1, help="the other checkout's rollout workers")
     args = parser.parse_args()
+    if args.other and not os.path.isfile(os.path.join(args.other, "selfplay", "train.py")):
+        parser.error(f"--other {args.other!r} is not a checkout of this project (no selfplay/train.py)")
     cores = os.cpu_count() or 1
     try:
         layouts = [int(x) for x in args.layouts.split(",")] if args.layouts else [min(max(cores, 1), 15)]
@@ -126,18 +135,21 @@ def main() -> None:
     before = bare_rate(cores, args.seconds)
     print(f"bare physics, {cores} processes x 16 games, zero actions: {before:,.0f} steps/s (before)", flush=True)
     results = []
+    runs = [(ROOT, "this checkout", workers) for workers in layouts]
+    if args.other:
+        runs.append((os.path.abspath(args.other), args.other, args.other_workers))
     with tempfile.TemporaryDirectory(prefix="train-throughput-") as league:
-        for workers in layouts:
-            seconds, peak = timed_training(workers, args.total_steps, league)
-            results.append((workers, seconds, peak))
-            print(f"  {workers} workers + overlapped learner: {args.total_steps / seconds:,.0f} steps/s "
+        for root, name, workers in runs:
+            seconds, peak = timed_training(workers, args.total_steps, league, root)
+            results.append((name, workers, seconds, peak))
+            print(f"  {name}: {workers} workers + overlapped learner: {args.total_steps / seconds:,.0f} steps/s "
                   f"({seconds:.0f} s), peak PSS {peak:,.0f} MB", flush=True)
     after = bare_rate(cores, args.seconds)
     bare = (before + after) / 2
     print(f"bare physics (after): {after:,.0f} steps/s; mean {bare:,.0f}")
     print(f"make train's command ({args.total_steps:,} steps, Ray's start included) / bare physics of {cores} cores:")
-    for workers, seconds, peak in results:
-        print(f"  --num-workers {workers} --overlap   ratio {args.total_steps / seconds / bare:.3f}   "
+    for name, workers, seconds, peak in results:
+        print(f"  {name}, --num-workers {workers} --overlap   ratio {args.total_steps / seconds / bare:.3f}   "
               f"peak PSS {peak:,.0f} MB")
 
 

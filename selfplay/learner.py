@@ -1,7 +1,8 @@
 """The learner: GAE, the loss of each algorithm written as named terms, and the update.
 
 ``Learner`` holds the ``Policy`` it learns (the cascade, one policy for the PPO baselines, and the
-observation normaliser), one Adam per policy and the optional return normaliser. It takes a
+observation normaliser), the cascade's optimiser (one Adam per policy, run as one over the stacked
+levels: ``selfplay.optim``) and the optional return normaliser. It takes a
 ``Batch`` of experience and updates; it knows nothing of environments, processes or files, so the
 local trainer and a Ray actor use it unchanged.
 
