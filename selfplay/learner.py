@@ -43,6 +43,10 @@ from selfplay.policy import Policy
 
 
 
+COMPILED_VARIANTS = 256
+"""How many configurations of the learner's loss one process keeps compiled (torch's default: 8)."""
+
+
 def compute_gae(rewards, values, dones, last_values, *, gamma: float, lam: float):
     """Generalised advantage estimates and returns, (T, S) arrays, in float64.
 
@@ -144,6 +148,11 @@ class Learner:
         """Every policy's step size over ``learning_rate(k)`` (``lr_schedule`` adaptive changes it after each update)."""
         self.generator = torch.Generator().manual_seed(config.seed)
         """Random stream of the minibatch order."""
+        if config.compile:
+            # torch compiles one graph per configuration and shape of this one function, and past its default of
+            # 8 runs the rest eagerly (other float roundings, unannounced): a process that builds learners of
+            # many configurations (the tests, a local bench of every algorithm) keeps them all compiled.
+            torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, COMPILED_VARIANTS)
         self.minibatch_loss = torch.compile(self.loss_terms, dynamic=False) if config.compile else self.loss_terms
         """``loss_terms``, compiled with ``config.compile`` (on the first minibatch of each shape)."""
 
