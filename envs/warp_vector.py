@@ -113,6 +113,9 @@ class WarpSumoAntVectorEnv:
             self._m = mjw.put_model(self.model)
             if deterministic:  # contact order and atomic sums fixed: a seeded run repeats on the GPU too
                 self._m.opt.deterministic = int(mjw.DeterminismType.ALL)
+            # Overflows are still flagged per world (d.overflow: a world out of room ends as unstable), but
+            # not printed by each world that hits one: on a GPU, thousands of lines per step.
+            self._m.opt.warn_overflow = 0
             self._d = mjw.make_data(self.model, nworld=self.num_games, nconmax=nconmax, njmax=njmax)
         d = self._d
         # Torch views of the worlds' arrays (shared memory): writing them writes the physics.

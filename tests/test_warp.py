@@ -348,8 +348,10 @@ def test_an_unstable_world_ends_its_game_with_no_result_and_restarts():
     assert abs(float(result.obs[1, 0, 2]) - game.START_HEIGHT) <= game.QPOS_NOISE + 1e-6  # a fresh start
 
 
-def test_a_world_out_of_constraint_room_ends_its_game_as_unstable():
+def test_a_world_out_of_constraint_room_ends_its_game_as_unstable(capfd):
     env = WarpSumoAntVectorEnv(2, "cpu", max_cycles=1000, njmax=4)  # landing needs more rows than 4
     env.reset(seed=0)
     outcomes = [env.step(torch.zeros((2, 2, 8))).outcome for _ in range(25)]
     assert any((o == int(Outcome.UNSTABLE)).any() for o in outcomes)
+    # the overflow is counted, not printed by every world that hits it (thousands on a GPU)
+    assert "overflow" not in capfd.readouterr().out
