@@ -31,6 +31,7 @@ import math
 import os
 import re
 import socket
+import stat
 import struct
 import threading
 import time
@@ -595,7 +596,10 @@ class LeagueStore:
                 raise
 
     def read_bytes(self, path: str) -> bytes:
-        """The file's bytes; ``CheckpointError`` when it is missing or larger than ``MAX_FILE_BYTES``."""
+        """The file's bytes; ``CheckpointError`` when it is missing, is not a regular file (a link, a FIFO, a
+        folder: a link may point anywhere on the machine, and opening a FIFO waits for a writer for ever),
+        or is larger than ``MAX_FILE_BYTES``."""
+        self._check_regular_file(path)
         try:
             with self.fs.open_input_stream(path) as stream:
                 data = stream.read(MAX_FILE_BYTES + 1)
@@ -604,6 +608,21 @@ class LeagueStore:
         if len(data) > MAX_FILE_BYTES:
             raise CheckpointError(f"{path}: larger than the {MAX_FILE_BYTES} bytes a stored file may hold")
         return data
+
+    def _check_regular_file(self, path: str) -> None:
+        if self.is_local:  # not followed through links: the file itself must be a regular one
+            try:
+                mode = os.lstat(path).st_mode
+            except FileNotFoundError:
+                raise CheckpointError(f"{path}: no such file in the store {self.uri!r}") from None
+            regular = stat.S_ISREG(mode)
+        else:
+            kind = self.fs.get_file_info(path).type
+            if kind == pafs.FileType.NotFound:
+                raise CheckpointError(f"{path}: no such file in the store {self.uri!r}")
+            regular = kind == pafs.FileType.File
+        if not regular:
+            raise CheckpointError(f"{path}: not a regular file (a link, a FIFO or a folder), not read")
 
     def exists(self, path: str) -> bool:
         return self.fs.get_file_info(path).type != pafs.FileType.NotFound

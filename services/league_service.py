@@ -464,7 +464,8 @@ def make_app(target, token: str) -> web.Application:
     async def guard(request: web.Request, handler):
         """Mutating requests: the token first, then a JSON body (a form or text/plain is refused)."""
         if request.method not in ("GET", "HEAD", "OPTIONS"):
-            given = request.headers.get("Authorization", "").encode()
+            # bytes a client sent that are not UTF-8 come back as they were sent, and compare unequal
+            given = request.headers.get("Authorization", "").encode("utf-8", errors="surrogateescape")
             if not hmac.compare_digest(given, expected):
                 return _json_error(401, "this request needs the header Authorization: Bearer TOKEN "
                                         f"(the service's token, ${TOKEN_VARIABLE})", **{"WWW-Authenticate": "Bearer"})

@@ -393,3 +393,34 @@ def test_a_port_in_use_is_refused_before_any_work(index):
                                index.store.uri, "--http", f"127.0.0.1:{port}"], cwd=ROOT, capture_output=True,
                               text=True, timeout=120)
     assert done.returncode == 2 and "cannot listen there" in done.stderr and "Traceback" not in done.stderr
+
+
+def test_links_and_fifos_in_the_store_are_not_read(index, tmp_path):
+    """A link may point anywhere (here /etc/passwd); opening a FIFO waits for a writer for ever."""
+    tournaments = tmp_path / "league" / "tournaments"
+    tournaments.mkdir(exist_ok=True)
+    secret = tmp_path / "secret.txt"
+    secret.write_text("root:x:0:0")
+    os.symlink(secret, tournaments / "leak.png")
+    os.mkfifo(tournaments / "x.parquet")
+
+    async def steps(client):
+        leak = await client.get("/plots/leak.png")
+        assert leak.status == 404 and b"root:x" not in await leak.read()
+        listing = await asyncio.wait_for(client.get("/api/tournaments"), timeout=60)
+        assert listing.status == 200
+        problems = await asyncio.wait_for(client.get("/api/problems"), timeout=60)
+        assert "x.parquet" in json.dumps(await problems.json()) and "not a regular file" in json.dumps(await problems.json())
+    call(make_app(index, TOKEN), steps)
+
+
+def test_an_authorization_header_that_is_not_utf8_is_refused_with_401(index):
+    async def steps(client):
+        reader, writer = await asyncio.open_connection(client.host, client.port)
+        writer.write(b"POST /api/tournaments HTTP/1.1\r\nHost: localhost\r\nAuthorization: Bearer \xff\xfe\r\n"
+                     b"Content-Type: application/json\r\nContent-Length: 2\r\nConnection: close\r\n\r\n{}")
+        await writer.drain()
+        status = await asyncio.wait_for(reader.readline(), timeout=30)
+        writer.close()
+        assert status.split()[1] == b"401", status
+    call(make_app(index, TOKEN), steps)
