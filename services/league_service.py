@@ -494,6 +494,9 @@ def make_app(target, token: str) -> web.Application:
         except (json.JSONDecodeError, UnicodeDecodeError):
             raise web.HTTPBadRequest(text=json.dumps({"error": "the body is not JSON"}),
                                      content_type="application/json") from None
+        except ValueError:  # Python refuses integers of more than 4,300 digits
+            raise web.HTTPBadRequest(text=json.dumps({"error": "the body holds a number too long to read"}),
+                                     content_type="application/json") from None
         except RecursionError:
             raise web.HTTPBadRequest(text=json.dumps({"error": "the body is nested too deeply"}),
                                      content_type="application/json") from None

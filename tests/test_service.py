@@ -274,6 +274,9 @@ def test_deep_json_and_long_names_get_4xx(index):
         assert deep.status == 400 and "nested" in (await deep.json())["error"]
         assert (await client.get("/api/runs/" + "r" * 5000 + "/snapshots")).status == 400
         assert (await client.get("/plots/" + "p" * 5000 + ".png")).status == 400
+        huge = await client.post("/api/tournaments", data=b'{"games": ' + b"9" * 5000 + b"}",
+                                 headers=dict(AUTH, **{"Content-Type": "application/json"}))
+        assert huge.status == 400 and "number too long" in (await huge.json())["error"]
     call(make_app(index, TOKEN), steps)
 
 
