@@ -239,13 +239,16 @@ class LeagueIndex:
             raise RequestError(f"at must be a snapshot step, got {short(at)}")
         if kind == "cross" and not isinstance(request.get("run_b"), str):
             raise RequestError("run_b is required for a cross tournament")
+        if kind == "cross" and at is not None:
+            raise RequestError("at (one snapshot of the run) does not apply to a cross tournament, which plays "
+                               "the two runs' snapshots at equal stages")
         try:
             if kind == "vs_history":
                 plan = plan_vs_history(self.store, run, at, policy_index, history_sample, **rules)
             elif kind == "cross":
                 plan = plan_cross(self.store, run, request["run_b"], policy_index, **rules)
             else:
-                plan = plan_vs_reference(self.store, run, kind[len("vs_"):], policy_index, **rules)
+                plan = plan_vs_reference(self.store, run, kind[len("vs_"):], policy_index, at, **rules)
             for player in sorted({p for pairing in plan.pairings for p in pairing}, key=lambda p: p.label):
                 load_player(self.store, player)  # a damaged snapshot or a policy index it lacks is refused now
             return plan

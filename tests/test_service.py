@@ -86,6 +86,10 @@ def test_api_serves_the_league(index):
     ("post", "/api/tournaments", [1, 2], 400, "JSON object"),
     ("get", "/api/tournaments/abc", None, 404, "unknown tournament job"),
     ("get", "/plots/none.png", None, 404, "no plot"),
+    ("post", "/api/tournaments", {"kind": "vs_still", "run": "pc-a", "at": 1024}, 400, "no snapshot at step 1024"),
+    ("post", "/api/tournaments", {"kind": "vs_random", "run": "pc-a", "at": -5}, 400, "no snapshot at step -5"),
+    ("post", "/api/tournaments", {"kind": "cross", "run": "pc-a", "run_b": "clip-b", "at": 100}, 400,
+     "does not apply to a cross"),
 ])
 def test_bad_requests_get_4xx_with_a_reason(index, method, path, body, status, reason):
     async def steps(client):
@@ -426,4 +430,16 @@ def test_an_authorization_header_that_is_not_utf8_is_refused_with_401(index):
         status = await asyncio.wait_for(reader.readline(), timeout=30)
         writer.close()
         assert status.split()[1] == b"401", status
+    call(make_app(index, TOKEN), steps)
+
+
+def test_a_reference_tournament_at_one_step_plays_that_snapshot_only(index):
+    async def steps(client):
+        started = await client.post("/api/tournaments", json={"kind": "vs_still", "run": "pc-a", "at": 200, **QUICK},
+                                    headers=AUTH)
+        assert started.status == 202
+        job = (await started.json())["job"]
+        await asyncio.get_running_loop().run_in_executor(None, index.wait, job)
+        done = await (await client.get(f"/api/tournaments/{job}")).json()
+        assert done["state"] == "done" and [r["player"] for r in done["results"]] == ["pc-a@200"]
     call(make_app(index, TOKEN), steps)
