@@ -52,6 +52,7 @@ import uuid
 
 import numpy as np
 from aiohttp import web
+from aiohttp.abc import AbstractAccessLogger
 
 from league.match import MatchCancelled, MatchRules, PlayerSpec, load_player
 from league.ratings import fit_ratings, plot_ratings
@@ -453,6 +454,15 @@ def _json_error(status: int, reason: str, **headers) -> web.Response:
     return web.json_response({"error": reason}, status=status, headers=headers)
 
 
+class AccessLog(AbstractAccessLogger):
+    """One line per request: the client, the method, the path without its query string, the status and
+    the time. A token sent by mistake as ``?token=...`` (it is refused: the header is the only way) stays
+    out of the log, which aiohttp's default format would write it to with the whole request line."""
+
+    def log(self, request, response, time: float) -> None:
+        self.logger.info('%s "%s %s" %d %.3fs', request.remote, request.method, request.path, response.status, time)
+
+
 def make_app(target, token: str) -> web.Application:
     """The HTTP API over a ``LeagueIndex`` (in this process) or its Ray actor handle.
 
@@ -641,7 +651,7 @@ def main(argv=None) -> int:
         print(f"POST and DELETE requests need the header Authorization: Bearer {token}\n"
               f"(a token made for this start; set ${TOKEN_VARIABLE} to choose one)", flush=True)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    web.run_app(make_app(target, token), sock=sock, print=None)
+    web.run_app(make_app(target, token), sock=sock, print=None, access_log_class=AccessLog)
     return 0
 
 

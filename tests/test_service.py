@@ -203,12 +203,13 @@ def test_the_service_as_a_named_ray_actor_with_training_runs_registering(connect
 
 
 @pytest.mark.multiprocess
-def test_the_command_serves_a_league_without_ray(index):
+def test_the_command_serves_a_league_without_ray(index, tmp_path):
     port = free_port()
     env = {k: v for k, v in os.environ.items() if k != "LEAGUE_TOKEN"}
+    log = open(tmp_path / "service.log", "w")
     process = subprocess.Popen([sys.executable, "-m", "services.league_service", "--no-ray", "--league",
                                 index.store.uri, "--http", f"127.0.0.1:{port}"], cwd=ROOT, env=env,
-                               stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+                               stdout=subprocess.PIPE, stderr=log, text=True)
     try:
         wait_for_http(f"http://127.0.0.1:{port}/api/runs", process, 60, "the league service")
         with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/runs", timeout=10) as response:
@@ -224,9 +225,14 @@ def test_the_command_serves_a_league_without_ray(index):
             except urllib.error.HTTPError as error:
                 answer = error.code
             assert answer == status
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/runs?token=SECRET-IN-QUERY", timeout=10):
+            pass  # a token put in the query by mistake (the header is the only way)
     finally:
         process.terminate()
         process.wait(timeout=30)
+        log.close()
+    written = (tmp_path / "service.log").read_text()
+    assert '"GET /api/runs" 200' in written and "SECRET-IN-QUERY" not in written  # the access log, without queries
 
 
 # --- hostile requests and entries ---------------------------------------------------------------
