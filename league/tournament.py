@@ -26,6 +26,7 @@ import argparse
 import dataclasses
 import datetime
 import io
+import math
 import sys
 
 import numpy as np
@@ -83,9 +84,13 @@ def training_fall_z_offset(store: LeagueStore, runs: list[str]) -> float:
     offsets = {}
     for run in runs:
         try:
-            offsets[run] = float(store.read_run_config(run).get("fall_z_offset", 0.0))
+            offset = store.read_run_config(run).get("fall_z_offset", 0.0)
         except FileNotFoundError:  # a run written by hand, without run.json
-            offsets[run] = 0.0
+            offset = 0.0
+        if isinstance(offset, bool) or not isinstance(offset, (int, float)) or not math.isfinite(offset):
+            raise TournamentError(f"run {run!r}: its run.json's fall_z_offset must be a finite number, got "
+                                  f"{str(offset)[:40]!r}")
+        offsets[run] = float(offset)
     if len(set(offsets.values())) > 1:
         raise TournamentError(f"the runs trained under different fall rules ({offsets}): choose one with "
                               "--fall-z-offset")

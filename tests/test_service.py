@@ -449,3 +449,18 @@ def test_a_reference_tournament_at_one_step_plays_that_snapshot_only(index):
         done = await (await client.get(f"/api/tournaments/{job}")).json()
         assert done["state"] == "done" and [r["player"] for r in done["results"]] == ["pc-a@200"]
     call(make_app(index, TOKEN), steps)
+
+
+@pytest.mark.parametrize("offset", ["[1]", "NaN", "\"low\""])
+def test_a_run_json_whose_fall_rule_is_not_a_number_is_refused_naming_it(index, tmp_path, offset):
+    path = tmp_path / "league" / "pc-a" / "run.json"
+    config = path.read_text()
+    path.write_text(config.replace(config[config.index('"fall_z_offset"'):].split(",")[0],
+                                   f'"fall_z_offset": {offset}') if '"fall_z_offset"' in config
+                    else config.rstrip().rstrip("}") + f', "fall_z_offset": {offset}}}')
+
+    async def steps(client):
+        refused = await client.post("/api/tournaments", json={"kind": "vs_still", "run": "pc-a", **QUICK}, headers=AUTH)
+        assert refused.status == 400, await refused.text()
+        assert "fall_z_offset must be a finite number" in (await refused.json())["error"]
+    call(make_app(index, TOKEN), steps)
