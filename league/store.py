@@ -599,7 +599,7 @@ class LeagueStore:
         """The file's bytes; ``CheckpointError`` when it is missing, is not a regular file (a link, a FIFO, a
         folder: a link may point anywhere on the machine, and opening a FIFO waits for a writer for ever),
         or is larger than ``MAX_FILE_BYTES``."""
-        self._check_regular_file(path)
+        self.check_regular_file(path)
         try:
             with self.fs.open_input_stream(path) as stream:
                 data = stream.read(MAX_FILE_BYTES + 1)
@@ -609,7 +609,8 @@ class LeagueStore:
             raise CheckpointError(f"{path}: larger than the {MAX_FILE_BYTES} bytes a stored file may hold")
         return data
 
-    def _check_regular_file(self, path: str) -> None:
+    def check_regular_file(self, path: str) -> None:
+        """``CheckpointError`` unless ``path`` is a regular file of the store (not a link, a FIFO, a folder)."""
         if self.is_local:  # not followed through links: the file itself must be a regular one
             try:
                 mode = os.lstat(path).st_mode
@@ -623,6 +624,13 @@ class LeagueStore:
             regular = kind == pafs.FileType.File
         if not regular:
             raise CheckpointError(f"{path}: not a regular file (a link, a FIFO or a folder), not read")
+
+    def is_regular_file(self, path: str) -> bool:
+        try:
+            self.check_regular_file(path)
+        except CheckpointError:
+            return False
+        return True
 
     def exists(self, path: str) -> bool:
         return self.fs.get_file_info(path).type != pafs.FileType.NotFound
@@ -727,7 +735,7 @@ class LeagueStore:
         found = []
         for info in self.fs.get_file_info(pafs.FileSelector(folder)):
             match = _SNAPSHOT_NAME.fullmatch(info.base_name)
-            if match and info.type == pafs.FileType.File:
+            if match and info.type == pafs.FileType.File and self.is_regular_file(info.path):
                 found.append(SnapshotInfo(run_id, int(match.group(1)), info.path))
         return sorted(found, key=lambda s: s.step)
 

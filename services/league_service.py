@@ -186,8 +186,11 @@ class LeagueIndex:
         if isinstance(step, bool) or not isinstance(step, int) or not 0 <= step < 2**63:
             raise RequestError(f"step must be a non-negative integer, got {short(step)}")
         self._check_run(run)
-        if not self.store.exists(self.store.snapshot_path(run, step)):
+        path = self.store.snapshot_path(run, step)
+        if not self.store.exists(path):
             raise RequestError(f"run {run!r} has no snapshot file at step {step}", status=404)
+        if not self.store.is_regular_file(path):
+            raise RequestError(f"{path}: not a regular file (a link, a FIFO or a folder), not a snapshot", status=422)
         with self._lock:
             self._snapshots.setdefault(run, set()).add(step)
             count = len(self._snapshots[run])

@@ -464,3 +464,15 @@ def test_a_run_json_whose_fall_rule_is_not_a_number_is_refused_naming_it(index, 
         assert refused.status == 400, await refused.text()
         assert "fall_z_offset must be a finite number" in (await refused.json())["error"]
     call(make_app(index, TOKEN), steps)
+
+
+@pytest.mark.parametrize("entry", ["fifo", "folder"])
+def test_a_snapshot_that_is_a_fifo_or_a_folder_is_neither_registered_nor_listed(index, tmp_path, entry):
+    path = tmp_path / "league" / "pc-a" / "snapshots" / "step-000000000400.arrow"
+    os.mkfifo(path) if entry == "fifo" else path.mkdir()
+
+    async def steps(client):
+        refused = await client.post("/api/runs/pc-a/snapshots", json={"step": 400}, headers=AUTH)
+        assert refused.status == 422 and "not a regular file" in (await refused.json())["error"]
+        assert await (await client.get("/api/runs/pc-a/snapshots")).json() == [100, 200, 300]
+    call(make_app(index, TOKEN), steps)
