@@ -13,7 +13,6 @@ training states of every earlier run still load.
 
 from __future__ import annotations
 
-import copy
 import math
 from collections.abc import Iterator
 
@@ -280,6 +279,3 @@ class Cascade(nn.Module):
             if tuple(value.shape) != expected[name]:
                 raise ValueError(f"array {name} has shape {tuple(value.shape)}, the cascade's is {expected[name]}")
             parameter[k].copy_(value)
-
-    def copy(self) -> "Cascade":
-        return copy.deepcopy(self)

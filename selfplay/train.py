@@ -207,7 +207,7 @@ def main(argv=None) -> int:
 
         if os.environ.get("RAY_ADDRESS"):  # the cluster of `ray job submit` (or one the user named)
             ray.init(log_to_driver=False)
-        else:  # Ray of its own on this machine, listening on no network interface
+        else:  # Ray of its own on this machine: node address 127.0.0.1, no dashboard unless asked
             ray.init(address="local", log_to_driver=False, include_dashboard=args.dashboard,
                      _node_ip_address="127.0.0.1")
     from league.store import CheckpointError, RunBusyError
