@@ -23,7 +23,7 @@ class Batch:
     log_probs: np.ndarray
     """(T, S) log pi_1,old(a|s) of the behaviour policy."""
     values: np.ndarray
-    """(T, S) value estimates at collection."""
+    """(T, S) value estimates at collection; with split value streams (T, S, 2): main, shaping."""
     rewards: np.ndarray
     """(T, S) alpha * shaping + (1 - alpha) * main."""
     main_rewards: np.ndarray
@@ -31,11 +31,13 @@ class Batch:
     dones: np.ndarray
     """(T, S) bool: the game ended with this transition."""
     last_values: np.ndarray
-    """(S,) value of the state after the last transition."""
+    """(S,) value of the state after the last transition (split: (S, 2))."""
     old_mean: np.ndarray
     """(N, T, S, A) every cascade level's mean at collection."""
     old_log_std: np.ndarray
     """(N, 1, A) every cascade level's log-std at collection."""
+    alpha: np.ndarray | None = None
+    """(T,) the shaping weight of each step (None: not recorded; needed with split value streams)."""
 
     @property
     def num_samples(self) -> int:
@@ -52,7 +54,7 @@ def concatenate(fragments: list[Batch]) -> Batch:
         join = torch.cat if isinstance(values[0], torch.Tensor) else np.concatenate
         if field.name == "old_mean":
             fields[field.name] = join(values, 2)
-        elif field.name == "old_log_std":
+        elif field.name in ("old_log_std", "alpha"):
             fields[field.name] = values[0]
         elif field.name == "last_values":
             fields[field.name] = join(values, 0)
@@ -66,18 +68,22 @@ def assemble_batch(policy, last_inputs, seats: slice, *, obs, actions, log_probs
     """The ``Batch`` of a collection from its buffers (T, M, S, ...) of M games and the learnt-from ``seats``
     (NumPy arrays or torch tensors, as collected; ``alpha`` (T,) of the same kind).
 
+    ``values`` (T, M, S, V): V outputs of the value head (1, or 2 with split value streams: main, shaping);
     ``last_inputs`` (M, 2, input): the policy inputs after the last step, for the bootstrap values;
     every cascade level's distribution is evaluated on the batch's inputs here, once, for the KL terms.
     """
     T, M, S = obs.shape[:3]
     in_size = obs.shape[-1]
-    last_values = policy.values(last_inputs.reshape(M * 2, in_size)).reshape(M, 2)[:, seats].reshape(M * S)
+    streams = values.shape[3]
+    last_values = policy.values(last_inputs.reshape(M * 2, in_size)).reshape(M, 2, streams)[:, seats]
+    last_values = last_values.reshape((M * S, streams) if streams > 1 else (M * S,))
     old_mean, old_log_std = policy.distributions(obs.reshape(T * M * S, in_size))
     weight = alpha[:, None, None]
     rewards = weight * shaping_rewards + (1.0 - weight) * main_rewards
     flat = lambda a: a.reshape((T, M * S) + tuple(a.shape[3:]))  # noqa: E731  (T, games x seats, ...)
+    values = values if streams > 1 else values[..., 0]
     return Batch(obs=flat(obs), actions=flat(actions), log_probs=flat(log_probs), values=flat(values),
                  rewards=flat(rewards), main_rewards=flat(main_rewards), shaping_rewards=flat(shaping_rewards),
                  dones=flat(dones), last_values=last_values,
                  old_mean=old_mean.reshape((old_mean.shape[0], T, M * S) + tuple(old_mean.shape[2:])),
-                 old_log_std=old_log_std)
+                 old_log_std=old_log_std, alpha=alpha)

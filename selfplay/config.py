@@ -24,9 +24,10 @@ Algorithm = Literal["pc", "fixed_kl", "adaptive_kl", "clip"]
 Shaping = Literal["robosumo", "dense"]
 Features = Literal["raw", "egocentric"]
 ValueNet = Literal["shared", "separate"]
+ValueStreams = Literal["combined", "split"]
 KLDirection = Literal["reverse", "forward"]
 LearnFrom = Literal["seat0", "both"]
-SettingsName = Literal["paper", "small-budget", "fast"]
+SettingsName = Literal["paper", "small-budget", "fast", "selfplay"]
 PhysicsBackend = Literal["mujoco", "warp"]
 Device = Literal["cpu", "cuda"]
 LrSchedule = Literal["constant", "adaptive"]
@@ -139,6 +140,8 @@ class TrainConfig:
     """Initial log standard deviation of every policy's actions (0: std 1, as in the paper's code)."""
     value_net: ValueNet = "shared"
     """The value head on pi_1's trunk (shared: the paper) or on a trunk of its own, its gradient clipped apart (separate: the value's fit of outcomes it cannot predict then moves neither pi_1's features nor its gradient budget)."""
+    value_streams: ValueStreams = "combined"
+    """combined: one value, of the return of what the learner is paid (alpha * shaping + (1 - alpha) * main; the paper); split: two outputs of the value head, the main reward's return and the shaping's, each fitted (and with --normalise-rewards scaled) on its own, the advantage alpha * A_shaping + (1 - alpha) * A_main in reward units: neither value's target moves as alpha falls, and the game's outcome is predicted apart from the shaping's dense terms."""
     log_std_floor: float = -20.0
     """Every policy acts and learns with max(log_std, this floor): exploration that cannot collapse, and PC's KL terms, measured in units of the std, that cannot explode (-20: none)."""
     normalise_rewards: bool = False
@@ -398,7 +401,19 @@ value loss grew fivefold and the learnt skills drifted away; with alpha above 0.
 their best yet, and clip's still turned, later and softer, from about 4M steps)."""
 
 
-SETTINGS = {"paper": {}, "small-budget": SMALL_BUDGET, "fast": FAST}
+SELFPLAY = dict(FAST, opponents="latest=0.5,history=0.5", shaping_fraction=0.8, value_streams="split",
+                save_every=40)
+"""Self-play alone (docs/learning.md, the self-play study): ``fast``'s network, noise, bound loss, reward
+scaling and dense shaping, but seat 1 is the current policy in half the games and one of the run's own
+snapshots (uniform over all of them, Bansal et al.'s best for ants) in the other half: no scripted
+opponent is ever met. Alpha falls from 1 to 0 over the first 80 % of the budget (8M of 10M steps), so
+the last 2M steps optimise winning the game alone; the value head predicts the main reward's return and
+the shaping's apart (``value_streams=split``), so that neither target moves as alpha falls (with one value
+of the mixed reward the value loss grew fivefold as the main reward's weight grew and the approach faded).
+A snapshot every 40 updates (81,920 steps): the history pool and the study's measures get a fine grid."""
+
+
+SETTINGS = {"paper": {}, "small-budget": SMALL_BUDGET, "fast": FAST, "selfplay": SELFPLAY}
 """Named presets applied on top of the algorithm's paper preset; flags given on the command line win."""
 
 
@@ -428,7 +443,7 @@ class TrainCommand:
     final_eval_max_steps: int = 500
     """Step limit of --final-eval's games and of its replay (500: the learning goal's)."""
     settings: SettingsName = "paper"
-    """Named preset on top of --algo's paper preset: paper (none), small-budget, or fast (the recipe that learns within 10M steps; see docs/learning.md)."""
+    """Named preset on top of --algo's paper preset: paper (none), small-budget, fast (the recipe that learns within 10M steps, mostly against a still ant) or selfplay (self-play alone: the latest policy and its own history; see docs/learning.md)."""
 
 
 PROG = "selfplay/train.py"

@@ -111,7 +111,7 @@ class DeviceRolloutCollector:
         in_size = input_size(features)
         zeros = lambda *shape, dtype=torch.float32: torch.zeros(shape, dtype=dtype, device=device)  # noqa: E731
         obs_buf, act_buf = zeros(T, M, S, in_size), zeros(T, M, S, ACTION_SIZE)
-        logp_buf, value_buf = zeros(T, M, S), zeros(T, M, S)
+        logp_buf, value_buf = zeros(T, M, S), zeros(T, M, S, policy.cascade.value_outputs)
         main_buf, shaping_buf = zeros(T, M, S), zeros(T, M, S)
         done_buf = zeros(T, M, S, dtype=torch.bool)
         alpha = np.zeros(T)
@@ -131,7 +131,7 @@ class DeviceRolloutCollector:
             obs_buf[t] = inputs[:, seats]
             act_buf[t] = action[:, seats]
             logp_buf[t] = logp.reshape(M, 2)[:, seats]
-            value_buf[t] = value.reshape(M, 2)[:, seats]
+            value_buf[t] = value.reshape(M, 2, -1)[:, seats]
             main_buf[t] = step.main_reward[:, seats]
             shaping_buf[t] = shaping[:, seats]
             done_buf[t] = step.terminated[:, None]

@@ -100,7 +100,7 @@ class UpdateMetrics:
     """Of the returns by the values at collection (before the update)."""
     update_seconds: float = tagged()
     reward_scale: float | None = tagged("charts/reward_scale", None)
-    """With ``normalise_rewards``: what the rewards were divided by."""
+    """With ``normalise_rewards``: what the rewards were divided by (split value streams: the main rewards)."""
     kl_after_update: float | None = tagged("charts/kl_after_update", None)
     """adaptive_kl: the visible policy's KL to its old self over the whole batch after the update."""
     learning_rate: float | None = tagged("charts/learning_rate", None)
@@ -136,7 +136,11 @@ class Learner:
         self.policy.cascade.to(self.device)  # a policy given on another device is learnt on this one
         self.reward_normaliser = (ReturnNormaliser(config.num_envs * config.seats_learnt, config.gamma)
                                   if config.normalise_rewards else None)
-        """Scales the rewards of each batch (``--normalise-rewards``); None: rewards as collected."""
+        """Scales the rewards of each batch (``--normalise-rewards``; split value streams: the main rewards);
+        None: rewards as collected."""
+        self.shaping_normaliser = (ReturnNormaliser(config.num_envs * config.seats_learnt, config.gamma)
+                                   if config.normalise_rewards and config.value_streams == "split" else None)
+        """With split value streams: scales the shaping rewards on their own."""
         self.optimiser = CascadeAdam(self.cascade, self.learning_rate(0),
                                      [config.omega ** (-k) for k in range(self.cascade.num_policies)],
                                      eps=config.adam_eps, max_grad_norm=config.max_grad_norm,
@@ -195,7 +199,8 @@ class Learner:
             kl_penalty = torch.zeros((), dtype=mean.dtype)
         else:
             kl_penalty = penalty_from_terms(terms, beta=beta, omega=c.omega, omega_12=c.omega_12)
-        value_loss = ((value - returns) ** 2).mean()
+        squared_error = (value - returns) ** 2
+        value_loss = (squared_error.sum(-1) if squared_error.dim() > 1 else squared_error).mean()  # split: both
         entropy = gaussian_entropy(log_std[0]).mean()
         bound_loss = torch.square(torch.clamp(mean[0].abs() - MOTOR_RANGE, min=0.0)).sum(dim=-1).mean()
         loss = policy_loss + kl_penalty + c.vf_coef * value_loss - c.ent_coef * entropy + c.action_bound_coef * bound_loss
@@ -214,11 +219,14 @@ class Learner:
         c = self.config
         begin = time.perf_counter()
         generator = self.generator
-        rewards = batch.rewards
-        if self.reward_normaliser is not None:
-            rewards = self.reward_normaliser(batch.rewards, batch.dones)
-        advantages, returns = compute_gae(rewards, batch.values, batch.dones, batch.last_values,
-                                          gamma=c.gamma, lam=c.gae_lambda)
+        if c.value_streams == "split":
+            advantages, returns = self.split_advantages(batch)
+        else:
+            rewards = batch.rewards
+            if self.reward_normaliser is not None:
+                rewards = self.reward_normaliser(batch.rewards, batch.dones)
+            advantages, returns = compute_gae(rewards, batch.values, batch.dones, batch.last_values,
+                                              gamma=c.gamma, lam=c.gae_lambda)
         n = batch.num_samples
         obs_size = batch.obs.shape[-1]
         tensor = lambda a: torch.as_tensor(a, dtype=torch.float32).to(self.device)  # noqa: E731
@@ -226,7 +234,7 @@ class Learner:
         actions = tensor(batch.actions.reshape(n, -1))
         old_log_probs = tensor(batch.log_probs.reshape(n))
         adv = tensor(advantages.reshape(n))
-        ret = tensor(returns.reshape(n))
+        ret = tensor(returns.reshape((n, -1) if c.value_streams == "split" else (n,)))
         old_mean = tensor(batch.old_mean.reshape(batch.old_mean.shape[0], n, -1))
         old_log_std = tensor(batch.old_log_std)
         size = n // c.minibatches
@@ -258,10 +266,33 @@ class Learner:
         if c.lr_schedule == "adaptive":
             self.adapt_learning_rate(float(kl_means[0][0]))
         metrics.learning_rate = self.learning_rate(0) * self.lr_scale
-        metrics.explained_variance = explained_variance(batch.values.reshape(n), returns.reshape(n))
+        metrics.explained_variance = explained_variance(batch.values.reshape(-1), returns.reshape(-1))
         self.normaliser.update(batch.obs.reshape(n, obs_size))
         metrics.update_seconds = time.perf_counter() - begin
         return metrics
+
+    def split_advantages(self, batch: Batch):
+        """With split value streams: GAE of the main rewards and of the shaping rewards, each on its own value
+        (and with ``normalise_rewards`` its own scale); the advantage of the reward paid is their mix by each
+        step's alpha in reward units, ``alpha * A_shaping + (1 - alpha) * A_main``. Returns the advantages
+        (T, S) and the value targets (T, S, 2), in the streams' own units."""
+        c = self.config
+        if batch.alpha is None:
+            raise ValueError("a batch for split value streams needs its alphas (Batch.alpha)")
+        main, shaping = batch.main_rewards, batch.shaping_rewards
+        main_scale = shaping_scale = 1.0
+        if self.reward_normaliser is not None:
+            main, main_scale = self.reward_normaliser(main, batch.dones), self.reward_normaliser.scale
+            shaping, shaping_scale = self.shaping_normaliser(shaping, batch.dones), self.shaping_normaliser.scale
+        xp = array_namespace(batch.values)
+        (main_advantages, main_returns), (shaping_advantages, shaping_returns) = (
+            compute_gae(rewards, batch.values[..., i], batch.dones, batch.last_values[..., i],
+                        gamma=c.gamma, lam=c.gae_lambda)
+            for i, rewards in enumerate((main, shaping)))
+        weight = batch.alpha[:, None]
+        weight = weight.to(torch.float64) if isinstance(weight, torch.Tensor) else np.asarray(weight, dtype=np.float64)
+        advantages = weight * shaping_scale * shaping_advantages + (1.0 - weight) * main_scale * main_advantages
+        return advantages, xp.stack([main_returns, shaping_returns], axis=-1)
 
     def adapt_beta(self, obs, old_mean, old_log_std) -> float:
         """PPO's adaptive rule on the KL measured after the update over the whole batch."""
@@ -317,6 +348,8 @@ class Learner:
         state["learner"] = {"generator": self.generator.get_state().numpy()}
         if self.reward_normaliser is not None:
             state["learner"]["reward_normaliser"] = self.reward_normaliser.state_dict()
+        if self.shaping_normaliser is not None:
+            state["learner"]["shaping_normaliser"] = self.shaping_normaliser.state_dict()
         return state, {"beta": self.beta, "lr_scale": self.lr_scale}
 
     def load_state_dict(self, state: dict, metadata: dict) -> None:
@@ -330,6 +363,8 @@ class Learner:
         self.generator.set_state(torch.from_numpy(np.array(state["learner"]["generator"])))
         if self.reward_normaliser is not None:
             self.reward_normaliser.load_state_dict(state["learner"]["reward_normaliser"])
+        if self.shaping_normaliser is not None:
+            self.shaping_normaliser.load_state_dict(state["learner"]["shaping_normaliser"])
 
 
 def explained_variance(predicted, target) -> float:

@@ -139,6 +139,9 @@ class ReturnNormaliser:
 
 VALUE_NETS = ("shared", "separate")
 """Where the visible policy's value head sits: on the policy's trunk (the paper), or on its own one."""
+VALUE_STREAMS = {"combined": 1, "split": 2}
+"""What the value head predicts, and its outputs: the return of the reward paid (one value), or the main
+reward's return and the shaping's apart (two; ``TrainConfig.value_streams``)."""
 NO_LOG_STD_FLOOR = -20.0
 """The floor when none is asked for: a std of 2e-9, below anything training reaches."""
 
@@ -190,17 +193,20 @@ class Cascade(nn.Module):
     """
 
     def __init__(self, num_policies: int, obs_size: int, action_size: int, hidden: int = 64,
-                 init_log_std: float = 0.0, log_std_floor: float = NO_LOG_STD_FLOOR, value_net: str = "shared"):
+                 init_log_std: float = 0.0, log_std_floor: float = NO_LOG_STD_FLOOR, value_net: str = "shared",
+                 value_streams: str = "combined"):
         super().__init__()
         if num_policies < 1:
             raise ValueError(f"a cascade needs at least one policy, got {num_policies}")
         if value_net not in VALUE_NETS:
             raise ValueError(f"value_net must be one of {', '.join(VALUE_NETS)}, got {value_net!r}")
+        if value_streams not in VALUE_STREAMS:
+            raise ValueError(f"value_streams must be one of {', '.join(VALUE_STREAMS)}, got {value_streams!r}")
         root2 = math.sqrt(2)
         self.trunk = StackedMLP(num_policies, [obs_size, hidden, hidden], [root2, root2], relu_last=True)
         self.mean_head = StackedMLP(num_policies, [hidden, action_size], [0.01])
         self.log_std = nn.Parameter(torch.full((num_policies, action_size), float(init_log_std)))
-        self.value_head = StackedMLP(1, [hidden, 1], [1.0])
+        self.value_head = StackedMLP(1, [hidden, VALUE_STREAMS[value_streams]], [1.0])
         self.value_trunk = (StackedMLP(1, [obs_size, hidden, hidden], [root2, root2], relu_last=True)
                             if value_net == "separate" else None)
         """The visible policy's own value trunk (``value_net="separate"``), so that fitting the value moves
@@ -209,14 +215,15 @@ class Cascade(nn.Module):
         self.log_std_floor = float(log_std_floor)
         """The log-std acted and learnt with is max(log_std, floor): exploration that cannot vanish."""
         self.value_net = value_net
+        self.value_streams = value_streams
 
     def forward(self, obs: torch.Tensor):
-        """All policies on the same states: mean (N, B, A), log-std (N, 1, A), value (B,)."""
+        """All policies on the same states: mean (N, B, A), log-std (N, 1, A), value (B,) (split: (B, 2))."""
         features = self.trunk(obs)
         return self.mean_head(features), self._log_std().unsqueeze(1), self.value(obs, features[0])
 
     def visible(self, obs: torch.Tensor):
-        """The visible policy alone: mean (B, A), log-std (A,), value (B,)."""
+        """The visible policy alone: mean (B, A), log-std (A,), value (B,) (split: (B, 2))."""
         features = self.trunk.level(0, obs)
         return self.mean_head.level(0, features), self._log_std()[0], self.value(obs, features)
 
@@ -225,10 +232,17 @@ class Cascade(nn.Module):
         return self.mean_head.level(k, self.trunk.level(k, obs)), self._log_std()[k]
 
     def value(self, obs: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
-        """The value (B,) of ``obs``, given the visible policy's trunk ``features`` of them (used when shared)."""
+        """The value (B,) of ``obs``, given the visible policy's trunk ``features`` of them (used when shared);
+        with split value streams (B, 2): the main reward's return, then the shaping's."""
         if self.value_trunk is not None:
             features = self.value_trunk.level(0, obs)
-        return self.value_head.level(0, features).squeeze(-1)
+        value = self.value_head.level(0, features)
+        return value.squeeze(-1) if self.value_streams == "combined" else value
+
+    @property
+    def value_outputs(self) -> int:
+        """Outputs of the value head: 1, or 2 with split value streams."""
+        return VALUE_STREAMS[self.value_streams]
 
     def _log_std(self) -> torch.Tensor:
         return torch.clamp(self.log_std, min=self.log_std_floor)

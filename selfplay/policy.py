@@ -19,9 +19,9 @@ from league.store import CheckpointError, LeagueStore
 from selfplay.config import MAX_HIDDEN, MAX_POLICIES, TrainConfig
 from selfplay.features import FEATURE_SIZES, input_size, policy_input
 from selfplay.gaussian import gaussian_log_prob
-from selfplay.networks import NO_LOG_STD_FLOOR, VALUE_NETS, Cascade, RunningNormaliser
+from selfplay.networks import NO_LOG_STD_FLOOR, VALUE_NETS, VALUE_STREAMS, Cascade, RunningNormaliser
 
-NETWORK_KEYS = ("num_policies", "obs_size", "action_size", "hidden", "features", "log_std_floor", "value_net")
+NETWORK_KEYS = ("num_policies", "obs_size", "action_size", "hidden", "features", "log_std_floor", "value_net", "value_streams")
 """The metadata entries that describe a policy's networks (``Policy.describe``)."""
 MODEL_LIMITS = {"num_policies": MAX_POLICIES, "obs_size": 10_000, "action_size": 1_000, "hidden": MAX_HIDDEN}
 """The largest value of each ``Policy.describe`` entry a stored model may declare."""
@@ -46,6 +46,9 @@ def check_model(state: dict, metadata: dict) -> None:
         raise ValueError(f"log_std_floor must be a finite number, got {str(floor)[:40]!r}")
     if metadata.get("value_net", "shared") not in VALUE_NETS:
         raise ValueError(f"value_net must be one of {', '.join(VALUE_NETS)}, got {str(metadata['value_net'])[:40]!r}")
+    if metadata.get("value_streams", "combined") not in VALUE_STREAMS:
+        raise ValueError(f"value_streams must be one of {', '.join(VALUE_STREAMS)}, "
+                         f"got {str(metadata['value_streams'])[:40]!r}")
     shapes = {("cascade", name): shape for name, shape in _declared_cascade(metadata).array_shapes().items()}
     shapes.update({("normaliser", name): (metadata["obs_size"],) for name in ("mean", "var")})
     shapes.update({("normaliser", name): () for name in ("count", "clip", "eps")})
@@ -73,7 +76,8 @@ def _declared_cascade(metadata: dict) -> Cascade:
     with torch.device("meta"):
         return Cascade(metadata["num_policies"], metadata["obs_size"], metadata["action_size"], metadata["hidden"],
                        log_std_floor=metadata.get("log_std_floor", NO_LOG_STD_FLOOR),
-                       value_net=metadata.get("value_net", "shared"))
+                       value_net=metadata.get("value_net", "shared"),
+                       value_streams=metadata.get("value_streams", "combined"))
 
 
 class Policy:
@@ -91,10 +95,11 @@ class Policy:
         metadata = dict(metadata or {})
         metadata.update(num_policies=cascade.num_policies, obs_size=cascade.obs_size, action_size=cascade.action_size,
                         hidden=cascade.hidden, features=metadata.get("features", "raw"),
-                        log_std_floor=cascade.log_std_floor, value_net=cascade.value_net)
+                        log_std_floor=cascade.log_std_floor, value_net=cascade.value_net,
+                        value_streams=cascade.value_streams)
         self.metadata = metadata
         """What describes it: its networks (``describe``), and for a snapshot the algorithm, step, configuration.
-        Snapshots written before features existed have raw ones, before value_net a shared value trunk."""
+        Snapshots written before features existed have raw ones, before value_net a shared value trunk, before value_streams one value."""
         self.policy_index = 0
         self.stochastic = False
 
@@ -108,7 +113,7 @@ class Policy:
         obs_size = input_size(config.features) if obs_size is None else obs_size
         cascade = Cascade(config.num_policies, obs_size, action_size, config.hidden,
                           init_log_std=config.init_log_std, log_std_floor=config.log_std_floor,
-                          value_net=config.value_net).to(device)
+                          value_net=config.value_net, value_streams=config.value_streams).to(device)
         return cls(cascade, RunningNormaliser(obs_size, clip=config.obs_clip), {"features": config.features})
 
     @classmethod

@@ -372,7 +372,7 @@ class RolloutCollector:
         obs_buf = np.zeros((T, M, S, in_size), dtype=np.float32)
         act_buf = np.zeros((T, M, S, action_size), dtype=np.float32)
         logp_buf = np.zeros((T, M, S), dtype=np.float32)
-        value_buf = np.zeros((T, M, S), dtype=np.float32)
+        value_buf = np.zeros((T, M, S, policy.cascade.value_outputs), dtype=np.float32)
         main_buf = np.zeros((T, M, S))
         shaping_buf = np.zeros((T, M, S))
         done_buf = np.zeros((T, M, S), dtype=bool)
@@ -392,7 +392,7 @@ class RolloutCollector:
             obs_buf[t] = inputs[:, seats]
             act_buf[t] = action[:, seats]
             logp_buf[t] = logp.numpy().reshape(M, 2)[:, seats]
-            value_buf[t] = value.numpy().reshape(M, 2)[:, seats]
+            value_buf[t] = value.numpy().reshape(M, 2, -1)[:, seats]
             main_buf[t] = step.main_reward[:, seats]
             shaping_buf[t] = shaping[:, seats]
             done_buf[t] = step.terminated[:, None]

@@ -210,6 +210,22 @@ def test_the_value_net_is_part_of_what_describes_a_policy_and_unknown_ones_are_r
         TrainConfig(value_net="deep").validate()
 
 
+def test_split_value_streams_are_two_outputs_that_describe_and_reload_the_policy():
+    from selfplay.policy import Policy
+
+    policy = Policy.build(TrainConfig(value_streams="split"))
+    inputs = torch.randn(4, policy.cascade.obs_size)
+    assert policy.describe()["value_streams"] == "split" and policy.values(inputs).shape == (4, 2)
+    loaded = Policy.from_state(policy.state_dict(), policy.metadata)
+    torch.testing.assert_close(loaded.values(inputs), policy.values(inputs))
+    combined = dict(policy.metadata)
+    del combined["value_streams"]  # a snapshot written before the option: one value, which these arrays do not fit
+    with pytest.raises(ValueError, match="value_head.weight has shape"):
+        Policy.from_state(policy.state_dict(), combined)
+    with pytest.raises(ValueError, match="value_streams must be one of combined, split, got 'three'"):
+        Policy.from_state(policy.state_dict(), dict(policy.metadata, value_streams="three"))
+
+
 def test_hidden_policies_start_as_copies():
     torch.manual_seed(0)
     cascade = Cascade(8, OBS_SIZE, ACTION_SIZE)

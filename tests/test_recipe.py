@@ -25,7 +25,8 @@ from selfplay.config import (FAST, OPPONENT_KINDS, SETTINGS, TrainConfig, oppone
                              parse_opponents, preset)
 from selfplay.policy import load_policy
 from selfplay.features import egocentric, input_size, policy_input, to_body_frame
-from selfplay.rollout import HISTORY_SCORE_PRIOR, HISTORY_SCORE_RATE, EpisodeStats, OpponentDraw, RolloutWorker
+from selfplay.rollout import (HISTORY_SCORE_PRIOR, HISTORY_SCORE_RATE, EpisodeStats, OpponentDraw, RolloutWorker,
+                              shaping_alpha)
 from selfplay.shaping import DENSE_TERMS, DenseWeights, dense_terms
 from selfplay.trainer import Trainer
 
@@ -83,7 +84,14 @@ def test_defaults_are_the_papers_and_the_fast_preset_applies_under_flags():
     for key, value in FAST.items():
         if key != "horizon":
             assert getattr(fast, key) == value, key
-    assert set(SETTINGS) == {"paper", "small-budget", "fast"}
+    assert set(SETTINGS) == {"paper", "small-budget", "fast", "selfplay"}
+
+
+def test_the_selfplay_preset_meets_no_scripted_opponent_and_ends_on_the_main_reward():
+    config, _ = parse_args(["--local", "--settings", "selfplay"])
+    assert config.drawn_opponents() == {"latest", "history"}
+    assert config.value_streams == "split" and config.features == "egocentric"
+    assert shaping_alpha(int(0.8 * config.total_steps), config.total_steps, config.shaping_fraction) == 0.0
 
 
 # --- opponents ----------------------------------------------------------------------------------

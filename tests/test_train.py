@@ -147,7 +147,9 @@ def test_seeded_runs_are_reproducible(tmp_path):
 
 @pytest.mark.parametrize("algo, first, options", [("pc", 2, {}), ("adaptive_kl", 1, {}),
                                                   ("clip", 1, dict(normalise_rewards=True, init_log_std=-0.5)),
-                                                  ("pc", 1, dict(value_net="separate"))])
+                                                  ("pc", 1, dict(value_net="separate")),
+                                                  ("pc", 2, dict(value_streams="split", normalise_rewards=True,
+                                                                 opponents="latest=0.5,history=0.5"))])
 def test_resume_continues_exactly(tmp_path, algo, first, options):
     overrides = dict(preset(algo), **options)
     straight = Trainer(tiny_config(tmp_path / "straight", **overrides))
@@ -166,6 +168,8 @@ def test_resume_continues_exactly(tmp_path, algo, first, options):
     if options.get("normalise_rewards"):
         assert straight.learner.reward_normaliser.scale == resumed.learner.reward_normaliser.scale
         assert np.array_equal(straight.learner.reward_normaliser.returns, resumed.learner.reward_normaliser.returns)
+    if options.get("value_streams") == "split":
+        assert straight.learner.shaping_normaliser.scale == resumed.learner.shaping_normaliser.scale
     a, b = LeagueStore(str(tmp_path / "straight")), LeagueStore(str(tmp_path / "split"))
     arrays_a = flatten_state(a.load_snapshot(straight.config.run_id)[0])
     arrays_b = flatten_state(b.load_snapshot(straight.config.run_id)[0])
