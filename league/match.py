@@ -123,6 +123,10 @@ class MatchResult:
     """Of the losses, games the player lost by falling (its torso too low) inside the ring."""
     outs: int = 0
     """Of the losses, games the player lost by stepping (or being pushed) out of the ring."""
+    opponent_falls: int = 0
+    """Of the wins, games the opponent lost by falling inside the ring (the player toppled it, or it fell)."""
+    opponent_outs: int = 0
+    """Of the wins, games the opponent lost by stepping (or being pushed) out of the ring."""
     frozen_draws: int = 0
     """Of the draws, games in which the player's torso moved less than ``FROZEN_DISTANCE`` over the last
     tenth of the step limit (it stood still to the end: a fixed point of the mean policy, or a still player)."""
@@ -157,7 +161,7 @@ def play_match(player, opponent, *, games: int = MatchRules.games, max_steps: in
     closest = torso_distance(obs)
     last_tenth = max_steps - max(1, max_steps // 10)  # the game step from which a draw's stillness is measured
     xy_at_last_tenth = obs[np.arange(games), player_seat][:, OWN_XY].copy()
-    wins = draws = losses = unstable = falls = outs = frozen_draws = steps = 0
+    wins = draws = losses = unstable = falls = outs = opponent_falls = opponent_outs = frozen_draws = steps = 0
     game_step = 0
     while active.any():
         if should_stop is not None and should_stop():
@@ -184,13 +188,18 @@ def play_match(player, opponent, *, games: int = MatchRules.games, max_steps: in
                 out = bool(np.max(np.abs(own_xy)) >= OUT_OF_BOUNDS)
                 outs += int(out)
                 falls += int(not out)
+            if outcome == Outcome.WIN:
+                out = bool(np.max(np.abs(obs[g, 1 - player_seat[g], OWN_XY])) >= OUT_OF_BOUNDS)
+                opponent_outs += int(out)
+                opponent_falls += int(not out)
             if outcome == Outcome.DRAW and game_step >= max_steps:  # a draw at the step limit
                 frozen_draws += int(np.linalg.norm(own_xy - xy_at_last_tenth[g]) < FROZEN_DISTANCE)
             active[g] = False
             if on_game_end is not None:
                 on_game_end()
     return MatchResult(player_spec or PlayerSpec("?"), opponent_spec or PlayerSpec("?"), games, wins, draws,
-                       losses, steps, seed, max_steps, float(closest.mean()), unstable, falls, outs, frozen_draws)
+                       losses, steps, seed, max_steps, float(closest.mean()), unstable, falls, outs,
+                       opponent_falls, opponent_outs, frozen_draws)
 
 
 def torso_distance(obs: np.ndarray) -> np.ndarray:

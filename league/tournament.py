@@ -43,13 +43,13 @@ from league.store import CheckpointError, LeagueStore, add_store_arguments
 RESULT_COLUMNS = ("tournament", "kind", "player_run", "player_step", "player_policy_index", "opponent_run",
                   "opponent_step", "opponent_policy_index", "games", "wins", "draws", "losses", "score",
                   "closest_approach", "seed", "max_steps", "stochastic", "created_at", "unstable", "fall_z_offset",
-                  "falls", "outs", "frozen_draws")
+                  "falls", "outs", "frozen_draws", "opponent_falls", "opponent_outs")
 _RESULT_TYPES = {"score": pa.float64(), "closest_approach": pa.float64(), "stochastic": pa.bool_(),
                  "fall_z_offset": pa.float64(),
                  **{name: pa.string() for name in ("tournament", "kind", "player_run", "opponent_run", "created_at")}}
 """Types of the result columns that are not int64."""
 _RESULT_DEFAULTS = {"closest_approach": float("nan"), "unstable": 0, "fall_z_offset": 0.0,
-                    "falls": -1, "outs": -1, "frozen_draws": -1}
+                    "falls": -1, "outs": -1, "frozen_draws": -1, "opponent_falls": -1, "opponent_outs": -1}
 """Columns a table stored by an earlier version may lack, and their value there (-1: not recorded)."""
 
 
@@ -239,7 +239,8 @@ def results_table(plan: TournamentPlan, results: list[MatchResult]) -> pa.Table:
                       losses=r.losses, score=r.score, closest_approach=r.closest_approach, seed=r.seed,
                       max_steps=r.max_steps,
                       stochastic=plan.rules.stochastic, created_at=created, unstable=r.unstable,
-                      fall_z_offset=plan.fall_z_offset, falls=r.falls, outs=r.outs, frozen_draws=r.frozen_draws)
+                      fall_z_offset=plan.fall_z_offset, falls=r.falls, outs=r.outs, frozen_draws=r.frozen_draws,
+                      opponent_falls=r.opponent_falls, opponent_outs=r.opponent_outs)
         for name in RESULT_COLUMNS:
             rows[name].append(values[name])
     return pa.table(rows)

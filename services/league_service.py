@@ -305,7 +305,8 @@ class LeagueIndex:
             update = {"state": "done", "results": [
                 {"player": r.player.label, "opponent": r.opponent.label, "wins": r.wins, "draws": r.draws,
                  "losses": r.losses, "unstable": r.unstable, "score": r.score, "falls": r.falls, "outs": r.outs,
-                 "frozen_draws": r.frozen_draws} for r in results],
+                 "frozen_draws": r.frozen_draws, "opponent_falls": r.opponent_falls,
+                 "opponent_outs": r.opponent_outs} for r in results],
                 "table": table_path, "plot": plot_path}
             self._plot_ratings()
         except MatchCancelled as error:

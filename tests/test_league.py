@@ -81,8 +81,12 @@ def test_losses_are_told_apart_as_falls_and_steps_out():
     r = play_match(RandomPlayer(), StillPlayer(), games=6, max_steps=200, seed=0, fall_z_offset=-0.5)
     assert r.losses == 6 and r.falls >= 1 and r.outs >= 1 and r.falls + r.outs == r.losses
     assert r.frozen_draws == 0
+    assert r.opponent_falls == r.opponent_outs == 0  # no wins, so no opponent's losses
     still = play_match(StillPlayer(), RandomPlayer(), games=6, max_steps=200, seed=1)
     assert still.losses == still.falls == still.outs == 0 and still.wins > 0
+    assert still.opponent_falls + still.opponent_outs == still.wins  # each win told apart by how the opponent lost
+    toppled = play_match(StillPlayer(), RandomPlayer(), games=6, max_steps=200, seed=0, fall_z_offset=-0.5)
+    assert toppled.wins == 6 and toppled.opponent_falls >= 1 and toppled.opponent_outs >= 1
     assert 0 < still.frozen_draws <= still.draws  # a bumped still ant moved in some of its draws, not all
 
 
@@ -91,10 +95,11 @@ def test_tables_stored_before_game_ends_were_counted_load_with_them_unknown(leag
     results, table_path, _ = tournament.run_tournament(league, plan, progress=False)
     table = pq.read_table(io.BytesIO(league.read_bytes(table_path)))
     assert table.column("frozen_draws").to_pylist() == [r.frozen_draws for r in results]
-    older = table.drop_columns(["falls", "outs", "frozen_draws"])
+    assert table.column("opponent_outs").to_pylist() == [r.opponent_outs for r in results]
+    older = table.drop_columns(["falls", "outs", "frozen_draws", "opponent_falls", "opponent_outs"])
     loaded = tournament.checked_results(older)
     assert loaded.column_names == list(tournament.RESULT_COLUMNS)
-    assert set(loaded.column("falls").to_pylist()) == {-1}  # not recorded, not zero
+    assert set(loaded.column("falls").to_pylist()) == set(loaded.column("opponent_falls").to_pylist()) == {-1}
 
 
 def test_vs_history_tournament_stores_results_and_plot(league):
