@@ -14,6 +14,10 @@ vs-history curve), the curves and each run's evaluation as JSON, and the league 
 printing one line per algorithm: ``ALGO vs_random=X.XX vs_still=Y.YY ...`` (the first eval mode; then the mean
 score of the last five snapshots against still, steadier than the final one's, the approach and the rest).
 
+``python bench/learning.py study --league league/pretrained`` prints the self-play study's measures over
+seeds, with their intervals, from the runs and results a league holds (``league/study.py``: its options
+play the matches, recheck them and ship the runs).
+
 A run already complete in the league is not trained again (delete it, or pass another --seed); one
 that stopped before its budget (Ctrl-C or SIGTERM save its state and its curve first), or that is asked
 for more ``--total-steps``, continues where it stopped: the same command picks a long bench up again
@@ -425,6 +429,10 @@ def headline(row: dict, modes: list[str]) -> str:
 
 
 def main() -> int:
+    if sys.argv[1:2] == ["study"]:  # the self-play study's measures over seeds: league/study.py
+        from league.study import main as study_main
+
+        return study_main(sys.argv[2:])
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--algos", default=",".join(ALGORITHMS), help="comma-separated algorithms")
     parser.add_argument("--total-steps", type=int, default=None,

@@ -154,6 +154,26 @@ def plan_cross(store: LeagueStore, run_a: str, run_b: str, policy_index: int = 0
     return _plan(store, f"cross_{run_a}_vs_{run_b}", "cross", pairings, [run_a, run_b], policy_index, rules)
 
 
+def plan_ladder(store: LeagueStore, runs: list[str], steps: list[int], **rules) -> TournamentPlan:
+    """The matches that put the snapshots of several runs on one rating scale: at each of ``steps`` (which every
+    run must have), every run against every other (they are tied across runs at equal stages), and each run's
+    snapshot against its own at the stage before (tied along the run). The order of ``runs`` picks who is the
+    player of each pair."""
+    if len(runs) < 2 or len(set(runs)) != len(runs):
+        raise TournamentError(f"a ladder needs two or more different runs, got {runs}")
+    steps = sorted(set(steps))
+    for run in runs:
+        have = set(_steps(store, run))
+        missing = [s for s in steps if s not in have]
+        if missing:
+            raise TournamentError(f"run {run!r} has no snapshot at steps {missing[:5]}")
+    pairings = [(PlayerSpec(a, s), PlayerSpec(b, s)) for s in steps
+                for i, a in enumerate(runs) for b in runs[i + 1:]]
+    pairings += [(PlayerSpec(run, later), PlayerSpec(run, earlier)) for run in runs
+                 for earlier, later in zip(steps, steps[1:])]
+    return _plan(store, f"ladder_{'+'.join(runs)}_{len(steps)}stages", "ladder", pairings, list(runs), 0, rules)
+
+
 def plan_finals(store: LeagueStore, run_a: str, run_b: str, policy_index: int = 0, **rules) -> TournamentPlan:
     """The final snapshot of ``run_a`` against the final snapshot of ``run_b``: one match comparing where two runs
     ended, whatever their steps (a run of an ablation, its batch size changed, ends at another step)."""

@@ -217,6 +217,18 @@ class Policy:
         return mean.numpy().reshape(obs.shape[:-1] + (mean.shape[-1],))
 
 
+def visible_policy(state: dict, metadata: dict) -> tuple[dict, dict]:
+    """A snapshot's state and metadata reduced to its visible policy (a one-policy cascade): what plays as the
+    snapshot does by default, in an eighth of a PC snapshot's size (a league shipped in a repository keeps
+    its runs' history this way). The metadata keeps everything else and says ``visible_of`` (the cascade's
+    policies before); the hidden policies are gone, so ``playing(k)`` for k > 0 is refused."""
+    check_model(state, metadata)
+    prefix = "policies.0."
+    cascade = {name: array for name, array in state["cascade"].items() if name.startswith(prefix)}
+    return ({"cascade": cascade, "normaliser": dict(state["normaliser"])},
+            dict(metadata, num_policies=1, visible_of=int(metadata["num_policies"])))
+
+
 def load_policy(store: LeagueStore, run_id: str, step: int | None = None) -> Policy:
     """A run's snapshot (default: the latest) as a ``Policy``; ``CheckpointError`` if it cannot be built."""
     state, metadata = store.load_snapshot(run_id, step)

@@ -1,0 +1,465 @@
+"""The self-play study: runs of each algorithm measured against each other and their own past, over seeds.
+
+    python -m league.study --league league/pretrained             # the measures, from the stored results
+    python -m league.study --league LEAGUE --play --runs A,B,...   # play the matches first (those not stored)
+    python -m league.study --league league/pretrained --recheck   # play the stored matches again and compare
+    python -m league.study --league LEAGUE --runs A,B,... --ship league/pretrained   # copy what they rest on
+
+The runs of a study share their snapshot steps (same batch, same ``save_every``). Its **stages** are
+``--stages`` of those steps spread evenly, the last one (the *final*) included. What is played (every
+match deterministic, seeded, under the fall rule the runs trained with):
+
+| measure | matches |
+| --- | --- |
+| generalisation | each final against ``still`` and ``random`` (30 games, 500 steps) |
+| history (figure 5a) | each final against its own run's snapshots at the earlier stages (20 of them; 5000-step games) |
+| ladder | at every stage every run against every other, and each run's snapshot against its own of the stage before |
+
+From them, each with a 95 % interval over seeds (Student's t, the seeds of an algorithm as its units):
+
+- **cross-play** (figure 5b): the ladder's games of algorithm A's runs against B's, the mean score over the
+  stages of the last third of training, for every pair of seeds; the interval has A's seeds as units (each
+  one's mean against all of B's);
+- **history**: each final's mean score against its history, and the trend of its score with the opponent's
+  age (the slope of a line fitted to score against (final step - opponent step), per million steps);
+- **ratings**: Bradley-Terry ratings (``league.ratings``) of every snapshot played, all runs together,
+  against training step per algorithm; the **growth over the second half** is each run's rating at its
+  final minus at the stage nearest half of it;
+- **generalisation**: each final's score against ``still`` and ``random`` and its closest approach to ``still``;
+- **how games ended**, both sides: wins by toppling the opponent and by pushing it out, losses by falling
+  and by stepping out, draws (frozen ones apart), per algorithm over its finals' matches.
+
+The report (``report.md``, ``study.json``, PNG plots) goes to ``--out``. ``--ship DIR`` copies each run's
+``run.json``, its final snapshot, its other stages' snapshots (their visible policy) and the study's results
+tables into the league ``DIR`` (the repository's ``league/pretrained``): the measures are then computed from it alone, and ``--recheck`` plays again every
+stored match whose players are shipped and reports any that differ (matches are seeded: none should).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import io
+import json
+import math
+import os
+import sys
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+from scipy import stats
+
+from league.match import PlayerSpec
+from league.ratings import fit_ratings
+from league.store import LeagueStore, add_store_arguments, write_file_atomically
+from league.tournament import (TournamentError, TournamentPlan, checked_results, load_all_results, plan_ladder,
+                               plan_vs_history, plan_vs_reference, play_tournament, run_tournament, sample_evenly,
+                               tournament_path)
+
+
+
+@dataclasses.dataclass(frozen=True)
+class StudyRules:
+    """Games per match and step limits of the study's three kinds of match."""
+
+    reference: tuple[int, int] = (30, 500)
+    """Generalisation (against still and random): the learning goal's 30 games of at most 500 steps."""
+    history: tuple[int, int] = (30, 5000)
+    """Against the history: the paper's 5000-step test games."""
+    ladder: tuple[int, int] = (30, 500)
+    """The ladder's matches."""
+
+    def of(self, kind: str) -> dict:
+        games, max_steps = getattr(self, kind)
+        return dict(games=games, max_steps=max_steps)
+
+STAGES = 21
+"""The final and 20 earlier stages: the history the final meets, and the ladder's rungs."""
+CONFIDENCE = 0.95
+
+
+@dataclasses.dataclass(frozen=True)
+class Interval:
+    """A mean over seeds and its two-sided Student's t interval (``n`` seeds; NaN bounds with one)."""
+
+    mean: float
+    low: float
+    high: float
+    n: int
+
+    @classmethod
+    def of(cls, values) -> "Interval":
+        values = np.asarray([v for v in values if not math.isnan(v)], dtype=float)
+        if len(values) == 0:
+            return cls(math.nan, math.nan, math.nan, 0)
+        mean = float(values.mean())
+        if len(values) < 2:
+            return cls(mean, math.nan, math.nan, 1)
+        half = float(stats.t.ppf(0.5 + CONFIDENCE / 2, len(values) - 1) * values.std(ddof=1) / math.sqrt(len(values)))
+        return cls(mean, mean - half, mean + half, len(values))
+
+    def __str__(self) -> str:
+        if self.n < 2:
+            return f"{self.mean:.2f} (n={self.n})"
+        return f"{self.mean:.2f} [{self.low:.2f}, {self.high:.2f}] (n={self.n})"
+
+    def excludes_zero(self) -> bool:
+        return self.n >= 2 and (self.low > 0 or self.high < 0)
+
+
+@dataclasses.dataclass
+class Study:
+    """The runs of a study, grouped by algorithm, and the stages they are measured at."""
+
+    store: LeagueStore
+    runs: dict[str, list[str]]
+    """Algorithm -> its runs, in the order given (one per seed)."""
+    stages: list[int]
+    """The snapshot steps every run has, spread evenly; the last is the final."""
+    rules: StudyRules = StudyRules()
+
+    @classmethod
+    def of(cls, store: LeagueStore, runs: list[str], stages: int = STAGES, rules: StudyRules = StudyRules()) -> "Study":
+        if not runs:
+            raise TournamentError("a study needs runs: none given")
+        by_algo: dict[str, list[str]] = {}
+        common: set[int] | None = None
+        for run in runs:
+            if not store.has_run(run):
+                raise TournamentError(f"unknown run {run!r} in the league {store.uri!r} (runs: {store.runs()})")
+            algo = store.read_run_config(run).get("algo")
+            by_algo.setdefault(str(algo), []).append(run)
+            steps = {s.step for s in store.snapshots(run)}
+            common = steps if common is None else common & steps
+        if not common:
+            raise TournamentError(f"runs {runs} have no snapshot step in common")
+        return cls(store, by_algo, sample_evenly(sorted(common), stages), rules)
+
+    @property
+    def all_runs(self) -> list[str]:
+        return [run for runs in self.runs.values() for run in runs]
+
+    @property
+    def final(self) -> int:
+        return self.stages[-1]
+
+    def algo_of(self, run: str) -> str:
+        return next(algo for algo, runs in self.runs.items() if run in runs)
+
+    def history_plan(self, run: str) -> TournamentPlan:
+        """The run's final against its snapshots at the earlier stages (its own id: ``league.tournament``'s
+        vs-history of the same final may sample other steps)."""
+        plan = plan_vs_history(self.store, run, at=self.final, **self.rules.of("history"))
+        final = PlayerSpec(run, self.final)
+        return dataclasses.replace(plan, tournament_id=f"study-{plan.tournament_id}_{len(self.stages) - 1}stages",
+                                   pairings=[(final, PlayerSpec(run, s)) for s in self.stages[:-1]])
+
+    def plans(self) -> list[TournamentPlan]:
+        """Every tournament the measures need (ids fixed by the runs, steps and rules: stored once)."""
+        plans = []
+        for run in self.all_runs:
+            for opponent in ("still", "random"):
+                plans.append(plan_vs_reference(self.store, run, opponent, at=self.final, **self.rules.of("reference")))
+            plans.append(self.history_plan(run))
+        if len(self.all_runs) > 1:
+            plans.append(plan_ladder(self.store, self.all_runs, self.stages, **self.rules.of("ladder")))
+        return plans
+
+
+# --- playing -----------------------------------------------------------------------------------
+def stored_ids(store: LeagueStore) -> set[str]:
+    results = load_all_results(store)
+    return set() if results is None else set(results.column("tournament").to_pylist())
+
+
+def play(study: Study, *, use_ray: bool = False, progress: bool = True) -> list[str]:
+    """Play and store the study's tournaments that are not stored yet; returns the ids played."""
+    have = stored_ids(study.store)
+    played = []
+    for plan in study.plans():
+        if plan.tournament_id in have:
+            continue
+        print(f"playing {plan.tournament_id}: {len(plan.pairings)} matches", flush=True)
+        run_tournament(study.store, plan, use_ray=use_ray, progress=progress)
+        played.append(plan.tournament_id)
+    return played
+
+
+def recheck(study: Study, *, use_ray: bool = False, progress: bool = True) -> list[str]:
+    """Play again every stored match of the study whose players are all in the store, and compare its counts
+    with the stored ones; returns a line for each match that differs (none: the results are reproduced)."""
+    results = load_all_results(study.store)
+    stored = {} if results is None else {
+        (row["tournament"], row["player_run"], row["player_step"], row["opponent_run"], row["opponent_step"]): row
+        for row in results.to_pylist()}
+    shipped = {(run, s.step) for run in study.all_runs for s in study.store.snapshots(run)}
+    differ, checked = [], 0
+    for plan in study.plans():
+        pairings = [(a, b) for a, b in plan.pairings
+                    if all(p.is_reference or (p.run, p.step) in shipped for p in (a, b))
+                    and (plan.tournament_id, a.run, a.step, b.run, b.step) in stored]
+        if not pairings:
+            continue
+        part = dataclasses.replace(plan, pairings=pairings)
+        for r in play_tournament(study.store, part, use_ray=use_ray, progress=progress):
+            row = stored[(plan.tournament_id, r.player.run, r.player.step, r.opponent.run, r.opponent.step)]
+            checked += 1
+            now = (r.wins, r.draws, r.losses, r.falls, r.outs)
+            before = (row["wins"], row["draws"], row["losses"], row["falls"], row["outs"])
+            if now != before:
+                differ.append(f"{plan.tournament_id}: {r.player.label} vs {r.opponent.label}: stored "
+                              f"{before}, played {now} (wins, draws, losses, falls, outs)")
+    print(f"recheck: {checked} stored matches played again, {len(differ)} differ", flush=True)
+    return differ
+
+
+# --- the measures ------------------------------------------------------------------------------
+def study_rows(study: Study) -> list[dict]:
+    """The stored rows of the study's tournaments."""
+    ids = {plan.tournament_id for plan in study.plans()}
+    results = load_all_results(study.store)
+    rows = [] if results is None else [r for r in results.to_pylist() if r["tournament"] in ids]
+    missing = sorted(ids - {r["tournament"] for r in rows})
+    if missing:
+        raise TournamentError(f"the study's tournaments {missing[:3]}{' ...' if len(missing) > 3 else ''} are not "
+                              f"stored: play them first (--play)")
+    return rows
+
+
+def measure(study: Study) -> dict:
+    """Every measure of the module docstring, as plain numbers (JSON), from the stored results."""
+    rows = study_rows(study)
+    kind = lambda k: [r for r in rows if r["kind"] == k]  # noqa: E731
+    out: dict = {"runs": study.runs, "stages": study.stages, "final": study.final}
+
+    # generalisation
+    general = {}
+    for run in study.all_runs:
+        still = next(r for r in kind("vs_still") if r["player_run"] == run)
+        rand = next(r for r in kind("vs_random") if r["player_run"] == run)
+        general[run] = {"vs_still": still["score"], "approach": still["closest_approach"], "vs_random": rand["score"]}
+    out["generalisation"] = general
+
+    # history: mean score and the trend with the opponent's age
+    history = {}
+    for run in study.all_runs:
+        games = sorted((r for r in kind("vs_history") if r["player_run"] == run), key=lambda r: r["opponent_step"])
+        ages = np.array([(study.final - r["opponent_step"]) / 1e6 for r in games])
+        scores = np.array([r["score"] for r in games])
+        slope = float(np.polyfit(ages, scores, 1)[0]) if len(games) > 1 else math.nan
+        history[run] = {"mean": float(scores.mean()), "slope_per_million_steps": slope,
+                        "curve": [[int(r["opponent_step"]), float(r["score"])] for r in games]}
+    out["history"] = history
+
+    # ratings: all the study's games together
+    ratings = fit_ratings(pa.Table.from_pylist(rows))
+    by_player = {(r.run, r.step): r.rating for r in ratings if r.policy_index == 0}
+    half = min(study.stages, key=lambda s: abs(s - study.final / 2))
+    out["ratings"] = {run: [[s, by_player[(run, s)]] for s in study.stages if (run, s) in by_player]
+                      for run in study.all_runs}
+    out["references"] = {run: rating for (run, step), rating in by_player.items() if step < 0}
+    out["rating_growth"] = {run: by_player[(run, study.final)] - by_player[(run, half)] for run in study.all_runs}
+    out["half"] = half
+
+    # cross-play over the last third, every seed of one algorithm against every seed of another
+    last_third = [s for s in study.stages if s >= 2 * study.final / 3]
+    cross = {}
+    algos = list(study.runs)
+    for i, a in enumerate(algos):
+        for b in algos[i + 1:]:
+            matrix = {}
+            for ra in study.runs[a]:
+                for rb in study.runs[b]:
+                    scores = []
+                    for r in kind("ladder"):
+                        if r["player_step"] != r["opponent_step"] or r["player_step"] not in last_third:
+                            continue
+                        if (r["player_run"], r["opponent_run"]) == (ra, rb):
+                            scores.append(r["score"])
+                        elif (r["player_run"], r["opponent_run"]) == (rb, ra):
+                            scores.append(1.0 - r["score"])
+                    matrix[f"{ra} vs {rb}"] = float(np.mean(scores)) if scores else math.nan
+            per_seed = [np.nanmean([matrix[f"{ra} vs {rb}"] for rb in study.runs[b]]) for ra in study.runs[a]]
+            cross[f"{a} vs {b}"] = {"pairs": matrix, "per_seed": [float(v) for v in per_seed],
+                                    "interval": dataclasses.asdict(Interval.of(per_seed)), "stages": last_third}
+    out["cross"] = cross
+
+    # how games ended, for both sides, over each algorithm's finals' matches (references and history)
+    ended = {}
+    for algo, runs in study.runs.items():
+        mine = [r for r in rows if r["player_run"] in runs and r["player_step"] == study.final
+                and r["kind"] in ("vs_still", "vs_random", "vs_history")]
+        counts = {name: int(sum(max(r[name], 0) for r in mine))
+                  for name in ("games", "wins", "opponent_falls", "opponent_outs", "losses", "falls", "outs",
+                               "draws", "frozen_draws")}
+        ended[algo] = counts
+    out["games_ended"] = ended
+
+    # per algorithm: the intervals over its seeds
+    out["by_algo"] = {algo: {
+        "vs_still": dataclasses.asdict(Interval.of([general[r]["vs_still"] for r in runs])),
+        "vs_random": dataclasses.asdict(Interval.of([general[r]["vs_random"] for r in runs])),
+        "approach": dataclasses.asdict(Interval.of([general[r]["approach"] for r in runs])),
+        "vs_history": dataclasses.asdict(Interval.of([history[r]["mean"] for r in runs])),
+        "history_slope": dataclasses.asdict(Interval.of([history[r]["slope_per_million_steps"] for r in runs])),
+        "rating_growth": dataclasses.asdict(Interval.of([out["rating_growth"][r] for r in runs])),
+    } for algo, runs in study.runs.items()}
+    return out
+
+
+def interval_text(values: dict) -> str:
+    return str(Interval(**values))
+
+
+def report_lines(measures: dict) -> list[str]:
+    """The measures as Markdown (what ``--out``'s report.md holds and the command prints)."""
+    lines = [f"Stages: {', '.join(f'{s:,}' for s in measures['stages'])} (final {measures['final']:,}); "
+             f"95 % intervals: Student's t over seeds.", "",
+             "| algo | runs | vs still | vs random | closest approach to still | vs own history | trend with the "
+             "opponent's age (per 1M steps) | rating growth, second half |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for algo, m in measures["by_algo"].items():
+        lines.append(f"| {algo} | {len(measures['runs'][algo])} | " + " | ".join(
+            interval_text(m[k]) for k in ("vs_still", "vs_random", "approach", "vs_history", "history_slope",
+                                          "rating_growth")) + " |")
+    for name, c in measures["cross"].items():
+        lines += ["", f"Cross-play {name}, mean score over the stages {', '.join(f'{s:,}' for s in c['stages'])}: "
+                  f"{interval_text(c['interval'])}", "", "| pair | score |", "| --- | --- |"]
+        lines += [f"| {pair} | {score:.2f} |" for pair, score in c["pairs"].items()]
+    lines += ["", "| run | vs still | approach | vs random | vs history | trend | rating at half | at final |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for run, g in measures["generalisation"].items():
+        h = measures["history"][run]
+        rating = dict((s, v) for s, v in measures["ratings"][run])
+        lines.append(f"| {run} | {g['vs_still']:.2f} | {g['approach']:.2f} | {g['vs_random']:.2f} | {h['mean']:.2f} | "
+                     f"{h['slope_per_million_steps']:+.3f} | {rating.get(measures['half'], math.nan):.0f} | "
+                     f"{rating.get(measures['final'], math.nan):.0f} |")
+    lines += ["", "How the finals' games ended (against still, random and their history):", "",
+              "| algo | games | wins: toppled / pushed out | losses: fell / stepped out | draws (frozen) |",
+              "| --- | --- | --- | --- | --- |"]
+    for algo, e in measures["games_ended"].items():
+        lines.append(f"| {algo} | {e['games']} | {e['wins']}: {e['opponent_falls']} / {e['opponent_outs']} | "
+                     f"{e['losses']}: {e['falls']} / {e['outs']} | {e['draws']} ({e['frozen_draws']}) |")
+    return lines
+
+
+def plot(measures: dict) -> bytes:
+    """Rating against training step per algorithm (mean and the band of its seeds), and each run's score
+    against its history by the opponent's step."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4), dpi=100)
+    for algo, runs in measures["runs"].items():
+        curves = [dict((s, v) for s, v in measures["ratings"][run]) for run in runs]
+        steps = measures["stages"]
+        values = np.array([[c.get(s, math.nan) for s in steps] for c in curves])
+        line, = left.plot(steps, np.nanmean(values, axis=0), "o-", label=f"{algo} (mean of {len(runs)})")
+        left.fill_between(steps, np.nanmin(values, axis=0), np.nanmax(values, axis=0), alpha=0.2, color=line.get_color())
+        for run in runs:
+            curve = np.array(measures["history"][run]["curve"])
+            right.plot(curve[:, 0], curve[:, 1], ".-", color=line.get_color(), alpha=0.7)
+    for name, rating in measures["references"].items():
+        left.axhline(rating, linestyle=":", color="grey")
+        left.annotate(name, (0, rating), fontsize=8, color="grey")
+    left.set(xlabel="training step", ylabel="rating (Bradley-Terry, Elo scale)", title="ratings, all runs together")
+    left.legend(fontsize=8)
+    right.axhline(0.5, linestyle=":", color="grey")
+    right.set(xlabel="opponent's training step", ylabel="final's score", ylim=(0, 1),
+              title="each final against its history")
+    fig.tight_layout()
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png")
+    plt.close(fig)
+    return buffer.getvalue()
+
+
+def write_report(measures: dict, out: str) -> list[str]:
+    os.makedirs(out, exist_ok=True)
+    lines = report_lines(measures)
+    write_file_atomically(os.path.join(out, "report.md"), ("\n".join(lines) + "\n").encode())
+    write_file_atomically(os.path.join(out, "study.json"), json.dumps(measures, indent=1).encode())
+    write_file_atomically(os.path.join(out, "study.png"), plot(measures))
+    return lines
+
+
+# --- shipping ----------------------------------------------------------------------------------
+def ship(study: Study, into: LeagueStore) -> list[str]:
+    """Copy into ``into`` each run's run.json, its final snapshot (byte for byte), its snapshots at the other
+    stages reduced to their visible policy (``selfplay.policy.visible_policy``: they play as the full ones
+    do, at an eighth of a PC snapshot's size), and the study's results tables; returns the paths written
+    (each write atomic). What ``into`` holds of other runs is left alone."""
+    from selfplay.policy import visible_policy
+
+    written = []
+    for run in study.all_runs:
+        into.write_run_config(run, study.store.read_run_config(run))
+        written.append(into.run_path(run) + "/run.json")
+        for step in study.stages:
+            source, target = study.store.snapshot_path(run, step), into.snapshot_path(run, step)
+            if step == study.final:
+                into.write_bytes(target, study.store.read_bytes(source))
+            else:
+                into.save_snapshot(run, step, *visible_policy(*study.store.load_snapshot(run, step)))
+            written.append(target)
+    rows = study_rows(study)
+    for tournament_id in sorted({r["tournament"] for r in rows}):
+        table = pa.Table.from_pylist([r for r in rows if r["tournament"] == tournament_id])
+        sink = pa.BufferOutputStream()
+        pq.write_table(checked_results(table), sink)
+        path = tournament_path(into, tournament_id, "parquet")
+        into.write_bytes(path, sink.getvalue().to_pybytes())
+        written.append(path)
+    return written
+
+
+# --- the command -------------------------------------------------------------------------------
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m league.study", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_store_arguments(parser)
+    parser.add_argument("--runs", default="", help="comma-separated runs of the study (default: every run stored)")
+    parser.add_argument("--stages", type=int, default=STAGES, help="stages the ladder plays (default %(default)s)")
+    parser.add_argument("--play", action="store_true", help="play the study's tournaments not stored yet")
+    parser.add_argument("--recheck", action="store_true",
+                        help="play the stored matches again (those whose snapshots are stored) and compare")
+    parser.add_argument("--ship", default="", metavar="LEAGUE", help="copy what the study rests on into LEAGUE")
+    parser.add_argument("--ray", action="store_true", help="spread the matches over Ray (ray.init())")
+    parser.add_argument("--out", default="bench-results/study", help="folder of report.md, study.json, study.png")
+    args = parser.parse_args(argv)
+    if args.stages < 2:
+        parser.error(f"--stages must be >= 2, got {args.stages}")
+    try:
+        store = LeagueStore(args.league, args.s3_endpoint)
+        runs = [r for r in args.runs.split(",") if r] or store.runs()
+        study = Study.of(store, runs, args.stages)
+        if args.ray:
+            import ray
+
+            ray.init(log_to_driver=False)
+        if args.play:
+            play(study, use_ray=args.ray)
+        if args.recheck:
+            differ = recheck(study, use_ray=args.ray)
+            for line in differ:
+                print(f"differs: {line}")
+            if differ:
+                return 1
+        measures = measure(study)
+        if args.ship:
+            target = LeagueStore(args.ship)
+            print(f"shipped {len(ship(study, target))} files into {target.uri}")
+    except (TournamentError, ValueError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    for line in write_report(measures, args.out):
+        print(line)
+    print(f"report: {os.path.join(args.out, 'report.md')}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,109 @@
+"""The self-play study's measures, intervals, shipping and recheck, on small leagues of random networks."""
+
+import math
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from league import study
+from league.match import PlayerSpec, load_player
+from league.store import LeagueStore
+from league.tournament import TournamentError, load_all_results, plan_ladder
+from selfplay.policy import Policy, load_policy, visible_policy
+from tests.test_league import make_run
+
+STEPS = [100, 200, 300, 400, 500]
+RULES = study.StudyRules(reference=(4, 40), history=(4, 60), ladder=(2, 40))
+
+
+@pytest.fixture
+def league(tmp_path):
+    store = LeagueStore(str(tmp_path / "league"))
+    for seed in (1, 2):
+        make_run(store, f"pc-s{seed}", STEPS, seed=seed)
+        make_run(store, f"clip-s{seed}", STEPS, seed=10 + seed, algo="clip")
+    return store
+
+
+def test_the_interval_is_students_t_over_seeds():
+    values = [0.6, 0.7, 0.9]
+    interval = study.Interval.of(values)
+    half = stats.t.ppf(0.975, 2) * np.std(values, ddof=1) / math.sqrt(3)
+    assert interval.mean == pytest.approx(0.7333333) and interval.high - interval.mean == pytest.approx(half)
+    assert interval.excludes_zero() and not study.Interval.of([-0.2, 0.1, 0.4]).excludes_zero()
+    one = study.Interval.of([0.5, math.nan])  # a missing value is not a seed
+    assert one.n == 1 and math.isnan(one.low) and str(one) == "0.50 (n=1)"
+
+
+def test_the_ladder_ties_runs_at_equal_stages_and_each_run_along_its_stages(league):
+    plan = plan_ladder(league, ["pc-s1", "clip-s1", "pc-s2"], [100, 300, 500])
+    pairs = [(a.run, a.step, b.run, b.step) for a, b in plan.pairings]
+    assert ("pc-s1", 300, "clip-s1", 300) in pairs and ("clip-s1", 500, "pc-s2", 500) in pairs
+    assert ("pc-s2", 300, "pc-s2", 100) in pairs and ("pc-s2", 500, "pc-s2", 300) in pairs
+    assert len(pairs) == 3 * 3 + 3 * 2
+    with pytest.raises(TournamentError, match="no snapshot at steps \\[250\\]"):
+        plan_ladder(league, ["pc-s1", "clip-s1"], [250, 500])
+
+
+def test_a_study_plays_measures_ships_and_rechecks(league, tmp_path):
+    runs = ["pc-s1", "pc-s2", "clip-s1", "clip-s2"]
+    s = study.Study.of(league, runs, stages=3, rules=RULES)
+    assert s.runs == {"pc": ["pc-s1", "pc-s2"], "clip": ["clip-s1", "clip-s2"]} and s.stages == [100, 300, 500]
+    with pytest.raises(TournamentError, match="not stored: play them first"):
+        study.measure(s)
+    played = study.play(s, progress=False)
+    assert len(played) == 4 * 3 + 1 and study.play(s, progress=False) == []  # stored: not played twice
+    m = study.measure(s)
+    rows = [r for r in load_all_results(league).to_pylist() if r["kind"] == "ladder"]
+    # cross-play: pc against clip at the last third's stages (here only the final), from either seat
+    last = [r for r in rows if r["player_step"] == r["opponent_step"] == 500]
+    expected = {}
+    for a in ("pc-s1", "pc-s2"):
+        for b in ("clip-s1", "clip-s2"):
+            scores = [r["score"] for r in last if (r["player_run"], r["opponent_run"]) == (a, b)]
+            scores += [1 - r["score"] for r in last if (r["player_run"], r["opponent_run"]) == (b, a)]
+            expected[f"{a} vs {b}"] = np.mean(scores)
+    cross = m["cross"]["pc vs clip"]
+    assert cross["stages"] == [500] and cross["pairs"] == pytest.approx(expected)
+    assert cross["per_seed"] == pytest.approx([np.mean([expected["pc-s1 vs clip-s1"], expected["pc-s1 vs clip-s2"]]),
+                                               np.mean([expected["pc-s2 vs clip-s1"], expected["pc-s2 vs clip-s2"]])])
+    # history: two earlier stages, the slope of score against the opponent's age
+    h = m["history"]["pc-s1"]
+    assert [step for step, _ in h["curve"]] == [100, 300]
+    (s100, v100), (s300, v300) = h["curve"]
+    assert h["slope_per_million_steps"] == pytest.approx((v100 - v300) / ((500 - 100) / 1e6 - (500 - 300) / 1e6))
+    # ratings: growth from the stage nearest half of the final (300) to the final
+    ratings = dict((step, value) for step, value in m["ratings"]["clip-s2"])
+    assert m["half"] == 300 and m["rating_growth"]["clip-s2"] == pytest.approx(ratings[500] - ratings[300])
+    assert set(m["references"]) == {"still", "random"}
+    # how games ended: the counts add up
+    for e in m["games_ended"].values():
+        assert e["wins"] + e["draws"] + e["losses"] <= e["games"] and e["opponent_falls"] + e["opponent_outs"] == e["wins"]
+    assert m["by_algo"]["pc"]["vs_still"]["n"] == 2
+    lines = study.write_report(m, str(tmp_path / "out"))
+    assert any(line.startswith("| pc | 2 |") for line in lines) and (tmp_path / "out" / "study.png").stat().st_size
+
+    shipped = LeagueStore(str(tmp_path / "shipped"))
+    study.ship(s, shipped)
+    assert sorted(shipped.runs()) == sorted(runs)
+    assert [i.step for i in shipped.snapshots("pc-s1")] == [100, 300, 500]
+    final, earlier = load_policy(shipped, "pc-s1", 500), load_policy(shipped, "pc-s1", 100)
+    assert final.cascade.num_policies == 8 and earlier.cascade.num_policies == 1  # the visible policy alone
+    # the shipped league alone gives the same measures, and its matches played again give the stored results
+    again = study.Study.of(shipped, runs, stages=3, rules=RULES)
+    assert study.measure(again) == m
+    assert study.recheck(again, progress=False) == []
+
+
+def test_a_snapshot_reduced_to_its_visible_policy_plays_as_the_full_one(league):
+    state, metadata = league.load_snapshot("pc-s1", 300)
+    small_state, small_metadata = visible_policy(state, metadata)
+    full, small = Policy.from_state(state, metadata), Policy.from_state(small_state, small_metadata)
+    obs = np.random.default_rng(0).normal(size=(16, 120))
+    assert np.array_equal(full.act(obs), small.act(obs))
+    assert small_metadata["visible_of"] == 8 and small.cascade.num_policies == 1
+    with pytest.raises(ValueError, match="out of range"):
+        small.playing(3)
+    league.save_snapshot("small", 300, small_state, small_metadata)
+    load_player(league, PlayerSpec("small", 300))
