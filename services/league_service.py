@@ -398,8 +398,10 @@ class LeagueIndex:
             latest = max(rows, key=lambda r: r["created_at"])["tournament"]
             mine = [r for r in rows if r["tournament"] == latest]
             score = {(_spec(r, "player").label, _spec(r, "opponent").label): r["score"] for r in mine}
-            players = sorted({p for p, _ in score})
-            opponents = sorted({o for _, o in score})
+            order = {spec.label: (spec.run, spec.step, spec.policy_index)  # by run, then step as a number
+                     for r in mine for spec in (_spec(r, "player"), _spec(r, "opponent"))}
+            players = sorted({p for p, _ in score}, key=order.get)
+            opponents = sorted({o for _, o in score}, key=order.get)
             parts.append(f"<h2>Latest payoff matrix: {html.escape(latest)}</h2><table><tr><th>player \\ opponent</th>")
             parts += [f"<th>{html.escape(o)}</th>" for o in opponents] + ["</tr>"]
             for p in players:

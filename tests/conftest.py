@@ -24,6 +24,15 @@ BIN = os.path.dirname(sys.executable)
 torch.set_num_threads(1)
 
 
+@pytest.fixture(autouse=True)
+def quick_leases(monkeypatch):
+    """A lease claimed in the test process is read back after 10 ms, not 0.25 s: the settle only decides between
+    two claims at the same moment, which no test makes, and the tests claim hundreds of leases."""
+    import league.store
+
+    monkeypatch.setattr(league.store, "LEASE_SETTLE_SECONDS", 0.01)
+
+
 def pytest_collection_modifyitems(config, items):
     """Refuse a test that uses the Ray head without the ``ray`` marker: ``make test-fast`` must not start Ray."""
     unmarked = [item.nodeid for item in items

@@ -104,7 +104,7 @@ def test_reward_scaling_in_two_batches_equals_one_and_survives_a_round_trip():
     second(rewards[25:], dones[25:])
     np.testing.assert_allclose(second.returns, whole.returns, rtol=1e-12)
     np.testing.assert_allclose(second.scale, whole.scale, rtol=1e-9)
-    assert 0.5 < second.scale / whole.scale < 2.0 and whole.scale > 100  # rewards of ~500 scaled to ~1
+    assert whole.scale > 100  # rewards of ~500 scaled to ~1
     with pytest.raises(ValueError, match="streams"):
         whole(rewards[:, :2], dones[:, :2])
 

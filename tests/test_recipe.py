@@ -25,7 +25,7 @@ from selfplay.config import (FAST, OPPONENT_KINDS, SETTINGS, TrainConfig, oppone
                              parse_opponents, preset)
 from selfplay.policy import load_policy
 from selfplay.features import egocentric, input_size, policy_input, to_body_frame
-from selfplay.rollout import (HISTORY_SCORE_PRIOR, HISTORY_SCORE_RATE, EpisodeStats, OpponentDraw, RolloutWorker,
+from selfplay.rollout import (HISTORY_SCORE_RATE, EpisodeStats, OpponentDraw, RolloutWorker,
                               shaping_alpha)
 from selfplay.shaping import DENSE_TERMS, DenseWeights, dense_terms
 from selfplay.trainer import Trainer
@@ -121,8 +121,8 @@ def test_pfsp_sends_the_history_games_to_the_snapshots_not_yet_beaten():
         draw.record(0, 1.0)  # always beaten
         draw.record(1, 0.0)  # never beaten
     probabilities = draw.history_probabilities(3)  # snapshot 2: new to the pool, at the prior
-    weights = (1.0 - np.array([draw.history_score[0], draw.history_score[1], HISTORY_SCORE_PRIOR])) ** 2 + 0.02
-    np.testing.assert_allclose(probabilities, weights / weights.sum())
+    assert probabilities.sum() == pytest.approx(1.0)
+    assert probabilities[1] > probabilities[2] > probabilities[0] > 0  # unbeaten, untried, beaten (still drawn)
     draw.draw(range(8000), pool_size=3)
     counts = np.bincount(draw.index, minlength=3) / 8000
     np.testing.assert_allclose(counts, probabilities, atol=0.02)

@@ -72,6 +72,19 @@ def test_api_serves_the_league(index):
     call(make_app(index, TOKEN), steps)
 
 
+def test_the_payoff_matrix_orders_steps_as_numbers(tmp_path):
+    from league.tournament import plan_cross, run_tournament
+
+    store = LeagueStore(str(tmp_path / "league"))
+    make_run(store, "pc-a", [2048, 10240], seed=1)
+    make_run(store, "clip-b", [2048, 10240], seed=2, algo="clip")
+    run_tournament(store, plan_cross(store, "pc-a", "clip-b", games=2, max_steps=10), progress=False)
+    page = LeagueIndex(store.uri).page()
+    matrix = page[page.index("payoff matrix"):]
+    assert matrix.index("pc-a@2048") < matrix.index("pc-a@10240")  # as strings, 10240 came first
+    assert matrix.index("clip-b@2048") < matrix.index("clip-b@10240")
+
+
 @pytest.mark.parametrize("method, path, body, status, reason", [
     ("get", "/api/runs/nope/snapshots", None, 404, "unknown run"),
     ("post", "/api/runs/pc-a/snapshots", {"step": "ten"}, 400, "step must be"),

@@ -240,11 +240,13 @@ def policy_snapshot(store, run="victim", step=100, **metadata):
 
 @pytest.mark.multiprocess
 def test_every_flipped_byte_is_refused_and_nothing_crashes(tmp_path):
-    """Each byte of the first and last 2 KB (and a sample between) flipped, in subprocesses: all refused."""
+    """Each byte of the last 2 KB (the footer, the schema and its checksum: read before the checksum can decide)
+    flipped, and a sample of 100 before them (the checksum over the whole file decides those), in
+    subprocesses: all refused."""
     path = policy_snapshot(LeagueStore(str(tmp_path)))
     size = os.path.getsize(path)
-    middle = np.random.default_rng(0).choice(np.arange(2048, size - 2048), 256, replace=False)
-    offsets = sorted(set(range(2048)) | set(range(size - 2048, size)) | set(middle.tolist()))
+    before = np.random.default_rng(0).choice(np.arange(0, size - 2048), 100, replace=False)
+    offsets = sorted(set(range(size - 2048, size)) | set(before.tolist()))
     halves = [offsets[:len(offsets) // 2], offsets[len(offsets) // 2:]]
     children = [subprocess.Popen([sys.executable, "-c", FLIP_CHILD, path, ",".join(map(str, half))],
                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
@@ -254,7 +256,7 @@ def test_every_flipped_byte_is_refused_and_nothing_crashes(tmp_path):
         out, _ = child.communicate(timeout=300)
         assert child.returncode == 0, f"a reader crashed (exit {child.returncode}) after: {out[-300:]}"
         outcomes.update(line.split() for line in out.splitlines())
-    assert len(outcomes) == len(offsets) == 4096 + 256
+    assert len(outcomes) == len(offsets) == 2048 + 100
     not_refused = {int(o): r for o, r in outcomes.items() if r != "refused"}
     assert not_refused == {}
 
