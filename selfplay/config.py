@@ -182,6 +182,8 @@ class TrainConfig:
     """dense: cost per metre of the agent's own max(|x|, |y|), per step (stay near the centre)."""
     loss_penalty: float = 0.0
     """dense: cost paid once, on the step the agent loses (falls, steps out): without it a loss only ends the survival bonus."""
+    zero_sum_shaping: bool = False
+    """dense: pay the approach, push, alive and loss terms as the agent's own minus its opponent's (selfplay/shaping.py): a stand-off in which both approach and survive pays nothing, a win pays the survival the opponent lost."""
     close_start_radius: float = 1.15
     """Training games start with the torsos this far from the centre while alpha is 1, moving out to the rules' 1.15 as alpha falls to 0: contact, hence pushing, happens early (1.15: the rules throughout; at least 0.6)."""
     opponents: str = "latest=1"
@@ -288,6 +290,8 @@ class TrainConfig:
         for name in ("approach_coef", "push_coef", "alive_bonus", "ctrl_coef", "centre_coef", "loss_penalty"):
             if not math.isfinite(getattr(self, name)):
                 bad(name, "must be finite")
+        if self.zero_sum_shaping and self.shaping != "dense":
+            bad("zero_sum_shaping", "needs --shaping dense (it pays the dense terms as own minus the opponent's)")
         if self.loss_penalty < 0:
             bad("loss_penalty", "must be >= 0 (a negative penalty would pay for losing)")
         if not math.isfinite(self.fall_z_offset):

@@ -17,6 +17,12 @@ the actions and the outcome. Its terms, each with its weight in ``TrainConfig``:
 | centre | -centre_coef * own max(abs(x), abs(y)) |
 | loss | -loss_penalty on the step the agent loses (it fell or stepped out), else 0 |
 
+With ``zero_sum`` (``--zero-sum-shaping``) the approach, push, alive and loss terms are paid as the
+agent's own minus its opponent's: closing in is worth only what the opponent does not close, pushing
+what it is not pushed, and survival nothing while both stand (a win pays the alive bonus of the steps
+left, a loss costs it): a stand-off, in which both approach and survive, pays nothing but the control
+cost. ``ctrl`` and ``centre`` stay the agent's own.
+
 The alive bonus pays survival the way the survival bonus of Bansal et al. (2018) does, and the
 remaining steps of a won game keep winning early from costing the bonus it would have earned.
 A loss only ends the bonus (worth at most alive_bonus / (1 - gamma) ahead): ``loss_penalty`` makes
@@ -30,6 +36,8 @@ import dataclasses
 from envs.game import OPPONENT_XY, OWN_XY, Outcome, array_namespace
 
 DENSE_TERMS = ("approach", "push", "alive", "ctrl", "centre", "loss")
+ZERO_SUM_TERMS = ("approach", "push", "alive", "loss")
+"""The terms that ``zero_sum`` pays as the agent's own minus its opponent's."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -42,11 +50,14 @@ class DenseWeights:
     ctrl: float = 0.1
     centre: float = 0.0
     loss: float = 0.0
+    zero_sum: bool = False
+    """Pay ``ZERO_SUM_TERMS`` as own minus the opponent's."""
 
     @classmethod
     def from_config(cls, config) -> "DenseWeights":
         return cls(approach=config.approach_coef, push=config.push_coef, alive=config.alive_bonus,
-                   ctrl=config.ctrl_coef, centre=config.centre_coef, loss=config.loss_penalty)
+                   ctrl=config.ctrl_coef, centre=config.centre_coef, loss=config.loss_penalty,
+                   zero_sum=config.zero_sum_shaping)
 
 
 def dense_terms(weights: DenseWeights, obs_before, obs_after, actions, outcome, steps,
@@ -74,4 +85,8 @@ def dense_terms(weights: DenseWeights, obs_before, obs_after, actions, outcome, 
     ctrl = -weights.ctrl * xp.sum(xp.square(xp.clip(actions, -1.0, 1.0)), axis=-1)
     centre = -weights.centre * xp.max(xp.abs(own_after), axis=-1)
     loss = -weights.loss * xp.astype(lost, approach.dtype)
-    return dict(zip(DENSE_TERMS, (approach, push, alive, ctrl, centre, loss)))
+    terms = dict(zip(DENSE_TERMS, (approach, push, alive, ctrl, centre, loss)))
+    if weights.zero_sum:
+        for name in ZERO_SUM_TERMS:
+            terms[name] = terms[name] - xp.flip(terms[name], axis=1)
+    return terms

@@ -65,7 +65,8 @@ def test_opponent_mixtures_are_parsed_and_normalised():
     (["--opponents-late", "best=1", "--opponents-late-steps", "10"], "--opponents-late"),
     (["--opponents-late", "still=1"], "--opponents-late-steps"),
     (["--opponents-late-steps", "100"], "--opponents-late-steps"),
-    (["--history-weighting", "pfsp"], "--history-weighting"),  # the paper's latest=1 draws no history
+    (["--history-weighting", "pfsp"], "--history-weighting"),
+    (["--zero-sum-shaping"], "--zero-sum-shaping"),  # the paper's robosumo shaping has no opponent's terms  # the paper's latest=1 draws no history
     (["--opponents", "still=1,history=1", "--history-weighting", "hardest"], "--history-weighting"),
     (["--opponents-late", "still=1", "--opponents-late-steps", "9", "--learn-from", "both"], "--learn-from"),
 ])
@@ -257,6 +258,18 @@ def test_dense_terms_match_their_formulas_on_a_constructed_step():
     assert terms["ctrl"][0, 0] == pytest.approx(-0.1 * (1.0 + 0.25)) and terms["ctrl"][0, 1] == 0.0
     assert terms["centre"][0, 0] == pytest.approx(-2.0 * 0.1) and terms["centre"][0, 1] == pytest.approx(-2.0 * 1.2)
     assert terms["loss"][0, 0] == 0.0 and terms["loss"][0, 1] == -50.0  # paid by the loser only
+    zero_sum = dense_terms(dataclasses.replace(w, zero_sum=True), before, after, actions, outcome, np.array([100]), 500)
+    assert zero_sum["approach"][0, 0] == pytest.approx(20.0 * (0.1 + 0.2))  # own minus the opponent's
+    assert zero_sum["push"][0, 1] == pytest.approx(10.0 * (0.1 - 0.2))
+    assert zero_sum["alive"][0, 0] == pytest.approx(401.0) and zero_sum["loss"][0, 0] == pytest.approx(50.0)
+    for name in ("approach", "push", "alive", "loss"):
+        assert zero_sum[name].sum() == pytest.approx(0.0)  # what one seat gains the other loses
+    for name in ("ctrl", "centre"):
+        np.testing.assert_array_equal(zero_sum[name], terms[name])  # still the agent's own
+    torch_terms = dense_terms(dataclasses.replace(w, zero_sum=True), *(torch.from_numpy(a) for a in (
+        before, after, actions, outcome, np.array([100]))), 500)
+    for name, value in zero_sum.items():
+        np.testing.assert_allclose(torch_terms[name].numpy(), value)  # the same on a device
 
 
 def test_dense_terms_match_their_formulas_on_recorded_states():
