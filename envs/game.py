@@ -164,9 +164,19 @@ def _agent_indices(model: mujoco.MjModel):
     return qpos, qvel, bodies
 
 
+def real_numbers(values, what: str) -> np.ndarray:
+    """``values`` as a float64 array if they are real numbers (integers or floats); refuses strings, complex
+    numbers, booleans and objects, which NumPy would otherwise convert (``"1"`` to 1.0, ``1+1j`` to 1.0)."""
+    array = np.asarray(values)
+    if array.dtype.kind not in "iuf":
+        raise ValueError(f"{what} must be real numbers, got {array.dtype} values such as {array.reshape(-1)[:1].tolist()}")
+    return array.astype(np.float64, copy=False)
+
+
 def check_actions(actions, num_games: int) -> np.ndarray:
-    """Actions as a float64 (M, 2, 8) array; refuses a wrong shape, a non-finite value or one beyond MAX_ACTION."""
-    actions = np.asarray(actions, dtype=np.float64)
+    """Actions as a float64 (M, 2, 8) array; refuses a wrong shape or type, a non-finite value or one beyond
+    MAX_ACTION."""
+    actions = real_numbers(actions, "actions")
     expected = (num_games, NUM_AGENTS, ACTION_SIZE)
     if actions.shape != expected:
         raise ValueError(f"actions must have shape {expected}, got {actions.shape}")

@@ -129,7 +129,7 @@ from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec
 
 from envs import scene
-from envs.game import ACTION_SIZE, NUM_AGENTS, OBS_SIZE, SHAPING_TERMS, GameConfig, Outcome, SumoAntGames
+from envs.game import ACTION_SIZE, NUM_AGENTS, OBS_SIZE, SHAPING_TERMS, GameConfig, Outcome, SumoAntGames, real_numbers
 from envs.render import OffscreenRenderer
 
 AGENTS = ("ant_0", "ant_1")
@@ -254,7 +254,7 @@ class SumoAntParallelEnv(ParallelEnv):
             raise KeyError(f"step needs one action for each of {AGENTS}; missing {missing}, unknown {unknown}")
         joint = np.empty((1, NUM_AGENTS, ACTION_SIZE))
         for i, agent in enumerate(AGENTS):
-            action = np.asarray(actions[agent], dtype=np.float64)
+            action = real_numbers(actions[agent], f"the action of {agent}")
             if action.shape != (ACTION_SIZE,):
                 raise ValueError(f"action of {agent} must have shape ({ACTION_SIZE},), got {action.shape}")
             joint[0, i] = action

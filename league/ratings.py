@@ -1,10 +1,11 @@
-"""Ratings of every player over all stored results: a Bradley-Terry fit (``choix``), on the Elo scale.
+"""Ratings of every player over all stored results: a Bradley-Terry fit, on the Elo scale.
 
     python -m league.ratings [--league URI]
 
 Each game of every stored tournament counts: a win as one comparison won, a draw as one won each
-way (half a win each). The strengths are fitted by ``choix.opt_pairwise`` (maximum a posteriori,
-a small L2 prior so that players never beaten or never winning stay finite) and shown as Elo-like
+way (half a win each). The strengths are fitted as ``choix.opt_pairwise`` fits them (maximum a
+posteriori, a small L2 prior so that players never beaten or never winning stay finite; ``bradley_terry``
+counts each pair's wins once) and shown as Elo-like
 ratings, 1500 for the mean player and 400 points for odds of 10 to 1. The ratings are printed per
 run against training steps and drawn as a PNG in the league (``<league>/ratings.png``).
 """
@@ -17,8 +18,9 @@ import io
 import math
 import sys
 
-import choix
+import numpy as np
 import pyarrow as pa
+from scipy import optimize, special
 from rich.console import Console
 from rich.table import Table
 
@@ -42,25 +44,63 @@ def fit_ratings(results: pa.Table, alpha: float = 0.01) -> list[Rating]:
     players: dict[tuple, int] = {}
     games: dict[tuple, int] = {}
 
-    def index(run, step, policy_index) -> int:
-        key = (run, int(step), int(policy_index))
+    def index(key) -> int:
         return players.setdefault(key, len(players))
 
-    comparisons: list[tuple[int, int]] = []
+    wins: dict[tuple[int, int], float] = {}
     for row in rows:
-        p = index(row["player_run"], row["player_step"], row["player_policy_index"])
-        o = index(row["opponent_run"], row["opponent_step"], row["opponent_policy_index"])
-        comparisons += [(p, o)] * row["wins"] + [(o, p)] * row["losses"] + [(p, o), (o, p)] * row["draws"]
-        for key in ((row["player_run"], row["player_step"], row["player_policy_index"]),
-                    (row["opponent_run"], row["opponent_step"], row["opponent_policy_index"])):
-            games[(key[0], int(key[1]), int(key[2]))] = games.get((key[0], int(key[1]), int(key[2])), 0) + row["games"]
+        keys = [(row[f"{side}_run"], int(row[f"{side}_step"]), int(row[f"{side}_policy_index"]))
+                for side in ("player", "opponent")]
+        p, o = index(keys[0]), index(keys[1])
+        wins[(p, o)] = wins.get((p, o), 0.0) + row["wins"] + row["draws"]  # a draw: one won each way
+        wins[(o, p)] = wins.get((o, p), 0.0) + row["losses"] + row["draws"]
+        for key in keys:
+            games[key] = games.get(key, 0) + row["games"]
     if not players:
         return []
-    strengths = choix.opt_pairwise(len(players), comparisons, alpha=alpha)
+    pairs = [(w, l, c) for (w, l), c in wins.items() if c > 0]
+    winners, losers, counts = (np.array(column) for column in zip(*pairs)) if pairs else (np.zeros(0, int),) * 3
+    strengths = bradley_terry(len(players), winners.astype(int), losers.astype(int), counts.astype(float), alpha)
     strengths = strengths - strengths.mean()
     ratings = [Rating(run, step, pi, 1500.0 + ELO_SCALE * float(strengths[i]), games[(run, step, pi)])
                for (run, step, pi), i in players.items()]
     return sorted(ratings, key=lambda r: (r.run, r.policy_index, r.step))
+
+
+def bradley_terry(n: int, winners: np.ndarray, losers: np.ndarray, counts: np.ndarray, alpha: float) -> np.ndarray:
+    """The MAP strengths of ``n`` players from ``counts[k]`` wins of ``winners[k]`` over ``losers[k]``.
+
+    The objective and optimiser of ``choix.opt_pairwise`` (the negative log-likelihood plus
+    ``alpha * sum(theta^2)``, Newton-CG, ``xtol`` 1e-5), with each pair's wins counted once instead of
+    listed one comparison per game: choix evaluates its objective, gradient and Hessian in a Python loop
+    over every game, which took seconds for a league of 200 tournaments and could exhaust memory on a
+    table claiming 2^40 wins; here their cost is one vector operation over the pairs that played."""
+    def margins(theta):
+        return theta[winners] - theta[losers]
+
+    def objective(theta):
+        return alpha * np.sum(theta ** 2) + np.sum(counts * np.logaddexp(0.0, -margins(theta)))
+
+    def gradient(theta):
+        z = counts * special.expit(-margins(theta))  # d/d(margin) of the pair's term, with the sign
+        grad = 2.0 * alpha * theta
+        np.add.at(grad, winners, -z)
+        np.add.at(grad, losers, z)
+        return grad
+
+    def hessian(theta):
+        p = special.expit(margins(theta))
+        value = counts * p * (1.0 - p)
+        hess = 2.0 * alpha * np.identity(n)
+        np.add.at(hess, (winners, losers), -value)
+        np.add.at(hess, (losers, winners), -value)
+        np.add.at(hess, (winners, winners), value)
+        np.add.at(hess, (losers, losers), value)
+        return hess
+
+    result = optimize.minimize(objective, np.zeros(n), method="Newton-CG", jac=gradient, hess=hessian,
+                               options={"xtol": 1e-5})
+    return result.x
 
 
 def plot_ratings(ratings: list[Rating]) -> bytes:

@@ -278,8 +278,21 @@ def save_results(store: LeagueStore, table: pa.Table) -> str:
     return path
 
 
+MAX_RESULT_ROWS = 100_000
+"""The most matches one results table may hold (a tournament of every pair of 300 snapshots has 45,000)."""
+MAX_MATCH_GAMES = 1_000_000
+"""The most games one match may count (the service allows 1,000 per match)."""
+COUNT_COLUMNS = ("games", "wins", "draws", "losses", "unstable")
+OPTIONAL_COUNTS = ("falls", "outs", "frozen_draws", "opponent_falls", "opponent_outs")
+"""Counts that a table stored before they were recorded holds as -1."""
+
+
 def checked_results(table: pa.Table) -> pa.Table:
-    """``table`` with the result columns in order and of their types (``ValueError`` if it cannot be)."""
+    """``table`` with the result columns in order and of their types, its rows checked: no nulls, at most
+    ``MAX_RESULT_ROWS`` rows, counts of games that are whole numbers in range and add up (``ValueError``
+    naming the first that does not: one such table is skipped whole, so no ratings rest on it)."""
+    if table.num_rows > MAX_RESULT_ROWS:
+        raise ValueError(f"{table.num_rows:,} rows, more than the {MAX_RESULT_ROWS:,} a results table may hold")
     for name, value in _RESULT_DEFAULTS.items():
         if name not in table.column_names:
             table = table.append_column(name, pa.array([value] * table.num_rows, _RESULT_TYPES.get(name, pa.int64())))
@@ -287,7 +300,27 @@ def checked_results(table: pa.Table) -> pa.Table:
     if missing:
         raise ValueError(f"no column {', '.join(missing)}")
     schema = pa.schema([(name, _RESULT_TYPES.get(name, pa.int64())) for name in RESULT_COLUMNS])
-    return table.select(list(RESULT_COLUMNS)).cast(schema)
+    table = table.select(list(RESULT_COLUMNS)).cast(schema)
+    for name in RESULT_COLUMNS:
+        if name != "closest_approach" and table.column(name).null_count:  # a NaN approach: no game had one
+            raise ValueError(f"column {name} has {table.column(name).null_count} nulls")
+    counts = {name: table.column(name).to_numpy() for name in COUNT_COLUMNS + OPTIONAL_COUNTS}
+    games = counts["games"]
+    if table.num_rows and not ((games >= 1) & (games <= MAX_MATCH_GAMES)).all():
+        raise ValueError(f"games must be between 1 and {MAX_MATCH_GAMES:,}, got {int(games[(games < 1) | (games > MAX_MATCH_GAMES)][0])}")
+    for name in COUNT_COLUMNS[1:]:
+        bad = (counts[name] < 0) | (counts[name] > games)
+        if bad.any():
+            raise ValueError(f"{name} must be between 0 and the match's games, got {int(counts[name][bad][0])}")
+    for name in OPTIONAL_COUNTS:
+        bad = (counts[name] < -1) | (counts[name] > games)
+        if bad.any():
+            raise ValueError(f"{name} must be between -1 (not recorded) and the match's games, got {int(counts[name][bad][0])}")
+    total = counts["wins"] + counts["draws"] + counts["losses"] + counts["unstable"]
+    if (total > games).any():
+        raise ValueError(f"wins + draws + losses + unstable exceed the games of a match ({int(total[total > games][0])} "
+                         f"> {int(games[total > games][0])})")
+    return table
 
 
 def load_all_results(store: LeagueStore, problems: list[str] | None = None) -> pa.Table | None:

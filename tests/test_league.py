@@ -263,6 +263,27 @@ def test_ratings_order_players_as_their_true_strengths():
     assert np.mean([r.rating for r in ratings]) == pytest.approx(1500)
 
 
+def test_the_counted_fit_is_choixs_fit_of_one_comparison_per_game():
+    import choix
+
+    from league.ratings import bradley_terry
+
+    rng = np.random.default_rng(1)
+    comparisons = [tuple(rng.choice(6, 2, replace=False)) for _ in range(300)]
+    expected = choix.opt_pairwise(6, comparisons, alpha=0.01)
+    pairs, counts = np.unique(np.array(comparisons), axis=0, return_counts=True)
+    fitted = bradley_terry(6, pairs[:, 0], pairs[:, 1], counts.astype(float), alpha=0.01)
+    np.testing.assert_allclose(fitted, expected, atol=1e-4)
+
+
+def test_huge_counts_are_fitted_without_listing_them():
+    rows = [dict(player_run="a", player_step=1, player_policy_index=0, opponent_run="b", opponent_step=1,
+                 opponent_policy_index=0, games=2**41, wins=2**40, draws=2**39, losses=2**39)]
+    a, b = fit_ratings(pa.Table.from_pylist(rows))
+    assert a.rating > b.rating and a.games == 2**41  # with the draws one won each way: 3 to 2, 70 Elo points
+    assert a.rating - b.rating == pytest.approx(400 * math.log10(1.5), rel=0.01)
+
+
 @pytest.mark.parametrize("extension", ["gif", "mp4"])
 def test_replay_renders_a_game_headless(league, tmp_path, extension, capsys):
     from league import replay
@@ -318,3 +339,33 @@ def test_junk_results_files_are_skipped_and_reported(league):
     table = tournament.load_all_results(league, problems)
     assert table.num_rows == 3 and set(table.column("tournament").to_pylist()) == {plan.tournament_id}
     assert len(problems) == 2 and "junk.parquet" in problems[0] and "no column" in problems[1]
+
+
+@pytest.mark.parametrize("change, named", [
+    (dict(wins=None), "column wins has 1 nulls"),
+    (dict(created_at=None), "column created_at"),
+    (dict(wins=2**40), "wins must be between 0 and the match's games"),
+    (dict(games=-4), "games must be between 1"),
+    (dict(losses=-1), "losses must be between 0"),
+    (dict(falls=-3), "falls must be between -1"),
+    (dict(wins=3, draws=1, losses=1), "exceed the games"),
+])
+def test_a_results_table_that_cannot_be_true_is_skipped_and_listed(league, change, named):
+    plan = tournament.plan_vs_reference(league, "pc-a", "still", **RULES)
+    results, path, _ = tournament.run_tournament(league, plan, progress=False)
+    good = pq.read_table(io.BytesIO(league.read_bytes(path)))
+    rows = good.to_pylist()
+    rows[0].update(change)
+    sink = pa.BufferOutputStream()
+    pq.write_table(pa.Table.from_pylist(rows, schema=good.schema), sink)
+    league.write_bytes(f"{league.root}/tournaments/bad.parquet", sink.getvalue().to_pybytes())
+    problems = []
+    loaded = tournament.load_all_results(league, problems)
+    assert loaded.num_rows == good.num_rows  # the good table stays
+    assert len(problems) == 1 and "bad.parquet" in problems[0] and named in problems[0]
+
+
+def test_a_results_table_of_too_many_rows_is_skipped():
+    rows = {name: [0] * (tournament.MAX_RESULT_ROWS + 1) for name in ("games",)}
+    with pytest.raises(ValueError, match="rows, more than"):
+        tournament.checked_results(pa.table(rows))

@@ -92,6 +92,19 @@ def test_non_finite_actions_raise_before_anything_moves(bad):
     assert env.data.time == before[2] and env.num_steps == before[3]
 
 
+@pytest.mark.parametrize("bad, named", [(np.full(8, 1 + 1j), "complex128"), (["1"] * 8, "<U1"),
+                                        (np.ones(8, dtype=bool), "bool"), ([object()] * 8, "object")])
+def test_actions_that_are_not_real_numbers_are_refused_not_converted(bad, named):
+    env = sumo_ant_v0.parallel_env()
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=f"the action of ant_1 must be real numbers, got {named}"):
+        env.step({"ant_0": np.zeros(8), "ant_1": bad})
+    assert env.num_steps == 0
+    with pytest.raises(ValueError, match="actions must be real numbers, got complex128"):
+        env._games.step(np.full((1, 2, 8), 1j))
+    env.step({"ant_0": np.zeros(8, dtype=np.float32), "ant_1": np.zeros(8, dtype=np.int64)})  # any real numbers
+
+
 def test_non_physical_action_magnitudes_are_refused_before_anything_moves():
     env = sumo_ant_v0.parallel_env()
     env.reset(seed=0)
