@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import concurrent.futures
 import dataclasses
 import hmac
 import html
@@ -428,24 +429,35 @@ def _spec(row: dict, side: str) -> PlayerSpec:
 
 
 # --- HTTP -----------------------------------------------------------------------------------------
+WRITES = frozenset({"register_snapshot", "start_tournament", "cancel"})
+"""The index's methods behind POST and DELETE: run on threads of their own, so that no number of slow reads
+(the page, the ratings of a large league) holds one back."""
+
+
 class _Direct:
-    """Calls a ``LeagueIndex`` in this process, off the event loop."""
+    """Calls a ``LeagueIndex`` in this process, off the event loop: reads and writes on separate thread pools."""
 
     def __init__(self, index: LeagueIndex):
         self.index = index
+        self.reads = concurrent.futures.ThreadPoolExecutor(max_workers=4, thread_name_prefix="league-read")
+        self.writes = concurrent.futures.ThreadPoolExecutor(max_workers=2, thread_name_prefix="league-write")
 
     async def __call__(self, method: str, *args):
-        return await asyncio.get_running_loop().run_in_executor(None, getattr(self.index, method), *args)
+        pool = self.writes if method in WRITES else self.reads
+        return await asyncio.get_running_loop().run_in_executor(pool, getattr(self.index, method), *args)
 
 
 class _Actor:
-    """Calls the ``LeagueIndex`` actor."""
+    """Calls the ``LeagueIndex`` actor: its writes in a concurrency group of their own."""
 
     def __init__(self, actor):
         self.actor = actor
 
     async def __call__(self, method: str, *args):
-        return await getattr(self.actor, method).remote(*args)
+        call = getattr(self.actor, method)
+        if method in WRITES:
+            call = call.options(concurrency_group="writes")
+        return await call.remote(*args)
 
 
 def _request_error(error: Exception) -> RequestError | None:
@@ -581,7 +593,8 @@ def start_actor(name: str, uri: str, s3_endpoint: str = "", **options):
     """The named league actor of the cluster (created if it does not exist yet)."""
     import ray
 
-    actor = ray.remote(max_concurrency=16)(LeagueIndex)
+    # reads share the default group's 16 threads; POST and DELETE have 4 of their own (``WRITES``)
+    actor = ray.remote(max_concurrency=16, concurrency_groups={"writes": 4})(LeagueIndex)
     return actor.options(name=name, namespace=NAMESPACE, lifetime="detached", get_if_exists=True,
                          num_cpus=0).remote(uri, s3_endpoint, **options)
 
