@@ -50,7 +50,8 @@ import time
 
 import numpy as np
 
-from league.store import LeagueStore, RunBusyError, write_file_atomically
+from league.lease import RunBusyError
+from league.store import LeagueStore, write_file_atomically
 from league.tournament import (plan_cross, plan_finals, plan_vs_history, plan_vs_reference, play_tournament,
                                run_tournament, training_fall_z_offset)
 from selfplay.config import ALGORITHMS, OPPONENT_KINDS, SETTINGS, TrainConfig, preset

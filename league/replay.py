@@ -18,8 +18,9 @@ import sys
 import torch
 
 from envs import sumo_ant_v0
+from league.arrays import CheckpointError
 from league.match import PlayerSpec, load_player
-from league.store import CheckpointError, LeagueStore, add_store_arguments
+from league.store import LeagueStore, add_store_arguments
 from league.tournament import training_fall_z_offset
 
 MAX_SIZE = 4096

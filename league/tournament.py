@@ -37,8 +37,9 @@ from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
 
+from league.arrays import CheckpointError
 from league.match import MatchCancelled, MatchResult, MatchRules, PlayerSpec, load_player, play_match
-from league.store import CheckpointError, LeagueStore, add_store_arguments
+from league.store import LeagueStore, add_store_arguments
 
 RESULT_COLUMNS = ("tournament", "kind", "player_run", "player_step", "player_policy_index", "opponent_run",
                   "opponent_step", "opponent_policy_index", "games", "wins", "draws", "losses", "score",

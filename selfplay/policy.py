@@ -15,7 +15,8 @@ import numpy as np
 import torch
 
 from envs.game import ACTION_SIZE
-from league.store import CheckpointError, LeagueStore
+from league.arrays import CheckpointError
+from league.store import LeagueStore
 from selfplay.config import MAX_HIDDEN, MAX_POLICIES, TrainConfig
 from selfplay.features import FEATURE_SIZES, input_size, policy_input
 from selfplay.gaussian import gaussian_log_prob

@@ -210,7 +210,8 @@ def main(argv=None) -> int:
         else:  # Ray of its own on this machine: node address 127.0.0.1, no dashboard unless asked
             ray.init(address="local", log_to_driver=False, include_dashboard=args.dashboard,
                      _node_ip_address="127.0.0.1")
-    from league.store import CheckpointError, RunBusyError
+    from league.arrays import CheckpointError
+    from league.lease import RunBusyError
     from selfplay.trainer import TrainingDiverged
 
     try:

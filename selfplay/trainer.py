@@ -21,7 +21,8 @@ from typing import Callable
 import numpy as np
 import torch
 
-from league.store import CheckpointError, LeagueStore
+from league.arrays import CheckpointError
+from league.store import LeagueStore
 from selfplay.backend import Backend, local_backend
 from selfplay.config import TrainConfig, resumable_fields, resume_schedule_changes
 from selfplay.learner import UpdateMetrics

@@ -54,9 +54,10 @@ import numpy as np
 from aiohttp import web
 from aiohttp.abc import AbstractAccessLogger
 
+from league.arrays import CheckpointError, short
 from league.match import MatchCancelled, MatchRules, PlayerSpec, load_player
 from league.ratings import fit_ratings, plot_ratings
-from league.store import CheckpointError, LeagueStore, add_store_arguments, short
+from league.store import LeagueStore, add_store_arguments
 from league.tournament import (TournamentError, load_all_results, plan_cross, plan_vs_history, plan_vs_reference,
                                run_tournament, tournament_path)
 

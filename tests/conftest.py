@@ -28,9 +28,9 @@ torch.set_num_threads(1)
 def quick_leases(monkeypatch):
     """A lease claimed in the test process is read back after 10 ms, not 0.25 s: the settle only decides between
     two claims at the same moment, which no test makes, and the tests claim hundreds of leases."""
-    import league.store
+    import league.lease
 
-    monkeypatch.setattr(league.store, "LEASE_SETTLE_SECONDS", 0.01)
+    monkeypatch.setattr(league.lease, "LEASE_SETTLE_SECONDS", 0.01)
 
 
 def pytest_collection_modifyitems(config, items):

@@ -13,7 +13,8 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from league.store import LeagueStore, flatten_state
+from league.arrays import flatten_state
+from league.store import LeagueStore
 
 pytestmark = pytest.mark.multiprocess
 

@@ -18,7 +18,8 @@ import shutil
 import numpy as np
 import pytest
 
-from league.store import CheckpointError, LeagueStore, encode_arrays, flatten_state
+from league.arrays import CheckpointError, encode_arrays, flatten_state
+from league.store import LeagueStore
 from selfplay.config import TrainConfig
 from selfplay.policy import load_policy
 from selfplay.trainer import Trainer

@@ -15,7 +15,8 @@ import pytest
 import ray
 import torch
 
-from league.store import LeagueStore, flatten_state
+from league.arrays import flatten_state
+from league.store import LeagueStore
 from selfplay import distributed
 from selfplay.config import TrainConfig, preset
 from selfplay.batch import concatenate

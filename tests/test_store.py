@@ -15,7 +15,9 @@ import pyarrow as pa
 import pyarrow.fs as pafs
 import pytest
 
-from league.store import CheckpointError, LeagueStore, RunBusyError, decode_arrays, encode_arrays
+from league.arrays import CheckpointError, decode_arrays, encode_arrays
+from league.lease import RunBusyError
+from league.store import LeagueStore
 from selfplay.policy import load_policy
 from servers import free_port, wait_for_http
 
@@ -204,7 +206,7 @@ def test_s3_store_against_a_real_server(s3_server):
 # --- hostile files ------------------------------------------------------------------------------
 FLIP_CHILD = """
 import sys
-from league.store import CheckpointError, decode_arrays, unflatten_state
+from league.arrays import CheckpointError, decode_arrays, unflatten_state
 from selfplay.policy import Policy
 path, offsets = sys.argv[1], [int(o) for o in sys.argv[2].split(",")]
 data = open(path, "rb").read()
@@ -264,7 +266,7 @@ def test_every_flipped_byte_is_refused_and_nothing_crashes(tmp_path):
 def test_a_compressed_file_is_refused_before_it_inflates():
     import pyarrow.ipc  # noqa: F401
 
-    from league import store as format_
+    from league import arrays as format_
 
     zeros = np.zeros(20_000_000, np.uint8)
     names, dtypes, shapes, blobs = ["weights"], [zeros.dtype.str], [list(zeros.shape)], [zeros.tobytes()]
@@ -393,7 +395,7 @@ def test_the_run_lease_on_s3(s3_server):
 
 def test_files_of_the_first_format_are_still_read():
     """Files written before the whole-file digest (format /1) are checked by their content checksum."""
-    from league import store as format_
+    from league import arrays as format_
 
     names, dtypes, shapes, blobs = ["x"], ["<f8"], [[3]], [np.arange(3.0).tobytes()]
     old = "sumo-pc-arrays/1"

@@ -15,7 +15,8 @@ import torch
 
 from envs import sumo_ant_v0
 from envs.vector import SumoAntVectorEnv
-from league.store import LeagueStore, flatten_state
+from league.arrays import flatten_state
+from league.store import LeagueStore
 from selfplay.config import TrainConfig, parse_args, preset
 from selfplay.learner import Learner
 from selfplay.policy import load_policy
