@@ -81,6 +81,8 @@ def open_filesystem(uri: str, s3_endpoint: str = "") -> tuple[pafs.FileSystem, s
 
 RUN_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,99}")
 """A run id: 1 to 100 letters, digits, '.', '_' or '-', not starting with a punctuation mark."""
+MAX_RUN_CONFIG_BYTES = 2**20
+"""The largest run.json read (a run's is about 2 kB): a huge one is refused by its size, not parsed on each listing."""
 
 
 def write_file_atomically(path: str, data: bytes) -> None:
@@ -159,35 +161,40 @@ class LeagueStore:
                     pass
                 raise
 
-    def read_bytes(self, path: str) -> bytes:
+    def read_bytes(self, path: str, limit: int = MAX_FILE_BYTES) -> bytes:
         """The file's bytes; ``CheckpointError`` when it is missing, is not a regular file (a link, a FIFO, a
         folder: a link may point anywhere on the machine, and opening a FIFO waits for a writer for ever),
-        or is larger than ``MAX_FILE_BYTES``."""
-        self.check_regular_file(path)
+        or is larger than ``limit`` bytes: its size is checked before it is opened (a sparse file of 2 GiB
+        costs a stat, not a gigabyte read), and the read stops past the limit (a file that grew meanwhile)."""
+        size = self.check_regular_file(path)
+        if size > limit:
+            raise CheckpointError(f"{path}: {size:,} bytes, larger than the {limit:,} bytes such a file may hold")
         try:
             with self.fs.open_input_stream(path) as stream:
-                data = stream.read(MAX_FILE_BYTES + 1)
+                data = stream.read(limit + 1)
         except FileNotFoundError:
             raise CheckpointError(f"{path}: no such file in the store {self.uri!r}") from None
-        if len(data) > MAX_FILE_BYTES:
-            raise CheckpointError(f"{path}: larger than the {MAX_FILE_BYTES} bytes a stored file may hold")
+        if len(data) > limit:
+            raise CheckpointError(f"{path}: larger than the {limit:,} bytes such a file may hold")
         return data
 
-    def check_regular_file(self, path: str) -> None:
-        """``CheckpointError`` unless ``path`` is a regular file of the store (not a link, a FIFO, a folder)."""
+    def check_regular_file(self, path: str) -> int:
+        """``path``'s size in bytes; ``CheckpointError`` unless it is a regular file of the store (not a link,
+        a FIFO, a folder)."""
         if self.is_local:  # not followed through links: the file itself must be a regular one
             try:
-                mode = os.lstat(path).st_mode
+                info = os.lstat(path)
             except FileNotFoundError:
                 raise CheckpointError(f"{path}: no such file in the store {self.uri!r}") from None
-            regular = stat.S_ISREG(mode)
+            regular, size = stat.S_ISREG(info.st_mode), info.st_size
         else:
-            kind = self.fs.get_file_info(path).type
-            if kind == pafs.FileType.NotFound:
+            info = self.fs.get_file_info(path)
+            if info.type == pafs.FileType.NotFound:
                 raise CheckpointError(f"{path}: no such file in the store {self.uri!r}")
-            regular = kind == pafs.FileType.File
+            regular, size = info.type == pafs.FileType.File, info.size
         if not regular:
             raise CheckpointError(f"{path}: not a regular file (a link, a FIFO or a folder), not read")
+        return int(size)
 
     def is_regular_file(self, path: str) -> bool:
         try:
@@ -238,7 +245,7 @@ class LeagueStore:
     def read_run_config(self, run_id: str) -> dict:
         path = f"{self.run_path(run_id)}/run.json"
         try:
-            config = json.loads(self.read_bytes(path))
+            config = json.loads(self.read_bytes(path, limit=MAX_RUN_CONFIG_BYTES))
         except (ValueError, RecursionError):
             raise CheckpointError(f"{path}: not valid JSON") from None
         if not isinstance(config, dict):

@@ -28,6 +28,7 @@ import datetime
 import io
 import math
 import sys
+import threading
 
 import numpy as np
 import pyarrow as pa
@@ -281,6 +282,8 @@ def save_results(store: LeagueStore, table: pa.Table) -> str:
 
 MAX_RESULT_ROWS = 100_000
 """The most matches one results table may hold (a tournament of every pair of 300 snapshots has 45,000)."""
+MAX_RESULTS_BYTES = 2**26
+"""The largest results file read (64 MiB: 100,000 rows take a few MB)."""
 MAX_MATCH_GAMES = 1_000_000
 """The most games one match may count (the service allows 1,000 per match)."""
 COUNT_COLUMNS = ("games", "wins", "draws", "losses", "unstable")
@@ -324,27 +327,57 @@ def checked_results(table: pa.Table) -> pa.Table:
     return table
 
 
-def load_all_results(store: LeagueStore, problems: list[str] | None = None) -> pa.Table | None:
-    """Every stored tournament's rows in one table (None when there are none).
+class ResultsCache:
+    """The tables of a league's results folder, each read and checked once per version of its file (its path,
+    size and modification time): a service answering many requests lists the folder on each, and reads only
+    what changed since. Safe to share between threads."""
 
-    A file that is not a results table (junk, a missing column, a wrong type) is skipped, and
-    said in ``problems`` when given: one bad file must not hide the others.
-    """
-    import pyarrow.fs as pafs
+    def __init__(self):
+        self._files: dict[str, tuple[tuple, pa.Table | None, str | None]] = {}
+        self._lock = threading.Lock()
 
-    folder = f"{store.root}/tournaments"
-    if not store.exists(folder):
-        return None
-    tables = []
-    for info in sorted(store.fs.get_file_info(pafs.FileSelector(folder)), key=lambda i: i.path):
-        if not info.path.endswith(".parquet"):
-            continue
+    def load(self, store: LeagueStore, problems: list[str] | None = None) -> tuple[pa.Table | None, tuple]:
+        """Every stored tournament's rows in one table (None when there are none), and the signature of the
+        files it was read from (equal signatures: the same table). A file that is not a results table (junk, a
+        missing column, a wrong type, counts that cannot be) is skipped, and said in ``problems`` when given:
+        one bad file must not hide the others."""
+        import pyarrow.fs as pafs
+
+        folder = f"{store.root}/tournaments"
+        if not store.exists(folder):
+            return None, ()
+        infos = sorted((i for i in store.fs.get_file_info(pafs.FileSelector(folder)) if i.path.endswith(".parquet")),
+                       key=lambda i: i.path)
+        tables, signature = [], []
+        with self._lock:
+            for path in set(self._files) - {i.path for i in infos}:
+                del self._files[path]
+            for info in infos:
+                version = (info.size, info.mtime_ns)
+                cached = self._files.get(info.path)
+                if cached is None or cached[0] != version:
+                    cached = (version, *self._read(store, info.path))
+                    self._files[info.path] = cached
+                _, table, problem = cached
+                signature.append((info.path, version))
+                if table is not None:
+                    tables.append(table)
+                elif problems is not None:
+                    problems.append(problem)
+        return (pa.concat_tables(tables) if tables else None), tuple(signature)
+
+    @staticmethod
+    def _read(store: LeagueStore, path: str) -> tuple[pa.Table | None, str | None]:
         try:
-            tables.append(checked_results(pq.read_table(io.BytesIO(store.read_bytes(info.path)))))
+            data = store.read_bytes(path, limit=MAX_RESULTS_BYTES)
+            return checked_results(pq.read_table(io.BytesIO(data))), None
         except (CheckpointError, pa.ArrowException, ValueError, OSError) as error:
-            if problems is not None:
-                problems.append(f"{info.path}: skipped, not a table of results ({str(error)[:200]})")
-    return pa.concat_tables(tables) if tables else None
+            return None, f"{path}: skipped, not a table of results ({str(error)[:200]})"
+
+
+def load_all_results(store: LeagueStore, problems: list[str] | None = None) -> pa.Table | None:
+    """Every stored tournament's rows in one table (None when there are none); see ``ResultsCache.load``."""
+    return ResultsCache().load(store, problems)[0]
 
 
 def print_results(plan: TournamentPlan, results: list[MatchResult], console: Console) -> None:

@@ -52,6 +52,7 @@ import threading
 import uuid
 
 import numpy as np
+import pyarrow.compute as pc
 from aiohttp import web
 from aiohttp.abc import AbstractAccessLogger
 
@@ -59,7 +60,7 @@ from league.arrays import CheckpointError, short
 from league.match import MatchCancelled, MatchRules, PlayerSpec, load_player
 from league.ratings import fit_ratings, plot_ratings
 from league.store import LeagueStore, add_store_arguments
-from league.tournament import (TournamentError, load_all_results, plan_cross, plan_vs_history, plan_vs_reference,
+from league.tournament import (ResultsCache, TournamentError, plan_cross, plan_vs_history, plan_vs_reference,
                                run_tournament, tournament_path)
 
 KINDS = ("vs_history", "cross", "vs_random", "vs_still")
@@ -119,6 +120,10 @@ class LeagueIndex:
         """Steps registered by training runs (a second registration of one starts nothing)."""
         self._jobs: dict[str, dict] = {}
         self._cancel: dict[str, threading.Event] = {}
+        self._results_cache = ResultsCache()
+        """The results tables as last read, each read again only when its file changes."""
+        self._ratings: tuple[tuple | None, list[dict]] = (None, [])
+        """The ratings and the signature of the results they were fitted from."""
         self._problems: dict[str, None] = {}
         """Entries of the store that were skipped, in the order found (each logged once)."""
         self.refresh()
@@ -135,8 +140,7 @@ class LeagueIndex:
     def problems(self) -> list[str]:
         """Every entry of the store skipped so far: a bad entry is reported, never fatal."""
         self.refresh()
-        load_all_results(self.store, problems := [])
-        self._report(problems)
+        self._results()
         with self._lock:
             return list(self._problems)
 
@@ -336,11 +340,15 @@ class LeagueIndex:
         return self.job(job)
 
     def _results(self):
-        """Every stored result (skipping, and reporting, files that are not results tables)."""
+        """Every stored result (skipping, and reporting, files that are not results tables): only the files
+        changed since the last request are read."""
+        return self._results_signed()[0]
+
+    def _results_signed(self):
         problems: list[str] = []
-        table = load_all_results(self.store, problems)
+        table, signature = self._results_cache.load(self.store, problems)
         self._report(problems)
-        return table
+        return table, signature
 
     def tournaments(self) -> dict:
         table = self._results()
@@ -358,11 +366,17 @@ class LeagueIndex:
 
     # --- ratings and the page -----------------------------------------------------------
     def ratings(self) -> list[dict]:
-        table = self._results()
-        if table is None:
-            return []
-        return [{"run": r.run, "step": r.step, "policy_index": r.policy_index, "rating": r.rating, "games": r.games}
-                for r in fit_ratings(table)]
+        """The ratings of every player, fitted again only when the stored results changed."""
+        table, signature = self._results_signed()
+        with self._lock:
+            if self._ratings[0] == signature:
+                return list(self._ratings[1])
+        ratings = [] if table is None else [
+            {"run": r.run, "step": r.step, "policy_index": r.policy_index, "rating": r.rating, "games": r.games}
+            for r in fit_ratings(table)]
+        with self._lock:
+            self._ratings = (signature, ratings)
+        return list(ratings)
 
     def _plot_ratings(self) -> None:
         table = self._results()
@@ -396,9 +410,9 @@ class LeagueIndex:
         else:
             parts.append("<p>No results yet.</p>")
         if table is not None and table.num_rows:
-            rows = table.to_pylist()
-            latest = max(rows, key=lambda r: r["created_at"])["tournament"]
-            mine = [r for r in rows if r["tournament"] == latest]
+            created = table.column("created_at").to_pylist()
+            latest = table.column("tournament")[created.index(max(created))].as_py()  # the newest table's rows
+            mine = table.filter(pc.equal(table.column("tournament"), latest)).to_pylist()
             score = {(_spec(r, "player").label, _spec(r, "opponent").label): r["score"] for r in mine}
             order = {spec.label: (spec.run, spec.step, spec.policy_index)  # by run, then step as a number
                      for r in mine for spec in (_spec(r, "player"), _spec(r, "opponent"))}

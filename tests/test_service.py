@@ -489,3 +489,23 @@ def test_a_snapshot_that_is_a_fifo_or_a_folder_is_neither_registered_nor_listed(
         assert refused.status == 422 and "not a regular file" in (await refused.json())["error"]
         assert await (await client.get("/api/runs/pc-a/snapshots")).json() == [100, 200, 300]
     call(make_app(index, TOKEN), steps)
+
+
+def test_ratings_and_tables_are_computed_again_only_when_the_results_change(index, monkeypatch):
+    from league import tournament
+    from services import league_service
+
+    fits, reads = [], []
+    fit = league_service.fit_ratings
+    monkeypatch.setattr(league_service, "fit_ratings", lambda table: fits.append(1) or fit(table))
+    read = tournament.ResultsCache._read
+    monkeypatch.setattr(tournament.ResultsCache, "_read", staticmethod(lambda store, path: reads.append(path)
+                                                                         or read(store, path)))
+    plan = tournament.plan_vs_reference(index.store, "pc-a", "still", games=2, max_steps=10)
+    tournament.run_tournament(index.store, plan, progress=False)
+    first = index.ratings()
+    assert index.ratings() == first and index.page() and len(fits) == 1 and len(reads) == 1  # read and fitted once
+    tournament.run_tournament(index.store, tournament.plan_vs_reference(index.store, "clip-b", "still", games=2,
+                                                                       max_steps=10), progress=False)
+    assert {r["run"] for r in index.ratings()} == {"pc-a", "clip-b", "still"}
+    assert len(fits) == 2 and len(reads) == 2  # the new table alone was read

@@ -407,3 +407,41 @@ def test_files_of_the_first_format_are_still_read():
         writer.write_table(pa.table([names, dtypes, shapes, blobs], schema=schema))
     arrays, metadata = decode_arrays(sink.getvalue().to_pybytes(), kind="snapshot")
     assert metadata == {"step": 5} and np.array_equal(arrays["x"], np.arange(3.0))
+
+
+def test_a_file_larger_than_its_kind_may_be_is_refused_by_its_size_before_it_is_read(tmp_path):
+    from league import arrays
+    from league.tournament import load_all_results
+
+    store = LeagueStore(str(tmp_path))
+    path = policy_snapshot(store)
+    with open(path, "r+b") as f:  # a sparse file of 2 GiB: reading it would take a gigabyte of memory
+        f.truncate(2**31)
+    reads = []
+
+    class Counting:  # the store's file system, counting the files opened for reading
+        def __init__(self, fs):
+            self.fs = fs
+
+        def open_input_stream(self, p):
+            reads.append(p)
+            return self.fs.open_input_stream(p)
+
+        def __getattr__(self, name):
+            return getattr(self.fs, name)
+
+    store.fs = Counting(store.fs)
+    with pytest.raises(CheckpointError, match="2,147,483,648 bytes, larger than"):
+        store.load_snapshot("victim")
+    assert reads == []  # refused by the size alone
+    run_json = f"{store.run_path('victim')}/run.json"
+    with open(run_json, "ab") as f:
+        f.truncate(2**20 + 1)
+    with pytest.raises(CheckpointError, match="run.json: 1,048,577 bytes"):
+        store.read_run_config("victim")
+    assert arrays.MAX_FILE_BYTES == 2**30
+    os.makedirs(f"{store.root}/tournaments")
+    with open(f"{store.root}/tournaments/huge.parquet", "wb") as f:
+        f.truncate(2**27)
+    problems = []
+    assert load_all_results(store, problems) is None and "larger than" in problems[0] and reads == []
