@@ -12,7 +12,7 @@ match deterministic, seeded, under the fall rule the runs trained with):
 | measure | matches |
 | --- | --- |
 | generalisation | each final against ``still`` and ``random`` (30 games, 500 steps) |
-| history (figure 5a) | each final against its own run's snapshots at the earlier stages (20 of them; 5000-step games) |
+| history (figure 5a) | each final against its own run's snapshots at the earlier stages (20 of them; 10 games of 5000 steps each) |
 | ladder | at every stage every run against every other, and each run's snapshot against its own of the stage before |
 
 From them, each with a 95 % interval over seeds (Student's t, the seeds of an algorithm as its units):
@@ -65,8 +65,9 @@ class StudyRules:
 
     reference: tuple[int, int] = (30, 500)
     """Generalisation (against still and random): the learning goal's 30 games of at most 500 steps."""
-    history: tuple[int, int] = (30, 5000)
-    """Against the history: the paper's 5000-step test games."""
+    history: tuple[int, int] = (10, 5000)
+    """Against the history: the paper's 5000-step test games, 10 a match (200 over the 20 opponents: a
+    deterministic final that freezes plays each draw to the limit, so 30 a match would cost hours)."""
     ladder: tuple[int, int] = (30, 500)
     """The ladder's matches."""
 
