@@ -207,12 +207,13 @@ class LeagueStore:
         return self.fs.get_file_info(path).type != pafs.FileType.NotFound
 
     def remove_debris(self, run_id: str) -> list[str]:
-        """Delete the temporary files a killed writer left in a run's folders (call with the run's lease held)."""
+        """Delete the temporary files a killed writer left in a run's folders (its partial writes and the lease's
+        clock probes; call with the run's lease held)."""
         removed = []
         for folder in (self.run_path(run_id), f"{self.run_path(run_id)}/snapshots"):
             if self.exists(folder):
                 for info in self.fs.get_file_info(pafs.FileSelector(folder)):
-                    if info.base_name.startswith(".tmp-") and info.type == pafs.FileType.File:
+                    if info.base_name.startswith((".tmp-", ".clock-")) and info.type == pafs.FileType.File:
                         self.fs.delete_file(info.path)
                         removed.append(info.path)
         return removed

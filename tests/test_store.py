@@ -445,3 +445,84 @@ def test_a_file_larger_than_its_kind_may_be_is_refused_by_its_size_before_it_is_
         f.truncate(2**27)
     problems = []
     assert load_all_results(store, problems) is None and "larger than" in problems[0] and reads == []
+
+
+def slowed(store: LeagueStore, seconds: float) -> LeagueStore:
+    """``store`` whose writes of the owner file take ``seconds`` longer (a slow upload)."""
+    put = store.put_bytes
+
+    def slow_put(path, data):
+        if path.endswith("owner.json"):
+            time.sleep(seconds)
+        put(path, data)
+
+    store.put_bytes = slow_put
+    return store
+
+
+def test_of_two_slow_claims_at_once_exactly_one_holds_the_run(tmp_path):
+    import threading
+
+    for trial in range(20):
+        stores = [slowed(LeagueStore(str(tmp_path)), 0.3) for _ in range(2)]
+        outcomes, leases = [], []
+
+        def claim(store):
+            try:
+                leases.append(store.lease_run(f"run{trial}"))
+                outcomes.append("held")
+            except RunBusyError:
+                outcomes.append("refused")
+            except Exception as error:  # noqa: BLE001 - anything else fails the trial, named
+                outcomes.append(repr(error))
+
+        threads = [threading.Thread(target=claim, args=(s,)) for s in stores]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        assert sorted(outcomes) == ["held", "refused"], f"trial {trial}: {outcomes}"
+        leases[0].release()
+
+
+def test_a_paused_holder_that_lost_its_lease_writes_nothing_when_it_resumes(tmp_path):
+    from league.lease import RunLease
+
+    for trial in range(20):
+        run = f"run{trial}"
+        first = LeagueStore(str(tmp_path))
+        paused = RunLease(first, run, seconds=0.4)
+        paused.acquire()
+        paused._stop.set()  # paused: its renewals stop (the thread ends at its next beat)
+        paused._thread.join()
+        first.write_run_config(run, {"by": "first"})
+        time.sleep(0.5)  # past its lease
+        second = LeagueStore(str(tmp_path))
+        taken = RunLease(second, run, seconds=60).acquire()
+        second.write_run_config(run, {"by": "second"})
+        with pytest.raises(RunBusyError, match="taken over"):  # resumed: its renewal finds the new owner
+            paused.renew()
+        with pytest.raises(RunBusyError, match="taken over"):
+            first.write_run_config(run, {"by": "first, resumed"})
+        owner = json.loads((tmp_path / run / "owner.json").read_text())
+        assert owner["token"] == taken.token and json.loads((tmp_path / run / "run.json").read_text()) == {"by": "second"}
+        taken.release()
+
+
+def test_lease_ages_come_from_the_stores_clock_not_the_hosts(tmp_path, monkeypatch):
+    from league import lease as lease_module
+
+    store = LeagueStore(str(tmp_path))
+    held = store.lease_run("run")
+    real = time.time
+    monkeypatch.setattr(lease_module.time, "time", lambda: real() + 61)  # a host whose clock is 61 s ahead
+    with pytest.raises(RunBusyError, match="being trained by"):
+        LeagueStore(str(tmp_path)).lease_run("run")  # the holder renewed it a moment ago, by the store's clock
+    held.release()
+    os.makedirs(tmp_path / "old")
+    owner = tmp_path / "old" / "owner.json"
+    owner.write_text(json.dumps({"token": "theirs", "host": "elsewhere", "pid": 1, "renewed": real() + 10**6}))
+    os.utime(owner, (real() - 120, real() - 120))  # written two minutes ago by the store's clock
+    monkeypatch.setattr(lease_module.time, "time", lambda: real() - 10**6)  # and a host clock far behind
+    LeagueStore(str(tmp_path)).lease_run("old").release()  # lapsed: taken
+    assert not list((tmp_path / "old").glob(".clock-*"))  # the clock's probes are removed
