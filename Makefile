@@ -4,7 +4,7 @@ VENV := .venv
 VPY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: venv test test-fast train bench bench-learning system-deps render-deps clean-venv
+.PHONY: venv test test-fast train study bench bench-learning system-deps render-deps clean-venv
 
 # The tests draw frames with MUJOCO_GL=osmesa (on the CPU, the same on every machine) unless the user
 # chose another backend. FAST: every test but the Ray, compose, multi-process and MuJoCo Warp ones.
@@ -40,6 +40,21 @@ test-fast: $(STAMP) render-deps
 NUM_WORKERS ?= $(shell n=$$(nproc); [ $$n -gt 15 ] && n=15; echo $$n)
 train: $(STAMP)
 	$(VPY) selfplay/train.py --settings fast --num-workers $(NUM_WORKERS) --overlap --final-eval $(ARGS)
+
+# The self-play study (docs/learning.md): each run of STUDY_RUNS (ALGO-seedN) trained with --settings selfplay,
+# STUDY_JOBS at a time, one process and one torch thread each, its log beside it; a run already in the league
+# continues (--resume). Then its measures: python bench/learning.py study --league $(STUDY_LEAGUE) --play.
+STUDY_LEAGUE ?= runs/study
+STUDY_RUNS ?= pc-seed0 clip-seed0 pc-seed1 clip-seed1 pc-seed2 clip-seed2
+STUDY_JOBS ?= $(shell nproc)
+study: $(STAMP)
+	mkdir -p $(STUDY_LEAGUE)
+	printf '%s\n' $(STUDY_RUNS) | xargs -P $(STUDY_JOBS) -I RUN sh -c '\
+		algo=$$(echo RUN | sed "s/-seed.*//"); seed=$$(echo RUN | sed "s/.*-seed//"); \
+		resume=$$(test -f $(STUDY_LEAGUE)/RUN/run.json && echo --resume); \
+		$(VPY) selfplay/train.py --local --settings selfplay --algo $$algo --seed $$seed --run-id RUN \
+			--league $(STUDY_LEAGUE) --torch-threads 1 $$resume $(ARGS) > $(STUDY_LEAGUE)/RUN.log 2>&1; \
+		echo "RUN: exit $$? (log: $(STUDY_LEAGUE)/RUN.log)"'
 
 # Debian's OSMesa, for headless rendering on the CPU (MUJOCO_GL=osmesa); needs root.
 system-deps:
