@@ -10,8 +10,8 @@ of a mean policy that has reached a fixed point. Game g starts from ``match_game
 match of a tournament starts from the same positions, and a match is reproducible wherever it
 runs (in this process or as a Ray task).
 
-A player is a snapshot (``PlayerSpec(run, step, policy_index)``, played as a
-``selfplay.policy.Policy``) or a reference opponent:
+A player is a snapshot (``PlayerSpec(run, step, policy_index)``, played as an
+``agent.policy.Policy``) or a reference opponent:
 ``random`` (uniform actions in [-1, 1], seeded) or ``still`` (zero actions: it never walks off the
 mat by itself, so it has to be pushed).
 """
@@ -23,10 +23,11 @@ import dataclasses
 import numpy as np
 import torch
 
+from agent.policy import Policy
 from envs.game import ACTION_SIZE, OPPONENT_XY, OWN_XY, GameConfig, Outcome, SumoAntGames
 from envs.scene import OUT_OF_BOUNDS
+from league.arrays import CheckpointError
 from league.store import LeagueStore
-from selfplay.policy import load_policy
 
 REFERENCE_PLAYERS = ("random", "still")
 FROZEN_DISTANCE = 0.05
@@ -83,6 +84,16 @@ class StillPlayer:
 
     def act(self, obs: np.ndarray, generator: torch.Generator) -> np.ndarray:
         return np.zeros((obs.shape[0], ACTION_SIZE))
+
+
+def load_policy(store: LeagueStore, run_id: str, step: int | None = None) -> Policy:
+    """A run's snapshot (default: the latest) as a ``Policy``; ``CheckpointError`` if it cannot be built."""
+    state, metadata = store.load_snapshot(run_id, step)
+    try:
+        return Policy.from_state(state, metadata)
+    except (ValueError, KeyError, TypeError, RuntimeError) as error:
+        raise CheckpointError(f"{store.snapshot_path(run_id, metadata['step'])}: not a policy this code can build: "
+                              f"{error}") from None
 
 
 def load_player(store: LeagueStore | None, spec: PlayerSpec, stochastic: bool = False):

@@ -389,10 +389,10 @@ def write_report(measures: dict, out: str) -> list[str]:
 # --- shipping ----------------------------------------------------------------------------------
 def ship(study: Study, into: LeagueStore) -> list[str]:
     """Copy into ``into`` each run's run.json, its final snapshot (byte for byte), its snapshots at the other
-    stages reduced to their visible policy (``selfplay.policy.visible_policy``: they play as the full ones
+    stages reduced to their visible policy (``agent.policy.visible_policy``: they play as the full ones
     do, at an eighth of a PC snapshot's size), and the study's results tables; returns the paths written
     (each write atomic). What ``into`` holds of other runs is left alone."""
-    from selfplay.policy import visible_policy
+    from agent.policy import visible_policy
 
     written = []
     for run in study.all_runs:

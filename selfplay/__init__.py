@@ -1,1 +1,1 @@
-"""The learning side: networks, the policy-consolidation cascade, PPO baselines, the trainer."""
+"""The learning side: the policy-consolidation learner, PPO baselines, rollouts, the trainer."""

@@ -54,7 +54,7 @@ class TrainingLearner(Protocol):
     """Updates the policy on the sampler's batches, and saves and restores itself."""
 
     def weights(self) -> dict:
-        """The policy's nested arrays (``selfplay.policy.Policy.state_dict``)."""
+        """The policy's nested arrays (``agent.policy.Policy.state_dict``)."""
 
     def model_metadata(self) -> dict:
         """What describes the policy's networks (``Policy.describe``)."""

@@ -16,9 +16,12 @@ import math
 import re
 import sys
 import typing
-from typing import Annotated, Literal
+from typing import TYPE_CHECKING, Annotated, Literal
 
 import tyro
+
+if TYPE_CHECKING:
+    from agent.policy import NetworkSpec
 
 Algorithm = Literal["pc", "fixed_kl", "adaptive_kl", "clip"]
 Shaping = Literal["robosumo", "dense"]
@@ -39,10 +42,6 @@ OPPONENT_KINDS = ("latest", "history", "still", "random")
 MAX_TORCH_THREADS = 1024
 """More threads than this are refused (torch crashes creating 100,000)."""
 FLOAT32_MAX = 3.4028234663852886e38
-MAX_HIDDEN = 1024
-MAX_POLICIES = 64
-"""The largest networks a run may have: every snapshot and training state of one stays loadable
-(under the store's file size limit; ``selfplay.policy.MODEL_LIMITS`` refuses larger ones)."""
 PAPER_BATCH = 16 * 8192
 
 
@@ -195,7 +194,7 @@ class TrainConfig:
     history_weighting: HistoryWeighting = "uniform"
     """How a history opponent is drawn from the run's snapshots: uniform (every snapshot alike; Bansal et al.'s best for Ant), or pfsp (prioritised fictitious self-play: a snapshot is drawn with weight (1 - s)^2 + 0.02, s the rollout worker's running score against it, so that the games go to the past selves it does not beat yet, the ones a vs-history tournament counts against it)."""
     features: Features = "raw"
-    """Policy input: raw (the 120 observed numbers) or egocentric (plus the opponent, the centre and the own velocity in the torso's frame, and distances to the edge: selfplay/features.py)."""
+    """Policy input: raw (the 120 observed numbers) or egocentric (plus the opponent, the centre and the own velocity in the torso's frame, and distances to the edge: agent/features.py)."""
 
     # --- run ---
     seed: int = 0
@@ -254,6 +253,12 @@ class TrainConfig:
     def seats_learnt(self) -> int:
         return 2 if self.learn_from == "both" else 1
 
+    def network_spec(self) -> NetworkSpec:
+        """The fields of this configuration that ``agent.policy.Policy.build`` makes the run's initial policy of."""
+        from agent.policy import NetworkSpec  # here, not above: --help imports no torch
+
+        return NetworkSpec(**{field.name: getattr(self, field.name) for field in dataclasses.fields(NetworkSpec)})
+
     def drawn_opponents(self) -> set[str]:
         """Every opponent kind a training game may draw, early or late."""
         late = parse_opponents(self.opponents_late) if self.opponents_late else {}
@@ -261,6 +266,8 @@ class TrainConfig:
 
     def validate(self) -> "TrainConfig":
         """Raise ``ValueError`` naming the first bad value; return self."""
+        from agent.policy import MAX_HIDDEN, MAX_POLICIES  # here, not above: --help imports no torch
+
         def bad(name, rule):
             raise ValueError(f"--{name.replace('_', '-')} {rule}, got {getattr(self, name)!r}")
 

@@ -26,11 +26,11 @@ import time
 import numpy as np
 import torch
 
+from agent.features import input_size, policy_input
+from agent.policy import Policy
 from envs.game import ACTION_SIZE, Outcome
 from selfplay.batch import Batch, assemble_batch
 from selfplay.config import OPPONENT_KINDS, TrainConfig
-from selfplay.features import input_size, policy_input
-from selfplay.policy import Policy
 from selfplay.rollout import CollectorSettings, EpisodeStats
 
 DEVICE_OPPONENTS = ("latest", "still", "random")
@@ -219,7 +219,7 @@ class DeviceRolloutWorker:
         self.collector = DeviceRolloutCollector(self.env, CollectorSettings.from_config(config),
                                                 opponent_seed=device_seed(config.seed, worker_index, 2))
         self.collector.reset(seed=device_seed(config.seed, worker_index, 0))
-        self.policy = Policy.build(config, self.device)
+        self.policy = Policy.build(config.network_spec(), self.device)
         self.generator = torch.Generator(device=self.device).manual_seed(device_seed(config.seed, worker_index, 1))
         """The action noise."""
 

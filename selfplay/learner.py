@@ -31,15 +31,15 @@ import time
 import numpy as np
 import torch
 
+from agent.gaussian import gaussian_entropy, gaussian_kl, gaussian_log_prob
+from agent.networks import Cascade, ReturnNormaliser, RunningNormaliser
+from agent.policy import Policy
 from envs.game import array_namespace
 from envs.scene import MOTOR_RANGE
 from selfplay.batch import Batch
 from selfplay.config import TrainConfig
-from selfplay.gaussian import gaussian_entropy, gaussian_kl, gaussian_log_prob
-from selfplay.networks import Cascade, ReturnNormaliser, RunningNormaliser
 from selfplay.optim import CascadeAdam
 from selfplay.pc import CascadeKL, cascade_kl_terms, penalty_from_terms
-from selfplay.policy import Policy
 
 
 
@@ -127,11 +127,11 @@ class Learner:
     """Updates a cascade (or a single PPO policy) from batches of experience."""
 
     def __init__(self, config: TrainConfig, device: str = "cpu", *, policy: Policy | None = None):
-        """``policy``: what to learn, by default ``Policy.build(config)`` (networks initialised from torch's
-        global generator: seed it first). Minibatches are drawn from ``config.seed``."""
+        """``policy``: what to learn, by default ``Policy.build(config.network_spec())`` (networks initialised from
+        torch's global generator: seed it first). Minibatches are drawn from ``config.seed``."""
         self.config = config
         self.device = torch.device(device)
-        self.policy = policy if policy is not None else Policy.build(config, self.device)
+        self.policy = policy if policy is not None else Policy.build(config.network_spec(), self.device)
         """What is learnt: the cascade and the observation normaliser."""
         self.policy.cascade.to(self.device)  # a policy given on another device is learnt on this one
         self.reward_normaliser = (ReturnNormaliser(config.num_envs * config.seats_learnt, config.gamma)

@@ -26,7 +26,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from selfplay.networks import Cascade
+from agent.networks import Cascade
 
 CLIP_EPS = 1e-6
 """Added to the norm before dividing, as ``torch.nn.utils.clip_grad_norm_`` does."""

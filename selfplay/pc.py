@@ -20,7 +20,7 @@ import dataclasses
 
 import torch
 
-from selfplay.gaussian import gaussian_kl
+from agent.gaussian import gaussian_kl
 
 
 @dataclasses.dataclass

@@ -21,12 +21,12 @@ import time
 import numpy as np
 import torch
 
+from agent.features import input_size, policy_input
+from agent.policy import Policy
 from envs.game import START_RADIUS, Outcome
 from envs.vector import SumoAntVectorEnv
 from selfplay.batch import Batch, assemble_batch
 from selfplay.config import OPPONENT_KINDS, TrainConfig, opponent_mixture, parse_opponents, plays_latest_only, shaping_span
-from selfplay.features import input_size, policy_input
-from selfplay.policy import Policy
 from selfplay.shaping import DENSE_TERMS, DenseWeights, dense_terms
 
 
@@ -81,7 +81,7 @@ class CollectorSettings:
     """``robosumo`` (the environment's terms) or ``dense`` (``selfplay.shaping.dense_terms``)."""
     dense_weights: DenseWeights = DenseWeights()
     features: str = "raw"
-    """What the policy sees (``selfplay.features.policy_input``)."""
+    """What the policy sees (``agent.features.policy_input``)."""
     opponents: tuple[tuple[str, float], ...] = (("latest", 1.0),)
     """Seat 1's opponent mixture, as (kind, probability) pairs."""
     opponents_late: tuple[tuple[str, float], ...] = ()
@@ -454,7 +454,7 @@ class RolloutWorker:
         self.collector = RolloutCollector(self.env, CollectorSettings.from_config(config),
                                           opponent_seed=opponent_seed(config.seed, worker_index))
         self.collector.reset(seed=[training_game_seed(config.seed, first_game + m) for m in range(num_games)])
-        self.policy = Policy.build(config)
+        self.policy = Policy.build(config.network_spec())
         self.generator = torch.Generator().manual_seed(worker_seed(config.seed, worker_index))
 
     def set_weights(self, weights: dict) -> None:
@@ -462,7 +462,7 @@ class RolloutWorker:
 
     def add_opponent(self, weights: dict) -> None:
         """A snapshot's weights (``Policy.state_dict``) join the history opponents' pool."""
-        opponent = Policy.build(self.config)
+        opponent = Policy.build(self.config.network_spec())
         opponent.load_state_dict(weights)
         self.collector.pool.append(opponent)
 

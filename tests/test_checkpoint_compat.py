@@ -19,9 +19,9 @@ import numpy as np
 import pytest
 
 from league.arrays import CheckpointError, encode_arrays, flatten_state
+from league.match import load_policy
 from league.store import LeagueStore
 from selfplay.config import TrainConfig
-from selfplay.policy import load_policy
 from selfplay.trainer import Trainer
 
 from data.make_checkpoint import digests, flat

@@ -13,13 +13,13 @@ import numpy as np
 import pytest
 import torch
 
+from agent.networks import ReturnNormaliser, RunningNormaliser
+from agent.policy import Policy
 from envs.vector import SumoAntVectorEnv, VectorStep
 from selfplay.batch import Batch
 from selfplay.config import TrainConfig, preset
 from selfplay.device_rollout import DeviceRolloutCollector
 from selfplay.learner import Learner, compute_gae, explained_variance
-from selfplay.networks import ReturnNormaliser, RunningNormaliser
-from selfplay.policy import Policy
 from selfplay.rollout import CollectorSettings, RolloutCollector
 from selfplay.shaping import DenseWeights
 from selfplay.trainer import Trainer
@@ -79,7 +79,7 @@ def collectors(shaping: str, features: str, opponents: dict, learn_from: str = "
 def test_the_device_rollout_collects_the_batch_of_the_c_rollout(shaping, features, opponents, learn_from):
     c, device = collectors(shaping, features, opponents, learn_from)
     torch.manual_seed(3)
-    policy = Policy.build(TrainConfig(num_policies=3, features=features, init_log_std=-1.0))
+    policy = Policy.build(TrainConfig(num_policies=3, features=features, init_log_std=-1.0).network_spec())
     for start in (0, 72):  # two collections: the games (and their returns) carry over
         c_batch, c_stats = c.collect(policy, start, torch.Generator().manual_seed(start))
         d_batch, d_stats = device.collect(policy, start, torch.Generator().manual_seed(start))
@@ -116,7 +116,8 @@ def test_device_opponents_are_drawn_by_the_mixture_and_play_as_their_kind():
     random = played[kinds == 3, 1]
     assert np.all(np.abs(random) <= 1.0) and len(np.unique(random)) == random.size
     torch.manual_seed(0)
-    _, stats = collector.collect(Policy.build(TrainConfig(num_policies=1)), 0, torch.Generator().manual_seed(0))
+    policy = Policy.build(TrainConfig(num_policies=1).network_spec())
+    _, stats = collector.collect(policy, 0, torch.Generator().manual_seed(0))
     assert stats.games == 64 and sum(c[0] for c in stats.by_opponent.values()) == 64
     assert set(stats.by_opponent) <= {"latest", "still", "random"}
     assert not np.array_equal(collector.kind.numpy(), kinds)  # the games that ended drew again
@@ -177,7 +178,7 @@ def test_the_learner_updates_alike_on_a_batch_of_tensors():
     config = TrainConfig(**dict(preset("pc"), num_policies=3, num_envs=3, horizon=24, minibatches=4, epochs=2,
                                 normalise_rewards=True, features="egocentric"))
     torch.manual_seed(1)
-    policy = Policy.build(config)
+    policy = Policy.build(config.network_spec())
     batch, _ = c.collect(policy, 0, torch.Generator().manual_seed(0))
     tensors = Batch(**{f.name: torch.from_numpy(np.asarray(getattr(batch, f.name))) for f in dataclasses.fields(Batch)})
     learners = []
@@ -220,7 +221,7 @@ def test_a_short_training_run_on_warp_learns_saves_and_repeats(tmp_path):
     assert sum(r.games["games"] for r in reports) > 0  # max_cycles 20: every game ends within 3 updates
     assert all(np.isfinite(r.learner.loss) for r in reports)
     torch.manual_seed(2)  # the run's seed: its networks as they began
-    initial = cascade_arrays(Policy.build(warp_config(tmp_path / "c")))
+    initial = cascade_arrays(Policy.build(warp_config(tmp_path / "c").network_spec()))
     assert any(not np.array_equal(x, y) for x, y in zip(initial, weights))  # the policy moved
     from league.store import LeagueStore
 

@@ -16,12 +16,12 @@ import ray
 import torch
 
 from league.arrays import flatten_state
+from league.match import load_policy
 from league.store import LeagueStore
 from selfplay import distributed
 from selfplay.config import TrainConfig, preset
 from selfplay.batch import concatenate
 from selfplay.distributed import RayLearner, RaySampler, ray_backend
-from selfplay.policy import load_policy
 from selfplay.trainer import Trainer
 from servers import run_ray_job
 

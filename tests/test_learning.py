@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 import torch
 
+from agent.policy import Policy
 from selfplay.config import TrainConfig, preset
 from selfplay.batch import Batch
 from selfplay.learner import Learner
-from selfplay.policy import Policy
 
 OBS, ACT = 6, 3
 TARGET = np.array([0.6, -0.4, 0.3])
@@ -39,7 +39,7 @@ def test_every_algorithm_moves_its_policy_to_the_best_action(algo):
     config = TrainConfig(**preset(algo), lr=3e-3, epochs=4, minibatches=4, num_envs=8, horizon=64,
                          total_steps=512, seed=0).validate()
     torch.manual_seed(0)
-    learner = Learner(config, policy=Policy.build(config, obs_size=OBS, action_size=ACT))
+    learner = Learner(config, policy=Policy.build(config.network_spec(), obs_size=OBS, action_size=ACT))
     model = learner.policy
     generator, rng = torch.Generator().manual_seed(0), np.random.default_rng(0)
     probe = rng.normal(size=(256, OBS)).astype(np.float32)
@@ -68,7 +68,7 @@ def test_the_bound_loss_brings_a_mean_beyond_the_motors_range_back():
         config = TrainConfig(**preset("clip"), lr=1e-2, epochs=4, minibatches=4, num_envs=8, horizon=64,
                              total_steps=512, action_bound_coef=coef, seed=0).validate()
         torch.manual_seed(0)
-        learner = Learner(config, policy=Policy.build(config, obs_size=OBS, action_size=ACT))
+        learner = Learner(config, policy=Policy.build(config.network_spec(), obs_size=OBS, action_size=ACT))
         with torch.no_grad():
             learner.policy.cascade.mean_head.biases[0][0] += torch.tensor([3.0, -3.0, 0.0])
         assert np.abs(learner.policy.distributions(probe)[0][0][:, :2]).min() > 2.0
@@ -95,7 +95,7 @@ def test_the_adaptive_learning_rate_holds_the_kl_per_update_near_its_target(algo
         config = TrainConfig(**preset(algo), lr=3e-3, epochs=4, minibatches=4, num_envs=8, horizon=64,
                              total_steps=512, seed=0, lr_schedule="adaptive", kl_target=kl_target).validate()
         torch.manual_seed(0)
-        return Learner(config, policy=Policy.build(config, obs_size=OBS, action_size=ACT))
+        return Learner(config, policy=Policy.build(config.network_spec(), obs_size=OBS, action_size=ACT))
 
     def step_sizes(learner: Learner) -> list[float]:
         return learner.optimiser.step_sizes()

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
+from agent.networks import ReturnNormaliser, RunningNormaliser
 from selfplay.learner import compute_gae
-from selfplay.networks import ReturnNormaliser, RunningNormaliser
 from selfplay.rollout import shaping_alpha
 
 

@@ -7,12 +7,12 @@ import pytest
 import torch
 from torch.distributions import Independent, Normal, kl_divergence
 
+from agent.gaussian import gaussian_entropy, gaussian_log_prob
+from agent.networks import Cascade
 from envs.game import ACTION_SIZE, OBS_SIZE
 from selfplay.config import TrainConfig, preset
 from selfplay.batch import Batch
-from selfplay.gaussian import gaussian_entropy, gaussian_log_prob
 from selfplay.learner import Learner
-from selfplay.networks import Cascade
 from selfplay.optim import CascadeAdam
 from selfplay.pc import cascade_kl_penalty, cascade_kl_terms, gaussian_kl
 
@@ -194,9 +194,9 @@ def test_a_separate_value_trunk_is_clipped_apart_from_the_policy():
 
 
 def test_the_value_net_is_part_of_what_describes_a_policy_and_unknown_ones_are_refused():
-    from selfplay.policy import Policy
+    from agent.policy import Policy
 
-    policy = Policy.build(TrainConfig(value_net="separate"))
+    policy = Policy.build(TrainConfig(value_net="separate").network_spec())
     assert policy.describe()["value_net"] == "separate"
     loaded = Policy.from_state(policy.state_dict(), policy.metadata)
     inputs = torch.randn(4, policy.cascade.obs_size)
@@ -211,9 +211,9 @@ def test_the_value_net_is_part_of_what_describes_a_policy_and_unknown_ones_are_r
 
 
 def test_split_value_streams_are_two_outputs_that_describe_and_reload_the_policy():
-    from selfplay.policy import Policy
+    from agent.policy import Policy
 
-    policy = Policy.build(TrainConfig(value_streams="split"))
+    policy = Policy.build(TrainConfig(value_streams="split").network_spec())
     inputs = torch.randn(4, policy.cascade.obs_size)
     assert policy.describe()["value_streams"] == "split" and policy.values(inputs).shape == (4, 2)
     loaded = Policy.from_state(policy.state_dict(), policy.metadata)
@@ -224,6 +224,26 @@ def test_split_value_streams_are_two_outputs_that_describe_and_reload_the_policy
         Policy.from_state(policy.state_dict(), combined)
     with pytest.raises(ValueError, match="value_streams must be one of combined, split, got 'three'"):
         Policy.from_state(policy.state_dict(), dict(policy.metadata, value_streams="three"))
+
+
+def test_a_network_spec_is_the_configs_network_fields_with_its_defaults():
+    import dataclasses
+
+    from agent.policy import NetworkSpec, Policy
+
+    defaults = TrainConfig()
+    assert NetworkSpec() == defaults.network_spec()  # the spec's defaults are TrainConfig's
+    config = TrainConfig(num_policies=3, hidden=16, features="egocentric", init_log_std=-1.0, log_std_floor=-2.0,
+                         value_net="separate", value_streams="split", obs_clip=5.0)
+    spec = config.network_spec()
+    assert dataclasses.asdict(spec) == {field.name: getattr(config, field.name) for field in dataclasses.fields(spec)}
+    policy = Policy.build(spec)
+    assert policy.describe() == dict(num_policies=3, obs_size=policy.cascade.obs_size, action_size=ACTION_SIZE,
+                                     hidden=16, features="egocentric", log_std_floor=-2.0, value_net="separate",
+                                     value_streams="split")
+    assert policy.normaliser.clip == 5.0
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        spec.hidden = 32
 
 
 def test_hidden_policies_start_as_copies():

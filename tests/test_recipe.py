@@ -15,16 +15,15 @@ import numpy as np
 import pytest
 import torch
 
+from agent.features import egocentric, input_size, policy_input, to_body_frame
 from envs.game import OPPONENT_XY, OWN_XY, Outcome
 from envs.scene import OUT_OF_BOUNDS
 from envs.vector import SumoAntVectorEnv
-from league.match import PlayerSpec, play_match
+from league.match import PlayerSpec, load_policy, play_match
 from league.store import LeagueStore
 from league.tournament import plan_vs_history, plan_vs_reference, results_table
 from selfplay.config import (FAST, OPPONENT_KINDS, SETTINGS, TrainConfig, opponent_mixture, parse_args,
                              parse_opponents, preset)
-from selfplay.policy import load_policy
-from selfplay.features import egocentric, input_size, policy_input, to_body_frame
 from selfplay.rollout import (HISTORY_SCORE_RATE, EpisodeStats, OpponentDraw, RolloutWorker,
                               shaping_alpha)
 from selfplay.shaping import DENSE_TERMS, DenseWeights, dense_terms

@@ -17,8 +17,8 @@ import pytest
 
 from league.arrays import CheckpointError, decode_arrays, encode_arrays
 from league.lease import RunBusyError
+from league.match import load_policy
 from league.store import LeagueStore
-from selfplay.policy import load_policy
 from servers import free_port, wait_for_http
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -206,8 +206,8 @@ def test_s3_store_against_a_real_server(s3_server):
 # --- hostile files ------------------------------------------------------------------------------
 FLIP_CHILD = """
 import sys
+from agent.policy import Policy
 from league.arrays import CheckpointError, decode_arrays, unflatten_state
-from selfplay.policy import Policy
 path, offsets = sys.argv[1], [int(o) for o in sys.argv[2].split(",")]
 data = open(path, "rb").read()
 for offset in offsets:

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 from scipy import stats
 
+from agent.policy import Policy, visible_policy
 from league import study
-from league.match import PlayerSpec, load_player
+from league.match import PlayerSpec, load_player, load_policy
 from league.store import LeagueStore
 from league.tournament import TournamentError, load_all_results, plan_ladder
-from selfplay.policy import Policy, load_policy, visible_policy
 from tests.test_league import make_run
 
 STEPS = [100, 200, 300, 400, 500]

@@ -16,10 +16,10 @@ import torch
 from envs import sumo_ant_v0
 from envs.vector import SumoAntVectorEnv
 from league.arrays import flatten_state
+from league.match import load_policy
 from league.store import LeagueStore
 from selfplay.config import TrainConfig, parse_args, preset
 from selfplay.learner import Learner
-from selfplay.policy import load_policy
 from selfplay.rollout import CollectorSettings, RolloutCollector, shaping_alpha
 from selfplay.trainer import Trainer, TrainingDiverged
 

@@ -9,23 +9,47 @@ observation normaliser, the algorithm's name and configuration, and the step cou
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 
 import numpy as np
 import torch
 
+from agent.features import FEATURE_SIZES, input_size, policy_input
+from agent.gaussian import gaussian_log_prob
+from agent.networks import NO_LOG_STD_FLOOR, VALUE_NETS, VALUE_STREAMS, Cascade, RunningNormaliser
 from envs.game import ACTION_SIZE
-from league.arrays import CheckpointError
-from league.store import LeagueStore
-from selfplay.config import MAX_HIDDEN, MAX_POLICIES, TrainConfig
-from selfplay.features import FEATURE_SIZES, input_size, policy_input
-from selfplay.gaussian import gaussian_log_prob
-from selfplay.networks import NO_LOG_STD_FLOOR, VALUE_NETS, VALUE_STREAMS, Cascade, RunningNormaliser
 
+MAX_HIDDEN = 1024
+MAX_POLICIES = 64
+"""The largest networks a run may have: every snapshot and training state of one stays loadable
+(under the store's file size limit; ``MODEL_LIMITS`` refuses larger ones)."""
 NETWORK_KEYS = ("num_policies", "obs_size", "action_size", "hidden", "features", "log_std_floor", "value_net", "value_streams")
 """The metadata entries that describe a policy's networks (``Policy.describe``)."""
 MODEL_LIMITS = {"num_policies": MAX_POLICIES, "obs_size": 10_000, "action_size": 1_000, "hidden": MAX_HIDDEN}
 """The largest value of each ``Policy.describe`` entry a stored model may declare."""
+
+
+@dataclasses.dataclass(frozen=True)
+class NetworkSpec:
+    """What ``Policy.build`` makes a run's initial policy of (``TrainConfig.network_spec``); defaults: TrainConfig's."""
+
+    num_policies: int = 8
+    """Policies in the cascade, the visible one included."""
+    hidden: int = 64
+    """Width of both hidden layers of every policy."""
+    features: str = "raw"
+    """What the policy's input is made of (a key of ``agent.features.FEATURE_SIZES``)."""
+    init_log_std: float = 0.0
+    """Initial log standard deviation of every policy's actions."""
+    log_std_floor: float = NO_LOG_STD_FLOOR
+    """Every policy acts and learns with max(log_std, this floor) (``NO_LOG_STD_FLOOR``: none)."""
+    value_net: str = "shared"
+    """Where the value head sits: on the visible policy's trunk (shared) or its own (separate): ``VALUE_NETS``."""
+    value_streams: str = "combined"
+    """What the value head predicts: one return (combined) or the main reward's and the shaping's (split)."""
+    obs_clip: float = 10.0
+    """Normalised inputs are clipped to [-obs_clip, obs_clip]."""
 
 
 def check_model(state: dict, metadata: dict) -> None:
@@ -105,17 +129,17 @@ class Policy:
         self.stochastic = False
 
     @classmethod
-    def build(cls, config: TrainConfig, device: str | torch.device = "cpu", *, obs_size: int | None = None,
+    def build(cls, spec: NetworkSpec, device: str | torch.device = "cpu", *, obs_size: int | None = None,
               action_size: int = ACTION_SIZE) -> "Policy":
         """The initial policy of a run (weights from torch's global generator: seed it first).
 
-        Its input is the size of ``config.features`` unless ``obs_size`` says otherwise (a test's own task).
+        Its input is the size of ``spec.features`` unless ``obs_size`` says otherwise (a test's own task).
         """
-        obs_size = input_size(config.features) if obs_size is None else obs_size
-        cascade = Cascade(config.num_policies, obs_size, action_size, config.hidden,
-                          init_log_std=config.init_log_std, log_std_floor=config.log_std_floor,
-                          value_net=config.value_net, value_streams=config.value_streams).to(device)
-        return cls(cascade, RunningNormaliser(obs_size, clip=config.obs_clip), {"features": config.features})
+        obs_size = input_size(spec.features) if obs_size is None else obs_size
+        cascade = Cascade(spec.num_policies, obs_size, action_size, spec.hidden,
+                          init_log_std=spec.init_log_std, log_std_floor=spec.log_std_floor,
+                          value_net=spec.value_net, value_streams=spec.value_streams).to(device)
+        return cls(cascade, RunningNormaliser(obs_size, clip=spec.obs_clip), {"features": spec.features})
 
     @classmethod
     def from_state(cls, state: dict, metadata: dict) -> "Policy":
@@ -228,13 +252,3 @@ def visible_policy(state: dict, metadata: dict) -> tuple[dict, dict]:
     cascade = {name: array for name, array in state["cascade"].items() if name.startswith(prefix)}
     return ({"cascade": cascade, "normaliser": dict(state["normaliser"])},
             dict(metadata, num_policies=1, visible_of=int(metadata["num_policies"])))
-
-
-def load_policy(store: LeagueStore, run_id: str, step: int | None = None) -> Policy:
-    """A run's snapshot (default: the latest) as a ``Policy``; ``CheckpointError`` if it cannot be built."""
-    state, metadata = store.load_snapshot(run_id, step)
-    try:
-        return Policy.from_state(state, metadata)
-    except (ValueError, KeyError, TypeError, RuntimeError) as error:
-        raise CheckpointError(f"{store.snapshot_path(run_id, metadata['step'])}: not a policy this code can build: "
-                              f"{error}") from None
