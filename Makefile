@@ -4,7 +4,7 @@ VENV := .venv
 VPY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: venv test test-fast train study bench bench-learning system-deps render-deps clean-venv
+.PHONY: venv test test-fast lint train study bench bench-learning system-deps render-deps clean-venv
 
 # The tests draw frames with MUJOCO_GL=osmesa (on the CPU, the same on every machine) unless the user
 # chose another backend. FAST: every test but the Ray, compose, multi-process and MuJoCo Warp ones.
@@ -25,8 +25,13 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 # Everything (6-12 minutes here, by the day's speed); installs OSMesa first when it is missing.
-test: $(STAMP) render-deps
+test: $(STAMP) render-deps lint
 	MUJOCO_GL=$(TEST_GL) $(VPY) -m pytest -q -n $(TEST_JOBS)
+
+# Lint and format check (ruff, its settings in pyproject.toml); `$(VENV)/bin/ruff format .` formats.
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
 
 # The edit loop: no Ray, no compose, no other processes (about a minute here).
 test-fast: $(STAMP) render-deps

@@ -67,12 +67,15 @@ def egocentric(obs):
     world = xp.stack([to_opponent, to_centre, obs[..., _OWN_VEL]], axis=-2)  # (..., 3 vectors, 3)
     local = to_body_frame(quat, world)  # all three rotated at once
     own_xy, opp_xy = obs[..., OWN_XY], obs[..., OPPONENT_XY]
-    return xp.concat([
-        xp.reshape(local, local.shape[:-2] + (9,)),
-        xp.linalg.vector_norm(own_xy - opp_xy, axis=-1, keepdims=True),
-        OUT_OF_BOUNDS - xp.max(xp.abs(own_xy), axis=-1, keepdims=True),
-        OUT_OF_BOUNDS - xp.max(xp.abs(opp_xy), axis=-1, keepdims=True),
-    ], axis=-1)
+    return xp.concat(
+        [
+            xp.reshape(local, local.shape[:-2] + (9,)),
+            xp.linalg.vector_norm(own_xy - opp_xy, axis=-1, keepdims=True),
+            OUT_OF_BOUNDS - xp.max(xp.abs(own_xy), axis=-1, keepdims=True),
+            OUT_OF_BOUNDS - xp.max(xp.abs(opp_xy), axis=-1, keepdims=True),
+        ],
+        axis=-1,
+    )
 
 
 def policy_input(obs, features: str):

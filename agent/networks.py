@@ -64,14 +64,21 @@ class RunningNormaliser:
     def normalise(self, obs: torch.Tensor) -> torch.Tensor:
         key = (obs.dtype, obs.device)
         if key not in self._tensors:
-            self._tensors[key] = (torch.as_tensor(self.mean, dtype=obs.dtype, device=obs.device),
-                                  torch.as_tensor(np.sqrt(self.var + self.eps), dtype=obs.dtype, device=obs.device))
+            self._tensors[key] = (
+                torch.as_tensor(self.mean, dtype=obs.dtype, device=obs.device),
+                torch.as_tensor(np.sqrt(self.var + self.eps), dtype=obs.dtype, device=obs.device),
+            )
         mean, std = self._tensors[key]
         return torch.clamp((obs - mean) / std, -self.clip, self.clip)
 
     def state_dict(self) -> dict[str, np.ndarray]:
-        return {"mean": self.mean.copy(), "var": self.var.copy(), "count": np.array(self.count),
-                "clip": np.array(self.clip), "eps": np.array(self.eps)}
+        return {
+            "mean": self.mean.copy(),
+            "var": self.var.copy(),
+            "count": np.array(self.count),
+            "clip": np.array(self.clip),
+            "eps": np.array(self.eps),
+        }
 
     def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
         if np.shape(state["mean"]) != self.mean.shape:
@@ -113,7 +120,9 @@ class ReturnNormaliser:
             rewards = np.asarray(rewards, dtype=np.float64)
             returns, xp = self.returns, np
         if tuple(rewards.shape[1:]) != self.returns.shape:
-            raise ValueError(f"rewards of {tuple(rewards.shape[1:])} streams do not fit {self.returns.shape[0]} streams")
+            raise ValueError(
+                f"rewards of {tuple(rewards.shape[1:])} streams do not fit {self.returns.shape[0]} streams"
+            )
         seen = xp.empty_like(rewards)
         for t in range(rewards.shape[0]):
             returns = self.gamma * returns + rewards[t]
@@ -132,7 +141,9 @@ class ReturnNormaliser:
 
     def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
         if np.shape(state["returns"]) != self.returns.shape:
-            raise ValueError(f"return normaliser of {np.shape(state['returns'])} streams does not fit {self.returns.shape}")
+            raise ValueError(
+                f"return normaliser of {np.shape(state['returns'])} streams does not fit {self.returns.shape}"
+            )
         self.stats.load_state_dict(state["stats"])
         self.returns = np.array(state["returns"], dtype=np.float64)
 
@@ -192,9 +203,17 @@ class Cascade(nn.Module):
     ``forward`` evaluates every level; ``visible`` and ``level`` one of them, reading the same weights.
     """
 
-    def __init__(self, num_policies: int, obs_size: int, action_size: int, hidden: int = 64,
-                 init_log_std: float = 0.0, log_std_floor: float = NO_LOG_STD_FLOOR, value_net: str = "shared",
-                 value_streams: str = "combined"):
+    def __init__(
+        self,
+        num_policies: int,
+        obs_size: int,
+        action_size: int,
+        hidden: int = 64,
+        init_log_std: float = 0.0,
+        log_std_floor: float = NO_LOG_STD_FLOOR,
+        value_net: str = "shared",
+        value_streams: str = "combined",
+    ):
         super().__init__()
         if num_policies < 1:
             raise ValueError(f"a cascade needs at least one policy, got {num_policies}")
@@ -207,8 +226,11 @@ class Cascade(nn.Module):
         self.mean_head = StackedMLP(num_policies, [hidden, action_size], [0.01])
         self.log_std = nn.Parameter(torch.full((num_policies, action_size), float(init_log_std)))
         self.value_head = StackedMLP(1, [hidden, VALUE_STREAMS[value_streams]], [1.0])
-        self.value_trunk = (StackedMLP(1, [obs_size, hidden, hidden], [root2, root2], relu_last=True)
-                            if value_net == "separate" else None)
+        self.value_trunk = (
+            StackedMLP(1, [obs_size, hidden, hidden], [root2, root2], relu_last=True)
+            if value_net == "separate"
+            else None
+        )
         """The visible policy's own value trunk (``value_net="separate"``), so that fitting the value moves
         neither the policy's features nor, clipped on its own, the policy's gradient budget."""
         self.num_policies, self.obs_size, self.action_size, self.hidden = num_policies, obs_size, action_size, hidden

@@ -24,7 +24,16 @@ MAX_HIDDEN = 1024
 MAX_POLICIES = 64
 """The largest networks a run may have: every snapshot and training state of one stays loadable
 (under the store's file size limit; ``MODEL_LIMITS`` refuses larger ones)."""
-NETWORK_KEYS = ("num_policies", "obs_size", "action_size", "hidden", "features", "log_std_floor", "value_net", "value_streams")
+NETWORK_KEYS = (
+    "num_policies",
+    "obs_size",
+    "action_size",
+    "hidden",
+    "features",
+    "log_std_floor",
+    "value_net",
+    "value_streams",
+)
 """The metadata entries that describe a policy's networks (``Policy.describe``)."""
 MODEL_LIMITS = {"num_policies": MAX_POLICIES, "obs_size": 10_000, "action_size": 1_000, "hidden": MAX_HIDDEN}
 """The largest value of each ``Policy.describe`` entry a stored model may declare."""
@@ -64,16 +73,19 @@ def check_model(state: dict, metadata: dict) -> None:
             raise ValueError(f"{name} must be an integer in [1, {limit}], got {str(value)[:40]!r}")
     features = metadata.get("features", "raw")
     if features not in FEATURE_SIZES or metadata["obs_size"] != FEATURE_SIZES[features]:
-        raise ValueError(f"features {str(features)[:40]!r} with an input of {metadata['obs_size']} numbers: "
-                         f"known features and their sizes are {FEATURE_SIZES}")
+        raise ValueError(
+            f"features {str(features)[:40]!r} with an input of {metadata['obs_size']} numbers: "
+            f"known features and their sizes are {FEATURE_SIZES}"
+        )
     floor = metadata.get("log_std_floor", NO_LOG_STD_FLOOR)
     if isinstance(floor, bool) or not isinstance(floor, (int, float)) or not math.isfinite(floor):
         raise ValueError(f"log_std_floor must be a finite number, got {str(floor)[:40]!r}")
     if metadata.get("value_net", "shared") not in VALUE_NETS:
         raise ValueError(f"value_net must be one of {', '.join(VALUE_NETS)}, got {str(metadata['value_net'])[:40]!r}")
     if metadata.get("value_streams", "combined") not in VALUE_STREAMS:
-        raise ValueError(f"value_streams must be one of {', '.join(VALUE_STREAMS)}, "
-                         f"got {str(metadata['value_streams'])[:40]!r}")
+        raise ValueError(
+            f"value_streams must be one of {', '.join(VALUE_STREAMS)}, got {str(metadata['value_streams'])[:40]!r}"
+        )
     shapes = {("cascade", name): shape for name, shape in _declared_cascade(metadata).array_shapes().items()}
     shapes.update({("normaliser", name): (metadata["obs_size"],) for name in ("mean", "var")})
     shapes.update({("normaliser", name): () for name in ("count", "clip", "eps")})
@@ -86,12 +98,15 @@ def check_model(state: dict, metadata: dict) -> None:
             raise ValueError(f"array {label} is missing")
         array = state[part][name]
         if not isinstance(array, np.ndarray) or array.shape != shape or array.dtype.kind not in "fiu":
-            raise ValueError(f"array {label} has shape {np.shape(array)} and dtype {getattr(array, 'dtype', None)}; "
-                             f"the metadata declares shape {shape} of numbers")
+            raise ValueError(
+                f"array {label} has shape {np.shape(array)} and dtype {getattr(array, 'dtype', None)}; "
+                f"the metadata declares shape {shape} of numbers"
+            )
         if not np.isfinite(array).all():
             raise ValueError(f"array {label} holds non-finite numbers")
-    unknown = sorted(f"{part}/{name}" for part in ("cascade", "normaliser") for name in state[part]
-                     if (part, name) not in shapes)
+    unknown = sorted(
+        f"{part}/{name}" for part in ("cascade", "normaliser") for name in state[part] if (part, name) not in shapes
+    )
     if unknown:
         raise ValueError(f"arrays the declared model does not have: {', '.join(unknown[:5])}")
 
@@ -99,10 +114,15 @@ def check_model(state: dict, metadata: dict) -> None:
 def _declared_cascade(metadata: dict) -> Cascade:
     """The declared cascade on torch's meta device: shapes only, nothing allocated or initialised."""
     with torch.device("meta"):
-        return Cascade(metadata["num_policies"], metadata["obs_size"], metadata["action_size"], metadata["hidden"],
-                       log_std_floor=metadata.get("log_std_floor", NO_LOG_STD_FLOOR),
-                       value_net=metadata.get("value_net", "shared"),
-                       value_streams=metadata.get("value_streams", "combined"))
+        return Cascade(
+            metadata["num_policies"],
+            metadata["obs_size"],
+            metadata["action_size"],
+            metadata["hidden"],
+            log_std_floor=metadata.get("log_std_floor", NO_LOG_STD_FLOOR),
+            value_net=metadata.get("value_net", "shared"),
+            value_streams=metadata.get("value_streams", "combined"),
+        )
 
 
 class Policy:
@@ -118,10 +138,16 @@ class Policy:
         self.cascade = cascade
         self.normaliser = normaliser
         metadata = dict(metadata or {})
-        metadata.update(num_policies=cascade.num_policies, obs_size=cascade.obs_size, action_size=cascade.action_size,
-                        hidden=cascade.hidden, features=metadata.get("features", "raw"),
-                        log_std_floor=cascade.log_std_floor, value_net=cascade.value_net,
-                        value_streams=cascade.value_streams)
+        metadata.update(
+            num_policies=cascade.num_policies,
+            obs_size=cascade.obs_size,
+            action_size=cascade.action_size,
+            hidden=cascade.hidden,
+            features=metadata.get("features", "raw"),
+            log_std_floor=cascade.log_std_floor,
+            value_net=cascade.value_net,
+            value_streams=cascade.value_streams,
+        )
         self.metadata = metadata
         """What describes it: its networks (``describe``), and for a snapshot the algorithm, step, configuration.
         Snapshots written before features existed have raw ones, before value_net a shared value trunk, before value_streams one value."""
@@ -129,16 +155,29 @@ class Policy:
         self.stochastic = False
 
     @classmethod
-    def build(cls, spec: NetworkSpec, device: str | torch.device = "cpu", *, obs_size: int | None = None,
-              action_size: int = ACTION_SIZE) -> "Policy":
+    def build(
+        cls,
+        spec: NetworkSpec,
+        device: str | torch.device = "cpu",
+        *,
+        obs_size: int | None = None,
+        action_size: int = ACTION_SIZE,
+    ) -> "Policy":
         """The initial policy of a run (weights from torch's global generator: seed it first).
 
         Its input is the size of ``spec.features`` unless ``obs_size`` says otherwise (a test's own task).
         """
         obs_size = input_size(spec.features) if obs_size is None else obs_size
-        cascade = Cascade(spec.num_policies, obs_size, action_size, spec.hidden,
-                          init_log_std=spec.init_log_std, log_std_floor=spec.log_std_floor,
-                          value_net=spec.value_net, value_streams=spec.value_streams).to(device)
+        cascade = Cascade(
+            spec.num_policies,
+            obs_size,
+            action_size,
+            spec.hidden,
+            init_log_std=spec.init_log_std,
+            log_std_floor=spec.log_std_floor,
+            value_net=spec.value_net,
+            value_streams=spec.value_streams,
+        ).to(device)
         return cls(cascade, RunningNormaliser(obs_size, clip=spec.obs_clip), {"features": spec.features})
 
     @classmethod
@@ -149,8 +188,9 @@ class Policy:
         weights that are overwritten, and it takes no more memory than the arrays already do.
         """
         check_model(state, metadata)
-        policy = cls(_declared_cascade(metadata).to_empty(device="cpu"), RunningNormaliser(metadata["obs_size"]),
-                     metadata)
+        policy = cls(
+            _declared_cascade(metadata).to_empty(device="cpu"), RunningNormaliser(metadata["obs_size"]), metadata
+        )
         policy.load_state_dict(state)
         policy.cascade.eval()
         return policy
@@ -217,15 +257,23 @@ class Policy:
     def playing(self, policy_index: int = 0, stochastic: bool = False) -> "Policy":
         """This policy (the same networks) playing policy ``policy_index`` of its cascade, sampled or the mean."""
         if not 0 <= policy_index < self.cascade.num_policies:
-            raise ValueError(f"--policy-index {policy_index} is out of range: the snapshot's cascade has "
-                             f"{self.cascade.num_policies} policies (0 is the visible one)")
+            raise ValueError(
+                f"--policy-index {policy_index} is out of range: the snapshot's cascade has "
+                f"{self.cascade.num_policies} policies (0 is the visible one)"
+            )
         player = copy.copy(self)
         player.policy_index, player.stochastic = policy_index, stochastic
         return player
 
     @torch.no_grad()
-    def act(self, obs, generator: torch.Generator | None = None, *, deterministic: bool | None = None,
-            policy_index: int | None = None) -> np.ndarray:
+    def act(
+        self,
+        obs,
+        generator: torch.Generator | None = None,
+        *,
+        deterministic: bool | None = None,
+        policy_index: int | None = None,
+    ) -> np.ndarray:
         """Actions for raw observations (..., 120): the mean, or a sample when not deterministic.
 
         By default as it plays (``playing``): policy ``policy_index``, deterministic unless ``stochastic``.
@@ -250,5 +298,7 @@ def visible_policy(state: dict, metadata: dict) -> tuple[dict, dict]:
     check_model(state, metadata)
     prefix = "policies.0."
     cascade = {name: array for name, array in state["cascade"].items() if name.startswith(prefix)}
-    return ({"cascade": cascade, "normaliser": dict(state["normaliser"])},
-            dict(metadata, num_policies=1, visible_of=int(metadata["num_policies"])))
+    return (
+        {"cascade": cascade, "normaliser": dict(state["normaliser"])},
+        dict(metadata, num_policies=1, visible_of=int(metadata["num_policies"])),
+    )

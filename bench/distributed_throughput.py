@@ -94,19 +94,34 @@ def training_loop(config: TrainConfig) -> list:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--algo", default="pc", help="algorithm of the training loop")
-    parser.add_argument("--settings", default="paper", choices=list(SETTINGS),
-                        help="named preset on top of the algorithm's (fast: a short horizon, the update as long as a collection)")
+    parser.add_argument(
+        "--settings",
+        default="paper",
+        choices=list(SETTINGS),
+        help="named preset on top of the algorithm's (fast: a short horizon, the update as long as a collection)",
+    )
     parser.add_argument("--num-envs", type=int, default=16)
     parser.add_argument("--num-workers", type=int, default=2)
-    parser.add_argument("--horizon", type=int, default=None, help="control steps per game per update (default: the settings' own, else 512)")
+    parser.add_argument(
+        "--horizon",
+        type=int,
+        default=None,
+        help="control steps per game per update (default: the settings' own, else 512)",
+    )
     parser.add_argument("--updates", type=int, default=4, help="updates of each training loop (the first is warm-up)")
     args = parser.parse_args()
     if args.updates < 2:
         parser.error(f"--updates must be >= 2 (the first is a warm-up), got {args.updates}")
     overrides = preset(args.algo, args.settings)
     horizon = args.horizon or overrides.get("horizon", 512)
-    overrides.update(num_envs=args.num_envs, num_workers=args.num_workers, horizon=horizon,
-                     total_steps=args.updates * args.num_envs * horizon, save_every=10**9, quiet=True)
+    overrides.update(
+        num_envs=args.num_envs,
+        num_workers=args.num_workers,
+        horizon=horizon,
+        total_steps=args.updates * args.num_envs * horizon,
+        save_every=10**9,
+        quiet=True,
+    )
     config = TrainConfig(**overrides).validate()
     share = args.num_envs // args.num_workers
     ray.init(num_cpus=args.num_workers, include_dashboard=False, log_to_driver=False)
@@ -126,8 +141,10 @@ def main() -> None:
     inside = sum(r.worker_seconds + r.learner.update_seconds for r in steady)
     sync_rate = config.batch_steps * len(steady) / wall
     sampling_alone = config.batch_steps / together
-    print(f"{args.num_envs} games, {args.num_workers} workers ({share} games each), horizon {horizon}, "
-          f"{args.algo} ({config.num_policies} policies), settings {args.settings}, {config.batch_steps:,} steps per update")
+    print(
+        f"{args.num_envs} games, {args.num_workers} workers ({share} games each), horizon {horizon}, "
+        f"{args.algo} ({config.num_policies} policies), settings {args.settings}, {config.batch_steps:,} steps per update"
+    )
     print(f"{'':44} {'steps/s':>9} {'/ bare':>8} {'/ bare x workers':>17}")
     rows = [
         ("batched env, bare (one core)", bare),
@@ -141,13 +158,19 @@ def main() -> None:
     for name, rate in rows:
         print(f"{name:44} {rate:9.0f} {rate / bare:8.3f} {rate / (bare * args.num_workers):17.3f}")
     print(f"{args.num_workers} workers / one worker:            {together / single:6.2f}   (goal >= 1.8)")
-    print(f"Ray's share of a sync iteration:          {(wall - inside) / wall:6.1%}   (goal < 5 %)"
-          f"   [wall {wall / len(steady):.2f} s, inside workers + learner {inside / len(steady):.2f} s]")
-    print(f"--overlap iteration / sampling alone:     {overlap_iteration / sampling_alone:6.2f}   (goal <= 1.1)"
-          f"   [{overlap_iteration:.2f} s vs {sampling_alone:.2f} s]")
+    print(
+        f"Ray's share of a sync iteration:          {(wall - inside) / wall:6.1%}   (goal < 5 %)"
+        f"   [wall {wall / len(steady):.2f} s, inside workers + learner {inside / len(steady):.2f} s]"
+    )
+    print(
+        f"--overlap iteration / sampling alone:     {overlap_iteration / sampling_alone:6.2f}   (goal <= 1.1)"
+        f"   [{overlap_iteration:.2f} s vs {sampling_alone:.2f} s]"
+    )
     if args.num_workers > 1:
-        print(f"--overlap, 1 worker / {args.num_workers} workers:        {one_worker_overlap / overlap_rate:6.2f}"
-              f"   (above 1: one worker beside the learner trains faster)")
+        print(
+            f"--overlap, 1 worker / {args.num_workers} workers:        {one_worker_overlap / overlap_rate:6.2f}"
+            f"   (above 1: one worker beside the learner trains faster)"
+        )
 
 
 if __name__ == "__main__":

@@ -68,8 +68,18 @@ def training_config(games: int, batch: int, device: str = "cpu", backend: str = 
     from selfplay.config import TrainConfig, preset
 
     horizon = max(1, batch // games)
-    return TrainConfig(**dict(preset("pc"), num_envs=games, horizon=horizon, total_steps=games * horizon * 1000,
-                              backend=backend, device=device, torch_threads=threads, quiet=True)).validate()
+    return TrainConfig(
+        **dict(
+            preset("pc"),
+            num_envs=games,
+            horizon=horizon,
+            total_steps=games * horizon * 1000,
+            backend=backend,
+            device=device,
+            torch_threads=threads,
+            quiet=True,
+        )
+    ).validate()
 
 
 def _c_collect_rate(job: tuple[int, int, int]) -> float:
@@ -204,8 +214,11 @@ def _standard_error(p: float, n: int) -> float:
 def outcome_table(rows: dict[str, tuple[np.ndarray, np.ndarray]]) -> list[str]:
     """Each backend's shares of seat 0's outcomes (+- their standard error) and game lengths."""
     names = [o.label for o in SEAT0_OUTCOMES]
-    lines = [f"{'backend':<8} {'games':>6} " + " ".join(f"{'seat0 ' + n:>16}" for n in names)
-             + f" {'length mean':>16} {'p10':>5} {'p50':>5} {'p90':>5}"]
+    lines = [
+        f"{'backend':<8} {'games':>6} "
+        + " ".join(f"{'seat0 ' + n:>16}" for n in names)
+        + f" {'length mean':>16} {'p10':>5} {'p50':>5} {'p90':>5}"
+    ]
     shares = {}
     for backend, (outcome, length) in rows.items():
         cells = []
@@ -213,9 +226,12 @@ def outcome_table(rows: dict[str, tuple[np.ndarray, np.ndarray]]) -> list[str]:
             shares[backend, code] = p = float(np.mean(outcome == code))
             cells.append(f"{p:>8.3f} +-{_standard_error(p, len(outcome)):.3f}")
         p10, p50, p90 = np.percentile(length, [10, 50, 90])
-        lines.append(f"{backend:<8} {len(outcome):>6} " + " ".join(f"{c:>16}" for c in cells)
-                     + f" {length.mean():>8.1f} +-{length.std() / math.sqrt(len(length)):<5.1f}"
-                     + f" {p10:>5.0f} {p50:>5.0f} {p90:>5.0f}")
+        lines.append(
+            f"{backend:<8} {len(outcome):>6} "
+            + " ".join(f"{c:>16}" for c in cells)
+            + f" {length.mean():>8.1f} +-{length.std() / math.sqrt(len(length)):<5.1f}"
+            + f" {p10:>5.0f} {p50:>5.0f} {p90:>5.0f}"
+        )
     a, b = rows
     gaps = []
     for code in SEAT0_OUTCOMES:
@@ -223,8 +239,10 @@ def outcome_table(rows: dict[str, tuple[np.ndarray, np.ndarray]]) -> list[str]:
         spread = math.hypot(_standard_error(pa, len(rows[a][0])), _standard_error(pb, len(rows[b][0])))
         if spread > 0:
             gaps.append(abs(pa - pb) / spread)
-    lines.append(f"largest gap between the {a} and {b} shares: {max(gaps, default=0.0):.2f} standard errors "
-                 "(within noise: below about 2)")
+    lines.append(
+        f"largest gap between the {a} and {b} shares: {max(gaps, default=0.0):.2f} standard errors "
+        "(within noise: below about 2)"
+    )
     return lines
 
 
@@ -242,8 +260,11 @@ def main() -> None:
     parser.add_argument("--outcome-games", type=int, default=2048, help="games played to their end on each backend")
     parser.add_argument("--max-cycles", type=int, default=500, help="step limit of those games")
     parser.add_argument("--no-graphs", action="store_true", help="launch Warp's kernels one by one (no graphs)")
-    parser.add_argument("--nondeterministic", action="store_true",
-                        help="MuJoCo Warp's free contact order and atomic sums (faster on a GPU, runs may differ)")
+    parser.add_argument(
+        "--nondeterministic",
+        action="store_true",
+        help="MuJoCo Warp's free contact order and atomic sums (faster on a GPU, runs may differ)",
+    )
     args = parser.parse_args()
     for name in ("steps", "c_games", "c_steps", "cores", "outcome_games", "max_cycles", "train_batch", "train_updates"):
         if getattr(args, name) < 1:
@@ -256,49 +277,77 @@ def main() -> None:
     if small and not args.small:
         parser.error(f"--games {small} below 1024: pass --small (meant for Warp's CPU device)")
 
-    from envs.warp_vector import WarpSumoAntVectorEnv  # needs the gpu extra; after the argument checks
     import warp
+
+    from envs.warp_vector import WarpSumoAntVectorEnv  # needs the gpu extra; after the argument checks
 
     device = torch.device(args.device)
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else "Warp's CPU device"
-    print(f"MuJoCo Warp on {args.device} ({name}); torch {torch.__version__}, warp {warp.__version__}, "
-          f"mujoco {mujoco.__version__}; graphs {not args.no_graphs}, deterministic {not args.nondeterministic}; "
-          f"C backend: {args.cores} processes x {args.c_games} games")
+    print(
+        f"MuJoCo Warp on {args.device} ({name}); torch {torch.__version__}, warp {warp.__version__}, "
+        f"mujoco {mujoco.__version__}; graphs {not args.no_graphs}, deterministic {not args.nondeterministic}; "
+        f"C backend: {args.cores} processes x {args.c_games} games"
+    )
     with multiprocessing.get_context("spawn").Pool(args.cores) as pool:  # spawn: no Warp or CUDA state inherited
         c_physics = c_all_cores(pool, "physics", args.c_games, args.c_steps, args.cores)
         c_env = c_all_cores(pool, "env", args.c_games, args.c_steps, args.cores)
-        print(f"C backend, all {args.cores} cores: physics {c_physics:,.0f} steps/s, "
-              f"env with rules {c_env:,.0f} steps/s")
-        print(f"{'games':>6} {'physics/s':>12} {'/ C':>7} {'env/s':>12} {'/ C':>7} {'env+check/s':>12} {'/ C':>7}"
-              f" {'env / physics':>14}")
+        print(
+            f"C backend, all {args.cores} cores: physics {c_physics:,.0f} steps/s, env with rules {c_env:,.0f} steps/s"
+        )
+        print(
+            f"{'games':>6} {'physics/s':>12} {'/ C':>7} {'env/s':>12} {'/ C':>7} {'env+check/s':>12} {'/ C':>7}"
+            f" {'env / physics':>14}"
+        )
         print("(the first env compiles MuJoCo Warp's kernels: about a minute on a fresh machine, cached after)")
         for games in args.games:
-            env = WarpSumoAntVectorEnv(games, device, graphs=not args.no_graphs,
-                                       deterministic=not args.nondeterministic)
+            env = WarpSumoAntVectorEnv(
+                games, device, graphs=not args.no_graphs, deterministic=not args.nondeterministic
+            )
             rates = warp_rates(env, args.steps)
-            print(f"{games:>6} {rates['physics']:>12,.0f} {rates['physics'] / c_physics:>7.2f}"
-                  f" {rates['env']:>12,.0f} {rates['env'] / c_env:>7.2f} {rates['env_checked']:>12,.0f}"
-                  f" {rates['env_checked'] / c_env:>7.2f} {rates['env'] / rates['physics']:>14.3f}")
+            print(
+                f"{games:>6} {rates['physics']:>12,.0f} {rates['physics'] / c_physics:>7.2f}"
+                f" {rates['env']:>12,.0f} {rates['env'] / c_env:>7.2f} {rates['env_checked']:>12,.0f}"
+                f" {rates['env_checked'] / c_env:>7.2f} {rates['env'] / rates['physics']:>14.3f}"
+            )
             del env
         c_train, c_collect, c_update = c_training_rate(pool, args.train_batch, args.c_games, args.cores)
-        print(f"whole training, PC on batches of {args.train_batch:,} steps; C backend on all {args.cores} cores: "
-              f"{c_train:,.0f} steps/s (collection {c_collect:,.0f} steps/s, update {c_update:.2f} s)")
-        print(f"{'games':>6} {'horizon':>7} {'training/s':>12} {'/ C':>7} {'collect/s':>12} {'/ C':>7}"
-              f" {'update s':>9} {'/ C':>7}")
+        print(
+            f"whole training, PC on batches of {args.train_batch:,} steps; C backend on all {args.cores} cores: "
+            f"{c_train:,.0f} steps/s (collection {c_collect:,.0f} steps/s, update {c_update:.2f} s)"
+        )
+        print(
+            f"{'games':>6} {'horizon':>7} {'training/s':>12} {'/ C':>7} {'collect/s':>12} {'/ C':>7}"
+            f" {'update s':>9} {'/ C':>7}"
+        )
         for games in args.games:
             rate, collect, update = warp_training(games, args.train_batch, device, args.train_updates)
-            print(f"{games:>6} {max(1, args.train_batch // games):>7} {rate:>12,.0f} {rate / c_train:>7.2f}"
-                  f" {collect:>12,.0f} {collect / c_collect:>7.2f} {update:>9.2f} {update / c_update:>7.2f}")
+            print(
+                f"{games:>6} {max(1, args.train_batch // games):>7} {rate:>12,.0f} {rate / c_train:>7.2f}"
+                f" {collect:>12,.0f} {collect / c_collect:>7.2f} {update:>9.2f} {update / c_update:>7.2f}"
+            )
 
         per_core = -(-args.outcome_games // args.cores)
-        parts = pool.map(_c_outcomes, [(min(per_core, args.outcome_games - i * per_core), args.max_cycles, 100 + i)
-                                       for i in range(args.cores) if i * per_core < args.outcome_games])
+        parts = pool.map(
+            _c_outcomes,
+            [
+                (min(per_core, args.outcome_games - i * per_core), args.max_cycles, 100 + i)
+                for i in range(args.cores)
+                if i * per_core < args.outcome_games
+            ],
+        )
     c_rows = (np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]))
-    env = WarpSumoAntVectorEnv(args.outcome_games, device, max_cycles=args.max_cycles, graphs=not args.no_graphs,
-                               deterministic=not args.nondeterministic, check_actions=False)
+    env = WarpSumoAntVectorEnv(
+        args.outcome_games,
+        device,
+        max_cycles=args.max_cycles,
+        graphs=not args.no_graphs,
+        deterministic=not args.nondeterministic,
+        check_actions=False,
+    )
     warp_rows = warp_outcomes(env, args.max_cycles)
-    print(f"first game of each of {args.outcome_games} games under uniform random actions, "
-          f"step limit {args.max_cycles}:")
+    print(
+        f"first game of each of {args.outcome_games} games under uniform random actions, step limit {args.max_cycles}:"
+    )
     for line in outcome_table({"C": c_rows, "Warp": warp_rows}):
         print(line)
 

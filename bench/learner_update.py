@@ -34,8 +34,8 @@ import torch
 
 from envs.game import ACTION_SIZE
 from envs.vector import SumoAntVectorEnv
-from selfplay.config import SETTINGS, TrainConfig, preset
 from selfplay.batch import Batch
+from selfplay.config import SETTINGS, TrainConfig, preset
 from selfplay.learner import Learner
 from selfplay.rollout import CollectorSettings, RolloutCollector
 
@@ -49,12 +49,16 @@ def synthetic_batch(learner: Learner, samples: int, streams: int, rng: np.random
     old_mean, old_log_std = learner.policy.distributions(obs.reshape(-1, inputs))
     seconds = time.perf_counter() - begin
     batch = Batch(
-        obs=obs, actions=rng.normal(size=(steps, streams, ACTION_SIZE)).astype(np.float32),
+        obs=obs,
+        actions=rng.normal(size=(steps, streams, ACTION_SIZE)).astype(np.float32),
         log_probs=rng.normal(-11, 1, size=(steps, streams)).astype(np.float32),
         values=rng.normal(size=(steps, streams)).astype(np.float32),
-        rewards=rng.normal(size=(steps, streams)), main_rewards=np.zeros((steps, streams)),
-        shaping_rewards=np.zeros((steps, streams)), dones=rng.random((steps, streams)) < 0.005,
-        last_values=np.zeros(streams), old_mean=old_mean.reshape(old_mean.shape[0], steps, streams, ACTION_SIZE),
+        rewards=rng.normal(size=(steps, streams)),
+        main_rewards=np.zeros((steps, streams)),
+        shaping_rewards=np.zeros((steps, streams)),
+        dones=rng.random((steps, streams)) < 0.005,
+        last_values=np.zeros(streams),
+        old_mean=old_mean.reshape(old_mean.shape[0], steps, streams, ACTION_SIZE),
         old_log_std=old_log_std,
     )
     return batch, seconds
@@ -97,8 +101,9 @@ def trainer_sampling_rate(steps: int, settings_name: str) -> tuple[float, float]
 def _sampling_rate(steps: int, settings_name: str) -> tuple[float, float]:
     config = TrainConfig(**preset("pc", settings_name))
     learner = Learner(config)
-    settings = dataclasses.replace(CollectorSettings.from_config(config), horizon=steps, learn_from="seat0",
-                                   run_games=16)
+    settings = dataclasses.replace(
+        CollectorSettings.from_config(config), horizon=steps, learn_from="seat0", run_games=16
+    )
     env = SumoAntVectorEnv(16, max_cycles=500)
     inside = [0.0]
     step = env.step
@@ -120,10 +125,18 @@ def _sampling_rate(steps: int, settings_name: str) -> tuple[float, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--settings", choices=sorted(SETTINGS), default="paper",
-                        help="the preset timed (on top of each algorithm's paper column)")
-    parser.add_argument("--samples", type=int, default=None,
-                        help="samples per update, a multiple of 512 (default: the preset's batch; paper: 131,072)")
+    parser.add_argument(
+        "--settings",
+        choices=sorted(SETTINGS),
+        default="paper",
+        help="the preset timed (on top of each algorithm's paper column)",
+    )
+    parser.add_argument(
+        "--samples",
+        type=int,
+        default=None,
+        help="samples per update, a multiple of 512 (default: the preset's batch; paper: 131,072)",
+    )
     parser.add_argument("--sampling-steps", type=int, default=512, help="control steps of 16 games to time sampling")
     args = parser.parse_args()
     if args.samples is None:
@@ -144,8 +157,10 @@ def main() -> None:
     clip = time_update("clip", args.samples, args.settings)
     collect_seconds = args.samples / sampling
     minibatches = TrainConfig(**preset("pc", args.settings)).minibatches
-    print(f"settings {args.settings}: update of {args.samples:,} samples ({minibatches} minibatches per epoch), "
-          f"{torch.get_num_threads()} torch threads:")
+    print(
+        f"settings {args.settings}: update of {args.samples:,} samples ({minibatches} minibatches per epoch), "
+        f"{torch.get_num_threads()} torch threads:"
+    )
     print(f"  pc (8 policies)   {pc:8.2f} s")
     print(f"  pc, eager loss    {pc_eager:8.2f} s   compiled / eager {pc / pc_eager:.2f}")
     print(f"  clip (1 policy)   {clip:8.2f} s")

@@ -52,14 +52,20 @@ import numpy as np
 
 from league.lease import RunBusyError
 from league.store import LeagueStore, write_file_atomically
-from league.tournament import (plan_cross, plan_finals, plan_vs_history, plan_vs_reference, play_tournament,
-                               run_tournament, training_fall_z_offset)
-from selfplay.config import ALGORITHMS, OPPONENT_KINDS, SETTINGS, TrainConfig, preset
+from league.tournament import (
+    plan_cross,
+    plan_finals,
+    plan_vs_history,
+    plan_vs_reference,
+    play_tournament,
+    run_tournament,
+    training_fall_z_offset,
+)
 from selfplay.backend import local_backend
+from selfplay.config import ALGORITHMS, OPPONENT_KINDS, SETTINGS, TrainConfig, preset
 from selfplay.distributed import ray_backend
 from selfplay.train import StopRequest, format_levels
 from selfplay.trainer import Trainer
-
 
 ABLATION_KNOBS = {
     "fall_rule": ("fall_z_offset",),
@@ -112,26 +118,39 @@ def save_interval(config: TrainConfig, settings: TrainConfig | None, stored: dic
     if settings is not None:
         if stored:
             return stored["save_every"]
-        return ablation_save_every(config, dataclasses.replace(settings, save_every=save_interval(settings, None, None)))
+        return ablation_save_every(
+            config, dataclasses.replace(settings, save_every=save_interval(settings, None, None))
+        )
     if config.save_every == TrainConfig.save_every:  # the preset's default
         return stored["save_every"] if stored else max(1, config.num_updates // 10)
     return config.save_every
 
 
-def train(algo: str, args, store: LeagueStore, overrides: dict, variant: str = "") -> tuple[TrainConfig, list[dict], float]:
+def train(
+    algo: str, args, store: LeagueStore, overrides: dict, variant: str = ""
+) -> tuple[TrainConfig, list[dict], float]:
     """Train one algorithm (or reuse its complete run); its config, curve points and wall seconds.
 
     ``variant`` names a run of the ablation (the knob reverted); empty for the settings as they are."""
     run_id = f"{algo}-seed{args.seed}" + (f"-{variant}" if variant else "")
-    base = dict(preset(algo), total_steps=2_000_000, seed=args.seed, league=store.uri, run_id=run_id,
-                num_workers=args.num_workers, quiet=True, logdir=os.path.join(args.out, "tensorboard", run_id))
+    base = dict(
+        preset(algo),
+        total_steps=2_000_000,
+        seed=args.seed,
+        league=store.uri,
+        run_id=run_id,
+        num_workers=args.num_workers,
+        quiet=True,
+        logdir=os.path.join(args.out, "tensorboard", run_id),
+    )
     values = dict(base, **overrides)
     if args.total_steps:
         values["total_steps"] = args.total_steps
     config = TrainConfig(**values).validate()
     stored = store.has_run(run_id)
-    settings = (TrainConfig(**dict(base, **args.overrides) | {"total_steps": values["total_steps"]}) if variant
-                else None)  # the settings' own run, whose snapshot spacing a row of the ablation keeps
+    settings = (
+        TrainConfig(**dict(base, **args.overrides) | {"total_steps": values["total_steps"]}) if variant else None
+    )  # the settings' own run, whose snapshot spacing a row of the ablation keeps
     config.save_every = save_interval(config, settings, store.read_run_config(run_id) if stored else None)
     curve_path = os.path.join(args.out, f"{config.run_id}-curves.json")
     saved = {"steps": 0, "points": [], "seconds": 0.0}
@@ -164,19 +183,32 @@ def train(algo: str, args, store: LeagueStore, overrides: dict, variant: str = "
 
     def on_update(report, path):
         g, m = report.games, report.learner
-        points.append({"steps": report.steps, "main_return": g["main_return"], "win_rate": g["win_rate"],
-                       "draw_rate": g["draw_rate"], "loss_rate": g["loss_rate"], "episode_length": g["episode_length"],
-                       "alpha": g["alpha"], "entropy": m.entropy, "value_loss": m.value_loss,
-                       "policy_loss": m.policy_loss, "kl_self_1": float(np.atleast_1d(m.kl_self)[0]),
-                       **{k: v for k, v in g.items() if k.startswith("vs_")}})
+        points.append(
+            {
+                "steps": report.steps,
+                "main_return": g["main_return"],
+                "win_rate": g["win_rate"],
+                "draw_rate": g["draw_rate"],
+                "loss_rate": g["loss_rate"],
+                "episode_length": g["episode_length"],
+                "alpha": g["alpha"],
+                "entropy": m.entropy,
+                "value_loss": m.value_loss,
+                "policy_loss": m.policy_loss,
+                "kl_self_1": float(np.atleast_1d(m.kl_self)[0]),
+                **{k: v for k, v in g.items() if k.startswith("vs_")},
+            }
+        )
         for tag, value in report_scalars(report, config.batch_steps).items():
             writer.add_scalar(tag, value, report.steps)
         scores = "".join(f" vs_{k} {g[f'vs_{k}_score']:.2f}" for k in OPPONENT_KINDS if f"vs_{k}_score" in g)
-        print(f"{config.run_id}: update {report.update}/{config.num_updates} steps {report.steps:,} "
-              f"{config.batch_steps / report.sampling_seconds:,.0f} steps/s alpha {g['alpha']:.2f} "
-              f"len {g['episode_length']:.0f} draw {g['draw_rate']:.2f}{scores} ent {m.entropy:.2f} "
-              f"vf {m.value_loss:.3g} KL self {format_levels(m.kl_self)} ({time.perf_counter() - begin:.0f} s)",
-              flush=True)
+        print(
+            f"{config.run_id}: update {report.update}/{config.num_updates} steps {report.steps:,} "
+            f"{config.batch_steps / report.sampling_seconds:,.0f} steps/s alpha {g['alpha']:.2f} "
+            f"len {g['episode_length']:.0f} draw {g['draw_rate']:.2f}{scores} ent {m.entropy:.2f} "
+            f"vf {m.value_loss:.3g} KL self {format_levels(m.kl_self)} ({time.perf_counter() - begin:.0f} s)",
+            flush=True,
+        )
         if path is not None:  # a snapshot, and the training state beside it
             save_curves(report.steps)
 
@@ -209,24 +241,37 @@ def evaluate(config: TrainConfig, store: LeagueStore, args, against: str | None 
             if mode == args.modes[0]:
                 last = results[-1]
             else:
-                final = plan_vs_reference(store, config.run_id, opponent, at=results[-1].player.step,
-                                          stochastic=mode == "stochastic", **rules)
+                final = plan_vs_reference(
+                    store, config.run_id, opponent, at=results[-1].player.step, stochastic=mode == "stochastic", **rules
+                )
                 last = play_tournament(store, final, use_ray=use_ray, progress=False)[0]
             out["final"][(opponent, mode)] = last.score
             out["approach"][(opponent, mode)] = last.closest_approach
             out["faults"][(opponent, mode)] = faults([last])
     out["history"] = []
     if args.history_max_steps and len(store.snapshots(config.run_id)) > 1:
-        history = plan_vs_history(store, config.run_id, stochastic=args.modes[0] == "stochastic",
-                                  history_sample=args.history_sample,
-                                  **dict(rules, max_steps=args.history_max_steps))
+        history = plan_vs_history(
+            store,
+            config.run_id,
+            stochastic=args.modes[0] == "stochastic",
+            history_sample=args.history_sample,
+            **dict(rules, max_steps=args.history_max_steps),
+        )
         results, _, _ = run_tournament(store, history, use_ray=use_ray, progress=False)
         out["history"] = [(r.opponent.step, r.score) for r in results]
         out["faults"]["history"] = faults(results)
     if against:  # under the settings' fall rule: the `fall_rule` knob's run trained under another
-        finals = plan_finals(store, config.run_id, against, stochastic=args.modes[0] == "stochastic",
-                             **dict(rules, max_steps=args.history_max_steps or args.max_steps,
-                                    fall_z_offset=training_fall_z_offset(store, [against])))
+        finals = plan_finals(
+            store,
+            config.run_id,
+            against,
+            stochastic=args.modes[0] == "stochastic",
+            **dict(
+                rules,
+                max_steps=args.history_max_steps or args.max_steps,
+                fall_z_offset=training_fall_z_offset(store, [against]),
+            ),
+        )
         results, _, _ = run_tournament(store, finals, use_ray=use_ray, progress=False)
         out["vs_settings"] = results[0].score
         out["faults"]["settings"] = faults(results)
@@ -244,11 +289,17 @@ def snapshots_digest(store: LeagueStore, run: str) -> str:
 def evaluation_settings(config: TrainConfig, store: LeagueStore, args, against: str | None = None) -> dict:
     """What an evaluation depends on: the snapshots played (their steps and bytes), those of the run it is
     compared with (``against``), and the bench's match settings."""
-    return {"snapshots": [s.step for s in store.snapshots(config.run_id)],
-            "snapshots_sha256": snapshots_digest(store, config.run_id), "games": args.games,
-            "max_steps": args.max_steps, "history_max_steps": args.history_max_steps,
-            "history_sample": args.history_sample, "modes": args.modes, "seed": args.seed,
-            **({"against": against, "against_sha256": snapshots_digest(store, against)} if against else {})}
+    return {
+        "snapshots": [s.step for s in store.snapshots(config.run_id)],
+        "snapshots_sha256": snapshots_digest(store, config.run_id),
+        "games": args.games,
+        "max_steps": args.max_steps,
+        "history_max_steps": args.history_max_steps,
+        "history_sample": args.history_sample,
+        "modes": args.modes,
+        "seed": args.seed,
+        **({"against": against, "against_sha256": snapshots_digest(store, against)} if against else {}),
+    }
 
 
 KEYED = ("final", "approach", "faults")
@@ -268,31 +319,38 @@ def stored_evaluation(config: TrainConfig, store: LeagueStore, args, against: st
         if stored["settings"] == settings:
             print(f"{config.run_id}: reusing its evaluation ({path})", flush=True)
             e = stored["evaluation"]
-            return {"curves": {o: [tuple(p) for p in points] for o, points in e["curves"].items()},
-                    "history": [tuple(p) for p in e["history"]],
-                    **({"vs_settings": e["vs_settings"]} if "vs_settings" in e else {}),
-                    **{name: {tuple(k) if isinstance(k, list) else k: v for k, v in e[name]} for name in KEYED}}
+            return {
+                "curves": {o: [tuple(p) for p in points] for o, points in e["curves"].items()},
+                "history": [tuple(p) for p in e["history"]],
+                **({"vs_settings": e["vs_settings"]} if "vs_settings" in e else {}),
+                **{name: {tuple(k) if isinstance(k, list) else k: v for k, v in e[name]} for name in KEYED},
+            }
     out = evaluate(config, store, args, against)
-    encoded = {"curves": out["curves"], "history": out["history"],  # keys (opponent, mode), "history"...: pairs
-               **({"vs_settings": out["vs_settings"]} if "vs_settings" in out else {}),
-               **{name: [[list(k) if isinstance(k, tuple) else k, v] for k, v in out[name].items()] for name in KEYED}}
-    write_file_atomically(path, json.dumps({"settings": settings, "evaluation": encoded},
-                                           default=lambda number: number.item()).encode())  # numpy scalars
+    encoded = {
+        "curves": out["curves"],
+        "history": out["history"],  # keys (opponent, mode), "history"...: pairs
+        **({"vs_settings": out["vs_settings"]} if "vs_settings" in out else {}),
+        **{name: [[list(k) if isinstance(k, tuple) else k, v] for k, v in out[name].items()] for name in KEYED},
+    }
+    write_file_atomically(
+        path, json.dumps({"settings": settings, "evaluation": encoded}, default=lambda number: number.item()).encode()
+    )  # numpy scalars
     return out
 
 
 def faults(results) -> str:
     """How the player's games ended badly over ``results``: its losses by falling and by stepping out, its frozen
     draws (it stood still to the end), e.g. ``fell 2 + out 1 of 3 losses, 6 of 6 draws frozen``."""
-    falls, outs, losses, frozen, draws = (sum(getattr(r, name) for r in results)
-                                          for name in ("falls", "outs", "losses", "frozen_draws", "draws"))
+    falls, outs, losses, frozen, draws = (
+        sum(getattr(r, name) for r in results) for name in ("falls", "outs", "losses", "frozen_draws", "draws")
+    )
     return f"fell {falls} + out {outs} of {losses} losses, {frozen} of {draws} draws frozen"
 
 
 def self_play_draw_rate(points: list[dict]) -> float:
     """Draw rate of the games against the current policy over the last tenth of the updates (of every
     game where the run has no ``latest`` opponent kind; an update that finished no such game has none)."""
-    last = points[-max(1, len(points) // 10):]
+    last = points[-max(1, len(points) // 10) :]
     key = "vs_latest_draw_rate" if any("vs_latest_draw_rate" in p for p in last) else "draw_rate"
     return float(np.mean([p[key] for p in last if key in p]))
 
@@ -323,8 +381,9 @@ def settings_note(args) -> str:
     overrides = dict(args.overrides, **({"total_steps": args.total_steps} if args.total_steps else {}))
     if not overrides:
         return "the paper's self-play presets"
-    return f"`--settings {args.settings}`: " + ", ".join(f"`{k}={v}`" for k, v in overrides.items()
-                                                         if k != "torch_threads")
+    return f"`--settings {args.settings}`: " + ", ".join(
+        f"`{k}={v}`" for k, v in overrides.items() if k != "torch_threads"
+    )
 
 
 RECENT_SNAPSHOTS = 5
@@ -349,52 +408,89 @@ def row_line(row: dict, modes: list[str]) -> str:
     approach = " / ".join(f"{e['approach'][('still', m)]:.2f}" for m in modes)
     recent = recent_score(e["curves"]["still"])
     last = row["points"][-1]
-    ends = "; ".join(f"{name}: {e['faults'][key]}" for name, key in
-                     (("still", ("still", modes[0])), ("history", "history"), ("settings' run", "settings"))
-                     if key in e["faults"])
+    ends = "; ".join(
+        f"{name}: {e['faults'][key]}"
+        for name, key in (("still", ("still", modes[0])), ("history", "history"), ("settings' run", "settings"))
+        if key in e["faults"]
+    )
     versus = f" {e['vs_settings']:.2f} |" if "vs_settings" in e else ""
-    return (f"| {row['label']} | {row['steps']:,} | {row['seconds'] / 60:.1f} min | {rand} | {still} | "
-            f"{recent:.2f} | {approach} | {history_score(e):.2f} |{versus} {last['episode_length']:.0f} | "
-            f"{self_play_draw_rate(row['points']):.2f} | {ends} |")
+    return (
+        f"| {row['label']} | {row['steps']:,} | {row['seconds'] / 60:.1f} min | {rand} | {still} | "
+        f"{recent:.2f} | {approach} | {history_score(e):.2f} |{versus} {last['episode_length']:.0f} | "
+        f"{self_play_draw_rate(row['points']):.2f} | {ends} |"
+    )
 
 
 def table_header(modes: list[str], versus: bool = False) -> list[str]:
     """The report's table head; ``versus``: with the column of a run of the ablation against the settings' run."""
     joined = ", ".join(modes)
-    columns = (["run", "steps", "train wall", f"vs random ({joined})", f"vs still ({joined})",
-                f"vs still, last {RECENT_SNAPSHOTS} snapshots ({modes[0]}, mean)",
-                f"closest approach to still ({joined})", "vs own history (mean)"]
-               + (["final vs the settings' final"] if versus else [])
-               + ["last episode length", "self-play draw rate (last 10 %)", f"final snapshot's bad ends ({modes[0]})"])
+    columns = (
+        [
+            "run",
+            "steps",
+            "train wall",
+            f"vs random ({joined})",
+            f"vs still ({joined})",
+            f"vs still, last {RECENT_SNAPSHOTS} snapshots ({modes[0]}, mean)",
+            f"closest approach to still ({joined})",
+            "vs own history (mean)",
+        ]
+        + (["final vs the settings' final"] if versus else [])
+        + ["last episode length", "self-play draw rate (last 10 %)", f"final snapshot's bad ends ({modes[0]})"]
+    )
     return ["| " + " | ".join(columns) + " |", "|" + " --- |" * len(columns)]
 
 
 def write_report(args, rows: list[dict], ablation: list[dict], cross: list | None) -> None:
-    lines = [f"# Learning benchmark: seed {args.seed}", "",
-             f"Settings: {settings_note(args)}; {'one process' if args.local else f'Ray with {args.num_workers} workers'}; "
-             f"evaluation: {args.games} games a match, {args.max_steps}-step limit against the references, "
-             f"{args.history_max_steps}-step limit against the history, under the fall rule each run trained with.",
-             "", *table_header(args.modes)]
+    lines = [
+        f"# Learning benchmark: seed {args.seed}",
+        "",
+        f"Settings: {settings_note(args)}; {'one process' if args.local else f'Ray with {args.num_workers} workers'}; "
+        f"evaluation: {args.games} games a match, {args.max_steps}-step limit against the references, "
+        f"{args.history_max_steps}-step limit against the history, under the fall rule each run trained with.",
+        "",
+        *table_header(args.modes),
+    ]
     lines += [row_line(row, args.modes) for row in rows]
     if ablation:
-        lines += ["", "## Ablation: each knob reverted to the paper's value", "",
-                  f"Each run's final snapshot also plays the final one of {rows[0]['label']} (the settings as they "
-                  f"are), {args.games} games of {args.history_max_steps or args.max_steps} steps at most, under "
-                  f"{rows[0]['label']}'s fall rule: below 0.5, reverting the knob made a weaker wrestler.", "",
-                  *table_header(args.modes, versus=True)]
+        lines += [
+            "",
+            "## Ablation: each knob reverted to the paper's value",
+            "",
+            f"Each run's final snapshot also plays the final one of {rows[0]['label']} (the settings as they "
+            f"are), {args.games} games of {args.history_max_steps or args.max_steps} steps at most, under "
+            f"{rows[0]['label']}'s fall rule: below 0.5, reverting the knob made a weaker wrestler.",
+            "",
+            *table_header(args.modes, versus=True),
+        ]
         lines += [row_line(row, args.modes) for row in ablation]
     if cross:
-        lines += ["", "## Cross-play at equal stages", "",
-                  "| step | " + cross[0]["label"] + " score |", "| --- | --- |"]
+        lines += [
+            "",
+            "## Cross-play at equal stages",
+            "",
+            "| step | " + cross[0]["label"] + " score |",
+            "| --- | --- |",
+        ]
         lines += [f"| {step:,} | {score:.2f} |" for step, score in cross[0]["points"]]
         lines += ["", "![cross-play](cross-play.png)"]
-    lines += ["", "![main return](learning-curves.png)", "![win and draw rates](game-rates.png)",
-              "![score vs references](vs-references.png)", "![vs history](vs-history.png)", ""]
+    lines += [
+        "",
+        "![main return](learning-curves.png)",
+        "![win and draw rates](game-rates.png)",
+        "![score vs references](vs-references.png)",
+        "![vs history](vs-history.png)",
+        "",
+    ]
     write_file_atomically(os.path.join(args.out, "report.md"), "\n".join(lines).encode())
     everything = rows + ablation
-    plot(os.path.join(args.out, "learning-curves.png"), "seat 0's main return per finished game", "env steps",
-         "main return", {r["label"]: ([p["steps"] for p in r["points"]], [p["main_return"] for p in r["points"]])
-                         for r in everything})
+    plot(
+        os.path.join(args.out, "learning-curves.png"),
+        "seat 0's main return per finished game",
+        "env steps",
+        "main return",
+        {r["label"]: ([p["steps"] for p in r["points"]], [p["main_return"] for p in r["points"]]) for r in everything},
+    )
     series = {}
     for r in rows:
         for kind in ("latest", "still", "random", "history"):
@@ -403,30 +499,55 @@ def write_report(args, rows: list[dict], ablation: list[dict], cross: list | Non
                 points = [p for p in r["points"] if key in p]
                 series[f"{r['label']} vs {kind}"] = ([p["steps"] for p in points], [p[key] for p in points])
         series[f"{r['label']} draw"] = ([p["steps"] for p in r["points"]], [p["draw_rate"] for p in r["points"]])
-    plot(os.path.join(args.out, "game-rates.png"), "training games (seat 0): score by opponent, draw rate", "env steps",
-         "rate", series, (-0.05, 1.05))
+    plot(
+        os.path.join(args.out, "game-rates.png"),
+        "training games (seat 0): score by opponent, draw rate",
+        "env steps",
+        "rate",
+        series,
+        (-0.05, 1.05),
+    )
     series = {}
     for r in everything:
         for opponent in ("random", "still"):
             points = r["eval"]["curves"][opponent]
             series[f"{r['label']} vs {opponent}"] = ([s for s, _ in points], [v for _, v in points])
-    plot(os.path.join(args.out, "vs-references.png"), f"snapshots against references ({args.modes[0]} actions)",
-         "training step of the snapshot", "score", series, (-0.05, 1.05))
-    plot(os.path.join(args.out, "vs-history.png"), "final snapshot against its history", "step of the opponent",
-         "score", {r["label"]: ([s for s, _ in r["eval"]["history"]], [v for _, v in r["eval"]["history"]])
-                   for r in everything}, (-0.05, 1.05))
+    plot(
+        os.path.join(args.out, "vs-references.png"),
+        f"snapshots against references ({args.modes[0]} actions)",
+        "training step of the snapshot",
+        "score",
+        series,
+        (-0.05, 1.05),
+    )
+    plot(
+        os.path.join(args.out, "vs-history.png"),
+        "final snapshot against its history",
+        "step of the opponent",
+        "score",
+        {r["label"]: ([s for s, _ in r["eval"]["history"]], [v for _, v in r["eval"]["history"]]) for r in everything},
+        (-0.05, 1.05),
+    )
     if cross:
-        plot(os.path.join(args.out, "cross-play.png"), cross[0]["label"], "training step (both runs)", "score",
-             {cross[0]["label"]: ([s for s, _ in cross[0]["points"]], [v for _, v in cross[0]["points"]])}, (-0.05, 1.05))
+        plot(
+            os.path.join(args.out, "cross-play.png"),
+            cross[0]["label"],
+            "training step (both runs)",
+            "score",
+            {cross[0]["label"]: ([s for s, _ in cross[0]["points"]], [v for _, v in cross[0]["points"]])},
+            (-0.05, 1.05),
+        )
 
 
 def headline(row: dict, modes: list[str]) -> str:
     f, e = row["eval"]["final"], row["eval"]
-    return (f"{row['label']} vs_random={f[('random', modes[0])]:.2f} vs_still={f[('still', modes[0])]:.2f} "
-            f"vs_still_last{RECENT_SNAPSHOTS}={recent_score(e['curves']['still']):.2f} "
-            f"approach={e['approach'][('still', modes[0])]:.2f} vs_history={history_score(e):.2f} "
-            f"self_play_draws={self_play_draw_rate(row['points']):.2f}"
-            + (f" vs_settings={e['vs_settings']:.2f}" if "vs_settings" in e else ""))
+    return (
+        f"{row['label']} vs_random={f[('random', modes[0])]:.2f} vs_still={f[('still', modes[0])]:.2f} "
+        f"vs_still_last{RECENT_SNAPSHOTS}={recent_score(e['curves']['still']):.2f} "
+        f"approach={e['approach'][('still', modes[0])]:.2f} vs_history={history_score(e):.2f} "
+        f"self_play_draws={self_play_draw_rate(row['points']):.2f}"
+        + (f" vs_settings={e['vs_settings']:.2f}" if "vs_settings" in e else "")
+    )
 
 
 def main() -> int:
@@ -436,27 +557,53 @@ def main() -> int:
         return study_main(sys.argv[2:])
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--algos", default=",".join(ALGORITHMS), help="comma-separated algorithms")
-    parser.add_argument("--total-steps", type=int, default=None,
-                        help="steps of each run (default: the settings' budget; paper and small-budget: 2M)")
+    parser.add_argument(
+        "--total-steps",
+        type=int,
+        default=None,
+        help="steps of each run (default: the settings' budget; paper and small-budget: 2M)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--local", action="store_true", help="train and play in this process (no Ray)")
     parser.add_argument("--num-workers", type=int, default=2)
-    parser.add_argument("--eval-actions", default="deterministic,stochastic",
-                        help="deterministic, stochastic, or both (comma-separated; the first is the headline)")
+    parser.add_argument(
+        "--eval-actions",
+        default="deterministic,stochastic",
+        help="deterministic, stochastic, or both (comma-separated; the first is the headline)",
+    )
     parser.add_argument("--games", type=int, default=30)
     parser.add_argument("--max-steps", type=int, default=500, help="step limit of the games against the references")
-    parser.add_argument("--history-max-steps", type=int, default=5000,
-                        help="step limit of the vs-history tournament (the paper's tests: 5000; 0: no tournament)")
-    parser.add_argument("--history-sample", type=int, default=20,
-                        help="earlier snapshots the final one meets, spread evenly (default 20)")
+    parser.add_argument(
+        "--history-max-steps",
+        type=int,
+        default=5000,
+        help="step limit of the vs-history tournament (the paper's tests: 5000; 0: no tournament)",
+    )
+    parser.add_argument(
+        "--history-sample",
+        type=int,
+        default=20,
+        help="earlier snapshots the final one meets, spread evenly (default 20)",
+    )
     parser.add_argument("--out", default="bench-results/learning", help="folder of the report, plots and league")
-    parser.add_argument("--settings", choices=sorted(SETTINGS), default="paper",
-                        help="named settings on top of every preset (selfplay.config.SETTINGS)")
+    parser.add_argument(
+        "--settings",
+        choices=sorted(SETTINGS),
+        default="paper",
+        help="named settings on top of every preset (selfplay.config.SETTINGS)",
+    )
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a training field")
-    parser.add_argument("--ablate", default="", help=f"comma-separated knobs among {', '.join(ABLATION_KNOBS)}: "
-                        "also train with each reverted to the paper's value (first algorithm only)")
-    parser.add_argument("--cross", action="store_true",
-                        help="cross-play the first two algorithms at equal stages (figure 5b) after training")
+    parser.add_argument(
+        "--ablate",
+        default="",
+        help=f"comma-separated knobs among {', '.join(ABLATION_KNOBS)}: "
+        "also train with each reverted to the paper's value (first algorithm only)",
+    )
+    parser.add_argument(
+        "--cross",
+        action="store_true",
+        help="cross-play the first two algorithms at equal stages (figure 5b) after training",
+    )
     args = parser.parse_args()
     algos = [a for a in args.algos.split(",") if a]
     bad = [a for a in algos if a not in ALGORITHMS]
@@ -482,8 +629,11 @@ def main() -> int:
     trained = dict(preset(algos[0]), **args.overrides)
     for knob in knobs:  # a knob the settings leave at the paper's value would train the same run twice
         if all(trained.get(f, paper_value(algos[0], f)) == paper_value(algos[0], f) for f in ABLATION_KNOBS[knob]):
-            parser.error(f"--ablate {knob}: the settings already use the paper's value ("
-                         + ", ".join(f"{f}={paper_value(algos[0], f)!r}" for f in ABLATION_KNOBS[knob]) + ")")
+            parser.error(
+                f"--ablate {knob}: the settings already use the paper's value ("
+                + ", ".join(f"{f}={paper_value(algos[0], f)!r}" for f in ABLATION_KNOBS[knob])
+                + ")"
+            )
     os.makedirs(args.out, exist_ok=True)
     store = LeagueStore(os.path.join(os.path.abspath(args.out), "league"))
     if not args.local:
@@ -502,8 +652,16 @@ def main() -> int:
             print(f"skipped: {busy}", flush=True)
             return
         evaluation = stored_evaluation(config, store, args, against)
-        into.append({"label": config.run_id, "algo": algo, "steps": config.num_updates * config.batch_steps,
-                     "seconds": seconds, "points": points, "eval": evaluation})
+        into.append(
+            {
+                "label": config.run_id,
+                "algo": algo,
+                "steps": config.num_updates * config.batch_steps,
+                "seconds": seconds,
+                "points": points,
+                "eval": evaluation,
+            }
+        )
         write_report(args, rows, ablation, cross)  # after each run, so a long bench shows what it has
         print(headline(into[-1], args.modes) + f" (report: {os.path.join(args.out, 'report.md')})", flush=True)
 
@@ -513,20 +671,35 @@ def main() -> int:
         reverted = {field: paper_value(algos[0], field) for field in ABLATION_KNOBS[knob]}
         run(algos[0], dict(args.overrides, **reverted), f"no-{knob.replace('_', '-')}", ablation, rows[0]["label"])
     if args.cross:
-        plan = plan_cross(store, rows[0]["label"], rows[1]["label"], games=args.games, seed=args.seed,
-                          max_steps=args.history_max_steps or args.max_steps,
-                          stochastic=args.modes[0] == "stochastic")
+        plan = plan_cross(
+            store,
+            rows[0]["label"],
+            rows[1]["label"],
+            games=args.games,
+            seed=args.seed,
+            max_steps=args.history_max_steps or args.max_steps,
+            stochastic=args.modes[0] == "stochastic",
+        )
         results, _, _ = run_tournament(store, plan, use_ray=not args.local, progress=False)
-        cross = [{"label": f"{rows[0]['label']} against {rows[1]['label']} at equal steps",
-                  "points": [(r.player.step, r.score) for r in results]}]
+        cross = [
+            {
+                "label": f"{rows[0]['label']} against {rows[1]['label']} at equal steps",
+                "points": [(r.player.step, r.score) for r in results],
+            }
+        ]
         write_report(args, rows, ablation, cross)
-        print(f"cross-play {rows[0]['label']} vs {rows[1]['label']}: mean score "
-              f"{np.mean([r.score for r in results]):.2f} over {len(results)} stages")
+        print(
+            f"cross-play {rows[0]['label']} vs {rows[1]['label']}: mean score "
+            f"{np.mean([r.score for r in results]):.2f} over {len(results)} stages"
+        )
     for row in rows + ablation:
         print(headline(row, args.modes))
     if skipped:
-        print(f"skipped, being trained by another process: {', '.join(skipped)}; the report lacks them until "
-              "the same command runs again once they are done", flush=True)
+        print(
+            f"skipped, being trained by another process: {', '.join(skipped)}; the report lacks them until "
+            "the same command runs again once they are done",
+            flush=True,
+        )
     return 0
 
 

@@ -44,8 +44,12 @@ def make_history(store: LeagueStore, snapshots: int) -> None:
     for i in range(snapshots):
         torch.manual_seed(i)
         learner = Learner(config)
-        store.save_snapshot("bench", (i + 1) * 1000, learner.weights(),
-                            dict(learner.model_metadata(), algo="pc", config=config.to_dict(), step=(i + 1) * 1000))
+        store.save_snapshot(
+            "bench",
+            (i + 1) * 1000,
+            learner.weights(),
+            dict(learner.model_metadata(), algo="pc", config=config.to_dict(), step=(i + 1) * 1000),
+        )
 
 
 def main() -> None:
@@ -76,13 +80,17 @@ def main() -> None:
     steps = sum(r.steps for r in local)
     assert steps == sum(r.steps for r in distributed)
     local_rate, ray_rate = steps / local_seconds, steps / ray_seconds
-    print(f"vs-history tournament: {len(plan.pairings)} matches x {args.games} games, {args.max_steps}-step limit, "
-          f"{steps:,} game-steps")
+    print(
+        f"vs-history tournament: {len(plan.pairings)} matches x {args.games} games, {args.max_steps}-step limit, "
+        f"{steps:,} game-steps"
+    )
     print(f"{'':36} {'steps/s':>9} {'ratio':>8}")
     print(f"{'batched env, bare (one core)':36} {bare:9.0f} {1.0:8.3f}   (same games, zero actions)")
     print(f"{'tournament, this process':36} {local_rate:9.0f} {local_rate / bare:8.3f}   (goal >= 0.85)")
-    print(f"{f'tournament, Ray ({args.cpus} cores)':36} {ray_rate:9.0f} {ray_rate / (bare * args.cpus):8.3f}"
-          f"   (per core; goal >= 0.85)")
+    print(
+        f"{f'tournament, Ray ({args.cpus} cores)':36} {ray_rate:9.0f} {ray_rate / (bare * args.cpus):8.3f}"
+        f"   (per core; goal >= 0.85)"
+    )
 
 
 if __name__ == "__main__":

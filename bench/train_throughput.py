@@ -96,9 +96,22 @@ def pss_mb(pids: list[int]) -> float:
 def timed_training(workers: int, total_steps: int, league: str, root: str = ROOT) -> tuple[float, float]:
     """Wall seconds and peak PSS (MB) of make train's command with ``workers`` rollout workers, from the
     checkout at ``root``."""
-    command = [sys.executable, os.path.join(root, "selfplay", "train.py"), "--settings", "fast", "--num-workers",
-               str(workers), "--overlap", "--total-steps", str(total_steps), "--league", league,
-               "--run-id", f"bench-{workers}-{abs(hash(root)) % 10_000}", "--quiet"]
+    command = [
+        sys.executable,
+        os.path.join(root, "selfplay", "train.py"),
+        "--settings",
+        "fast",
+        "--num-workers",
+        str(workers),
+        "--overlap",
+        "--total-steps",
+        str(total_steps),
+        "--league",
+        league,
+        "--run-id",
+        f"bench-{workers}-{abs(hash(root)) % 10_000}",
+        "--quiet",
+    ]
     env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}  # Ray of its own, as make train
     env["PYTHONPATH"] = os.pathsep.join([root] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
     begin = time.perf_counter()
@@ -109,16 +122,20 @@ def timed_training(workers: int, total_steps: int, league: str, root: str = ROOT
         time.sleep(0.5)
     seconds = time.perf_counter() - begin
     if process.returncode != 0:
-        raise SystemExit(f"training with {workers} workers failed ({process.returncode}):\n"
-                         f"{process.stderr.read().decode()[-2000:]}")
+        raise SystemExit(
+            f"training with {workers} workers failed ({process.returncode}):\n{process.stderr.read().decode()[-2000:]}"
+        )
     return seconds, peak
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--total-steps", type=int, default=204_800, help="steps of each training run")
-    parser.add_argument("--layouts", default="", help="rollout workers of each run, e.g. 1,2 "
-                        "(default: make train's choice, one per core)")
+    parser.add_argument(
+        "--layouts",
+        default="",
+        help="rollout workers of each run, e.g. 1,2 (default: make train's choice, one per core)",
+    )
     parser.add_argument("--seconds", type=float, default=20.0, help="length of each bare-physics measurement")
     parser.add_argument("--other", default="", help="another checkout whose command is timed too (before/after)")
     parser.add_argument("--other-workers", type=int, default=1, help="the other checkout's rollout workers")
@@ -142,15 +159,20 @@ def main() -> None:
         for root, name, workers in runs:
             seconds, peak = timed_training(workers, args.total_steps, league, root)
             results.append((name, workers, seconds, peak))
-            print(f"  {name}: {workers} workers + overlapped learner: {args.total_steps / seconds:,.0f} steps/s "
-                  f"({seconds:.0f} s), peak PSS {peak:,.0f} MB", flush=True)
+            print(
+                f"  {name}: {workers} workers + overlapped learner: {args.total_steps / seconds:,.0f} steps/s "
+                f"({seconds:.0f} s), peak PSS {peak:,.0f} MB",
+                flush=True,
+            )
     after = bare_rate(cores, args.seconds)
     bare = (before + after) / 2
     print(f"bare physics (after): {after:,.0f} steps/s; mean {bare:,.0f}")
     print(f"make train's command ({args.total_steps:,} steps, Ray's start included) / bare physics of {cores} cores:")
     for name, workers, seconds, peak in results:
-        print(f"  {name}, --num-workers {workers} --overlap   ratio {args.total_steps / seconds / bare:.3f}   "
-              f"peak PSS {peak:,.0f} MB")
+        print(
+            f"  {name}, --num-workers {workers} --overlap   ratio {args.total_steps / seconds / bare:.3f}   "
+            f"peak PSS {peak:,.0f} MB"
+        )
 
 
 if __name__ == "__main__":

@@ -48,8 +48,11 @@ QVEL_NOISE = 0.1
 MAX_ACTION = 1000.0
 """Actions beyond +-MAX_ACTION are refused: the motors clamp to [-1, 1], and the control cost, taken
 on the raw action (RoboSumo's rule, kept for in-range values), would otherwise reach -inf."""
-_INSTABILITY_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
-                         mujoco.mjtWarning.mjWARN_BADQACC)
+_INSTABILITY_WARNINGS = (
+    mujoco.mjtWarning.mjWARN_BADQPOS,
+    mujoco.mjtWarning.mjWARN_BADQVEL,
+    mujoco.mjtWarning.mjWARN_BADQACC,
+)
 """MuJoCo's warnings of a simulation it found unstable and reset to the model's initial state."""
 _log = logging.getLogger(__name__)
 _mujoco_log = logging.getLogger("mujoco")
@@ -69,6 +72,7 @@ def route_mujoco_warnings() -> None:
 
 def _log_mujoco_warning(message: str) -> None:
     _mujoco_log.warning("%s", message)
+
 
 CTRL_COST = 0.1
 PUSH_COEF = 10.0
@@ -169,7 +173,9 @@ def real_numbers(values, what: str) -> np.ndarray:
     numbers, booleans and objects, which NumPy would otherwise convert (``"1"`` to 1.0, ``1+1j`` to 1.0)."""
     array = np.asarray(values)
     if array.dtype.kind not in "iuf":
-        raise ValueError(f"{what} must be real numbers, got {array.dtype} values such as {array.reshape(-1)[:1].tolist()}")
+        raise ValueError(
+            f"{what} must be real numbers, got {array.dtype} values such as {array.reshape(-1)[:1].tolist()}"
+        )
     return array.astype(np.float64, copy=False)
 
 
@@ -202,13 +208,15 @@ def observation_index(model: mujoco.MjModel) -> np.ndarray:
     rows = []
     for me, opp in ((0, 1), (1, 0)):
         own_bodies = np.arange(bodies[me], bodies[me] + scene.ANT_NBODY)
-        row = np.concatenate([
-            qpos[me] + np.arange(scene.ANT_NQ),
-            _QVEL_AT + qvel[me] + np.arange(scene.ANT_NV),
-            (_FORCE_AT + 6 * own_bodies[:, None] + np.arange(6)).ravel(),
-            qpos[opp] + np.arange(7),
-            _FORCE_AT + 6 * bodies[opp] + np.arange(6),
-        ])
+        row = np.concatenate(
+            [
+                qpos[me] + np.arange(scene.ANT_NQ),
+                _QVEL_AT + qvel[me] + np.arange(scene.ANT_NV),
+                (_FORCE_AT + 6 * own_bodies[:, None] + np.arange(6)).ravel(),
+                qpos[opp] + np.arange(7),
+                _FORCE_AT + 6 * bodies[opp] + np.arange(6),
+            ]
+        )
         rows.append(row)
     index = np.stack(rows)
     assert index.shape == (NUM_AGENTS, OBS_SIZE)
@@ -247,8 +255,8 @@ def start_qpos(qpos0, phi, noise, torso_qpos, start_radius: float):
         qpos[:, adr + 2] = START_HEIGHT
     qpos = qpos + noise
     for adr in torso_qpos:
-        quat = qpos[:, adr + 3:adr + 7]
-        qpos[:, adr + 3:adr + 7] = quat / xp.linalg.vector_norm(quat, axis=-1, keepdims=True)
+        quat = qpos[:, adr + 3 : adr + 7]
+        qpos[:, adr + 3 : adr + 7] = quat / xp.linalg.vector_norm(quat, axis=-1, keepdims=True)
     return qpos
 
 
@@ -308,13 +316,17 @@ def judge(config: GameConfig, actions, xy_before, xy, torso_z, steps, unstable) 
     draw = (both_lost | (timeout & ~one_lost)) & stable
     decided = one_lost & ~draw & stable  # one of the two lost
     # The codes as sums of masks: WIN 1 (+1 for the one who lost: LOSS 2), DRAW 3, UNSTABLE 4, NONE 0.
-    outcome = xp.astype(decided * (int(Outcome.WIN) + lost) + draw * int(Outcome.DRAW)
-                        + ~stable * int(Outcome.UNSTABLE), xp.int8)
+    outcome = xp.astype(
+        decided * (int(Outcome.WIN) + lost) + draw * int(Outcome.DRAW) + ~stable * int(Outcome.UNSTABLE), xp.int8
+    )
     as_float = lambda mask: xp.astype(mask, ctrl.dtype)  # noqa: E731
-    main = (as_float(decided) * (config.win_reward + as_float(lost) * (config.lose_reward - config.win_reward))
-            + as_float(draw) * config.draw_reward)
-    return Judgement(shaping_terms=dict(zip(SHAPING_TERMS, (ctrl, push, move))), shaping=shaping,
-                     outcome=outcome, main=main)
+    main = (
+        as_float(decided) * (config.win_reward + as_float(lost) * (config.lose_reward - config.win_reward))
+        + as_float(draw) * config.draw_reward
+    )
+    return Judgement(
+        shaping_terms=dict(zip(SHAPING_TERMS, (ctrl, push, move))), shaping=shaping, outcome=outcome, main=main
+    )
 
 
 class SumoAntGames:
@@ -393,8 +405,12 @@ class SumoAntGames:
             # A game's warnings start at zero (mj_resetData), and it ends at its first instability.
             unstable[game] = any(data.warning[w].number > 0 for w in _INSTABILITY_WARNINGS)
             if unstable[game]:
-                _log.warning("game %d: MuJoCo found the simulation unstable at step %d and reset it; the game "
-                             "ends with outcome 'unstable' (no result)", game, self.steps[game] + 1)
+                _log.warning(
+                    "game %d: MuJoCo found the simulation unstable at step %d and reset it; the game "
+                    "ends with outcome 'unstable' (no result)",
+                    game,
+                    self.steps[game] + 1,
+                )
         if active is None:
             self.steps += 1
         else:

@@ -36,8 +36,7 @@ MODULES = {"egl": "mujoco.egl", "osmesa": "mujoco.osmesa", "glfw": "mujoco.glfw"
 
 FIXES = {
     "egl": "EGL needs libEGL and a driver: a GPU's driver, or Debian's libegl1 and libegl-mesa0",
-    "osmesa": "OSMesa needs Debian's libosmesa6: run `make system-deps` as root "
-              "(apt-get install libosmesa6)",
+    "osmesa": "OSMesa needs Debian's libosmesa6: run `make system-deps` as root (apt-get install libosmesa6)",
     "glfw": "GLFW needs a window system: a DISPLAY (X11) or a Wayland session",
     "glx": "GLX needs an X11 DISPLAY",
 }
@@ -69,13 +68,16 @@ def choose_backend(user_setting: str | None, works=backend_works) -> str:
     if user_setting is not None and user_setting.strip():
         setting = user_setting.strip().lower()
         if setting in ("disable", "disabled", "off", "false", "0"):
-            raise RenderBackendError(f"MUJOCO_GL={user_setting} turns rendering off: unset it, or set it to "
-                                     "egl or osmesa, to draw frames")
+            raise RenderBackendError(
+                f"MUJOCO_GL={user_setting} turns rendering off: unset it, or set it to egl or osmesa, to draw frames"
+            )
         if setting in ("enable", "enabled", "on", "true", "1"):
             setting = "glfw"  # what MuJoCo makes of these on Linux
         if setting not in MODULES:
-            raise RenderBackendError(f"MUJOCO_GL={user_setting} is not a backend of MuJoCo on Linux: "
-                                     f"use one of {', '.join(MODULES)}, or unset it")
+            raise RenderBackendError(
+                f"MUJOCO_GL={user_setting} is not a backend of MuJoCo on Linux: "
+                f"use one of {', '.join(MODULES)}, or unset it"
+            )
         return setting
     reasons = []
     for backend in AUTOMATIC:
@@ -84,8 +86,14 @@ def choose_backend(user_setting: str | None, works=backend_works) -> str:
             return backend
         reasons.append(f"{backend}: {reason}")
     raise RenderBackendError(
-        "no OpenGL backend can render offscreen here (" + "; ".join(reasons) + "). " + FIXES["osmesa"]
-        + "; or, with a GPU, set MUJOCO_GL=egl (" + FIXES["egl"] + ")")
+        "no OpenGL backend can render offscreen here ("
+        + "; ".join(reasons)
+        + "). "
+        + FIXES["osmesa"]
+        + "; or, with a GPU, set MUJOCO_GL=egl ("
+        + FIXES["egl"]
+        + ")"
+    )
 
 
 @functools.cache
@@ -97,8 +105,10 @@ def gl_context_class() -> tuple[str, type]:
         module = importlib.import_module(MODULES[backend])
     except Exception as error:  # noqa: BLE001  (PyOpenGL without its library fails in several ways)
         how = "MUJOCO_GL" if user_setting else "the automatic choice"
-        raise RenderBackendError(f"{how} gives the {backend} backend, which cannot be loaded "
-                                 f"({type(error).__name__}: {error}). {FIXES[backend]}") from error
+        raise RenderBackendError(
+            f"{how} gives the {backend} backend, which cannot be loaded "
+            f"({type(error).__name__}: {error}). {FIXES[backend]}"
+        ) from error
     return backend, module.GLContext
 
 
@@ -108,8 +118,10 @@ class OffscreenRenderer:
     def __init__(self, model: mujoco.MjModel, width: int, height: int, max_geom: int = 10_000):
         self._context = None  # made last: close() and __del__ free only what was made
         if width > model.vis.global_.offwidth or height > model.vis.global_.offheight:
-            raise ValueError(f"a {width} x {height} frame is larger than the model's offscreen buffer "
-                             f"({model.vis.global_.offwidth} x {model.vis.global_.offheight})")
+            raise ValueError(
+                f"a {width} x {height} frame is larger than the model's offscreen buffer "
+                f"({model.vis.global_.offwidth} x {model.vis.global_.offheight})"
+            )
         self.backend, context_class = gl_context_class()
         self._model = model
         self._gl = context_class(width, height)
@@ -127,8 +139,9 @@ class OffscreenRenderer:
         if self._context is None:
             raise RuntimeError("render() after close()")
         self._gl.make_current()
-        mujoco.mjv_updateScene(self._model, data, self._option, self._perturb, camera,
-                               mujoco.mjtCatBit.mjCAT_ALL.value, self._scene)
+        mujoco.mjv_updateScene(
+            self._model, data, self._option, self._perturb, camera, mujoco.mjtCatBit.mjCAT_ALL.value, self._scene
+        )
         mujoco.mjr_render(self._rect, self._scene, self._context)
         mujoco.mjr_readPixels(self._pixels, None, self._rect, self._context)
         return np.flipud(self._pixels).copy()  # OpenGL's rows run bottom to top

@@ -125,9 +125,13 @@ def build_scene_spec() -> mujoco.MjSpec:
     spec.option.timestep = TIMESTEP
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_RK4
     spec.add_texture(
-        name="sky", type=mujoco.mjtTexture.mjTEXTURE_SKYBOX,
+        name="sky",
+        type=mujoco.mjtTexture.mjTEXTURE_SKYBOX,
         builtin=mujoco.mjtBuiltin.mjBUILTIN_GRADIENT,
-        rgb1=[0.8, 0.8, 1.0], rgb2=[0.0, 0.0, 0.0], width=100, height=100,
+        rgb1=[0.8, 0.8, 1.0],
+        rgb2=[0.0, 0.0, 0.0],
+        width=100,
+        height=100,
     )
     world = spec.worldbody
     light = world.add_light(pos=[0.0, 0.0, 4.0], dir=[0.0, 0.0, -1.0])

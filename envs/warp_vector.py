@@ -48,8 +48,7 @@ try:
     import mujoco_warp as mjw
 except ImportError as error:  # the CPU install has no Warp
     raise ImportError(
-        f"envs.warp_vector needs MuJoCo Warp ({error}): install the gpu extra, pip install -e '.[gpu]' "
-        "(docs/gpu.md)"
+        f"envs.warp_vector needs MuJoCo Warp ({error}): install the gpu extra, pip install -e '.[gpu]' (docs/gpu.md)"
     ) from error
 
 
@@ -59,8 +58,9 @@ NJMAX = 128
 """Constraint rows allocated per world (games seen so far used at most 44)."""
 MAX_VALUE = 1e10
 """MuJoCo's mjMAXVAL: a qpos, qvel or qacc beyond it (or not finite) is an unstable simulation."""
-_CAPACITY_OVERFLOWS = int(mjw.OverflowType.NEFC | mjw.OverflowType.NJMAX_NNZ | mjw.OverflowType.BROADPHASE
-                          | mjw.OverflowType.NARROWPHASE)
+_CAPACITY_OVERFLOWS = int(
+    mjw.OverflowType.NEFC | mjw.OverflowType.NJMAX_NNZ | mjw.OverflowType.BROADPHASE | mjw.OverflowType.NARROWPHASE
+)
 """Overflows that drop contacts or constraints (a solver iteration limit drops nothing)."""
 STATE_KEYS = ("qpos", "qvel", "qacc_warmstart", "ctrl", "time", "steps", "xy", "obs", "generator")
 
@@ -92,9 +92,18 @@ class WarpSumoAntVectorEnv:
     cost of reading one flag from the device per step.
     """
 
-    def __init__(self, num_games: int, device: str | torch.device = "cuda", *, nconmax: int = NCONMAX,
-                 njmax: int = NJMAX, deterministic: bool = True, graphs: bool = True,
-                 check_actions: bool = True, **game_kwargs):
+    def __init__(
+        self,
+        num_games: int,
+        device: str | torch.device = "cuda",
+        *,
+        nconmax: int = NCONMAX,
+        njmax: int = NJMAX,
+        deterministic: bool = True,
+        graphs: bool = True,
+        check_actions: bool = True,
+        **game_kwargs,
+    ):
         if isinstance(num_games, bool) or not isinstance(num_games, (int, np.integer)) or num_games < 1:
             raise ValueError(f"num_games must be a positive integer, got {num_games!r}")
         self.config = GameConfig(**game_kwargs)
@@ -204,9 +213,11 @@ class WarpSumoAntVectorEnv:
                     with wp.ScopedCapture() as capture:
                         launch(self)
                 except Exception as error:
-                    raise RuntimeError(f"MuJoCo Warp's {name} could not be recorded as a graph on {self.device} "
-                                       f"({type(error).__name__}: {error}); graphs=False launches it kernel by "
-                                       "kernel, much slower") from error
+                    raise RuntimeError(
+                        f"MuJoCo Warp's {name} could not be recorded as a graph on {self.device} "
+                        f"({type(error).__name__}: {error}); graphs=False launches it kernel by "
+                        "kernel, much slower"
+                    ) from error
             self._graphs[name] = capture.graph
 
     def _run(self, part: str) -> None:
@@ -239,10 +250,13 @@ class WarpSumoAntVectorEnv:
         after it (the rows outside ``mask`` mean nothing)."""
         m = self.num_games
         phi = 2.0 * math.pi * torch.rand(m, generator=self.generator, dtype=torch.float64, device=self.device)
-        noise = QPOS_NOISE * (2.0 * torch.rand((m, self.model.nq), generator=self.generator, dtype=torch.float64,
-                                               device=self.device) - 1.0)
-        qvel = QVEL_NOISE * torch.randn((m, self.model.nv), generator=self.generator, dtype=torch.float64,
-                                        device=self.device)
+        noise = QPOS_NOISE * (
+            2.0 * torch.rand((m, self.model.nq), generator=self.generator, dtype=torch.float64, device=self.device)
+            - 1.0
+        )
+        qvel = QVEL_NOISE * torch.randn(
+            (m, self.model.nv), generator=self.generator, dtype=torch.float64, device=self.device
+        )
         qpos = game.start_qpos(self._qpos0, phi, noise, self._torso_qpos, self.start_radius)
         self._reset_mask.copy_(mask)
         warmstart = self._warmstart.clone()
@@ -293,7 +307,7 @@ class WarpSumoAntVectorEnv:
         self.steps += 1
         unstable = self._unstable()
         state = self._state_rows()
-        qpos = state[:, :self.model.nq]
+        qpos = state[:, : self.model.nq]
         self._xy.copy_(qpos[:, self._torso_xy])
         torso_z = qpos[:, self._torso_z] + self.config.fall_z_offset
         final_obs = game.observe(state, self._obs_index, self._obs_offset)
@@ -321,9 +335,14 @@ class WarpSumoAntVectorEnv:
         step counts, torso positions, current observations and the reset generator (tensors on
         the device but the generator's, which torch keeps on the host)."""
         return {
-            "qpos": self._qpos.clone(), "qvel": self._qvel.clone(), "qacc_warmstart": self._warmstart.clone(),
-            "ctrl": self._ctrl.clone(), "time": self._time.clone(), "steps": self.steps.clone(),
-            "xy": self._xy.clone(), "obs": None if self._obs is None else self._obs.clone(),
+            "qpos": self._qpos.clone(),
+            "qvel": self._qvel.clone(),
+            "qacc_warmstart": self._warmstart.clone(),
+            "ctrl": self._ctrl.clone(),
+            "time": self._time.clone(),
+            "steps": self.steps.clone(),
+            "xy": self._xy.clone(),
+            "obs": None if self._obs is None else self._obs.clone(),
             "generator": self.generator.get_state(),
         }
 
@@ -332,8 +351,15 @@ class WarpSumoAntVectorEnv:
         missing = [key for key in STATE_KEYS if key not in state]
         if missing:
             raise ValueError(f"state lacks {missing}; it must hold {list(STATE_KEYS)}")
-        targets = {"qpos": self._qpos, "qvel": self._qvel, "qacc_warmstart": self._warmstart, "ctrl": self._ctrl,
-                   "time": self._time, "steps": self.steps, "xy": self._xy}
+        targets = {
+            "qpos": self._qpos,
+            "qvel": self._qvel,
+            "qacc_warmstart": self._warmstart,
+            "ctrl": self._ctrl,
+            "time": self._time,
+            "steps": self.steps,
+            "xy": self._xy,
+        }
         for key, target in targets.items():
             value = torch.as_tensor(state[key])
             if tuple(value.shape) != tuple(target.shape):

@@ -57,8 +57,10 @@ def flatten_state(state: dict, prefix: str = "") -> dict[str, np.ndarray]:
     flat = {}
     for key, value in state.items():
         if not isinstance(key, str) or not key or PATH_SEPARATOR in key:
-            raise ValueError(f"state key {key!r} (under {prefix or 'the top'!r}) must be a non-empty string "
-                             f"without {PATH_SEPARATOR!r}")
+            raise ValueError(
+                f"state key {key!r} (under {prefix or 'the top'!r}) must be a non-empty string "
+                f"without {PATH_SEPARATOR!r}"
+            )
         name = f"{prefix}{key}"
         if isinstance(value, dict):
             flat.update(flatten_state(value, name + PATH_SEPARATOR))
@@ -93,11 +95,28 @@ MAX_FILE_BYTES = 2**30
 a few MB; the largest networks ``selfplay.config`` allows make training states of ~0.9 GB)."""
 MAX_ARRAYS = 10_000
 """The most arrays one file may hold."""
-_COLUMNS = pa.schema([("name", pa.string()), ("dtype", pa.string()), ("shape", pa.list_(pa.int64())),
-                      ("data", pa.large_binary())])
-_DTYPES = frozenset(np.dtype(t).newbyteorder("<").str for t in (
-    np.bool_, np.int8, np.int16, np.int32, np.int64, np.uint8, np.uint16, np.uint32, np.uint64,
-    np.float16, np.float32, np.float64, np.complex64, np.complex128))
+_COLUMNS = pa.schema(
+    [("name", pa.string()), ("dtype", pa.string()), ("shape", pa.list_(pa.int64())), ("data", pa.large_binary())]
+)
+_DTYPES = frozenset(
+    np.dtype(t).newbyteorder("<").str
+    for t in (
+        np.bool_,
+        np.int8,
+        np.int16,
+        np.int32,
+        np.int64,
+        np.uint8,
+        np.uint16,
+        np.uint32,
+        np.uint64,
+        np.float16,
+        np.float32,
+        np.float64,
+        np.complex64,
+        np.complex128,
+    )
+)
 """The numpy dtypes a file may declare (little-endian numbers only: nothing else can be built from raw bytes)."""
 
 
@@ -118,7 +137,7 @@ def _file_digest(data: bytes, at: int) -> str:
     digest = hashlib.sha256()
     digest.update(memoryview(data)[:at])
     digest.update(b"0" * 64)
-    digest.update(memoryview(data)[at + 64:])
+    digest.update(memoryview(data)[at + 64 :])
     return digest.hexdigest()
 
 
@@ -131,14 +150,15 @@ def seal_ipc_file(table: pa.Table, options: pa.ipc.IpcWriteOptions | None = None
     """
     placeholder = uuid.uuid4().hex + uuid.uuid4().hex
     sink = pa.BufferOutputStream()
-    with pa.ipc.new_file(sink, table.schema, options=options,
-                         metadata={FILE_DIGEST_KEY: placeholder.encode()}) as writer:
+    with pa.ipc.new_file(
+        sink, table.schema, options=options, metadata={FILE_DIGEST_KEY: placeholder.encode()}
+    ) as writer:
         writer.write_table(table)
     data = bytearray(sink.getvalue().to_pybytes())
     at = data.rfind(placeholder.encode())
     if at < 0 or data.find(placeholder.encode()) != at:
         raise RuntimeError("the digest placeholder is not once in the Arrow file")  # pyarrow changed its layout
-    data[at:at + 64] = _file_digest(bytes(data), at).encode()
+    data[at : at + 64] = _file_digest(bytes(data), at).encode()
     return bytes(data)
 
 
@@ -159,14 +179,16 @@ def encode_arrays(arrays: dict[str, np.ndarray], metadata: dict, kind: str) -> b
         shapes.append(list(array.shape))
         blobs.append(array.tobytes())
     metadata_json = json.dumps(metadata, sort_keys=True)
-    schema = _COLUMNS.with_metadata({
-        "format": FORMAT,
-        "kind": kind,
-        "metadata": metadata_json,
-        "sha256": _checksum(kind, metadata_json, names, dtypes, shapes, blobs),
-        "layout": "one row per array: raw little-endian bytes of `data`, numpy dtype string `dtype`, `shape`; "
-                  "the footer's file_sha256: SHA-256 of the whole file with those 64 bytes read as '0'",
-    })
+    schema = _COLUMNS.with_metadata(
+        {
+            "format": FORMAT,
+            "kind": kind,
+            "metadata": metadata_json,
+            "sha256": _checksum(kind, metadata_json, names, dtypes, shapes, blobs),
+            "layout": "one row per array: raw little-endian bytes of `data`, numpy dtype string `dtype`, `shape`; "
+            "the footer's file_sha256: SHA-256 of the whole file with those 64 bytes read as '0'",
+        }
+    )
     size = sum(len(blob) for blob in blobs)
     if size > MAX_FILE_BYTES:
         raise ValueError(f"{size} bytes of arrays: more than the {MAX_FILE_BYTES} a file may hold")
@@ -225,7 +247,7 @@ def _check_record_batches(data: bytes, where: str) -> None:
     """
     try:
         footer_size = struct.unpack_from("<i", data, len(data) - 10)[0]
-        footer = _FlatBuffer(data[len(data) - 10 - footer_size:len(data) - 10])
+        footer = _FlatBuffer(data[len(data) - 10 - footer_size : len(data) - 10])
         root = footer.root()
         if footer.vector(root, 2)[1]:
             raise CheckpointError(f"{where}: holds dictionary batches, which this format never writes")
@@ -241,19 +263,20 @@ def _check_record_batches(data: bytes, where: str) -> None:
             size = struct.unpack_from("<i", data, offset + prefix - 4)[0]
             if not 0 <= size <= len(data):
                 raise CheckpointError(f"{where}: a record batch header lies outside the file")
-            message = _FlatBuffer(data[offset + prefix:offset + prefix + size])
+            message = _FlatBuffer(data[offset + prefix : offset + prefix + size])
             top = message.root()
             kind_at = message.field(top, 1)
             header = message.table(top, 2)
             if kind_at is None or message.scalar("B", kind_at) != 3 or header is None:  # 3: MessageHeader.RecordBatch
                 raise CheckpointError(f"{where}: a record batch block holds another kind of message")
             if message.field(header, 3) is not None:
-                raise CheckpointError(f"{where}: its record batch is compressed, which this format never writes "
-                                      "(a compressed file can inflate far beyond its size)")
+                raise CheckpointError(
+                    f"{where}: its record batch is compressed, which this format never writes "
+                    "(a compressed file can inflate far beyond its size)"
+                )
             rows_at = message.field(header, 0)
             if rows_at is not None and not 0 <= message.scalar("q", rows_at) <= MAX_ARRAYS:
-                raise CheckpointError(f"{where}: declares {message.scalar('q', rows_at)} arrays "
-                                      f"(at most {MAX_ARRAYS})")
+                raise CheckpointError(f"{where}: declares {message.scalar('q', rows_at)} arrays (at most {MAX_ARRAYS})")
             buffers, buffer_count = message.vector(header, 2)
             for i in range(buffer_count):
                 start, length = message.scalar("q", buffers + 16 * i), message.scalar("q", buffers + 16 * i + 8)
@@ -308,15 +331,24 @@ def decode_arrays(data: bytes, *, where: str = "file", kind: str | None = None) 
     for name, dtype, shape, blob in zip(names, dtypes, shapes, blobs):
         if not isinstance(name, str) or dtype not in _DTYPES or shape is None or blob is None:
             raise CheckpointError(f"{where}: array {name!r} has a missing field or the dtype {dtype!r}")
-        if len(shape) > 32 or any(d is None or d < 0 for d in shape) or \
-                math.prod(shape) * np.dtype(dtype).itemsize != len(blob):
-            raise CheckpointError(f"{where}: array {name!r} of shape {shape} and dtype {dtype} "
-                                  f"does not fit its {len(blob)} bytes")
+        if (
+            len(shape) > 32
+            or any(d is None or d < 0 for d in shape)
+            or math.prod(shape) * np.dtype(dtype).itemsize != len(blob)
+        ):
+            raise CheckpointError(
+                f"{where}: array {name!r} of shape {shape} and dtype {dtype} does not fit its {len(blob)} bytes"
+            )
     if len(set(names)) != len(names):
         raise CheckpointError(f"{where}: an array name appears twice")
-    if not isinstance(meta.get("kind"), str) or not isinstance(meta.get("metadata"), str) or not hmac.compare_digest(
-            _checksum(meta["kind"], meta["metadata"], names, dtypes, shapes, blobs,
-                      fmt=meta["format"]).encode(), meta.get("sha256", "").encode()):
+    if (
+        not isinstance(meta.get("kind"), str)
+        or not isinstance(meta.get("metadata"), str)
+        or not hmac.compare_digest(
+            _checksum(meta["kind"], meta["metadata"], names, dtypes, shapes, blobs, fmt=meta["format"]).encode(),
+            meta.get("sha256", "").encode(),
+        )
+    ):
         raise CheckpointError(f"{where}: checksum mismatch: the file was altered or damaged")
     try:
         metadata = json.loads(meta["metadata"])
@@ -324,6 +356,8 @@ def decode_arrays(data: bytes, *, where: str = "file", kind: str | None = None) 
         raise CheckpointError(f"{where}: its metadata is not valid JSON") from None
     if not isinstance(metadata, dict):
         raise CheckpointError(f"{where}: its metadata is not a JSON object")
-    arrays = {name: np.frombuffer(blob, dtype=np.dtype(dtype)).reshape(shape).copy()
-              for name, dtype, shape, blob in zip(names, dtypes, shapes, blobs)}
+    arrays = {
+        name: np.frombuffer(blob, dtype=np.dtype(dtype)).reshape(shape).copy()
+        for name, dtype, shape, blob in zip(names, dtypes, shapes, blobs)
+    }
     return arrays, metadata

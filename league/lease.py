@@ -133,8 +133,13 @@ class RunLease:
     def _write_claim(self) -> float:
         """Write this lease's owner file; returns the seconds the write took."""
         begin = time.monotonic()
-        mine = {"token": self.token, "host": socket.gethostname(), "pid": os.getpid(), "renewed": time.time(),
-                "seconds": self.seconds}
+        mine = {
+            "token": self.token,
+            "host": socket.gethostname(),
+            "pid": os.getpid(),
+            "renewed": time.time(),
+            "seconds": self.seconds,
+        }
         self.store.put_bytes(self.path, json.dumps(mine).encode())
         return time.monotonic() - begin
 
@@ -154,8 +159,11 @@ class RunLease:
                     break
                 except BlockingIOError:
                     if time.monotonic() > deadline:
-                        raise RunBusyError(f"run {self.run_id!r}: its lease lock ({self.folder}/owner.lock) was held "
-                                           f"for {self.seconds / 4:.0f} s by another process", self.run_id) from None
+                        raise RunBusyError(
+                            f"run {self.run_id!r}: its lease lock ({self.folder}/owner.lock) was held "
+                            f"for {self.seconds / 4:.0f} s by another process",
+                            self.run_id,
+                        ) from None
                     time.sleep(0.01)
             try:
                 yield
@@ -176,7 +184,9 @@ class RunLease:
         return RunBusyError(
             f"run {self.run_id!r} {what} another trainer (process {holder.get('pid')} on {holder.get('host')}"
             f"{age}, in {self.path}); wait for it to stop, or choose another --run-id "
-            f"(a lease not renewed for {self.seconds:.0f} s lapses)", self.run_id)
+            f"(a lease not renewed for {self.seconds:.0f} s lapses)",
+            self.run_id,
+        )
 
     # --- claim, check, renew, release -------------------------------------------------------------
     def acquire(self) -> "RunLease":

@@ -92,8 +92,9 @@ def load_policy(store: LeagueStore, run_id: str, step: int | None = None) -> Pol
     try:
         return Policy.from_state(state, metadata)
     except (ValueError, KeyError, TypeError, RuntimeError) as error:
-        raise CheckpointError(f"{store.snapshot_path(run_id, metadata['step'])}: not a policy this code can build: "
-                              f"{error}") from None
+        raise CheckpointError(
+            f"{store.snapshot_path(run_id, metadata['step'])}: not a policy this code can build: {error}"
+        ) from None
 
 
 def load_player(store: LeagueStore | None, spec: PlayerSpec, stochastic: bool = False):
@@ -149,10 +150,19 @@ class MatchResult:
         return (self.wins + 0.5 * self.draws) / decided if decided else float("nan")
 
 
-def play_match(player, opponent, *, games: int = MatchRules.games, max_steps: int = MatchRules.max_steps,
-               seed: int = MatchRules.seed,
-               player_spec: PlayerSpec | None = None, opponent_spec: PlayerSpec | None = None,
-               on_game_end=None, should_stop=None, fall_z_offset: float = 0.0) -> MatchResult:
+def play_match(
+    player,
+    opponent,
+    *,
+    games: int = MatchRules.games,
+    max_steps: int = MatchRules.max_steps,
+    seed: int = MatchRules.seed,
+    player_spec: PlayerSpec | None = None,
+    opponent_spec: PlayerSpec | None = None,
+    on_game_end=None,
+    should_stop=None,
+    fall_z_offset: float = 0.0,
+) -> MatchResult:
     """``games`` games of ``player`` against ``opponent``, seats alternated; see the module docstring.
 
     ``should_stop()``, when given, is asked before every control step; True raises ``MatchCancelled``.
@@ -208,9 +218,24 @@ def play_match(player, opponent, *, games: int = MatchRules.games, max_steps: in
             active[g] = False
             if on_game_end is not None:
                 on_game_end()
-    return MatchResult(player_spec or PlayerSpec("?"), opponent_spec or PlayerSpec("?"), games, wins, draws,
-                       losses, steps, seed, max_steps, float(closest.mean()), unstable, falls, outs,
-                       opponent_falls, opponent_outs, frozen_draws)
+    return MatchResult(
+        player_spec or PlayerSpec("?"),
+        opponent_spec or PlayerSpec("?"),
+        games,
+        wins,
+        draws,
+        losses,
+        steps,
+        seed,
+        max_steps,
+        float(closest.mean()),
+        unstable,
+        falls,
+        outs,
+        opponent_falls,
+        opponent_outs,
+        frozen_draws,
+    )
 
 
 def torso_distance(obs: np.ndarray) -> np.ndarray:

@@ -20,9 +20,9 @@ import sys
 
 import numpy as np
 import pyarrow as pa
-from scipy import optimize, special
 from rich.console import Console
 from rich.table import Table
+from scipy import optimize, special
 
 from league.store import LeagueStore, add_store_arguments
 
@@ -49,8 +49,10 @@ def fit_ratings(results: pa.Table, alpha: float = 0.01) -> list[Rating]:
 
     wins: dict[tuple[int, int], float] = {}
     for row in rows:
-        keys = [(row[f"{side}_run"], int(row[f"{side}_step"]), int(row[f"{side}_policy_index"]))
-                for side in ("player", "opponent")]
+        keys = [
+            (row[f"{side}_run"], int(row[f"{side}_step"]), int(row[f"{side}_policy_index"]))
+            for side in ("player", "opponent")
+        ]
         p, o = index(keys[0]), index(keys[1])
         wins[(p, o)] = wins.get((p, o), 0.0) + row["wins"] + row["draws"]  # a draw: one won each way
         wins[(o, p)] = wins.get((o, p), 0.0) + row["losses"] + row["draws"]
@@ -58,12 +60,14 @@ def fit_ratings(results: pa.Table, alpha: float = 0.01) -> list[Rating]:
             games[key] = games.get(key, 0) + row["games"]
     if not players:
         return []
-    pairs = [(w, l, c) for (w, l), c in wins.items() if c > 0]
+    pairs = [(winner, loser, count) for (winner, loser), count in wins.items() if count > 0]
     winners, losers, counts = (np.array(column) for column in zip(*pairs)) if pairs else (np.zeros(0, int),) * 3
     strengths = bradley_terry(len(players), winners.astype(int), losers.astype(int), counts.astype(float), alpha)
     strengths = strengths - strengths.mean()
-    ratings = [Rating(run, step, pi, 1500.0 + ELO_SCALE * float(strengths[i]), games[(run, step, pi)])
-               for (run, step, pi), i in players.items()]
+    ratings = [
+        Rating(run, step, pi, 1500.0 + ELO_SCALE * float(strengths[i]), games[(run, step, pi)])
+        for (run, step, pi), i in players.items()
+    ]
     return sorted(ratings, key=lambda r: (r.run, r.policy_index, r.step))
 
 
@@ -75,11 +79,12 @@ def bradley_terry(n: int, winners: np.ndarray, losers: np.ndarray, counts: np.nd
     listed one comparison per game: choix evaluates its objective, gradient and Hessian in a Python loop
     over every game, which took seconds for a league of 200 tournaments and could exhaust memory on a
     table claiming 2^40 wins; here their cost is one vector operation over the pairs that played."""
+
     def margins(theta):
         return theta[winners] - theta[losers]
 
     def objective(theta):
-        return alpha * np.sum(theta ** 2) + np.sum(counts * np.logaddexp(0.0, -margins(theta)))
+        return alpha * np.sum(theta**2) + np.sum(counts * np.logaddexp(0.0, -margins(theta)))
 
     def gradient(theta):
         z = counts * special.expit(-margins(theta))  # d/d(margin) of the pair's term, with the sign
@@ -98,8 +103,9 @@ def bradley_terry(n: int, winners: np.ndarray, losers: np.ndarray, counts: np.nd
         np.add.at(hess, (losers, losers), value)
         return hess
 
-    result = optimize.minimize(objective, np.zeros(n), method="Newton-CG", jac=gradient, hess=hessian,
-                               options={"xtol": 1e-5})
+    result = optimize.minimize(
+        objective, np.zeros(n), method="Newton-CG", jac=gradient, hess=hessian, options={"xtol": 1e-5}
+    )
     return result.x
 
 
@@ -150,8 +156,10 @@ def main(argv=None) -> int:
     for problem in problems:
         print(f"warning: {problem}", file=sys.stderr)
     if results is None or results.num_rows == 0:
-        print(f"error: no tournament results in the league {args.league!r}: run python -m league.tournament first",
-              file=sys.stderr)
+        print(
+            f"error: no tournament results in the league {args.league!r}: run python -m league.tournament first",
+            file=sys.stderr,
+        )
         return 2
     ratings = fit_ratings(results)
     table = Table(title=f"ratings from {results.num_rows} matches")

@@ -45,19 +45,35 @@ def parse_player(text: str, store: LeagueStore, policy_index: int = 0) -> Player
     return PlayerSpec(run, int(step), policy_index)
 
 
-def record_game(player, opponent, *, max_steps: int = 500, seed: int = 0, width: int = 640, height: int = 480,
-                every: int = 1, fall_z_offset: float = 0.0):
+def record_game(
+    player,
+    opponent,
+    *,
+    max_steps: int = 500,
+    seed: int = 0,
+    width: int = 640,
+    height: int = 480,
+    every: int = 1,
+    fall_z_offset: float = 0.0,
+):
     """Frames (H, W, 3) of one game, and how it ended for the player."""
-    env = sumo_ant_v0.parallel_env(max_cycles=max_steps, render_mode="rgb_array", render_width=width,
-                                   render_height=height, fall_z_offset=fall_z_offset)
+    env = sumo_ant_v0.parallel_env(
+        max_cycles=max_steps,
+        render_mode="rgb_array",
+        render_width=width,
+        render_height=height,
+        fall_z_offset=fall_z_offset,
+    )
     observations, _ = env.reset(seed=seed)
     generator = torch.Generator().manual_seed(seed)
     frames = [env.render()]
     infos = {}
     step = 0
     while env.agents:
-        actions = {"ant_0": player.act(observations["ant_0"][None], generator)[0],
-                   "ant_1": opponent.act(observations["ant_1"][None], generator)[0]}
+        actions = {
+            "ant_0": player.act(observations["ant_0"][None], generator)[0],
+            "ant_1": opponent.act(observations["ant_1"][None], generator)[0],
+        }
         observations, _, _, _, infos = env.step(actions)
         step += 1
         if step % every == 0 or not env.agents:
@@ -97,8 +113,12 @@ def main(argv=None) -> int:
     parser.add_argument("--width", type=int, default=640)
     parser.add_argument("--height", type=int, default=480)
     parser.add_argument("--every", type=int, default=1, help="keep one frame in this many control steps")
-    parser.add_argument("--fall-z-offset", type=float, default=None,
-                        help="the fall rule (default: the one the player's run trained with; 0 for references)")
+    parser.add_argument(
+        "--fall-z-offset",
+        type=float,
+        default=None,
+        help="the fall rule (default: the one the player's run trained with; 0 for references)",
+    )
     args = parser.parse_args(argv)
     for name, high in (("max_steps", MAX_STEPS), ("width", MAX_SIZE), ("height", MAX_SIZE), ("every", MAX_STEPS)):
         if not 1 <= getattr(args, name) <= high:
@@ -120,9 +140,16 @@ def main(argv=None) -> int:
     except (ValueError, CheckpointError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    frames, outcome, steps = record_game(player, opponent, max_steps=args.max_steps, seed=args.seed,
-                                         width=args.width, height=args.height, every=args.every,
-                                         fall_z_offset=fall_z_offset)
+    frames, outcome, steps = record_game(
+        player,
+        opponent,
+        max_steps=args.max_steps,
+        seed=args.seed,
+        width=args.width,
+        height=args.height,
+        every=args.every,
+        fall_z_offset=fall_z_offset,
+    )
     fps = sumo_ant_v0.SumoAntParallelEnv.metadata["render_fps"] / args.every
     write_video(frames, args.out, fps)
     print(f"{args.out}: {len(frames)} frames, {steps} steps; the player's {outcome}")

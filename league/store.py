@@ -31,8 +31,15 @@ from urllib.parse import urlparse
 import pyarrow as pa
 import pyarrow.fs as pafs
 
-from league.arrays import (MAX_FILE_BYTES, CheckpointError, decode_arrays, encode_arrays, flatten_state, short,
-                           unflatten_state)
+from league.arrays import (
+    MAX_FILE_BYTES,
+    CheckpointError,
+    decode_arrays,
+    encode_arrays,
+    flatten_state,
+    short,
+    unflatten_state,
+)
 from league.lease import LEASE_SECONDS, RunLease
 
 _SNAPSHOT_NAME = re.compile(r"step-(\d{12})\.arrow")
@@ -40,8 +47,9 @@ _SNAPSHOT_NAME = re.compile(r"step-(\d{12})\.arrow")
 
 def add_store_arguments(parser, default: str = "runs") -> None:
     """The command-line flags that address a store: ``--league URI`` and ``--s3-endpoint``."""
-    parser.add_argument("--league", default=default,
-                        help=f"the store: a folder, file:// or s3:// URI (default: {default})")
+    parser.add_argument(
+        "--league", default=default, help=f"the store: a folder, file:// or s3:// URI (default: {default})"
+    )
     parser.add_argument("--s3-endpoint", default="", help="S3 endpoint (host:port or URL) of an S3-compatible server")
 
 
@@ -66,9 +74,12 @@ def open_filesystem(uri: str, s3_endpoint: str = "") -> tuple[pafs.FileSystem, s
         if s3_endpoint:
             endpoint = s3_endpoint if "://" in s3_endpoint else "http://" + s3_endpoint
             ep = urlparse(endpoint)
-            fs = pafs.S3FileSystem(endpoint_override=ep.netloc, scheme=ep.scheme,
-                                   region=os.environ.get("AWS_DEFAULT_REGION", "us-east-1"),
-                                   allow_bucket_creation=True)
+            fs = pafs.S3FileSystem(
+                endpoint_override=ep.netloc,
+                scheme=ep.scheme,
+                region=os.environ.get("AWS_DEFAULT_REGION", "us-east-1"),
+                allow_bucket_creation=True,
+            )
             return fs, (parsed.netloc + parsed.path).rstrip("/")
         fs, path = pafs.FileSystem.from_uri(uri)
         return fs, path.rstrip("/")
@@ -253,8 +264,9 @@ class LeagueStore:
             raise CheckpointError(f"{path}: not a JSON object")
         return config
 
-    def open_run(self, run_id: str, config: dict, *, resume: bool,
-                 may_change: Callable[[dict], Collection[str]]) -> tuple[RunLease, bool]:
+    def open_run(
+        self, run_id: str, config: dict, *, resume: bool, may_change: Callable[[dict], Collection[str]]
+    ) -> tuple[RunLease, bool]:
         """Check that the run may start (new) or continue (``resume``), then take its lease.
 
         A new run must not exist; a resumed one must exist, with the stored configuration equal to
@@ -273,12 +285,17 @@ class LeagueStore:
                 detail = ", ".join(f"{k}: stored {stored.get(k)!r}, asked {config[k]!r}" for k in changed)
                 raise ValueError(f"--resume: the run {run_id!r} was made with other settings ({detail})")
             if not saved_state and self.snapshots(run_id):
-                raise CheckpointError(f"--resume: run {run_id!r} has snapshots but no training state "
-                                      f"({self.training_state_path(run_id)} is missing): remove the folder "
-                                      f"{self.run_path(run_id)} to start it again, or choose another --run-id")
+                raise CheckpointError(
+                    f"--resume: run {run_id!r} has snapshots but no training state "
+                    f"({self.training_state_path(run_id)} is missing): remove the folder "
+                    f"{self.run_path(run_id)} to start it again, or choose another --run-id"
+                )
         elif self.has_run(run_id):
-            saved_nothing = "" if saved_state or self.snapshots(run_id) else (
-                " (it stopped before its first save: --resume starts it from the beginning)")
+            saved_nothing = (
+                ""
+                if saved_state or self.snapshots(run_id)
+                else (" (it stopped before its first save: --resume starts it from the beginning)")
+            )
             raise FileExistsError(
                 f"run {run_id!r} already exists in the league {self.uri!r}{saved_nothing}: "
                 "pass --resume to continue it, or choose another --run-id"
@@ -329,17 +346,20 @@ class LeagueStore:
         path = self.snapshot_path(run_id, step)
         arrays, metadata = decode_arrays(self.read_bytes(path), where=path, kind="snapshot")
         if metadata.get("run_id") != run_id or metadata.get("step") != step:
-            raise CheckpointError(f"{path}: holds run {short(metadata.get('run_id'))} at step "
-                                  f"{short(metadata.get('step'))}, not run {run_id!r} at step {step} "
-                                  "(copied or renamed from elsewhere?)")
+            raise CheckpointError(
+                f"{path}: holds run {short(metadata.get('run_id'))} at step "
+                f"{short(metadata.get('step'))}, not run {run_id!r} at step {step} "
+                "(copied or renamed from elsewhere?)"
+            )
         return unflatten_state(arrays, path), metadata
 
     # --- training state
     def save_training_state(self, run_id: str, state: dict, metadata: dict) -> str:
         """Write a nested state (``flatten_state``) and its JSON metadata as the run's training state."""
         path = self.training_state_path(run_id)
-        self.write_bytes(path, encode_arrays(flatten_state(state), dict(metadata, run_id=run_id),
-                                             kind="training_state"))
+        self.write_bytes(
+            path, encode_arrays(flatten_state(state), dict(metadata, run_id=run_id), kind="training_state")
+        )
         return path
 
     def load_training_state(self, run_id: str) -> tuple[dict, dict]:
@@ -347,6 +367,8 @@ class LeagueStore:
         path = self.training_state_path(run_id)
         arrays, metadata = decode_arrays(self.read_bytes(path), where=path, kind="training_state")
         if metadata.get("run_id", run_id) != run_id:
-            raise CheckpointError(f"{path}: holds the training state of run {short(metadata.get('run_id'))}, "
-                                  f"not of {run_id!r} (copied from elsewhere?)")
+            raise CheckpointError(
+                f"{path}: holds the training state of run {short(metadata.get('run_id'))}, "
+                f"not of {run_id!r} (copied from elsewhere?)"
+            )
         return unflatten_state(arrays, path), metadata

@@ -53,10 +53,19 @@ from scipy import stats
 from league.match import PlayerSpec
 from league.ratings import fit_ratings
 from league.store import LeagueStore, add_store_arguments, write_file_atomically
-from league.tournament import (TournamentError, TournamentPlan, checked_results, load_all_results, plan_ladder,
-                               plan_vs_history, plan_vs_reference, play_tournament, run_tournament, sample_evenly,
-                               tournament_path)
-
+from league.tournament import (
+    TournamentError,
+    TournamentPlan,
+    checked_results,
+    load_all_results,
+    plan_ladder,
+    plan_vs_history,
+    plan_vs_reference,
+    play_tournament,
+    run_tournament,
+    sample_evenly,
+    tournament_path,
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,6 +83,7 @@ class StudyRules:
     def of(self, kind: str) -> dict:
         games, max_steps = getattr(self, kind)
         return dict(games=games, max_steps=max_steps)
+
 
 STAGES = 21
 """The final and 20 earlier stages: the history the final meets, and the ladder's rungs."""
@@ -153,8 +163,11 @@ class Study:
         vs-history of the same final may sample other steps)."""
         plan = plan_vs_history(self.store, run, at=self.final, **self.rules.of("history"))
         final = PlayerSpec(run, self.final)
-        return dataclasses.replace(plan, tournament_id=f"study-{plan.tournament_id}_{len(self.stages) - 1}stages",
-                                   pairings=[(final, PlayerSpec(run, s)) for s in self.stages[:-1]])
+        return dataclasses.replace(
+            plan,
+            tournament_id=f"study-{plan.tournament_id}_{len(self.stages) - 1}stages",
+            pairings=[(final, PlayerSpec(run, s)) for s in self.stages[:-1]],
+        )
 
     def plans(self) -> list[TournamentPlan]:
         """Every tournament the measures need (ids fixed by the runs, steps and rules: stored once)."""
@@ -191,15 +204,23 @@ def recheck(study: Study, *, use_ray: bool = False, progress: bool = True) -> li
     """Play again every stored match of the study whose players are all in the store, and compare its counts
     with the stored ones; returns a line for each match that differs (none: the results are reproduced)."""
     results = load_all_results(study.store)
-    stored = {} if results is None else {
-        (row["tournament"], row["player_run"], row["player_step"], row["opponent_run"], row["opponent_step"]): row
-        for row in results.to_pylist()}
+    stored = (
+        {}
+        if results is None
+        else {
+            (row["tournament"], row["player_run"], row["player_step"], row["opponent_run"], row["opponent_step"]): row
+            for row in results.to_pylist()
+        }
+    )
     shipped = {(run, s.step) for run in study.all_runs for s in study.store.snapshots(run)}
     differ, checked = [], 0
     for plan in study.plans():
-        pairings = [(a, b) for a, b in plan.pairings
-                    if all(p.is_reference or (p.run, p.step) in shipped for p in (a, b))
-                    and (plan.tournament_id, a.run, a.step, b.run, b.step) in stored]
+        pairings = [
+            (a, b)
+            for a, b in plan.pairings
+            if all(p.is_reference or (p.run, p.step) in shipped for p in (a, b))
+            and (plan.tournament_id, a.run, a.step, b.run, b.step) in stored
+        ]
         if not pairings:
             continue
         part = dataclasses.replace(plan, pairings=pairings)
@@ -209,8 +230,10 @@ def recheck(study: Study, *, use_ray: bool = False, progress: bool = True) -> li
             now = (r.wins, r.draws, r.losses, r.falls, r.outs)
             before = (row["wins"], row["draws"], row["losses"], row["falls"], row["outs"])
             if now != before:
-                differ.append(f"{plan.tournament_id}: {r.player.label} vs {r.opponent.label}: stored "
-                              f"{before}, played {now} (wins, draws, losses, falls, outs)")
+                differ.append(
+                    f"{plan.tournament_id}: {r.player.label} vs {r.opponent.label}: stored "
+                    f"{before}, played {now} (wins, draws, losses, falls, outs)"
+                )
     print(f"recheck: {checked} stored matches played again, {len(differ)} differ", flush=True)
     return differ
 
@@ -223,8 +246,10 @@ def study_rows(study: Study) -> list[dict]:
     rows = [] if results is None else [r for r in results.to_pylist() if r["tournament"] in ids]
     missing = sorted(ids - {r["tournament"] for r in rows})
     if missing:
-        raise TournamentError(f"the study's tournaments {missing[:3]}{' ...' if len(missing) > 3 else ''} are not "
-                              f"stored: play them first (--play)")
+        raise TournamentError(
+            f"the study's tournaments {missing[:3]}{' ...' if len(missing) > 3 else ''} are not "
+            f"stored: play them first (--play)"
+        )
     return rows
 
 
@@ -249,16 +274,20 @@ def measure(study: Study) -> dict:
         ages = np.array([(study.final - r["opponent_step"]) / 1e6 for r in games])
         scores = np.array([r["score"] for r in games])
         slope = float(np.polyfit(ages, scores, 1)[0]) if len(games) > 1 else math.nan
-        history[run] = {"mean": float(scores.mean()), "slope_per_million_steps": slope,
-                        "curve": [[int(r["opponent_step"]), float(r["score"])] for r in games]}
+        history[run] = {
+            "mean": float(scores.mean()),
+            "slope_per_million_steps": slope,
+            "curve": [[int(r["opponent_step"]), float(r["score"])] for r in games],
+        }
     out["history"] = history
 
     # ratings: all the study's games together
     ratings = fit_ratings(pa.Table.from_pylist(rows))
     by_player = {(r.run, r.step): r.rating for r in ratings if r.policy_index == 0}
     half = min(study.stages, key=lambda s: abs(s - study.final / 2))
-    out["ratings"] = {run: [[s, by_player[(run, s)]] for s in study.stages if (run, s) in by_player]
-                      for run in study.all_runs}
+    out["ratings"] = {
+        run: [[s, by_player[(run, s)]] for s in study.stages if (run, s) in by_player] for run in study.all_runs
+    }
     out["references"] = {run: rating for (run, step), rating in by_player.items() if step < 0}
     out["rating_growth"] = {run: by_player[(run, study.final)] - by_player[(run, half)] for run in study.all_runs}
     out["half"] = half
@@ -268,7 +297,7 @@ def measure(study: Study) -> dict:
     cross = {}
     algos = list(study.runs)
     for i, a in enumerate(algos):
-        for b in algos[i + 1:]:
+        for b in algos[i + 1 :]:
             matrix = {}
             for ra in study.runs[a]:
                 for rb in study.runs[b]:
@@ -282,30 +311,53 @@ def measure(study: Study) -> dict:
                             scores.append(1.0 - r["score"])
                     matrix[f"{ra} vs {rb}"] = float(np.mean(scores)) if scores else math.nan
             per_seed = [np.nanmean([matrix[f"{ra} vs {rb}"] for rb in study.runs[b]]) for ra in study.runs[a]]
-            cross[f"{a} vs {b}"] = {"pairs": matrix, "per_seed": [float(v) for v in per_seed],
-                                    "interval": dataclasses.asdict(Interval.of(per_seed)), "stages": last_third}
+            cross[f"{a} vs {b}"] = {
+                "pairs": matrix,
+                "per_seed": [float(v) for v in per_seed],
+                "interval": dataclasses.asdict(Interval.of(per_seed)),
+                "stages": last_third,
+            }
     out["cross"] = cross
 
     # how games ended, for both sides, over each algorithm's finals' matches (references and history)
     ended = {}
     for algo, runs in study.runs.items():
-        mine = [r for r in rows if r["player_run"] in runs and r["player_step"] == study.final
-                and r["kind"] in ("vs_still", "vs_random", "vs_history")]
-        counts = {name: int(sum(max(r[name], 0) for r in mine))
-                  for name in ("games", "wins", "opponent_falls", "opponent_outs", "losses", "falls", "outs",
-                               "draws", "frozen_draws")}
+        mine = [
+            r
+            for r in rows
+            if r["player_run"] in runs
+            and r["player_step"] == study.final
+            and r["kind"] in ("vs_still", "vs_random", "vs_history")
+        ]
+        counts = {
+            name: int(sum(max(r[name], 0) for r in mine))
+            for name in (
+                "games",
+                "wins",
+                "opponent_falls",
+                "opponent_outs",
+                "losses",
+                "falls",
+                "outs",
+                "draws",
+                "frozen_draws",
+            )
+        }
         ended[algo] = counts
     out["games_ended"] = ended
 
     # per algorithm: the intervals over its seeds
-    out["by_algo"] = {algo: {
-        "vs_still": dataclasses.asdict(Interval.of([general[r]["vs_still"] for r in runs])),
-        "vs_random": dataclasses.asdict(Interval.of([general[r]["vs_random"] for r in runs])),
-        "approach": dataclasses.asdict(Interval.of([general[r]["approach"] for r in runs])),
-        "vs_history": dataclasses.asdict(Interval.of([history[r]["mean"] for r in runs])),
-        "history_slope": dataclasses.asdict(Interval.of([history[r]["slope_per_million_steps"] for r in runs])),
-        "rating_growth": dataclasses.asdict(Interval.of([out["rating_growth"][r] for r in runs])),
-    } for algo, runs in study.runs.items()}
+    out["by_algo"] = {
+        algo: {
+            "vs_still": dataclasses.asdict(Interval.of([general[r]["vs_still"] for r in runs])),
+            "vs_random": dataclasses.asdict(Interval.of([general[r]["vs_random"] for r in runs])),
+            "approach": dataclasses.asdict(Interval.of([general[r]["approach"] for r in runs])),
+            "vs_history": dataclasses.asdict(Interval.of([history[r]["mean"] for r in runs])),
+            "history_slope": dataclasses.asdict(Interval.of([history[r]["slope_per_million_steps"] for r in runs])),
+            "rating_growth": dataclasses.asdict(Interval.of([out["rating_growth"][r] for r in runs])),
+        }
+        for algo, runs in study.runs.items()
+    }
     return out
 
 
@@ -315,33 +367,58 @@ def interval_text(values: dict) -> str:
 
 def report_lines(measures: dict) -> list[str]:
     """The measures as Markdown (what ``--out``'s report.md holds and the command prints)."""
-    lines = [f"Stages: {', '.join(f'{s:,}' for s in measures['stages'])} (final {measures['final']:,}); "
-             f"95 % intervals: Student's t over seeds.", "",
-             "| algo | runs | vs still | vs random | closest approach to still | vs own history | trend with the "
-             "opponent's age (per 1M steps) | rating growth, second half |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = [
+        f"Stages: {', '.join(f'{s:,}' for s in measures['stages'])} (final {measures['final']:,}); "
+        f"95 % intervals: Student's t over seeds.",
+        "",
+        "| algo | runs | vs still | vs random | closest approach to still | vs own history | trend with the "
+        "opponent's age (per 1M steps) | rating growth, second half |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
     for algo, m in measures["by_algo"].items():
-        lines.append(f"| {algo} | {len(measures['runs'][algo])} | " + " | ".join(
-            interval_text(m[k]) for k in ("vs_still", "vs_random", "approach", "vs_history", "history_slope",
-                                          "rating_growth")) + " |")
+        lines.append(
+            f"| {algo} | {len(measures['runs'][algo])} | "
+            + " | ".join(
+                interval_text(m[k])
+                for k in ("vs_still", "vs_random", "approach", "vs_history", "history_slope", "rating_growth")
+            )
+            + " |"
+        )
     for name, c in measures["cross"].items():
-        lines += ["", f"Cross-play {name}, mean score over the stages {', '.join(f'{s:,}' for s in c['stages'])}: "
-                  f"{interval_text(c['interval'])}", "", "| pair | score |", "| --- | --- |"]
+        lines += [
+            "",
+            f"Cross-play {name}, mean score over the stages {', '.join(f'{s:,}' for s in c['stages'])}: "
+            f"{interval_text(c['interval'])}",
+            "",
+            "| pair | score |",
+            "| --- | --- |",
+        ]
         lines += [f"| {pair} | {score:.2f} |" for pair, score in c["pairs"].items()]
-    lines += ["", "| run | vs still | approach | vs random | vs history | trend | rating at half | at final |",
-              "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines += [
+        "",
+        "| run | vs still | approach | vs random | vs history | trend | rating at half | at final |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
     for run, g in measures["generalisation"].items():
         h = measures["history"][run]
         rating = dict((s, v) for s, v in measures["ratings"][run])
-        lines.append(f"| {run} | {g['vs_still']:.2f} | {g['approach']:.2f} | {g['vs_random']:.2f} | {h['mean']:.2f} | "
-                     f"{h['slope_per_million_steps']:+.3f} | {rating.get(measures['half'], math.nan):.0f} | "
-                     f"{rating.get(measures['final'], math.nan):.0f} |")
-    lines += ["", "How the finals' games ended (against still, random and their history):", "",
-              "| algo | games | wins: toppled / pushed out | losses: fell / stepped out | draws (frozen) |",
-              "| --- | --- | --- | --- | --- |"]
+        lines.append(
+            f"| {run} | {g['vs_still']:.2f} | {g['approach']:.2f} | {g['vs_random']:.2f} | {h['mean']:.2f} | "
+            f"{h['slope_per_million_steps']:+.3f} | {rating.get(measures['half'], math.nan):.0f} | "
+            f"{rating.get(measures['final'], math.nan):.0f} |"
+        )
+    lines += [
+        "",
+        "How the finals' games ended (against still, random and their history):",
+        "",
+        "| algo | games | wins: toppled / pushed out | losses: fell / stepped out | draws (frozen) |",
+        "| --- | --- | --- | --- | --- |",
+    ]
     for algo, e in measures["games_ended"].items():
-        lines.append(f"| {algo} | {e['games']} | {e['wins']}: {e['opponent_falls']} / {e['opponent_outs']} | "
-                     f"{e['losses']}: {e['falls']} / {e['outs']} | {e['draws']} ({e['frozen_draws']}) |")
+        lines.append(
+            f"| {algo} | {e['games']} | {e['wins']}: {e['opponent_falls']} / {e['opponent_outs']} | "
+            f"{e['losses']}: {e['falls']} / {e['outs']} | {e['draws']} ({e['frozen_draws']}) |"
+        )
     return lines
 
 
@@ -358,8 +435,10 @@ def plot(measures: dict) -> bytes:
         curves = [dict((s, v) for s, v in measures["ratings"][run]) for run in runs]
         steps = measures["stages"]
         values = np.array([[c.get(s, math.nan) for s in steps] for c in curves])
-        line, = left.plot(steps, np.nanmean(values, axis=0), "o-", label=f"{algo} (mean of {len(runs)})")
-        left.fill_between(steps, np.nanmin(values, axis=0), np.nanmax(values, axis=0), alpha=0.2, color=line.get_color())
+        (line,) = left.plot(steps, np.nanmean(values, axis=0), "o-", label=f"{algo} (mean of {len(runs)})")
+        left.fill_between(
+            steps, np.nanmin(values, axis=0), np.nanmax(values, axis=0), alpha=0.2, color=line.get_color()
+        )
         for run in runs:
             curve = np.array(measures["history"][run]["curve"])
             right.plot(curve[:, 0], curve[:, 1], ".-", color=line.get_color(), alpha=0.7)
@@ -369,8 +448,9 @@ def plot(measures: dict) -> bytes:
     left.set(xlabel="training step", ylabel="rating (Bradley-Terry, Elo scale)", title="ratings, all runs together")
     left.legend(fontsize=8)
     right.axhline(0.5, linestyle=":", color="grey")
-    right.set(xlabel="opponent's training step", ylabel="final's score", ylim=(0, 1),
-              title="each final against its history")
+    right.set(
+        xlabel="opponent's training step", ylabel="final's score", ylim=(0, 1), title="each final against its history"
+    )
     fig.tight_layout()
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png")
@@ -419,14 +499,18 @@ def ship(study: Study, into: LeagueStore) -> list[str]:
 
 # --- the command -------------------------------------------------------------------------------
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m league.study", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="python -m league.study", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     add_store_arguments(parser)
     parser.add_argument("--runs", default="", help="comma-separated runs of the study (default: every run stored)")
     parser.add_argument("--stages", type=int, default=STAGES, help="stages the ladder plays (default %(default)s)")
     parser.add_argument("--play", action="store_true", help="play the study's tournaments not stored yet")
-    parser.add_argument("--recheck", action="store_true",
-                        help="play the stored matches again (those whose snapshots are stored) and compare")
+    parser.add_argument(
+        "--recheck",
+        action="store_true",
+        help="play the stored matches again (those whose snapshots are stored) and compare",
+    )
     parser.add_argument("--ship", default="", metavar="LEAGUE", help="copy what the study rests on into LEAGUE")
     parser.add_argument("--ray", action="store_true", help="spread the matches over Ray (ray.init())")
     parser.add_argument("--out", default="bench-results/study", help="folder of report.md, study.json, study.png")

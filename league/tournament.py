@@ -42,16 +42,51 @@ from league.arrays import CheckpointError
 from league.match import MatchCancelled, MatchResult, MatchRules, PlayerSpec, load_player, play_match
 from league.store import LeagueStore, add_store_arguments
 
-RESULT_COLUMNS = ("tournament", "kind", "player_run", "player_step", "player_policy_index", "opponent_run",
-                  "opponent_step", "opponent_policy_index", "games", "wins", "draws", "losses", "score",
-                  "closest_approach", "seed", "max_steps", "stochastic", "created_at", "unstable", "fall_z_offset",
-                  "falls", "outs", "frozen_draws", "opponent_falls", "opponent_outs")
-_RESULT_TYPES = {"score": pa.float64(), "closest_approach": pa.float64(), "stochastic": pa.bool_(),
-                 "fall_z_offset": pa.float64(),
-                 **{name: pa.string() for name in ("tournament", "kind", "player_run", "opponent_run", "created_at")}}
+RESULT_COLUMNS = (
+    "tournament",
+    "kind",
+    "player_run",
+    "player_step",
+    "player_policy_index",
+    "opponent_run",
+    "opponent_step",
+    "opponent_policy_index",
+    "games",
+    "wins",
+    "draws",
+    "losses",
+    "score",
+    "closest_approach",
+    "seed",
+    "max_steps",
+    "stochastic",
+    "created_at",
+    "unstable",
+    "fall_z_offset",
+    "falls",
+    "outs",
+    "frozen_draws",
+    "opponent_falls",
+    "opponent_outs",
+)
+_RESULT_TYPES = {
+    "score": pa.float64(),
+    "closest_approach": pa.float64(),
+    "stochastic": pa.bool_(),
+    "fall_z_offset": pa.float64(),
+    **{name: pa.string() for name in ("tournament", "kind", "player_run", "opponent_run", "created_at")},
+}
 """Types of the result columns that are not int64."""
-_RESULT_DEFAULTS = {"closest_approach": float("nan"), "unstable": 0, "fall_z_offset": 0.0,
-                    "falls": -1, "outs": -1, "frozen_draws": -1, "opponent_falls": -1, "opponent_outs": -1}
+_RESULT_DEFAULTS = {
+    "closest_approach": float("nan"),
+    "unstable": 0,
+    "fall_z_offset": 0.0,
+    "falls": -1,
+    "outs": -1,
+    "frozen_draws": -1,
+    "opponent_falls": -1,
+    "opponent_outs": -1,
+}
 """Columns a table stored by an earlier version may lack, and their value there (-1: not recorded)."""
 
 
@@ -90,17 +125,20 @@ def training_fall_z_offset(store: LeagueStore, runs: list[str]) -> float:
         except FileNotFoundError:  # a run written by hand, without run.json
             offset = 0.0
         if isinstance(offset, bool) or not isinstance(offset, (int, float)) or not math.isfinite(offset):
-            raise TournamentError(f"run {run!r}: its run.json's fall_z_offset must be a finite number, got "
-                                  f"{str(offset)[:40]!r}")
+            raise TournamentError(
+                f"run {run!r}: its run.json's fall_z_offset must be a finite number, got {str(offset)[:40]!r}"
+            )
         offsets[run] = float(offset)
     if len(set(offsets.values())) > 1:
-        raise TournamentError(f"the runs trained under different fall rules ({offsets}): choose one with "
-                              "--fall-z-offset")
+        raise TournamentError(
+            f"the runs trained under different fall rules ({offsets}): choose one with --fall-z-offset"
+        )
     return next(iter(offsets.values()))
 
 
-def _plan(store: LeagueStore, name: str, kind: str, pairings: list, runs: list[str], policy_index: int,
-          rules: dict) -> TournamentPlan:
+def _plan(
+    store: LeagueStore, name: str, kind: str, pairings: list, runs: list[str], policy_index: int, rules: dict
+) -> TournamentPlan:
     """A plan from the keywords of a plan function: the ``MatchRules`` fields asked for (the rest the defaults) and
     the fall rule asked for, else the one the runs trained with. Its id is ``name`` plus whatever else decides
     its games (the hidden policy played, sampled actions, games per match and step limit where they are not the
@@ -134,8 +172,14 @@ def _check_step(steps: list[int], run: str, step: int) -> int:
     return step
 
 
-def plan_vs_history(store: LeagueStore, run: str, at: int | None = None, policy_index: int = 0,
-                    history_sample: int | None = None, **rules) -> TournamentPlan:
+def plan_vs_history(
+    store: LeagueStore,
+    run: str,
+    at: int | None = None,
+    policy_index: int = 0,
+    history_sample: int | None = None,
+    **rules,
+) -> TournamentPlan:
     """``history_sample``: play only that many earlier snapshots, spread evenly (default: all of them)."""
     steps = _steps(store, run)
     final = steps[-1] if at is None else _check_step(steps, run, at)
@@ -169,10 +213,10 @@ def plan_ladder(store: LeagueStore, runs: list[str], steps: list[int], **rules) 
         missing = [s for s in steps if s not in have]
         if missing:
             raise TournamentError(f"run {run!r} has no snapshot at steps {missing[:5]}")
-    pairings = [(PlayerSpec(a, s), PlayerSpec(b, s)) for s in steps
-                for i, a in enumerate(runs) for b in runs[i + 1:]]
-    pairings += [(PlayerSpec(run, later), PlayerSpec(run, earlier)) for run in runs
-                 for earlier, later in zip(steps, steps[1:])]
+    pairings = [(PlayerSpec(a, s), PlayerSpec(b, s)) for s in steps for i, a in enumerate(runs) for b in runs[i + 1 :]]
+    pairings += [
+        (PlayerSpec(run, later), PlayerSpec(run, earlier)) for run in runs for earlier, later in zip(steps, steps[1:])
+    ]
     return _plan(store, f"ladder_{'+'.join(runs)}_{len(steps)}stages", "ladder", pairings, list(runs), 0, rules)
 
 
@@ -180,13 +224,20 @@ def plan_finals(store: LeagueStore, run_a: str, run_b: str, policy_index: int = 
     """The final snapshot of ``run_a`` against the final snapshot of ``run_b``: one match comparing where two runs
     ended, whatever their steps (a run of an ablation, its batch size changed, ends at another step)."""
     final_a, final_b = _steps(store, run_a)[-1], _steps(store, run_b)[-1]
-    return _plan(store, f"finals_{run_a}_at{final_a}_vs_{run_b}_at{final_b}", "finals",
-                 [(PlayerSpec(run_a, final_a, policy_index), PlayerSpec(run_b, final_b))], [run_a, run_b],
-                 policy_index, rules)
+    return _plan(
+        store,
+        f"finals_{run_a}_at{final_a}_vs_{run_b}_at{final_b}",
+        "finals",
+        [(PlayerSpec(run_a, final_a, policy_index), PlayerSpec(run_b, final_b))],
+        [run_a, run_b],
+        policy_index,
+        rules,
+    )
 
 
-def plan_vs_reference(store: LeagueStore, run: str, opponent: str, policy_index: int = 0, at: int | None = None,
-                      **rules) -> TournamentPlan:
+def plan_vs_reference(
+    store: LeagueStore, run: str, opponent: str, policy_index: int = 0, at: int | None = None, **rules
+) -> TournamentPlan:
     """Every snapshot of ``run`` against a reference opponent, or only the one at step ``at``."""
     if opponent not in ("random", "still"):
         raise TournamentError(f"--opponent must be random or still, got {opponent!r}")
@@ -198,22 +249,45 @@ def plan_vs_reference(store: LeagueStore, run: str, opponent: str, policy_index:
     return _plan(store, f"vs-{opponent}_{run}{only}", f"vs_{opponent}", pairings, [run], policy_index, rules)
 
 
-def run_match(store: LeagueStore, player: PlayerSpec, opponent: PlayerSpec, plan: TournamentPlan,
-              on_game_end=None, should_stop=None) -> MatchResult:
+def run_match(
+    store: LeagueStore,
+    player: PlayerSpec,
+    opponent: PlayerSpec,
+    plan: TournamentPlan,
+    on_game_end=None,
+    should_stop=None,
+) -> MatchResult:
     rules = plan.rules
-    return play_match(load_player(store, player, rules.stochastic), load_player(store, opponent, rules.stochastic),
-                      games=rules.games, max_steps=rules.max_steps, seed=rules.seed, player_spec=player,
-                      opponent_spec=opponent, on_game_end=on_game_end, should_stop=should_stop,
-                      fall_z_offset=plan.fall_z_offset)
+    return play_match(
+        load_player(store, player, rules.stochastic),
+        load_player(store, opponent, rules.stochastic),
+        games=rules.games,
+        max_steps=rules.max_steps,
+        seed=rules.seed,
+        player_spec=player,
+        opponent_spec=opponent,
+        on_game_end=on_game_end,
+        should_stop=should_stop,
+        fall_z_offset=plan.fall_z_offset,
+    )
 
 
-def _match_task(store_uri: str, s3_endpoint: str, player: PlayerSpec, opponent: PlayerSpec,
-                plan: TournamentPlan) -> MatchResult:
+def _match_task(
+    store_uri: str, s3_endpoint: str, player: PlayerSpec, opponent: PlayerSpec, plan: TournamentPlan
+) -> MatchResult:
     return run_match(LeagueStore(store_uri, s3_endpoint), player, opponent, plan)
 
 
-def play_tournament(store: LeagueStore, plan: TournamentPlan, *, use_ray: bool = False, s3_endpoint: str = "",
-                    progress: bool = True, console: Console | None = None, should_stop=None) -> list[MatchResult]:
+def play_tournament(
+    store: LeagueStore,
+    plan: TournamentPlan,
+    *,
+    use_ray: bool = False,
+    s3_endpoint: str = "",
+    progress: bool = True,
+    console: Console | None = None,
+    should_stop=None,
+) -> list[MatchResult]:
     """Every match of ``plan``, in this process or as Ray tasks, with a progress bar.
 
     ``should_stop()`` True (asked every control step here, every second on Ray) abandons the
@@ -244,8 +318,9 @@ def play_tournament(store: LeagueStore, plan: TournamentPlan, *, use_ray: bool =
         else:
             job = bar.add_task(f"{plan.kind}: games", total=len(plan.pairings) * plan.rules.games)
             for a, b in plan.pairings:
-                results.append(run_match(store, a, b, plan, on_game_end=lambda: bar.advance(job),
-                                         should_stop=should_stop))
+                results.append(
+                    run_match(store, a, b, plan, on_game_end=lambda: bar.advance(job), should_stop=should_stop)
+                )
     return results
 
 
@@ -254,15 +329,33 @@ def results_table(plan: TournamentPlan, results: list[MatchResult]) -> pa.Table:
     created = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     rows = {name: [] for name in RESULT_COLUMNS}
     for r in results:
-        values = dict(tournament=plan.tournament_id, kind=plan.kind, player_run=r.player.run,
-                      player_step=r.player.step, player_policy_index=r.player.policy_index,
-                      opponent_run=r.opponent.run, opponent_step=r.opponent.step,
-                      opponent_policy_index=r.opponent.policy_index, games=r.games, wins=r.wins, draws=r.draws,
-                      losses=r.losses, score=r.score, closest_approach=r.closest_approach, seed=r.seed,
-                      max_steps=r.max_steps,
-                      stochastic=plan.rules.stochastic, created_at=created, unstable=r.unstable,
-                      fall_z_offset=plan.fall_z_offset, falls=r.falls, outs=r.outs, frozen_draws=r.frozen_draws,
-                      opponent_falls=r.opponent_falls, opponent_outs=r.opponent_outs)
+        values = dict(
+            tournament=plan.tournament_id,
+            kind=plan.kind,
+            player_run=r.player.run,
+            player_step=r.player.step,
+            player_policy_index=r.player.policy_index,
+            opponent_run=r.opponent.run,
+            opponent_step=r.opponent.step,
+            opponent_policy_index=r.opponent.policy_index,
+            games=r.games,
+            wins=r.wins,
+            draws=r.draws,
+            losses=r.losses,
+            score=r.score,
+            closest_approach=r.closest_approach,
+            seed=r.seed,
+            max_steps=r.max_steps,
+            stochastic=plan.rules.stochastic,
+            created_at=created,
+            unstable=r.unstable,
+            fall_z_offset=plan.fall_z_offset,
+            falls=r.falls,
+            outs=r.outs,
+            frozen_draws=r.frozen_draws,
+            opponent_falls=r.opponent_falls,
+            opponent_outs=r.opponent_outs,
+        )
         for name in RESULT_COLUMNS:
             rows[name].append(values[name])
     return pa.table(rows)
@@ -311,7 +404,9 @@ def checked_results(table: pa.Table) -> pa.Table:
     counts = {name: table.column(name).to_numpy() for name in COUNT_COLUMNS + OPTIONAL_COUNTS}
     games = counts["games"]
     if table.num_rows and not ((games >= 1) & (games <= MAX_MATCH_GAMES)).all():
-        raise ValueError(f"games must be between 1 and {MAX_MATCH_GAMES:,}, got {int(games[(games < 1) | (games > MAX_MATCH_GAMES)][0])}")
+        raise ValueError(
+            f"games must be between 1 and {MAX_MATCH_GAMES:,}, got {int(games[(games < 1) | (games > MAX_MATCH_GAMES)][0])}"
+        )
     for name in COUNT_COLUMNS[1:]:
         bad = (counts[name] < 0) | (counts[name] > games)
         if bad.any():
@@ -319,11 +414,15 @@ def checked_results(table: pa.Table) -> pa.Table:
     for name in OPTIONAL_COUNTS:
         bad = (counts[name] < -1) | (counts[name] > games)
         if bad.any():
-            raise ValueError(f"{name} must be between -1 (not recorded) and the match's games, got {int(counts[name][bad][0])}")
+            raise ValueError(
+                f"{name} must be between -1 (not recorded) and the match's games, got {int(counts[name][bad][0])}"
+            )
     total = counts["wins"] + counts["draws"] + counts["losses"] + counts["unstable"]
     if (total > games).any():
-        raise ValueError(f"wins + draws + losses + unstable exceed the games of a match ({int(total[total > games][0])} "
-                         f"> {int(games[total > games][0])})")
+        raise ValueError(
+            f"wins + draws + losses + unstable exceed the games of a match ({int(total[total > games][0])} "
+            f"> {int(games[total > games][0])})"
+        )
     return table
 
 
@@ -346,8 +445,10 @@ class ResultsCache:
         folder = f"{store.root}/tournaments"
         if not store.exists(folder):
             return None, ()
-        infos = sorted((i for i in store.fs.get_file_info(pafs.FileSelector(folder)) if i.path.endswith(".parquet")),
-                       key=lambda i: i.path)
+        infos = sorted(
+            (i for i in store.fs.get_file_info(pafs.FileSelector(folder)) if i.path.endswith(".parquet")),
+            key=lambda i: i.path,
+        )
         tables, signature = [], []
         with self._lock:
             for path in set(self._files) - {i.path for i in infos}:
@@ -381,16 +482,37 @@ def load_all_results(store: LeagueStore, problems: list[str] | None = None) -> p
 
 
 def print_results(plan: TournamentPlan, results: list[MatchResult], console: Console) -> None:
-    table = Table(title=f"{plan.tournament_id}: {plan.rules.games} games a match, {plan.rules.max_steps}-step limit",
-                  box=box.SIMPLE_HEAD, show_edge=False, pad_edge=False, collapse_padding=True)
+    table = Table(
+        title=f"{plan.tournament_id}: {plan.rules.games} games a match, {plan.rules.max_steps}-step limit",
+        box=box.SIMPLE_HEAD,
+        show_edge=False,
+        pad_edge=False,
+        collapse_padding=True,
+    )
     columns = ("player", "opponent", "won", "drawn", "frozen", "lost", "fell", "out", "score")
-    labels = {"player": max(len(r.player.label) for r in results), "opponent": max(len(r.opponent.label) for r in results)}
+    labels = {
+        "player": max(len(r.player.label) for r in results),
+        "opponent": max(len(r.opponent.label) for r in results),
+    }
     for column in columns:  # every label and header whole, even on an 80-column pipe
-        table.add_column(column, justify="left" if column in labels else "right", no_wrap=True,
-                         min_width=labels.get(column, len(column)))
+        table.add_column(
+            column,
+            justify="left" if column in labels else "right",
+            no_wrap=True,
+            min_width=labels.get(column, len(column)),
+        )
     for r in results:
-        table.add_row(r.player.label, r.opponent.label, str(r.wins), str(r.draws), str(r.frozen_draws), str(r.losses),
-                      str(r.falls), str(r.outs), f"{r.score:.3f}")
+        table.add_row(
+            r.player.label,
+            r.opponent.label,
+            str(r.wins),
+            str(r.draws),
+            str(r.frozen_draws),
+            str(r.losses),
+            str(r.falls),
+            str(r.outs),
+            f"{r.score:.3f}",
+        )
     console.print(table)
 
 
@@ -436,11 +558,26 @@ def plot_results(plan: TournamentPlan, results: list[MatchResult], window: int =
     return buffer.getvalue()
 
 
-def run_tournament(store: LeagueStore, plan: TournamentPlan, *, use_ray=False, s3_endpoint="", progress=True,
-                   console: Console | None = None, should_stop=None) -> tuple[list[MatchResult], str, str]:
+def run_tournament(
+    store: LeagueStore,
+    plan: TournamentPlan,
+    *,
+    use_ray=False,
+    s3_endpoint="",
+    progress=True,
+    console: Console | None = None,
+    should_stop=None,
+) -> tuple[list[MatchResult], str, str]:
     """Play, store the table and the plot; returns the results and both paths (nothing stored if cancelled)."""
-    results = play_tournament(store, plan, use_ray=use_ray, s3_endpoint=s3_endpoint, progress=progress,
-                              console=console, should_stop=should_stop)
+    results = play_tournament(
+        store,
+        plan,
+        use_ray=use_ray,
+        s3_endpoint=s3_endpoint,
+        progress=progress,
+        console=console,
+        should_stop=should_stop,
+    )
     table_path = save_results(store, results_table(plan, results))
     plot_path = tournament_path(store, plan.tournament_id, "png")
     store.write_bytes(plot_path, plot_results(plan, results))
@@ -455,20 +592,32 @@ def build_parser() -> argparse.ArgumentParser:
     kind.add_argument("--finals", nargs=2, metavar=("RUN_A", "RUN_B"), help="A's final snapshot against B's")
     kind.add_argument("--opponent", choices=("random", "still"), help="every snapshot of --run against a reference")
     parser.add_argument("--run", help="the run under test (--vs-history, --opponent)")
-    parser.add_argument("--at", type=int, help="the snapshot step to test (--vs-history: default the last; "
-                        "--opponent: default every snapshot)")
-    parser.add_argument("--history-sample", type=int, default=None,
-                        help="--vs-history: play only this many earlier snapshots, spread evenly (default: all; "
-                        "the learning bench plays 20)")
+    parser.add_argument(
+        "--at",
+        type=int,
+        help="the snapshot step to test (--vs-history: default the last; --opponent: default every snapshot)",
+    )
+    parser.add_argument(
+        "--history-sample",
+        type=int,
+        default=None,
+        help="--vs-history: play only this many earlier snapshots, spread evenly (default: all; "
+        "the learning bench plays 20)",
+    )
     add_store_arguments(parser)
     parser.add_argument("--games", type=int, default=MatchRules.games, help="games per match (default %(default)s)")
-    parser.add_argument("--max-steps", type=int, default=MatchRules.max_steps,
-                        help="control steps before a draw (default %(default)s)")
+    parser.add_argument(
+        "--max-steps", type=int, default=MatchRules.max_steps, help="control steps before a draw (default %(default)s)"
+    )
     parser.add_argument("--seed", type=int, default=MatchRules.seed, help="seed of the games' starting positions")
     parser.add_argument("--policy-index", type=int, default=0, help="policy of the cascade to play (0: visible)")
     parser.add_argument("--stochastic", action="store_true", help="sample actions instead of playing the mean")
-    parser.add_argument("--fall-z-offset", type=float, default=None,
-                        help="the fall rule of the games (default: the one the runs trained with)")
+    parser.add_argument(
+        "--fall-z-offset",
+        type=float,
+        default=None,
+        help="the fall rule of the games (default: the one the runs trained with)",
+    )
     parser.add_argument("--ray", action="store_true", help="spread the matches over Ray (ray.init())")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
@@ -487,15 +636,22 @@ def main(argv=None) -> int:
     if args.history_sample is not None and not args.vs_history:
         parser.error("--history-sample goes with --vs-history only")
     if args.at is not None and (args.cross or args.finals):
-        parser.error("--at goes with --vs-history or --opponent, not --cross (it plays every common step) or "
-                     "--finals (it plays the last ones)")
+        parser.error(
+            "--at goes with --vs-history or --opponent, not --cross (it plays every common step) or "
+            "--finals (it plays the last ones)"
+        )
     if (args.vs_history or args.opponent) and not args.run:
         parser.error("--run RUN is needed with --vs-history and --opponent")
     console = Console()
     try:
         store = LeagueStore(args.league, args.s3_endpoint)
-        rules = dict(games=args.games, max_steps=args.max_steps, seed=args.seed, stochastic=args.stochastic,
-                     fall_z_offset=args.fall_z_offset)
+        rules = dict(
+            games=args.games,
+            max_steps=args.max_steps,
+            seed=args.seed,
+            stochastic=args.stochastic,
+            fall_z_offset=args.fall_z_offset,
+        )
         if args.vs_history:
             plan = plan_vs_history(store, args.run, args.at, args.policy_index, args.history_sample, **rules)
         elif args.cross:
@@ -511,8 +667,9 @@ def main(argv=None) -> int:
             import ray
 
             ray.init(log_to_driver=False)
-        results, table_path, plot_path = run_tournament(store, plan, use_ray=args.ray, s3_endpoint=args.s3_endpoint,
-                                                        progress=not args.quiet)
+        results, table_path, plot_path = run_tournament(
+            store, plan, use_ray=args.ray, s3_endpoint=args.s3_endpoint, progress=not args.quiet
+        )
     except (TournamentError, CheckpointError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2

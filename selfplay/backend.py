@@ -107,8 +107,10 @@ class LocalSampler:
 
     def load_state_dict(self, states: list[WorkerState]) -> None:
         if len(states) != 1:
-            self.notes.append(f"the saved state holds {len(states)} workers' games and a local run has one "
-                              "worker: it starts new games")
+            self.notes.append(
+                f"the saved state holds {len(states)} workers' games and a local run has one "
+                "worker: it starts new games"
+            )
             return
         note = self.worker.load_state_dict(*states[0])
         if note:
@@ -126,13 +128,15 @@ def local_backend(config: TrainConfig) -> Backend:
     if config.league_service:
         raise ValueError("--league-service needs Ray: the service is a Ray actor (drop --local)")
     if config.device == "cuda" and not torch.cuda.is_available():
-        raise ValueError("--device cuda needs a CUDA GPU and a CUDA build of torch; this process sees none "
-                         "(docs/gpu.md)")
+        raise ValueError(
+            "--device cuda needs a CUDA GPU and a CUDA build of torch; this process sees none (docs/gpu.md)"
+        )
     torch.manual_seed(config.seed)  # network initialisation: the learner's first, as the Ray learner's
     learner = Learner(config, device=config.device)
     if config.backend == "warp":
         from selfplay.device_rollout import DeviceRolloutWorker
 
         return Backend(LocalSampler(DeviceRolloutWorker(config, config.device)), learner)
-    return Backend(LocalSampler(RolloutWorker(config, worker_index=0, first_game=0, num_games=config.num_envs)),
-                   learner)
+    return Backend(
+        LocalSampler(RolloutWorker(config, worker_index=0, first_game=0, num_games=config.num_envs)), learner
+    )

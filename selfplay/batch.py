@@ -63,8 +63,9 @@ def concatenate(fragments: list[Batch]) -> Batch:
     return Batch(**fields)
 
 
-def assemble_batch(policy, last_inputs, seats: slice, *, obs, actions, log_probs, values, main_rewards,
-                   shaping_rewards, dones, alpha) -> Batch:
+def assemble_batch(
+    policy, last_inputs, seats: slice, *, obs, actions, log_probs, values, main_rewards, shaping_rewards, dones, alpha
+) -> Batch:
     """The ``Batch`` of a collection from its buffers (T, M, S, ...) of M games and the learnt-from ``seats``
     (NumPy arrays or torch tensors, as collected; ``alpha`` (T,) of the same kind).
 
@@ -82,8 +83,17 @@ def assemble_batch(policy, last_inputs, seats: slice, *, obs, actions, log_probs
     rewards = weight * shaping_rewards + (1.0 - weight) * main_rewards
     flat = lambda a: a.reshape((T, M * S) + tuple(a.shape[3:]))  # noqa: E731  (T, games x seats, ...)
     values = values if streams > 1 else values[..., 0]
-    return Batch(obs=flat(obs), actions=flat(actions), log_probs=flat(log_probs), values=flat(values),
-                 rewards=flat(rewards), main_rewards=flat(main_rewards), shaping_rewards=flat(shaping_rewards),
-                 dones=flat(dones), last_values=last_values,
-                 old_mean=old_mean.reshape((old_mean.shape[0], T, M * S) + tuple(old_mean.shape[2:])),
-                 old_log_std=old_log_std, alpha=alpha)
+    return Batch(
+        obs=flat(obs),
+        actions=flat(actions),
+        log_probs=flat(log_probs),
+        values=flat(values),
+        rewards=flat(rewards),
+        main_rewards=flat(main_rewards),
+        shaping_rewards=flat(shaping_rewards),
+        dones=flat(dones),
+        last_values=last_values,
+        old_mean=old_mean.reshape((old_mean.shape[0], T, M * S) + tuple(old_mean.shape[2:])),
+        old_log_std=old_log_std,
+        alpha=alpha,
+    )

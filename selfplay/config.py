@@ -277,7 +277,7 @@ class TrainConfig:
             if choices and getattr(self, field.name) not in choices:
                 bad(field.name, f"must be one of {', '.join(choices)}")
         try:
-            mixture = parse_opponents(self.opponents)
+            parse_opponents(self.opponents)
         except ValueError as error:
             raise ValueError(f"--opponents {error}") from None
         try:
@@ -292,8 +292,11 @@ class TrainConfig:
         if self.history_weighting != "uniform" and "history" not in drawn:
             bad("history_weighting", "needs history opponents in --opponents or --opponents-late")
         if self.learn_from == "both" and drawn != {"latest"}:
-            bad("learn_from", "must be seat0 when --opponents or --opponents-late hold others than latest "
-                              "(seat 1 is then not the learner)")
+            bad(
+                "learn_from",
+                "must be seat0 when --opponents or --opponents-late hold others than latest "
+                "(seat 1 is then not the learner)",
+            )
         for name in ("approach_coef", "push_coef", "alive_bonus", "ctrl_coef", "centre_coef", "loss_penalty"):
             if not math.isfinite(getattr(self, name)):
                 bad(name, "must be finite")
@@ -305,8 +308,17 @@ class TrainConfig:
             bad("fall_z_offset", "must be finite")
         if not 0.6 <= self.close_start_radius <= 1.15:
             bad("close_start_radius", "must be in [0.6, 1.15] (1.15: the rules' start)")
-        for name in ("num_policies", "epochs", "minibatches", "hidden", "num_envs", "horizon",
-                     "total_steps", "max_cycles", "save_every"):
+        for name in (
+            "num_policies",
+            "epochs",
+            "minibatches",
+            "hidden",
+            "num_envs",
+            "horizon",
+            "total_steps",
+            "max_cycles",
+            "save_every",
+        ):
             if getattr(self, name) < 1:
                 bad(name, "must be >= 1")
         if not 0 <= self.torch_threads <= MAX_TORCH_THREADS:
@@ -314,8 +326,10 @@ class TrainConfig:
         if self.seed < 0:
             bad("seed", "must be >= 0")
         if self.hidden > MAX_HIDDEN or self.num_policies > MAX_POLICIES:
-            bad("hidden" if self.hidden > MAX_HIDDEN else "num_policies",
-                f"must be at most {MAX_HIDDEN if self.hidden > MAX_HIDDEN else MAX_POLICIES}")
+            bad(
+                "hidden" if self.hidden > MAX_HIDDEN else "num_policies",
+                f"must be at most {MAX_HIDDEN if self.hidden > MAX_HIDDEN else MAX_POLICIES}",
+            )
         if not 1 <= self.num_workers <= self.num_envs:
             bad("num_workers", f"must be between 1 and --num-envs ({self.num_envs})")
         for name in ("learner_gpus", "rollout_gpus"):
@@ -324,8 +338,11 @@ class TrainConfig:
         if self.backend == "warp" and late:
             bad("opponents_late", "is not played by --backend warp (its opponents' weights are fixed)")
         if self.backend == "warp" and not drawn <= {"latest", "still", "random"}:
-            bad("opponents", "must name only latest, still and random with --backend warp (a history opponent "
-                             "needs its own network per game on the device)")
+            bad(
+                "opponents",
+                "must name only latest, still and random with --backend warp (a history opponent "
+                "needs its own network per game on the device)",
+            )
         if self.algo != "pc" and self.num_policies != 1:
             bad("num_policies", f"must be 1 for {self.algo} (only pc has a cascade)")
         if not math.isfinite(self.init_log_std):
@@ -344,8 +361,11 @@ class TrainConfig:
         if self.omega_12 > FLOAT32_MAX:
             bad("omega_12", f"must be at most {FLOAT32_MAX:.3g} (float32)")
         if math.log(self.beta) + (self.num_policies - 1) * math.log(self.omega) > math.log(FLOAT32_MAX):
-            bad("omega", f"gives beta * omega^(num_policies - 1) beyond {FLOAT32_MAX:.3g} (float32) "
-                         f"with --beta {self.beta} and --num-policies {self.num_policies}")
+            bad(
+                "omega",
+                f"gives beta * omega^(num_policies - 1) beyond {FLOAT32_MAX:.3g} (float32) "
+                f"with --beta {self.beta} and --num-policies {self.num_policies}",
+            )
         for name in ("gamma", "gae_lambda"):
             if not 0 <= getattr(self, name) <= 1:
                 bad(name, "must be in [0, 1]")
@@ -392,10 +412,24 @@ SMALL_BUDGET = dict(horizon=512, lr=3e-4, normalise_rewards=True, shaping_fracti
 a 3x step size, rewards scaled by the std of the return (the value loss shares pi_1's trunk and gradient
 clip), alpha falling over half the run instead of 15 %, and an initial action std of 0.61 instead of 1."""
 
-FAST = dict(SMALL_BUDGET, total_steps=10_000_000, horizon=128, lr=1e-4, init_log_std=-1.5, log_std_floor=-2.0,
-            shaping_fraction=5.0, action_bound_coef=1.0, save_every=80,
-            fall_z_offset=-0.5, shaping="dense", approach_coef=100.0, push_coef=100.0, alive_bonus=0.5,
-            opponents="still=0.7,latest=0.1,history=0.1,random=0.1", features="egocentric")
+FAST = dict(
+    SMALL_BUDGET,
+    total_steps=10_000_000,
+    horizon=128,
+    lr=1e-4,
+    init_log_std=-1.5,
+    log_std_floor=-2.0,
+    shaping_fraction=5.0,
+    action_bound_coef=1.0,
+    save_every=80,
+    fall_z_offset=-0.5,
+    shaping="dense",
+    approach_coef=100.0,
+    push_coef=100.0,
+    alive_bonus=0.5,
+    opponents="still=0.7,latest=0.1,history=0.1,random=0.1",
+    features="egocentric",
+)
 """The best measured recipe for a laptop's 10M steps (docs/learning.md; PC's final snapshot, with its mean
 action, walks up to a still opponent and pushes it out in 25 of 30 games, and beats its first 3M steps
 but not its last 5M): updates of 2,048
@@ -412,8 +446,7 @@ value loss grew fivefold and the learnt skills drifted away; with alpha above 0.
 their best yet, and clip's still turned, later and softer, from about 4M steps)."""
 
 
-SELFPLAY = dict(FAST, opponents="latest=0.5,history=0.5", shaping_fraction=0.8, value_streams="split",
-                save_every=40)
+SELFPLAY = dict(FAST, opponents="latest=0.5,history=0.5", shaping_fraction=0.8, value_streams="split", save_every=40)
 """Self-play alone (docs/learning.md, the self-play study): ``fast``'s network, noise, bound loss, reward
 scaling and dense shaping, but seat 1 is the current policy in half the games and one of the run's own
 snapshots (uniform over all of them, Bansal et al.'s best for ants) in the other half: no scripted
@@ -472,12 +505,19 @@ def parse_args(argv=None) -> tuple[TrainConfig, TrainCommand]:
     settings = chosen.settings if chosen.settings in SETTINGS else "paper"
     defaults = TrainConfig(**preset(algo, settings))
     defaults.run_id = ""  # made from the algorithm and seed parsed
-    command = tyro.cli(TrainCommand, args=argv, prog=PROG, default=TrainCommand(defaults, settings=settings),
-                       description="Self-play training of sumo ants with policy consolidation or a PPO baseline.")
+    command = tyro.cli(
+        TrainCommand,
+        args=argv,
+        prog=PROG,
+        default=TrainCommand(defaults, settings=settings),
+        description="Self-play training of sumo ants with policy consolidation or a PPO baseline.",
+    )
     try:
         command.config.validate()
-        for flag, value in (("--final-eval-games", command.final_eval_games),
-                            ("--final-eval-max-steps", command.final_eval_max_steps)):
+        for flag, value in (
+            ("--final-eval-games", command.final_eval_games),
+            ("--final-eval-max-steps", command.final_eval_max_steps),
+        ):
             if value < 1:
                 raise ValueError(f"{flag} must be at least 1, got {value}")
     except ValueError as error:
@@ -518,6 +558,8 @@ def resume_schedule_changes(stored: dict, config: "TrainConfig") -> tuple[tuple[
     if config.shaping_fraction != stored["shaping_fraction"]:
         return (), ""  # the store refuses the changed fraction, naming both values
     keep = before / config.total_steps
-    return (), (f"--resume with total_steps {config.total_steps:,} (stored {stored['total_steps']:,}) moves alpha's "
-                f"schedule: it reaches 0 at step {after:,.0f} instead of {before:,.0f}; "
-                f"shaping_fraction={keep:.6g} keeps it")
+    return (), (
+        f"--resume with total_steps {config.total_steps:,} (stored {stored['total_steps']:,}) moves alpha's "
+        f"schedule: it reaches 0 at step {after:,.0f} instead of {before:,.0f}; "
+        f"shaping_fraction={keep:.6g} keeps it"
+    )

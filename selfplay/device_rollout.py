@@ -42,8 +42,10 @@ def check_device_opponents(mixture: dict[str, float]) -> None:
     """``ValueError`` naming an opponent kind the device rollout does not play."""
     unsupported = [kind for kind in mixture if kind not in DEVICE_OPPONENTS]
     if unsupported:
-        raise ValueError(f"--backend warp plays opponents {', '.join(DEVICE_OPPONENTS)} only, got "
-                         f"{', '.join(unsupported)} (a history opponent needs its own network per game)")
+        raise ValueError(
+            f"--backend warp plays opponents {', '.join(DEVICE_OPPONENTS)} only, got "
+            f"{', '.join(unsupported)} (a history opponent needs its own network per game)"
+        )
 
 
 def device_seed(run_seed: int, worker: int, stream: int) -> int:
@@ -77,8 +79,9 @@ class DeviceRolloutCollector:
         """New opponents for the games of the mask ``games`` (M,) (drawn for all, kept where the mask is set)."""
         if self.settings.latest_only:
             return
-        drawn = self.kinds[torch.multinomial(self.probabilities, self.env.num_games, replacement=True,
-                                             generator=self.opponent_rng)]
+        drawn = self.kinds[
+            torch.multinomial(self.probabilities, self.env.num_games, replacement=True, generator=self.opponent_rng)
+        ]
         self.kind = torch.where(games, drawn, self.kind)
 
     def reset(self, seed: int, alpha: float = 1.0) -> None:
@@ -148,10 +151,19 @@ class DeviceRolloutCollector:
             self.shaping_return.masked_fill_(ended, 0.0)
             self.draw_opponents(ended)
             self.obs = step.obs
-        batch = assemble_batch(policy, policy_input(self.obs, features), seats, obs=obs_buf, actions=act_buf,
-                               log_probs=logp_buf, values=value_buf, main_rewards=main_buf,
-                               shaping_rewards=shaping_buf, dones=done_buf,
-                               alpha=torch.as_tensor(alpha, dtype=torch.float32, device=device))
+        batch = assemble_batch(
+            policy,
+            policy_input(self.obs, features),
+            seats,
+            obs=obs_buf,
+            actions=act_buf,
+            log_probs=logp_buf,
+            values=value_buf,
+            main_rewards=main_buf,
+            shaping_rewards=shaping_buf,
+            dones=done_buf,
+            alpha=torch.as_tensor(alpha, dtype=torch.float32, device=device),
+        )
         stats = self._stats(counts, total_length, total_main, total_shaping, term_sums, M * S * T, float(alpha[-1]))
         stats.seconds = time.perf_counter() - begin
         return batch, stats
@@ -160,38 +172,65 @@ class DeviceRolloutCollector:
         """The collection's ``EpisodeStats`` from the device's counters, read in one copy to the host
         (as float64: the counts are exact in it)."""
         names = list(term_sums)
-        read = torch.cat([counts.to(torch.float64), torch.stack([total_length.to(torch.float64), total_main,
-                                                                 total_shaping, *(term_sums[n] for n in names)])])
+        read = torch.cat(
+            [
+                counts.to(torch.float64),
+                torch.stack(
+                    [total_length.to(torch.float64), total_main, total_shaping, *(term_sums[n] for n in names)]
+                ),
+            ]
+        )
         read = read.cpu().numpy()
-        by_kind = read[:counts.numel()].round().astype(np.int64).reshape(len(OPPONENT_KINDS), OUTCOMES)
-        total_length, total_main, total_shaping = read[counts.numel():counts.numel() + 3]
-        term_sums = dict(zip(names, read[counts.numel() + 3:]))
-        win, loss, draw, unstable = (int(by_kind[:, o].sum()) for o in
-                                     (Outcome.WIN, Outcome.LOSS, Outcome.DRAW, Outcome.UNSTABLE))
+        by_kind = read[: counts.numel()].round().astype(np.int64).reshape(len(OPPONENT_KINDS), OUTCOMES)
+        total_length, total_main, total_shaping = read[counts.numel() : counts.numel() + 3]
+        term_sums = dict(zip(names, read[counts.numel() + 3 :]))
+        win, loss, draw, unstable = (
+            int(by_kind[:, o].sum()) for o in (Outcome.WIN, Outcome.LOSS, Outcome.DRAW, Outcome.UNSTABLE)
+        )
         by_opponent = {}
         for k, kind in enumerate(OPPONENT_KINDS):
             games = int(by_kind[k].sum())
             if games:
-                by_opponent[kind] = [games, int(by_kind[k, Outcome.WIN]), int(by_kind[k, Outcome.DRAW]),
-                                     int(by_kind[k, Outcome.LOSS])]
-        return EpisodeStats(games=int(by_kind.sum()), wins=win, draws=draw, losses=loss,
-                            total_length=int(round(total_length)), total_main_return=float(total_main),
-                            total_shaping_return=float(total_shaping), alpha=alpha, unstable=unstable,
-                            by_opponent=by_opponent, term_sums={k: float(v) for k, v in term_sums.items()},
-                            samples=samples)
+                by_opponent[kind] = [
+                    games,
+                    int(by_kind[k, Outcome.WIN]),
+                    int(by_kind[k, Outcome.DRAW]),
+                    int(by_kind[k, Outcome.LOSS]),
+                ]
+        return EpisodeStats(
+            games=int(by_kind.sum()),
+            wins=win,
+            draws=draw,
+            losses=loss,
+            total_length=int(round(total_length)),
+            total_main_return=float(total_main),
+            total_shaping_return=float(total_shaping),
+            alpha=alpha,
+            unstable=unstable,
+            by_opponent=by_opponent,
+            term_sums={k: float(v) for k, v in term_sums.items()},
+            samples=samples,
+        )
 
     def state_dict(self) -> dict[str, np.ndarray]:
         """The games, the returns so far and the opponents, as host arrays."""
         env = self.env.get_state()
-        arrays = {f"env_{key}": (value.cpu().numpy() if key != "generator" else value.numpy())
-                  for key, value in env.items() if value is not None}
-        arrays.update(main_return=self.main_return.cpu().numpy(), shaping_return=self.shaping_return.cpu().numpy(),
-                      opponent_kind=self.kind.cpu().numpy(), opponent_rng=self.opponent_rng.get_state().numpy())
+        arrays = {
+            f"env_{key}": (value.cpu().numpy() if key != "generator" else value.numpy())
+            for key, value in env.items()
+            if value is not None
+        }
+        arrays.update(
+            main_return=self.main_return.cpu().numpy(),
+            shaping_return=self.shaping_return.cpu().numpy(),
+            opponent_kind=self.kind.cpu().numpy(),
+            opponent_rng=self.opponent_rng.get_state().numpy(),
+        )
         return arrays
 
     def load_state_dict(self, arrays: dict[str, np.ndarray]) -> None:
         tensor = lambda key: torch.as_tensor(np.array(arrays[key]), device=self.device)  # noqa: E731
-        env = {key[len("env_"):]: tensor(key) for key in arrays if key.startswith("env_") and key != "env_generator"}
+        env = {key[len("env_") :]: tensor(key) for key in arrays if key.startswith("env_") and key != "env_generator"}
         env["generator"] = torch.from_numpy(np.array(arrays["env_generator"]))
         env.setdefault("obs", None)
         self.env.set_state(env)
@@ -206,18 +245,26 @@ class DeviceRolloutWorker:
     """``num_games`` games of a run on one device and the copy of the policy that plays them (``RolloutWorker``'s
     role): locally one worker holds every game; on Ray each rollout actor holds its share."""
 
-    def __init__(self, config: TrainConfig, device: str | torch.device, worker_index: int = 0,
-                 num_games: int | None = None):
+    def __init__(
+        self, config: TrainConfig, device: str | torch.device, worker_index: int = 0, num_games: int | None = None
+    ):
         from envs.warp_vector import WarpSumoAntVectorEnv  # the gpu extra: imported only when asked for
 
         self.config = config
         self.worker_index = worker_index
         num_games = config.num_envs if num_games is None else num_games
-        self.env = WarpSumoAntVectorEnv(num_games, device, check_actions=False, max_cycles=config.max_cycles,
-                                        draw_reward=config.draw_reward, fall_z_offset=config.fall_z_offset)
+        self.env = WarpSumoAntVectorEnv(
+            num_games,
+            device,
+            check_actions=False,
+            max_cycles=config.max_cycles,
+            draw_reward=config.draw_reward,
+            fall_z_offset=config.fall_z_offset,
+        )
         self.device = self.env.device
-        self.collector = DeviceRolloutCollector(self.env, CollectorSettings.from_config(config),
-                                                opponent_seed=device_seed(config.seed, worker_index, 2))
+        self.collector = DeviceRolloutCollector(
+            self.env, CollectorSettings.from_config(config), opponent_seed=device_seed(config.seed, worker_index, 2)
+        )
         self.collector.reset(seed=device_seed(config.seed, worker_index, 0))
         self.policy = Policy.build(config.network_spec(), self.device)
         self.generator = torch.Generator(device=self.device).manual_seed(device_seed(config.seed, worker_index, 1))
@@ -231,8 +278,10 @@ class DeviceRolloutWorker:
     def restart_games(self, generation: int, first_game: int = 0, run_step: int = 0) -> None:
         """New games after a restart of this worker, seeded apart from the ones it played before; their
         start radius as at env step ``run_step`` of the run."""
-        self.collector.reset(seed=device_seed(self.config.seed, self.worker_index, 3 + generation),
-                             alpha=self.collector.settings.alpha(run_step))
+        self.collector.reset(
+            seed=device_seed(self.config.seed, self.worker_index, 3 + generation),
+            alpha=self.collector.settings.alpha(run_step),
+        )
 
     def add_opponent(self, weights: dict) -> None:
         raise ValueError("--backend warp plays no history opponents")  # TrainConfig.validate refuses them first
@@ -252,8 +301,10 @@ class DeviceRolloutWorker:
         one cannot take) are not continued: it keeps new games and returns a note saying so."""
         saved = metadata.get("device", self.device.type)
         if saved != self.device.type:
-            return (f"worker {self.worker_index}'s games were saved on {saved} and this run plays on "
-                    f"{self.device.type}: it starts new games")
+            return (
+                f"worker {self.worker_index}'s games were saved on {saved} and this run plays on "
+                f"{self.device.type}: it starts new games"
+            )
         self.collector.load_state_dict(arrays)
         self.generator.set_state(torch.from_numpy(np.array(arrays["generator"])))
         return None

@@ -105,8 +105,10 @@ class RaySampler:
                 except RayActorError as error:
                     if attempt == self.MAX_ATTEMPTS:
                         raise RuntimeError(f"rollout worker {w} died {attempt} times in one update") from error
-                    self.notes.append(f"rollout worker {w} died ({type(error).__name__}); Ray restarted it, "
-                                      f"its fragment is collected again with new games")
+                    self.notes.append(
+                        f"rollout worker {w} died ({type(error).__name__}); Ray restarted it, "
+                        f"its fragment is collected again with new games"
+                    )
                     batch_ref, stats_ref = self.collect_again(w, pending)
             batch_refs.append(batch_ref)
         return batch_refs, stats
@@ -138,8 +140,10 @@ class RaySampler:
 
     def load_state_dict(self, states: list[WorkerState]) -> None:
         if len(states) != len(self.workers):
-            self.notes.append(f"the saved state holds {len(states)} workers' games and this run has "
-                              f"{len(self.workers)} workers: the workers start new games")
+            self.notes.append(
+                f"the saved state holds {len(states)} workers' games and this run has "
+                f"{len(self.workers)} workers: the workers start new games"
+            )
             return
         notes = ray.get([w.load_state_dict.remote(*state) for w, state in zip(self.workers, states)])
         self.notes += [note for note in notes if note]
@@ -161,7 +165,9 @@ class LearnerActor(Learner):
         cores = os.cpu_count() or 1
         set_torch_threads(config, max(1, cores - config.num_workers) if config.overlap else cores)
         torch.manual_seed(config.seed)  # the same initial networks as a local run
-        super().__init__(config, device="cuda" if config.learner_gpus > 0 and torch.cuda.is_available() else config.device)
+        super().__init__(
+            config, device="cuda" if config.learner_gpus > 0 and torch.cuda.is_available() else config.device
+        )
 
     def update(self, *fragments: Batch) -> UpdateMetrics:
         return super().update(concatenate(list(fragments)))
@@ -207,11 +213,15 @@ def ray_backend(config: TrainConfig) -> Backend:
     ``--backend warp`` ``--rollout-gpus``), so Ray places them on a node that has them.
     """
     if config.device == "cuda" and not config.learner_gpus > 0:
-        raise ValueError("--device cuda on Ray needs --learner-gpus > 0 (a GPU for the learner actor), got "
-                         f"--learner-gpus {config.learner_gpus}")
+        raise ValueError(
+            "--device cuda on Ray needs --learner-gpus > 0 (a GPU for the learner actor), got "
+            f"--learner-gpus {config.learner_gpus}"
+        )
     if config.device == "cuda" and config.backend == "warp" and not config.rollout_gpus > 0:
-        raise ValueError("--backend warp --device cuda on Ray needs --rollout-gpus > 0 (a GPU share for each "
-                         f"rollout actor), got --rollout-gpus {config.rollout_gpus}")
+        raise ValueError(
+            "--backend warp --device cuda on Ray needs --rollout-gpus > 0 (a GPU share for each "
+            f"rollout actor), got --rollout-gpus {config.rollout_gpus}"
+        )
     learner = RayLearner(config)
     try:
         sampler = RaySampler(config)

@@ -41,8 +41,6 @@ from selfplay.config import TrainConfig
 from selfplay.optim import CascadeAdam
 from selfplay.pc import CascadeKL, cascade_kl_terms, penalty_from_terms
 
-
-
 COMPILED_VARIANTS = 256
 """How many configurations of the learner's loss one process keeps compiled (torch's default: 8)."""
 
@@ -134,17 +132,25 @@ class Learner:
         self.policy = policy if policy is not None else Policy.build(config.network_spec(), self.device)
         """What is learnt: the cascade and the observation normaliser."""
         self.policy.cascade.to(self.device)  # a policy given on another device is learnt on this one
-        self.reward_normaliser = (ReturnNormaliser(config.num_envs * config.seats_learnt, config.gamma)
-                                  if config.normalise_rewards else None)
+        self.reward_normaliser = (
+            ReturnNormaliser(config.num_envs * config.seats_learnt, config.gamma) if config.normalise_rewards else None
+        )
         """Scales the rewards of each batch (``--normalise-rewards``; split value streams: the main rewards);
         None: rewards as collected."""
-        self.shaping_normaliser = (ReturnNormaliser(config.num_envs * config.seats_learnt, config.gamma)
-                                   if config.normalise_rewards and config.value_streams == "split" else None)
+        self.shaping_normaliser = (
+            ReturnNormaliser(config.num_envs * config.seats_learnt, config.gamma)
+            if config.normalise_rewards and config.value_streams == "split"
+            else None
+        )
         """With split value streams: scales the shaping rewards on their own."""
-        self.optimiser = CascadeAdam(self.cascade, self.learning_rate(0),
-                                     [config.omega ** (-k) for k in range(self.cascade.num_policies)],
-                                     eps=config.adam_eps, max_grad_norm=config.max_grad_norm,
-                                     fused=self.device.type in ("cpu", "cuda"))
+        self.optimiser = CascadeAdam(
+            self.cascade,
+            self.learning_rate(0),
+            [config.omega ** (-k) for k in range(self.cascade.num_policies)],
+            eps=config.adam_eps,
+            max_grad_norm=config.max_grad_norm,
+            fused=self.device.type in ("cpu", "cuda"),
+        )
         """Adam over the stacked cascade: policy k at step size ``learning_rate(k - 1)``, clipped on its own."""
         self.beta = float(config.beta)
         """The KL coefficient in force (adaptive_kl changes it after each update)."""
@@ -203,11 +209,20 @@ class Learner:
         value_loss = (squared_error.sum(-1) if squared_error.dim() > 1 else squared_error).mean()  # split: both
         entropy = gaussian_entropy(log_std[0]).mean()
         bound_loss = torch.square(torch.clamp(mean[0].abs() - MOTOR_RANGE, min=0.0)).sum(dim=-1).mean()
-        loss = policy_loss + kl_penalty + c.vf_coef * value_loss - c.ent_coef * entropy + c.action_bound_coef * bound_loss
+        loss = (
+            policy_loss + kl_penalty + c.vf_coef * value_loss - c.ent_coef * entropy + c.action_bound_coef * bound_loss
+        )
         with torch.no_grad():
             clip_fraction = ((ratio - 1.0).abs() > c.clip_coef).float().mean()
-        named = dict(loss=loss, policy_loss=policy_loss, kl_penalty=kl_penalty, value_loss=value_loss,
-                     entropy=entropy, bound_loss=bound_loss, clip_fraction=clip_fraction)
+        named = dict(
+            loss=loss,
+            policy_loss=policy_loss,
+            kl_penalty=kl_penalty,
+            value_loss=value_loss,
+            entropy=entropy,
+            bound_loss=bound_loss,
+            clip_fraction=clip_fraction,
+        )
         # the figures the update averages, stacked here (in the compiled graph: no extra operations per step)
         summed = torch.stack([named[name].to(torch.float32) for name in self.SUMMED])
         kl_stacked = torch.stack([terms.self_kl, terms.to_deeper, terms.to_shallower]).to(torch.float32)
@@ -225,8 +240,9 @@ class Learner:
             rewards = batch.rewards
             if self.reward_normaliser is not None:
                 rewards = self.reward_normaliser(batch.rewards, batch.dones)
-            advantages, returns = compute_gae(rewards, batch.values, batch.dones, batch.last_values,
-                                              gamma=c.gamma, lam=c.gae_lambda)
+            advantages, returns = compute_gae(
+                rewards, batch.values, batch.dones, batch.last_values, gamma=c.gamma, lam=c.gae_lambda
+            )
         n = batch.num_samples
         obs_size = batch.obs.shape[-1]
         tensor = lambda a: torch.as_tensor(a, dtype=torch.float32).to(self.device)  # noqa: E731
@@ -256,9 +272,16 @@ class Learner:
                 kl_sums += terms["kl_stacked"].detach()
         kl_means = (kl_sums / steps).cpu().numpy()
         means = (sums / steps).cpu().numpy()
-        metrics = UpdateMetrics(**{name: float(mean) for name, mean in zip(self.SUMMED, means)},
-                                kl_self=kl_means[0], kl_to_deeper=kl_means[1], kl_to_shallower=kl_means[2],
-                                beta=self.beta, samples=n, explained_variance=0.0, update_seconds=0.0)
+        metrics = UpdateMetrics(
+            **{name: float(mean) for name, mean in zip(self.SUMMED, means)},
+            kl_self=kl_means[0],
+            kl_to_deeper=kl_means[1],
+            kl_to_shallower=kl_means[2],
+            beta=self.beta,
+            samples=n,
+            explained_variance=0.0,
+            update_seconds=0.0,
+        )
         if self.reward_normaliser is not None:
             metrics.reward_scale = self.reward_normaliser.scale
         if c.algo == "adaptive_kl":
@@ -286,9 +309,11 @@ class Learner:
             shaping, shaping_scale = self.shaping_normaliser(shaping, batch.dones), self.shaping_normaliser.scale
         xp = array_namespace(batch.values)
         (main_advantages, main_returns), (shaping_advantages, shaping_returns) = (
-            compute_gae(rewards, batch.values[..., i], batch.dones, batch.last_values[..., i],
-                        gamma=c.gamma, lam=c.gae_lambda)
-            for i, rewards in enumerate((main, shaping)))
+            compute_gae(
+                rewards, batch.values[..., i], batch.dones, batch.last_values[..., i], gamma=c.gamma, lam=c.gae_lambda
+            )
+            for i, rewards in enumerate((main, shaping))
+        )
         weight = batch.alpha[:, None]
         weight = weight.to(torch.float64) if isinstance(weight, torch.Tensor) else np.asarray(weight, dtype=np.float64)
         advantages = weight * shaping_scale * shaping_advantages + (1.0 - weight) * main_scale * main_advantages

@@ -76,8 +76,7 @@ class CascadeAdam:
     buffer: nothing accumulates in the parameters' ``.grad``), clips and steps.
     """
 
-    def __init__(self, cascade: Cascade, lr: float, level_scales, *, eps: float, max_grad_norm: float,
-                 fused: bool):
+    def __init__(self, cascade: Cascade, lr: float, level_scales, *, eps: float, max_grad_norm: float, fused: bool):
         self.cascade = cascade
         self.levels = cascade.num_policies
         self.policy = LevelBuffer(cascade.policy_parameters(), self.levels)
@@ -168,8 +167,11 @@ class CascadeAdam:
             row = k if buffer is self.policy else 0
             state.setdefault(str(k), {})[str(number)] = {
                 "step": entries["step"].detach().cpu().numpy().copy(),
-                **{key: entries[key][row, columns].reshape(shape).detach().cpu().numpy().copy()
-                   for key in ("exp_avg", "exp_avg_sq")}}
+                **{
+                    key: entries[key][row, columns].reshape(shape).detach().cpu().numpy().copy()
+                    for key in ("exp_avg", "exp_avg_sq")
+                },
+            }
         return state
 
     def load_state_arrays(self, state: dict) -> None:
@@ -180,17 +182,23 @@ class CascadeAdam:
             if entries is None:
                 continue
             index = 0 if buffer is self.policy else 1
-            slot = gathered.setdefault(index, {"step": None, "exp_avg": torch.zeros_like(buffer.grad),
-                                               "exp_avg_sq": torch.zeros_like(buffer.grad)})
+            slot = gathered.setdefault(
+                index,
+                {"step": None, "exp_avg": torch.zeros_like(buffer.grad), "exp_avg_sq": torch.zeros_like(buffer.grad)},
+            )
             step = torch.as_tensor(np.array(entries["step"]), dtype=torch.float32)
             if slot["step"] is not None and float(slot["step"]) != float(step):
-                raise ValueError(f"Adam state of {name} is at step {float(step):g}, other levels at {float(slot['step']):g}")
+                raise ValueError(
+                    f"Adam state of {name} is at step {float(step):g}, other levels at {float(slot['step']):g}"
+                )
             slot["step"] = step
             row = k if buffer is self.policy else 0
             for key in ("exp_avg", "exp_avg_sq"):
                 value = torch.as_tensor(np.array(entries[key]), dtype=buffer.grad.dtype)
                 if tuple(value.shape) != shape:
-                    raise ValueError(f"Adam state {key} of {name} has shape {tuple(value.shape)}, the parameter {shape}")
+                    raise ValueError(
+                        f"Adam state {key} of {name} has shape {tuple(value.shape)}, the parameter {shape}"
+                    )
                 slot[key][row, columns] = value.reshape(-1).to(buffer.grad.device)
         saved = self.adam.state_dict()
         saved["state"] = gathered

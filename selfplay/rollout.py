@@ -26,7 +26,14 @@ from agent.policy import Policy
 from envs.game import START_RADIUS, Outcome
 from envs.vector import SumoAntVectorEnv
 from selfplay.batch import Batch, assemble_batch
-from selfplay.config import OPPONENT_KINDS, TrainConfig, opponent_mixture, parse_opponents, plays_latest_only, shaping_span
+from selfplay.config import (
+    OPPONENT_KINDS,
+    TrainConfig,
+    opponent_mixture,
+    parse_opponents,
+    plays_latest_only,
+    shaping_span,
+)
 from selfplay.shaping import DENSE_TERMS, DenseWeights, dense_terms
 
 
@@ -94,13 +101,21 @@ class CollectorSettings:
 
     @classmethod
     def from_config(cls, config: TrainConfig) -> "CollectorSettings":
-        return cls(horizon=config.horizon, learn_from=config.learn_from, total_steps=config.total_steps,
-                   shaping_fraction=config.shaping_fraction, run_games=config.num_envs, shaping=config.shaping,
-                   dense_weights=DenseWeights.from_config(config), features=config.features,
-                   opponents=tuple(parse_opponents(config.opponents).items()),
-                   opponents_late=tuple(parse_opponents(config.opponents_late).items()) if config.opponents_late else (),
-                   opponents_late_steps=config.opponents_late_steps, history_weighting=config.history_weighting,
-                   close_start_radius=config.close_start_radius)
+        return cls(
+            horizon=config.horizon,
+            learn_from=config.learn_from,
+            total_steps=config.total_steps,
+            shaping_fraction=config.shaping_fraction,
+            run_games=config.num_envs,
+            shaping=config.shaping,
+            dense_weights=DenseWeights.from_config(config),
+            features=config.features,
+            opponents=tuple(parse_opponents(config.opponents).items()),
+            opponents_late=tuple(parse_opponents(config.opponents_late).items()) if config.opponents_late else (),
+            opponents_late_steps=config.opponents_late_steps,
+            history_weighting=config.history_weighting,
+            close_start_radius=config.close_start_radius,
+        )
 
     @property
     def seats(self) -> slice:
@@ -118,8 +133,14 @@ class CollectorSettings:
         return dict(self.opponents)
 
     def opponent_draw(self, num_games: int, seed) -> "OpponentDraw":
-        return OpponentDraw(self.mixture, num_games, seed, late=dict(self.opponents_late),
-                            late_steps=self.opponents_late_steps, history_weighting=self.history_weighting)
+        return OpponentDraw(
+            self.mixture,
+            num_games,
+            seed,
+            late=dict(self.opponents_late),
+            late_steps=self.opponents_late_steps,
+            history_weighting=self.history_weighting,
+        )
 
     @property
     def latest_only(self) -> bool:
@@ -137,8 +158,9 @@ class CollectorSettings:
         """The shaping terms of one control step by name, and their sum (M, 2): NumPy or torch, as the step."""
         if self.shaping != "dense":
             return step.shaping_terms, step.shaping_reward
-        terms = dense_terms(self.dense_weights, obs_before, step.final_obs, action, step.outcome,
-                            step.episode_length, max_cycles)
+        terms = dense_terms(
+            self.dense_weights, obs_before, step.final_obs, action, step.outcome, step.episode_length, max_cycles
+        )
         return terms, sum(terms[name] for name in DENSE_TERMS)
 
 
@@ -191,8 +213,11 @@ class EpisodeStats:
         for f in dataclasses.fields(self):
             mine, theirs = getattr(self, f.name), getattr(other, f.name)
             if f.name == "by_opponent":
-                merged[f.name] = {k: [a + b for a, b in zip(mine.get(k, [0] * 4), theirs.get(k, [0] * 4))]
-                                  for k in OPPONENT_KINDS if k in mine or k in theirs}
+                merged[f.name] = {
+                    k: [a + b for a, b in zip(mine.get(k, [0] * 4), theirs.get(k, [0] * 4))]
+                    for k in OPPONENT_KINDS
+                    if k in mine or k in theirs
+                }
             elif f.name == "term_sums":
                 merged[f.name] = {k: mine.get(k, 0.0) + theirs.get(k, 0.0) for k in {**mine, **theirs}}
             else:
@@ -249,8 +274,16 @@ class OpponentDraw:
     kind is drawn from the mixture in force at the run's step (``selfplay.config.opponent_mixture``).
     """
 
-    def __init__(self, mixture: dict[str, float], num_games: int, seed, *, late: dict[str, float] | None = None,
-                 late_steps: int = 0, history_weighting: str = "uniform"):
+    def __init__(
+        self,
+        mixture: dict[str, float],
+        num_games: int,
+        seed,
+        *,
+        late: dict[str, float] | None = None,
+        late_steps: int = 0,
+        history_weighting: str = "uniform",
+    ):
         if history_weighting not in ("uniform", "pfsp"):
             raise ValueError(f"history_weighting must be uniform or pfsp, got {history_weighting!r}")
         self.early, self.late, self.late_steps = dict(mixture), dict(late or {}), late_steps
@@ -310,8 +343,14 @@ class OpponentDraw:
             self.kind[m], self.index[m] = kind, index
 
     def get_state(self) -> tuple[dict[str, np.ndarray], dict]:
-        return ({"opponent_kind": self.kind.copy(), "opponent_index": self.index.copy(),
-                 "opponent_history_score": self.history_score.copy()}, self.rng.bit_generator.state)
+        return (
+            {
+                "opponent_kind": self.kind.copy(),
+                "opponent_index": self.index.copy(),
+                "opponent_history_score": self.history_score.copy(),
+            },
+            self.rng.bit_generator.state,
+        )
 
     def set_state(self, arrays: dict[str, np.ndarray], rng_state: dict) -> None:
         self.kind[:] = arrays["opponent_kind"]
@@ -404,8 +443,13 @@ class RolloutCollector:
             ended = np.flatnonzero(step.terminated)
             if len(ended):
                 kinds = self.opponents.kind[ended]
-                stats.count_games(step.outcome[ended, 0], step.episode_length[ended], self.main_return[ended],
-                                  self.shaping_return[ended], kinds)
+                stats.count_games(
+                    step.outcome[ended, 0],
+                    step.episode_length[ended],
+                    self.main_return[ended],
+                    self.shaping_return[ended],
+                    kinds,
+                )
                 for m in ended[kinds == OPPONENT_KINDS.index("history")]:
                     score = GAME_SCORE.get(Outcome(int(step.outcome[m, 0])))
                     if score is not None:
@@ -417,17 +461,31 @@ class RolloutCollector:
         stats.alpha = float(alpha[-1])
         if self.pool:
             stats.history_hardest = float(self.opponents.scores(len(self.pool)).min())
-        batch = assemble_batch(policy, policy_input(self.obs, features), seats, obs=obs_buf, actions=act_buf,
-                               log_probs=logp_buf, values=value_buf, main_rewards=main_buf,
-                               shaping_rewards=shaping_buf, dones=done_buf, alpha=alpha)
+        batch = assemble_batch(
+            policy,
+            policy_input(self.obs, features),
+            seats,
+            obs=obs_buf,
+            actions=act_buf,
+            log_probs=logp_buf,
+            values=value_buf,
+            main_rewards=main_buf,
+            shaping_rewards=shaping_buf,
+            dones=done_buf,
+            alpha=alpha,
+        )
         stats.seconds = time.perf_counter() - begin
         return batch, stats
 
     def get_state(self) -> dict:
         opponent_arrays, opponent_rng = self.opponents.get_state()
-        return {"env": self.env.get_state(), "main_return": self.main_return.copy(),
-                "shaping_return": self.shaping_return.copy(), "opponents": opponent_arrays,
-                "opponent_rng": opponent_rng}
+        return {
+            "env": self.env.get_state(),
+            "main_return": self.main_return.copy(),
+            "shaping_return": self.shaping_return.copy(),
+            "opponents": opponent_arrays,
+            "opponent_rng": opponent_rng,
+        }
 
     def set_state(self, state: dict) -> None:
         self.env.set_state(state["env"])
@@ -449,10 +507,12 @@ class RolloutWorker:
     def __init__(self, config: TrainConfig, worker_index: int, first_game: int, num_games: int):
         self.config = config
         self.worker_index = worker_index
-        self.env = SumoAntVectorEnv(num_games, max_cycles=config.max_cycles, draw_reward=config.draw_reward,
-                                    fall_z_offset=config.fall_z_offset)
-        self.collector = RolloutCollector(self.env, CollectorSettings.from_config(config),
-                                          opponent_seed=opponent_seed(config.seed, worker_index))
+        self.env = SumoAntVectorEnv(
+            num_games, max_cycles=config.max_cycles, draw_reward=config.draw_reward, fall_z_offset=config.fall_z_offset
+        )
+        self.collector = RolloutCollector(
+            self.env, CollectorSettings.from_config(config), opponent_seed=opponent_seed(config.seed, worker_index)
+        )
         self.collector.reset(seed=[training_game_seed(config.seed, first_game + m) for m in range(num_games)])
         self.policy = Policy.build(config.network_spec())
         self.generator = torch.Generator().manual_seed(worker_seed(config.seed, worker_index))
@@ -481,20 +541,34 @@ class RolloutWorker:
         """Arrays and JSON metadata that let ``load_state_dict`` continue this worker exactly."""
         state = self.collector.get_state()
         env = state["env"]
-        arrays = {"physics": env["games"]["physics"], "steps": env["games"]["steps"], "xy": env["games"]["xy"],
-                  "obs": env["obs"], "main_return": state["main_return"], "shaping_return": state["shaping_return"],
-                  "generator": self.generator.get_state().numpy(), **state["opponents"]}
+        arrays = {
+            "physics": env["games"]["physics"],
+            "steps": env["games"]["steps"],
+            "xy": env["games"]["xy"],
+            "obs": env["obs"],
+            "main_return": state["main_return"],
+            "shaping_return": state["shaping_return"],
+            "generator": self.generator.get_state().numpy(),
+            **state["opponents"],
+        }
         return arrays, {"rngs": env["rngs"], "opponent_rng": state["opponent_rng"]}
 
     def load_state_dict(self, arrays: dict[str, np.ndarray], metadata: dict) -> None:
-        self.collector.set_state({
-            "env": {"games": {"physics": arrays["physics"], "steps": arrays["steps"], "xy": arrays["xy"]},
-                    "rngs": metadata["rngs"], "obs": arrays["obs"]},
-            "main_return": arrays["main_return"], "shaping_return": arrays["shaping_return"],
-            "opponents": {k: arrays[k] for k in ("opponent_kind", "opponent_index", "opponent_history_score")
-                          if k in arrays},
-            "opponent_rng": metadata.get("opponent_rng"),
-        })
+        self.collector.set_state(
+            {
+                "env": {
+                    "games": {"physics": arrays["physics"], "steps": arrays["steps"], "xy": arrays["xy"]},
+                    "rngs": metadata["rngs"],
+                    "obs": arrays["obs"],
+                },
+                "main_return": arrays["main_return"],
+                "shaping_return": arrays["shaping_return"],
+                "opponents": {
+                    k: arrays[k] for k in ("opponent_kind", "opponent_index", "opponent_history_score") if k in arrays
+                },
+                "opponent_rng": metadata.get("opponent_rng"),
+            }
+        )
         self.generator.set_state(torch.from_numpy(np.array(arrays["generator"])))
 
 

@@ -55,13 +55,18 @@ class DenseWeights:
 
     @classmethod
     def from_config(cls, config) -> "DenseWeights":
-        return cls(approach=config.approach_coef, push=config.push_coef, alive=config.alive_bonus,
-                   ctrl=config.ctrl_coef, centre=config.centre_coef, loss=config.loss_penalty,
-                   zero_sum=config.zero_sum_shaping)
+        return cls(
+            approach=config.approach_coef,
+            push=config.push_coef,
+            alive=config.alive_bonus,
+            ctrl=config.ctrl_coef,
+            centre=config.centre_coef,
+            loss=config.loss_penalty,
+            zero_sum=config.zero_sum_shaping,
+        )
 
 
-def dense_terms(weights: DenseWeights, obs_before, obs_after, actions, outcome, steps,
-                max_cycles: int) -> dict:
+def dense_terms(weights: DenseWeights, obs_before, obs_after, actions, outcome, steps, max_cycles: int) -> dict:
     """Each dense term, (M, 2), of one control step of M games.
 
     ``obs_before``/``obs_after`` (M, 2, 120): raw observations of both seats before the step and

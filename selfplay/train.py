@@ -39,7 +39,8 @@ def progress_line(report, config: TrainConfig) -> str:
         f"  loss {m.loss:.3g}  pg {m.policy_loss:.3g}  kl_pen {m.kl_penalty:.3g}  "
         f"vf {m.value_loss:.3g}  ent {m.entropy:.3g}  beta {m.beta:.3g}"
         + (f"  bound {m.bound_loss:.3g}" if config.action_bound_coef else "")
-        + (f"  lr {m.learning_rate:.3g}" if config.lr_schedule == "adaptive" else "") + "\n"
+        + (f"  lr {m.learning_rate:.3g}" if config.lr_schedule == "adaptive" else "")
+        + "\n"
         f"  KL self {format_levels(m.kl_self)}"
     )
     if config.num_policies > 1:
@@ -48,11 +49,12 @@ def progress_line(report, config: TrainConfig) -> str:
     if kinds and kinds != ["latest"]:  # after the first line: seat 0's score against each kind met
         first, rest = line.split("\n", 1)
         opponents = "  ".join(
-            f"{k} {g[f'vs_{k}_score']:.2f} (draw {g[f'vs_{k}_draw_rate']:.2f}, {g[f'vs_{k}_games']})" for k in kinds)
+            f"{k} {g[f'vs_{k}_score']:.2f} (draw {g[f'vs_{k}_draw_rate']:.2f}, {g[f'vs_{k}_games']})" for k in kinds
+        )
         if "vs_history_hardest_score" in g:  # the running score against the snapshot it beats least
             opponents += f"  hardest past self {g['vs_history_hardest_score']:.2f}"
         line = first + "\n  opponents: " + opponents + "\n" + rest
-    terms = {k[len("shaping_"):]: v for k, v in g.items() if k.startswith("shaping_") and k != "shaping_return"}
+    terms = {k[len("shaping_") :]: v for k, v in g.items() if k.startswith("shaping_") and k != "shaping_return"}
     if terms and config.shaping == "dense":
         line += "\n  shaping per step: " + "  ".join(f"{k} {v:.3g}" for k, v in terms.items())
     return line
@@ -75,8 +77,11 @@ class StopRequest:
             raise SystemExit(128 + signum)
         self.requested = True
         self.signum = signum
-        print(f"\n{signal.Signals(signum).name}: saving after this update, then stopping "
-              "(send it again to stop at once)", file=sys.stderr, flush=True)
+        print(
+            f"\n{signal.Signals(signum).name}: saving after this update, then stopping (send it again to stop at once)",
+            file=sys.stderr,
+            flush=True,
+        )
 
     def install(self) -> None:
         signal.signal(signal.SIGTERM, self)
@@ -92,26 +97,35 @@ def final_evaluation(config: TrainConfig, console: Console, games: int = 30, max
     """The final snapshot against still and random (deterministic actions, the run's fall rule), and a GIF
     of one game against still beside the run's snapshots (``--final-eval``; by default 30 games, 500-step limit,
     as the learning goal counts)."""
-    from league.replay import record_game, write_video
     from league.match import PlayerSpec, load_player
+    from league.replay import record_game, write_video
     from league.store import LeagueStore
     from league.tournament import plan_vs_reference, play_tournament
 
     store = LeagueStore(config.league, config.s3_endpoint)
     final = store.snapshots(config.run_id)[-1]
     for opponent in ("still", "random"):
-        plan = plan_vs_reference(store, config.run_id, opponent, at=final.step, games=games, max_steps=max_steps,
-                                 seed=config.seed)
+        plan = plan_vs_reference(
+            store, config.run_id, opponent, at=final.step, games=games, max_steps=max_steps, seed=config.seed
+        )
         result = play_tournament(store, plan, progress=False)[0]
-        console.print(f"final snapshot {result.player.label} vs {opponent}: score {result.score:.2f} "
-                      f"({result.wins} wins, {result.draws} draws, {result.losses} losses of {games}; "
-                      f"closest approach {result.closest_approach:.2f})")
+        console.print(
+            f"final snapshot {result.player.label} vs {opponent}: score {result.score:.2f} "
+            f"({result.wins} wins, {result.draws} draws, {result.losses} losses of {games}; "
+            f"closest approach {result.closest_approach:.2f})"
+        )
     path = os.path.join(config.league, config.run_id, "final-vs-still.gif") if store.is_local else "final-vs-still.gif"
     try:
-        frames, outcome, steps = record_game(load_player(store, PlayerSpec(config.run_id, final.step)),
-                                             load_player(store, PlayerSpec("still")), max_steps=max_steps,
-                                             seed=config.seed, width=320, height=240, every=2,
-                                             fall_z_offset=config.fall_z_offset)
+        frames, outcome, steps = record_game(
+            load_player(store, PlayerSpec(config.run_id, final.step)),
+            load_player(store, PlayerSpec("still")),
+            max_steps=max_steps,
+            seed=config.seed,
+            width=320,
+            height=240,
+            every=2,
+            fall_z_offset=config.fall_z_offset,
+        )
         write_video(frames, path, fps=25)
         console.print(f"replay of the final policy against still ({outcome} in {steps} steps): {path}")
     except Exception as error:  # rendering needs an OpenGL library; the scores above stand without it
@@ -138,8 +152,10 @@ def train(config: TrainConfig, use_ray: bool = False, console: Console | None = 
         try:
             service = ray.get_actor(config.league_service, namespace=NAMESPACE)
         except ValueError:
-            raise ValueError(f"--league-service: no actor named {config.league_service!r} on this Ray cluster "
-                             "(start it with python -m services.league_service)") from None
+            raise ValueError(
+                f"--league-service: no actor named {config.league_service!r} on this Ray cluster "
+                "(start it with python -m services.league_service)"
+            ) from None
     if use_ray:
         from selfplay.distributed import ray_backend
     trainer = Trainer(config, backend=ray_backend if use_ray else local_backend)
@@ -161,13 +177,20 @@ def run_with_progress(trainer, console: Console, service) -> int:
     logdir = default_logdir(config, trainer.store)
     writer = SummaryWriter(logdir, purge_step=trainer.steps or None)
     where = f"{config.league}/{config.run_id}"
-    console.print(f"[bold]{config.algo}[/] run [bold]{config.run_id}[/]: {config.num_updates} updates of "
-                  f"{config.batch_steps:,} steps; snapshots in {where}; TensorBoard: {logdir}"
-                  + (f"; resumed at step {trainer.steps:,}" if config.resume else ""))
+    console.print(
+        f"[bold]{config.algo}[/] run [bold]{config.run_id}[/]: {config.num_updates} updates of "
+        f"{config.batch_steps:,} steps; snapshots in {where}; TensorBoard: {logdir}"
+        + (f"; resumed at step {trainer.steps:,}" if config.resume else "")
+    )
     if trainer.resume_warning:
         console.print(f"[yellow]warning:[/] {trainer.resume_warning}")
-    columns = [TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed:,}/{task.total:,} steps"),
-               TimeElapsedColumn(), TimeRemainingColumn()]
+    columns = [
+        TextColumn("{task.description}"),
+        BarColumn(),
+        TextColumn("{task.completed:,}/{task.total:,} steps"),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+    ]
     with Progress(*columns, console=console, disable=config.quiet) as progress:
         task = progress.add_task("training", total=config.num_updates * config.batch_steps, completed=trainer.steps)
 
@@ -192,11 +215,14 @@ def run_with_progress(trainer, console: Console, service) -> int:
         finally:
             writer.close()
     if stop.requested:
-        console.print(f"stopped at step {trainer.steps:,}; training state saved: continue with "
-                      f"--run-id {config.run_id} --resume")
+        console.print(
+            f"stopped at step {trainer.steps:,}; training state saved: continue with --run-id {config.run_id} --resume"
+        )
     snapshots = trainer.store.snapshots(config.run_id)
-    console.print(f"done: {trainer.steps:,} steps; {len(snapshots)} snapshots of run {config.run_id} in "
-                  f"{trainer.store.uri} (latest: {snapshots[-1].path if snapshots else 'none'})")
+    console.print(
+        f"done: {trainer.steps:,} steps; {len(snapshots)} snapshots of run {config.run_id} in "
+        f"{trainer.store.uri} (latest: {snapshots[-1].path if snapshots else 'none'})"
+    )
     return 128 + stop.signum if stop.requested else 0
 
 
@@ -208,8 +234,9 @@ def main(argv=None) -> int:
         if os.environ.get("RAY_ADDRESS"):  # the cluster of `ray job submit` (or one the user named)
             ray.init(log_to_driver=False)
         else:  # Ray of its own on this machine: node address 127.0.0.1, no dashboard unless asked
-            ray.init(address="local", log_to_driver=False, include_dashboard=args.dashboard,
-                     _node_ip_address="127.0.0.1")
+            ray.init(
+                address="local", log_to_driver=False, include_dashboard=args.dashboard, _node_ip_address="127.0.0.1"
+            )
     from league.arrays import CheckpointError
     from league.lease import RunBusyError
     from selfplay.trainer import TrainingDiverged
@@ -227,8 +254,11 @@ def main(argv=None) -> int:
         return 1
     except Exception as error:  # the learner actor or the cluster died: say how to continue
         if not args.local and type(error).__module__.startswith("ray"):
-            print(f"error: Ray failed ({type(error).__name__}: {error}); the run can continue from its last saved "
-                  f"state with --run-id {config.run_id} --resume", file=sys.stderr)
+            print(
+                f"error: Ray failed ({type(error).__name__}: {error}); the run can continue from its last saved "
+                f"state with --run-id {config.run_id} --resume",
+                file=sys.stderr,
+            )
             return 1
         raise
 

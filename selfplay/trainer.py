@@ -27,6 +27,7 @@ from selfplay.backend import Backend, local_backend
 from selfplay.config import TrainConfig, resumable_fields, resume_schedule_changes
 from selfplay.learner import UpdateMetrics
 
+
 @dataclasses.dataclass
 class UpdateReport:
     """What one update did, for the progress line and TensorBoard."""
@@ -56,8 +57,13 @@ class TrainingDiverged(RuntimeError):
 class Trainer:
     """Self-play training of one run."""
 
-    def __init__(self, config: TrainConfig, store: LeagueStore | None = None, *,
-                 backend: Callable[[TrainConfig], Backend] = local_backend):
+    def __init__(
+        self,
+        config: TrainConfig,
+        store: LeagueStore | None = None,
+        *,
+        backend: Callable[[TrainConfig], Backend] = local_backend,
+    ):
         """``backend(config)`` builds the sampler and learner (``local_backend``, or
         ``selfplay.distributed.ray_backend``) once the store has said the run may start and its lease is held."""
         self.config = config.validate()
@@ -72,8 +78,9 @@ class Trainer:
             schedule_fields, self.resume_warning = resume_schedule_changes(stored, config)
             return resumable_fields() + schedule_fields
 
-        self.lease, saved_state = self.store.open_run(config.run_id, config.to_dict(), resume=config.resume,
-                                                      may_change=may_change)
+        self.lease, saved_state = self.store.open_run(
+            config.run_id, config.to_dict(), resume=config.resume, may_change=may_change
+        )
         """This trainer's right to write the run (``RunBusyError`` here if another trainer holds it)."""
         try:
             self.backend = backend(config)
@@ -93,8 +100,11 @@ class Trainer:
             except (CheckpointError, KeyError, TypeError, ValueError, RuntimeError) as error:
                 self.close()
                 path = self.store.training_state_path(config.run_id)
-                raise CheckpointError(error if isinstance(error, CheckpointError) else
-                                      f"{path}: not a training state this run can continue from: {error!r}") from None
+                raise CheckpointError(
+                    error
+                    if isinstance(error, CheckpointError)
+                    else f"{path}: not a training state this run can continue from: {error!r}"
+                ) from None
         else:  # a new run, or one resumed that had saved nothing yet: it starts from the beginning
             self.store.write_run_config(config.run_id, config.to_dict())
 
@@ -107,7 +117,9 @@ class Trainer:
         distribution, so it stays a valid PPO update.
         """
         begin = time.perf_counter()
-        pending = self._pending if self._pending is not None else self.sampler.submit(self.learner.weights(), self.steps)
+        pending = (
+            self._pending if self._pending is not None else self.sampler.submit(self.learner.weights(), self.steps)
+        )
         self._pending = None
         batch, stats = self.sampler.gather(pending)
         collected = time.perf_counter()
@@ -121,8 +133,16 @@ class Trainer:
         notes, self.sampler.notes = list(self.sampler.notes), []
         if stats.unstable:
             notes.append(f"{stats.unstable} games ended as MuJoCo found them unstable (no result; see the log)")
-        return UpdateReport(self.updates, self.steps, collected - begin, done - collected, stats.summary(), metrics,
-                            stats.seconds, notes)
+        return UpdateReport(
+            self.updates,
+            self.steps,
+            collected - begin,
+            done - collected,
+            stats.summary(),
+            metrics,
+            stats.seconds,
+            notes,
+        )
 
     def run(self, stop_after: int | None = None, on_update=None, should_stop=None) -> None:
         """Train until ``total_steps`` (or ``stop_after`` more updates, or ``should_stop()``), saving as configured.
@@ -153,13 +173,19 @@ class Trainer:
             raise TrainingDiverged(
                 f"update {self.updates + 1} of run {self.config.run_id!r} gave a non-finite loss "
                 f"({', '.join(f'{k} {v}' for k, v in bad.items())}): training stopped and nothing of it was saved; "
-                f"the last good snapshot is {snapshots[-1].path if snapshots else 'none (none was saved yet)'}")
+                f"the last good snapshot is {snapshots[-1].path if snapshots else 'none (none was saved yet)'}"
+            )
 
     # --- saving ----------------------------------------------------------------------------
     def snapshot_metadata(self) -> dict:
-        return dict(self.learner.model_metadata(), algo=self.config.algo, config=self.config.to_dict(),
-                    step=self.steps, updates=self.updates,
-                    saved_at=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"))
+        return dict(
+            self.learner.model_metadata(),
+            algo=self.config.algo,
+            config=self.config.to_dict(),
+            step=self.steps,
+            updates=self.updates,
+            saved_at=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        )
 
     def save(self) -> str:
         """A snapshot at the current step, and the training state beside it."""
@@ -225,7 +251,7 @@ def report_scalars(report: UpdateReport, batch_steps: int) -> dict[str, float]:
         if name.startswith("vs_"):
             scalars[f"opponents/{name[3:]}"] = float(value)
         elif name.startswith("shaping_") and name != "shaping_return":
-            scalars[f"shaping/{name[len('shaping_'):]}"] = float(value)
+            scalars[f"shaping/{name[len('shaping_') :]}"] = float(value)
         else:
             scalars[f"games/{name}"] = float(value)
     scalars.update(report.learner.scalars())

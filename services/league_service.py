@@ -60,8 +60,15 @@ from league.arrays import CheckpointError, short
 from league.match import MatchCancelled, MatchRules, PlayerSpec, load_player
 from league.ratings import fit_ratings, plot_ratings
 from league.store import LeagueStore, add_store_arguments
-from league.tournament import (ResultsCache, TournamentError, plan_cross, plan_vs_history, plan_vs_reference,
-                               run_tournament, tournament_path)
+from league.tournament import (
+    ResultsCache,
+    TournamentError,
+    plan_cross,
+    plan_vs_history,
+    plan_vs_reference,
+    run_tournament,
+    tournament_path,
+)
 
 KINDS = ("vs_history", "cross", "vs_random", "vs_still")
 NAMESPACE = "sumo-pc"
@@ -105,8 +112,16 @@ class RequestError(ValueError):
 class LeagueIndex:
     """Runs, snapshots and results of one league, and the tournaments played on it."""
 
-    def __init__(self, uri: str, s3_endpoint: str = "", *, auto_tournaments: bool = False, history_sample: int = 8,
-                 auto_rules: dict | None = None, limits: Limits | None = None):
+    def __init__(
+        self,
+        uri: str,
+        s3_endpoint: str = "",
+        *,
+        auto_tournaments: bool = False,
+        history_sample: int = 8,
+        auto_rules: dict | None = None,
+        limits: Limits | None = None,
+    ):
         self.store = LeagueStore(uri, s3_endpoint)
         self.s3_endpoint = s3_endpoint
         self.auto_tournaments = auto_tournaments
@@ -164,8 +179,14 @@ class LeagueIndex:
             except CheckpointError as error:
                 problems.append(f"run {run!r} skipped: {error}")
                 continue
-            rows.append({"run": run, "algo": config.get("algo"), "snapshots": len(steps),
-                         "latest_step": steps[-1] if steps else None})
+            rows.append(
+                {
+                    "run": run,
+                    "algo": config.get("algo"),
+                    "snapshots": len(steps),
+                    "latest_step": steps[-1] if steps else None,
+                }
+            )
         self._report(problems)
         return rows
 
@@ -204,8 +225,13 @@ class LeagueIndex:
             self._registered[run].add(step)
         job = skipped = None
         if self.auto_tournaments and count >= 2 and not again:
-            request = {"kind": "vs_history", "run": run, "at": step, "history_sample": self.history_sample,
-                       **self.auto_rules}
+            request = {
+                "kind": "vs_history",
+                "run": run,
+                "at": step,
+                "history_sample": self.history_sample,
+                **self.auto_rules,
+            }
             try:
                 plan = self.plan(request)
                 if not self.store.exists(tournament_path(self.store, plan.tournament_id, "parquet")):
@@ -213,8 +239,14 @@ class LeagueIndex:
             except RequestError as error:  # the league is busy, or a snapshot is damaged: training goes on
                 skipped = str(error)
                 _log.warning("no automatic tournament for %s at step %d: %s", run, step, error)
-        return {"run": run, "step": step, "snapshots": count, "job": job, "registered_before": again,
-                "tournament_skipped": skipped}
+        return {
+            "run": run,
+            "step": step,
+            "snapshots": count,
+            "job": job,
+            "registered_before": again,
+            "tournament_skipped": skipped,
+        }
 
     # --- tournaments --------------------------------------------------------------------
     def plan(self, request: dict):
@@ -229,10 +261,13 @@ class LeagueIndex:
         limits = self.limits
         rules = {}
         paper = MatchRules()
-        for name, default, low, high in (("games", paper.games, 1, limits.games),
-                                         ("max_steps", paper.max_steps, 1, limits.max_steps),
-                                         ("seed", paper.seed, 0, 2**63 - 1), ("policy_index", 0, 0, 63),
-                                         ("history_sample", None, 1, limits.history_sample)):
+        for name, default, low, high in (
+            ("games", paper.games, 1, limits.games),
+            ("max_steps", paper.max_steps, 1, limits.max_steps),
+            ("seed", paper.seed, 0, 2**63 - 1),
+            ("policy_index", 0, 0, 63),
+            ("history_sample", None, 1, limits.history_sample),
+        ):
             value = request.get(name, default)
             if value is None and default is None:
                 continue
@@ -250,15 +285,17 @@ class LeagueIndex:
         if kind == "cross" and not isinstance(request.get("run_b"), str):
             raise RequestError("run_b is required for a cross tournament")
         if kind == "cross" and at is not None:
-            raise RequestError("at (one snapshot of the run) does not apply to a cross tournament, which plays "
-                               "the two runs' snapshots at equal stages")
+            raise RequestError(
+                "at (one snapshot of the run) does not apply to a cross tournament, which plays "
+                "the two runs' snapshots at equal stages"
+            )
         try:
             if kind == "vs_history":
                 plan = plan_vs_history(self.store, run, at, policy_index, history_sample, **rules)
             elif kind == "cross":
                 plan = plan_cross(self.store, run, request["run_b"], policy_index, **rules)
             else:
-                plan = plan_vs_reference(self.store, run, kind[len("vs_"):], policy_index, at, **rules)
+                plan = plan_vs_reference(self.store, run, kind[len("vs_") :], policy_index, at, **rules)
             for player in sorted({p for pairing in plan.pairings for p in pairing}, key=lambda p: p.label):
                 load_player(self.store, player)  # a damaged snapshot or a policy index it lacks is refused now
             return plan
@@ -276,13 +313,21 @@ class LeagueIndex:
         with self._lock:
             running = sum(j["state"] == "running" for j in self._jobs.values())
             if running >= self.limits.jobs:
-                raise RequestError(f"{running} tournaments are running, the most at once (--limit-jobs "
-                                   f"{self.limits.jobs}): wait for one to end, or cancel one", status=429)
+                raise RequestError(
+                    f"{running} tournaments are running, the most at once (--limit-jobs "
+                    f"{self.limits.jobs}): wait for one to end, or cancel one",
+                    status=429,
+                )
             finished = [j for j, entry in self._jobs.items() if entry["state"] != "running"]
-            for old in finished[:max(0, len(finished) - MAX_FINISHED_JOBS)]:
+            for old in finished[: max(0, len(finished) - MAX_FINISHED_JOBS)]:
                 del self._jobs[old]
-            self._jobs[job] = {"job": job, "tournament": plan.tournament_id, "kind": plan.kind, "state": "running",
-                               "matches": len(plan.pairings)}
+            self._jobs[job] = {
+                "job": job,
+                "tournament": plan.tournament_id,
+                "kind": plan.kind,
+                "state": "running",
+                "matches": len(plan.pairings),
+            }
             self._cancel[job] = threading.Event()
         threading.Thread(target=self._play, args=(job, plan), daemon=True).start()
         return {"job": job, "tournament": plan.tournament_id, "matches": len(plan.pairings)}
@@ -305,15 +350,36 @@ class LeagueIndex:
         except ImportError:
             use_ray = False
         try:
-            results, table_path, plot_path = run_tournament(self.store, plan, use_ray=use_ray,
-                                                            s3_endpoint=self.s3_endpoint, progress=False,
-                                                            should_stop=self._cancel[job].is_set)
-            update = {"state": "done", "results": [
-                {"player": r.player.label, "opponent": r.opponent.label, "wins": r.wins, "draws": r.draws,
-                 "losses": r.losses, "unstable": r.unstable, "score": r.score, "falls": r.falls, "outs": r.outs,
-                 "frozen_draws": r.frozen_draws, "opponent_falls": r.opponent_falls,
-                 "opponent_outs": r.opponent_outs} for r in results],
-                "table": table_path, "plot": plot_path}
+            results, table_path, plot_path = run_tournament(
+                self.store,
+                plan,
+                use_ray=use_ray,
+                s3_endpoint=self.s3_endpoint,
+                progress=False,
+                should_stop=self._cancel[job].is_set,
+            )
+            update = {
+                "state": "done",
+                "results": [
+                    {
+                        "player": r.player.label,
+                        "opponent": r.opponent.label,
+                        "wins": r.wins,
+                        "draws": r.draws,
+                        "losses": r.losses,
+                        "unstable": r.unstable,
+                        "score": r.score,
+                        "falls": r.falls,
+                        "outs": r.outs,
+                        "frozen_draws": r.frozen_draws,
+                        "opponent_falls": r.opponent_falls,
+                        "opponent_outs": r.opponent_outs,
+                    }
+                    for r in results
+                ],
+                "table": table_path,
+                "plot": plot_path,
+            }
             self._plot_ratings()
         except MatchCancelled as error:
             update = {"state": "cancelled", "error": str(error)}
@@ -357,9 +423,15 @@ class LeagueIndex:
             rows = table.to_pylist()
             for tid in sorted({r["tournament"] for r in rows}):
                 mine = [r for r in rows if r["tournament"] == tid]
-                stored.append({"tournament": tid, "kind": mine[0]["kind"], "matches": len(mine),
-                               "mean_score": _mean([r["score"] for r in mine]),
-                               "created_at": mine[0]["created_at"]})
+                stored.append(
+                    {
+                        "tournament": tid,
+                        "kind": mine[0]["kind"],
+                        "matches": len(mine),
+                        "mean_score": _mean([r["score"] for r in mine]),
+                        "created_at": mine[0]["created_at"],
+                    }
+                )
         with self._lock:
             jobs = [{k: v for k, v in j.items() if k != "results"} for j in self._jobs.values()]
         return {"stored": stored, "jobs": jobs}
@@ -371,9 +443,14 @@ class LeagueIndex:
         with self._lock:
             if self._ratings[0] == signature:
                 return list(self._ratings[1])
-        ratings = [] if table is None else [
-            {"run": r.run, "step": r.step, "policy_index": r.policy_index, "rating": r.rating, "games": r.games}
-            for r in fit_ratings(table)]
+        ratings = (
+            []
+            if table is None
+            else [
+                {"run": r.run, "step": r.step, "policy_index": r.policy_index, "rating": r.rating, "games": r.games}
+                for r in fit_ratings(table)
+            ]
+        )
         with self._lock:
             self._ratings = (signature, ratings)
         return list(ratings)
@@ -396,16 +473,20 @@ class LeagueIndex:
         """The standings, the latest payoff matrix and the plots, as one HTML page."""
         ratings = sorted(self.ratings(), key=lambda r: -r["rating"])
         table = self._results()
-        parts = ["<!doctype html><html><head><meta charset='utf-8'><title>sumo-pc league</title>",
-                 "<style>body{font-family:sans-serif;margin:2em}td,th{padding:2px 8px;text-align:right}"
-                 "th:first-child,td:first-child{text-align:left}</style></head><body>",
-                 f"<h1>League {html.escape(self.store.uri)}</h1><h2>Standings</h2>"]
+        parts = [
+            "<!doctype html><html><head><meta charset='utf-8'><title>sumo-pc league</title>",
+            "<style>body{font-family:sans-serif;margin:2em}td,th{padding:2px 8px;text-align:right}"
+            "th:first-child,td:first-child{text-align:left}</style></head><body>",
+            f"<h1>League {html.escape(self.store.uri)}</h1><h2>Standings</h2>",
+        ]
         if ratings:
             parts.append("<table><tr><th>player</th><th>step</th><th>rating</th><th>games</th></tr>")
             for r in ratings:
                 name = PlayerSpec(r["run"], r["step"], r["policy_index"]).label
-                parts.append(f"<tr><td>{html.escape(name)}</td><td>{r['step']}</td><td>{r['rating']:.0f}</td>"
-                             f"<td>{r['games']}</td></tr>")
+                parts.append(
+                    f"<tr><td>{html.escape(name)}</td><td>{r['step']}</td><td>{r['rating']:.0f}</td>"
+                    f"<td>{r['games']}</td></tr>"
+                )
             parts.append("</table><p><img src='/plots/ratings.png' alt='ratings'></p>")
         else:
             parts.append("<p>No results yet.</p>")
@@ -414,8 +495,11 @@ class LeagueIndex:
             latest = table.column("tournament")[created.index(max(created))].as_py()  # the newest table's rows
             mine = table.filter(pc.equal(table.column("tournament"), latest)).to_pylist()
             score = {(_spec(r, "player").label, _spec(r, "opponent").label): r["score"] for r in mine}
-            order = {spec.label: (spec.run, spec.step, spec.policy_index)  # by run, then step as a number
-                     for r in mine for spec in (_spec(r, "player"), _spec(r, "opponent"))}
+            order = {
+                spec.label: (spec.run, spec.step, spec.policy_index)  # by run, then step as a number
+                for r in mine
+                for spec in (_spec(r, "player"), _spec(r, "opponent"))
+            }
             players = sorted({p for p, _ in score}, key=order.get)
             opponents = sorted({o for _, o in score}, key=order.get)
             parts.append(f"<h2>Latest payoff matrix: {html.escape(latest)}</h2><table><tr><th>player \\ opponent</th>")
@@ -426,8 +510,10 @@ class LeagueIndex:
             parts.append(f"</table><p><img src='/plots/{html.escape(latest)}.png' alt='{html.escape(latest)}'></p>")
         problems = self.problems()
         if problems:
-            parts.append("<h2>Skipped entries</h2><p>These entries of the store could not be read and are left out:"
-                         "</p><ul>" + "".join(f"<li>{html.escape(p)}</li>" for p in problems) + "</ul>")
+            parts.append(
+                "<h2>Skipped entries</h2><p>These entries of the store could not be read and are left out:"
+                "</p><ul>" + "".join(f"<li>{html.escape(p)}</li>" for p in problems) + "</ul>"
+            )
         parts.append("</body></html>")
         return "".join(parts)
 
@@ -513,11 +599,16 @@ def make_app(target, token: str) -> web.Application:
             # bytes a client sent that are not UTF-8 come back as they were sent, and compare unequal
             given = request.headers.get("Authorization", "").encode("utf-8", errors="surrogateescape")
             if not hmac.compare_digest(given, expected):
-                return _json_error(401, "this request needs the header Authorization: Bearer TOKEN "
-                                        f"(the service's token, ${TOKEN_VARIABLE})", **{"WWW-Authenticate": "Bearer"})
+                return _json_error(
+                    401,
+                    "this request needs the header Authorization: Bearer TOKEN "
+                    f"(the service's token, ${TOKEN_VARIABLE})",
+                    **{"WWW-Authenticate": "Bearer"},
+                )
             if request.method == "POST" and request.content_type != "application/json":
-                return _json_error(415, f"the body must be JSON with Content-Type: application/json, "
-                                        f"got {short(request.content_type)}")
+                return _json_error(
+                    415, f"the body must be JSON with Content-Type: application/json, got {short(request.content_type)}"
+                )
         return await handler(request)
 
     async def answer(method: str, *args, kind="json"):
@@ -538,14 +629,17 @@ def make_app(target, token: str) -> web.Application:
         try:
             return await request.json()
         except (json.JSONDecodeError, UnicodeDecodeError):
-            raise web.HTTPBadRequest(text=json.dumps({"error": "the body is not JSON"}),
-                                     content_type="application/json") from None
+            raise web.HTTPBadRequest(
+                text=json.dumps({"error": "the body is not JSON"}), content_type="application/json"
+            ) from None
         except ValueError:  # Python refuses integers of more than 4,300 digits
-            raise web.HTTPBadRequest(text=json.dumps({"error": "the body holds a number too long to read"}),
-                                     content_type="application/json") from None
+            raise web.HTTPBadRequest(
+                text=json.dumps({"error": "the body holds a number too long to read"}), content_type="application/json"
+            ) from None
         except RecursionError:
-            raise web.HTTPBadRequest(text=json.dumps({"error": "the body is nested too deeply"}),
-                                     content_type="application/json") from None
+            raise web.HTTPBadRequest(
+                text=json.dumps({"error": "the body is nested too deeply"}), content_type="application/json"
+            ) from None
 
     routes = web.RouteTableDef()
 
@@ -565,7 +659,7 @@ def make_app(target, token: str) -> web.Application:
     async def register(request):
         data = await body(request)
         if not isinstance(data, dict) or set(data) != {"step"}:
-            return _json_error(400, "the body must be {\"step\": N}")
+            return _json_error(400, 'the body must be {"step": N}')
         return await answer("register_snapshot", request.match_info["run"], data["step"])
 
     @routes.get("/api/tournaments")
@@ -610,8 +704,9 @@ def start_actor(name: str, uri: str, s3_endpoint: str = "", **options):
 
     # reads share the default group's 16 threads; POST and DELETE have 4 of their own (``WRITES``)
     actor = ray.remote(max_concurrency=16, concurrency_groups={"writes": 4})(LeagueIndex)
-    return actor.options(name=name, namespace=NAMESPACE, lifetime="detached", get_if_exists=True,
-                         num_cpus=0).remote(uri, s3_endpoint, **options)
+    return actor.options(name=name, namespace=NAMESPACE, lifetime="detached", get_if_exists=True, num_cpus=0).remote(
+        uri, s3_endpoint, **options
+    )
 
 
 def listen(host: str, port: int) -> socket.socket:
@@ -631,17 +726,28 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m services.league_service", description=__doc__.split("\n\n")[0])
     add_store_arguments(parser)
     parser.add_argument("--name", default="league", help="name of the Ray actor (train.py --league-service NAME)")
-    parser.add_argument("--http", default="127.0.0.1:8000", help="HOST:PORT of the HTTP API (default: this machine only)")
-    parser.add_argument("--auto-tournaments", action="store_true",
-                        help="on each registered snapshot, play it against a sample of its history")
+    parser.add_argument(
+        "--http", default="127.0.0.1:8000", help="HOST:PORT of the HTTP API (default: this machine only)"
+    )
+    parser.add_argument(
+        "--auto-tournaments",
+        action="store_true",
+        help="on each registered snapshot, play it against a sample of its history",
+    )
     parser.add_argument("--history-sample", type=int, default=8, help="snapshots of history per automatic tournament")
     parser.add_argument("--games", type=int, default=MatchRules.games, help="games per match of automatic tournaments")
-    parser.add_argument("--max-steps", type=int, default=MatchRules.max_steps, help="step limit of automatic tournaments")
+    parser.add_argument(
+        "--max-steps", type=int, default=MatchRules.max_steps, help="step limit of automatic tournaments"
+    )
     defaults = Limits()
     for field in dataclasses.fields(Limits):
-        parser.add_argument(f"--limit-{field.name.replace('_', '-')}", type=int, default=getattr(defaults, field.name),
-                            dest=f"limit_{field.name}", help=f"the most {field.name.replace('_', ' ')} a request may "
-                            f"ask for (default: %(default)s)")
+        parser.add_argument(
+            f"--limit-{field.name.replace('_', '-')}",
+            type=int,
+            default=getattr(defaults, field.name),
+            dest=f"limit_{field.name}",
+            help=f"the most {field.name.replace('_', ' ')} a request may ask for (default: %(default)s)",
+        )
     parser.add_argument("--no-ray", action="store_true", help="serve a league in this process, without Ray")
     args = parser.parse_args(argv)
     host, _, port = args.http.rpartition(":")
@@ -651,11 +757,16 @@ def main(argv=None) -> int:
         limits = Limits(**{f.name: getattr(args, f"limit_{f.name}") for f in dataclasses.fields(Limits)})
     except ValueError as error:
         parser.error(str(error))
-    for name, limit in (("history_sample", limits.history_sample), ("games", limits.games),
-                        ("max_steps", limits.max_steps)):
+    for name, limit in (
+        ("history_sample", limits.history_sample),
+        ("games", limits.games),
+        ("max_steps", limits.max_steps),
+    ):
         if not 1 <= getattr(args, name) <= limit:
-            parser.error(f"--{name.replace('_', '-')} must be between 1 and --limit-{name.replace('_', '-')} "
-                         f"({limit}), got {getattr(args, name)}")
+            parser.error(
+                f"--{name.replace('_', '-')} must be between 1 and --limit-{name.replace('_', '-')} "
+                f"({limit}), got {getattr(args, name)}"
+            )
     token = os.environ.get(TOKEN_VARIABLE, "")
     if token and len(token) < 16:
         parser.error(f"${TOKEN_VARIABLE} must be at least 16 characters (e.g. from openssl rand -hex 32)")
@@ -663,8 +774,12 @@ def main(argv=None) -> int:
         sock = listen(host, int(port))
     except OSError as error:
         parser.error(f"--http {args.http}: cannot listen there: {error.strerror or error}")
-    options = dict(auto_tournaments=args.auto_tournaments, history_sample=args.history_sample,
-                   auto_rules=dict(games=args.games, max_steps=args.max_steps), limits=limits)
+    options = dict(
+        auto_tournaments=args.auto_tournaments,
+        history_sample=args.history_sample,
+        auto_rules=dict(games=args.games, max_steps=args.max_steps),
+        limits=limits,
+    )
     try:
         if args.no_ray:
             target = LeagueIndex(args.league, args.s3_endpoint, **options)
@@ -682,8 +797,11 @@ def main(argv=None) -> int:
         print(f"POST and DELETE requests need the header Authorization: Bearer ${TOKEN_VARIABLE}", flush=True)
     else:
         token = secrets.token_hex(32)
-        print(f"POST and DELETE requests need the header Authorization: Bearer {token}\n"
-              f"(a token made for this start; set ${TOKEN_VARIABLE} to choose one)", flush=True)
+        print(
+            f"POST and DELETE requests need the header Authorization: Bearer {token}\n"
+            f"(a token made for this start; set ${TOKEN_VARIABLE} to choose one)",
+            flush=True,
+        )
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     web.run_app(make_app(target, token), sock=sock, print=None, access_log_class=AccessLog)
     return 0

@@ -13,7 +13,6 @@ import tempfile
 
 import pytest
 import torch
-
 from servers import free_port, node_ports, stop_process, wait_for_http, wait_for_port
 
 BIN = os.path.dirname(sys.executable)
@@ -35,11 +34,11 @@ def quick_leases(monkeypatch):
 
 def pytest_collection_modifyitems(config, items):
     """Refuse a test that uses the Ray head without the ``ray`` marker: ``make test-fast`` must not start Ray."""
-    unmarked = [item.nodeid for item in items
-                if "head" in item.fixturenames and item.get_closest_marker("ray") is None]
+    unmarked = [item.nodeid for item in items if "head" in item.fixturenames and item.get_closest_marker("ray") is None]
     if unmarked:
-        raise pytest.UsageError("these tests use the Ray head but are not marked @pytest.mark.ray: "
-                                + ", ".join(unmarked))
+        raise pytest.UsageError(
+            "these tests use the Ray head but are not marked @pytest.mark.ray: " + ", ".join(unmarked)
+        )
 
 
 HEAD_START_TRIES = 3
@@ -62,11 +61,32 @@ def head():
         port, dashboard, client = free_port(), free_port(), free_port()
         temp_dir = tempfile.mkdtemp(prefix="ray", dir="/tmp")
         process = subprocess.Popen(
-            [os.path.join(BIN, "ray"), "start", "--head", "--block", "--node-ip-address", "127.0.0.1",
-             "--port", str(port), "--dashboard-host", "127.0.0.1", "--dashboard-port", str(dashboard),
-             "--ray-client-server-port", str(client), "--num-cpus", "4", "--temp-dir", temp_dir,
-             "--disable-usage-stats", *node_ports()],
-            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            [
+                os.path.join(BIN, "ray"),
+                "start",
+                "--head",
+                "--block",
+                "--node-ip-address",
+                "127.0.0.1",
+                "--port",
+                str(port),
+                "--dashboard-host",
+                "127.0.0.1",
+                "--dashboard-port",
+                str(dashboard),
+                "--ray-client-server-port",
+                str(client),
+                "--num-cpus",
+                "4",
+                "--temp-dir",
+                temp_dir,
+                "--disable-usage-stats",
+                *node_ports(),
+            ],
+            env=env,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
         try:
             wait_for_http(f"http://127.0.0.1:{dashboard}/api/version", process, 120, "the Ray head")
             wait_for_port(client, process, 120, "the Ray head's client server")
@@ -99,5 +119,3 @@ def connected(head):
             os.environ.pop("RAY_AUTH_TOKEN", None)
         else:
             os.environ["RAY_AUTH_TOKEN"] = token
-
-

@@ -19,15 +19,44 @@ from league.store import LeagueStore
 pytestmark = pytest.mark.multiprocess
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-TINY = ["--set", "num_envs=4", "--set", "horizon=16", "--set", "minibatches=4", "--set", "epochs=1",
-        "--set", "torch_threads=1", "--set", "max_cycles=30"]
+TINY = [
+    "--set",
+    "num_envs=4",
+    "--set",
+    "horizon=16",
+    "--set",
+    "minibatches=4",
+    "--set",
+    "epochs=1",
+    "--set",
+    "torch_threads=1",
+    "--set",
+    "max_cycles=30",
+]
 SAVE_EVERY_2 = ["--set", "save_every=2"]
 
 
 def bench(out, total_steps, tiny=TINY + SAVE_EVERY_2, **popen):
-    command = [sys.executable, os.path.join(ROOT, "bench", "learning.py"), "--algos", "clip", "--local",
-               "--total-steps", str(total_steps), "--games", "2", "--max-steps", "20", "--history-max-steps", "0",
-               "--eval-actions", "deterministic", "--out", str(out), *tiny]
+    command = [
+        sys.executable,
+        os.path.join(ROOT, "bench", "learning.py"),
+        "--algos",
+        "clip",
+        "--local",
+        "--total-steps",
+        str(total_steps),
+        "--games",
+        "2",
+        "--max-steps",
+        "20",
+        "--history-max-steps",
+        "0",
+        "--eval-actions",
+        "deterministic",
+        "--out",
+        str(out),
+        *tiny,
+    ]
     return subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **popen)
 
 
@@ -51,13 +80,25 @@ def test_each_ablation_knob_but_lr_reverts_something_the_fast_settings_change_an
 
     bench_module = load_bench()
     fast = preset("pc", "fast")
-    changed = {knob for knob, fields in bench_module.ABLATION_KNOBS.items()
-               if any(fast.get(f, bench_module.paper_value("pc", f)) != bench_module.paper_value("pc", f)
-                      for f in fields)}
+    changed = {
+        knob
+        for knob, fields in bench_module.ABLATION_KNOBS.items()
+        if any(fast.get(f, bench_module.paper_value("pc", f)) != bench_module.paper_value("pc", f) for f in fields)
+    }
     assert changed == set(bench_module.ABLATION_KNOBS) - {"lr"}  # fast keeps the paper's step size
     assert "action_bound_coef" in SETTINGS["fast"] and bench_module.paper_value("pc", "action_bound_coef") == 0.0
-    command = [sys.executable, os.path.join(ROOT, "bench", "learning.py"), "--algos", "pc", "--settings", "fast",
-               "--ablate", "opponents,lr", "--out", str(tmp_path / "out")]
+    command = [
+        sys.executable,
+        os.path.join(ROOT, "bench", "learning.py"),
+        "--algos",
+        "pc",
+        "--settings",
+        "fast",
+        "--ablate",
+        "opponents,lr",
+        "--out",
+        str(tmp_path / "out"),
+    ]
     done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert done.returncode == 2 and "--ablate lr: the settings already use the paper's value (lr=0.0001)" in done.stderr
     assert not (tmp_path / "out").exists()  # refused before anything was written
@@ -66,8 +107,9 @@ def test_each_ablation_knob_but_lr_reverts_something_the_fast_settings_change_an
 def test_the_reports_settings_line_shows_the_budget_trained_not_the_settings_default():
     import argparse
 
-    note = load_bench().settings_note(argparse.Namespace(settings="fast", total_steps=3_000_000,
-                                                         overrides={"total_steps": 10_000_000, "lr": 1e-4}))
+    note = load_bench().settings_note(
+        argparse.Namespace(settings="fast", total_steps=3_000_000, overrides={"total_steps": 10_000_000, "lr": 1e-4})
+    )
     assert "`total_steps=3000000`" in note and "10000000" not in note and "`lr=0.0001`" in note
 
 
@@ -93,8 +135,11 @@ def test_a_stopped_bench_continues_exactly_and_a_longer_one_trains_on(tmp_path):
     output = whole.communicate(timeout=300)[0]
     assert whole.returncode == 0, output
     # a line per update: the sampling rate, alpha, and the KL of each cascade level (clip: the one policy)
-    assert re.search(r"^clip-seed0: update 1/30 steps 64 [\d,]+ steps/s alpha [\d.]+ len .* KL self \[[^ \]]+\] \(",
-                     output, re.MULTILINE), output
+    assert re.search(
+        r"^clip-seed0: update 1/30 steps 64 [\d,]+ steps/s alpha [\d.]+ len .* KL self \[[^ \]]+\] \(",
+        output,
+        re.MULTILINE,
+    ), output
     report = (tmp_path / "whole" / "report.md").read_text()
     assert "| still: fell " in report and " draws frozen |" in report  # how the final snapshot's games ended
     a, b = final_weights(tmp_path / "whole"), final_weights(tmp_path / "split")
@@ -148,12 +193,15 @@ def test_a_run_of_the_ablation_plays_the_settings_final_snapshot_and_the_report_
     [finals] = (tmp_path / "league" / "tournaments").glob("finals_*.parquet")
     table = pq.read_table(finals).to_pylist()
     assert [(r["player_run"], r["player_step"], r["opponent_run"], r["opponent_step"]) for r in table] == [
-        ("clip-seed0-no-init-log-std", 256, "clip-seed0", 256)]
+        ("clip-seed0-no-init-log-std", 256, "clip-seed0", 256)
+    ]
     assert stored["evaluation"]["vs_settings"] == table[0]["score"]
     report = (tmp_path / "report.md").read_text()
     ablation = report.split("## Ablation")[1]
-    assert "| final vs the settings' final |" in ablation and "| final vs the settings' final |" not in report.split(
-        "## Ablation")[0]
+    assert (
+        "| final vs the settings' final |" in ablation
+        and "| final vs the settings' final |" not in report.split("## Ablation")[0]
+    )
     row = next(line for line in ablation.splitlines() if line.startswith("| clip-seed0-no-init-log-std |"))
     header = next(line for line in ablation.splitlines() if line.startswith("| run |"))
     assert row.count("|") == header.count("|")
@@ -173,7 +221,10 @@ def test_the_fall_rule_knobs_run_plays_the_settings_final_under_the_settings_fal
     [finals] = tournaments.glob("finals_*.parquet")
     [row] = pq.read_table(finals).to_pylist()
     assert (row["player_run"], row["opponent_run"], row["fall_z_offset"]) == (
-        "clip-seed0-no-fall-rule", "clip-seed0", -0.5)
+        "clip-seed0-no-fall-rule",
+        "clip-seed0",
+        -0.5,
+    )
     # its matches against the references keep the rule it trained with
     still = [pq.read_table(p).to_pylist() for p in tournaments.glob("vs-still_clip-seed0-no-fall-rule_*.parquet")]
     assert still and all(r["fall_z_offset"] == 0.0 for table in still for r in table)
@@ -184,16 +235,21 @@ def test_a_row_another_process_is_training_is_skipped_and_named_and_the_rows_aft
     """Two benches with one --out share the ablation's rows: a row whose lease is held is left to its holder."""
     held = LeagueStore(str(tmp_path / "league")).lease_run("clip-seed0-no-init-log-std")
     try:
-        tiny = TINY + SAVE_EVERY_2 + ["--set", "init_log_std=-1.0", "--set", "fall_z_offset=-0.5",
-                                      "--ablate", "init_log_std,fall_rule"]
+        tiny = (
+            TINY
+            + SAVE_EVERY_2
+            + ["--set", "init_log_std=-1.0", "--set", "fall_z_offset=-0.5", "--ablate", "init_log_std,fall_rule"]
+        )
         done = bench(tmp_path, 32 * 4, tiny=tiny)
         output = done.communicate(timeout=300)[0]
     finally:
         held.release()
     assert done.returncode == 0, output
     assert "skipped: run 'clip-seed0-no-init-log-std' is being trained by another trainer" in output
-    assert output.rstrip().endswith("skipped, being trained by another process: clip-seed0-no-init-log-std; the "
-                                    "report lacks them until the same command runs again once they are done")
+    assert output.rstrip().endswith(
+        "skipped, being trained by another process: clip-seed0-no-init-log-std; the "
+        "report lacks them until the same command runs again once they are done"
+    )
     store = LeagueStore(str(tmp_path / "league"))
     assert not store.has_run("clip-seed0-no-init-log-std") and store.has_run("clip-seed0-no-fall-rule")
     ablation = (tmp_path / "report.md").read_text().split("## Ablation")[1]
@@ -218,9 +274,19 @@ def test_the_recent_score_averages_the_last_snapshots_and_the_row_has_a_cell_for
     assert bench_module.recent_score(list(reversed(still))) == pytest.approx(0.8)  # steps 6-10, whatever the order
     assert bench_module.recent_score(still[:2]) == pytest.approx(0.5)  # fewer snapshots than five: all of them
     keyed = {(o, m): 0.5 for o in ("random", "still") for m in ("deterministic",)}
-    row = {"label": "pc-seed0", "steps": 10, "seconds": 60.0, "points": [{"episode_length": 300, "draw_rate": 0.2}],
-           "eval": {"final": keyed, "approach": keyed, "faults": {}, "history": [(1, 0.6)],
-                    "curves": {"random": still, "still": still}}}
+    row = {
+        "label": "pc-seed0",
+        "steps": 10,
+        "seconds": 60.0,
+        "points": [{"episode_length": 300, "draw_rate": 0.2}],
+        "eval": {
+            "final": keyed,
+            "approach": keyed,
+            "faults": {},
+            "history": [(1, 0.6)],
+            "curves": {"random": still, "still": still},
+        },
+    }
     line, [header, _] = bench_module.row_line(row, ["deterministic"]), bench_module.table_header(["deterministic"])
     assert "| 0.50 | 0.80 |" in line and "| vs still (deterministic) | vs still, last 5 snapshots" in header
     assert line.count("|") == header.count("|")

@@ -17,14 +17,13 @@ import shutil
 
 import numpy as np
 import pytest
+from data.make_checkpoint import digests, flat
 
 from league.arrays import CheckpointError, encode_arrays, flatten_state
 from league.match import load_policy
 from league.store import LeagueStore
 from selfplay.config import TrainConfig
 from selfplay.trainer import Trainer
-
-from data.make_checkpoint import digests, flat
 
 OLD = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "main-f805fa7")
 
@@ -52,8 +51,13 @@ def test_a_run_saved_by_earlier_code_continues_bit_for_bit(old_league):
     got = flat(arrays)
     assert got.keys() == other.keys()
     for name, value in got.items():
-        np.testing.assert_allclose(np.asarray(value, dtype=np.float64), np.asarray(other[name]), atol=5e-3, rtol=1e-3,
-                                   err_msg=f"{name}: no recorded digests match this CPU's, and the arrays differ")
+        np.testing.assert_allclose(
+            np.asarray(value, dtype=np.float64),
+            np.asarray(other[name]),
+            atol=5e-3,
+            rtol=1e-3,
+            err_msg=f"{name}: no recorded digests match this CPU's, and the arrays differ",
+        )
 
 
 def test_snapshots_written_by_earlier_code_load_and_act(old_league):

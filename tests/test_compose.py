@@ -22,9 +22,9 @@ import urllib.request
 
 import pytest
 import yaml
+from servers import free_port, node_ports, run_ray_job, wait_for_http, wait_for_port
 
 from league.store import LeagueStore
-from servers import free_port, node_ports, run_ray_job, wait_for_http, wait_for_port
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BIN = os.path.dirname(sys.executable)
@@ -33,6 +33,7 @@ VARIABLE = re.compile(r"\$\{(\w+)(?::([-?])([^}]*))?\}")
 
 def interpolate(text: str, env: dict) -> str:
     """Compose's variable substitution (the forms this file uses)."""
+
     def value(match):
         name, kind, rest = match.groups()
         if env.get(name):
@@ -40,6 +41,7 @@ def interpolate(text: str, env: dict) -> str:
         if kind == "?":
             raise KeyError(f"{name}: {rest}")
         return rest if kind == "-" else ""
+
     return VARIABLE.sub(value, text)
 
 
@@ -83,9 +85,12 @@ def environment(service: dict, env: dict) -> dict:
 
 def http_json(url: str, body=None, token: str = ""):
     data = None if body is None else json.dumps(body).encode()
-    request = urllib.request.Request(url, data=data, headers={"Content-Type": "application/json",
-                                                              "Authorization": f"Bearer {token}"},
-                                     method="GET" if body is None else "POST")
+    request = urllib.request.Request(
+        url,
+        data=data,
+        headers={"Content-Type": "application/json", "Authorization": f"Bearer {token}"},
+        method="GET" if body is None else "POST",
+    )
     with urllib.request.urlopen(request, timeout=30) as response:
         return json.loads(response.read())
 
@@ -96,11 +101,22 @@ def test_compose_commands_run_a_cluster_that_trains_and_plays(tmp_path):
     temp_dir = tempfile.mkdtemp(prefix="ray", dir="/tmp")
     worker_temp_dir = tempfile.mkdtemp(prefix="ray", dir="/tmp")  # two nodes on one machine: apart
     variables = {
-        "RAY_AUTH_TOKEN": secrets.token_hex(32), "RAY_HEAD_HOST": "127.0.0.1", "RAY_PORT": str(free_port()),
-        "RAY_DASHBOARD_HOST": "127.0.0.1", "RAY_DASHBOARD_PORT": str(free_port()), "MINIO_HOST": "127.0.0.1",
-        "MINIO_PORT": str(free_port()), "LEAGUE_HOST": "127.0.0.1", "LEAGUE_PORT": str(free_port()),
-        "HEAD_CPUS": "2", "WORKER_CPUS": "1", "AUTO_GAMES": "2", "AUTO_MAX_STEPS": "30",
-        "LEAGUE_TOKEN": secrets.token_hex(32), "MINIO_USER": "sumo-test", "MINIO_PASSWORD": secrets.token_hex(24),
+        "RAY_AUTH_TOKEN": secrets.token_hex(32),
+        "RAY_HEAD_HOST": "127.0.0.1",
+        "RAY_PORT": str(free_port()),
+        "RAY_DASHBOARD_HOST": "127.0.0.1",
+        "RAY_DASHBOARD_PORT": str(free_port()),
+        "MINIO_HOST": "127.0.0.1",
+        "MINIO_PORT": str(free_port()),
+        "LEAGUE_HOST": "127.0.0.1",
+        "LEAGUE_PORT": str(free_port()),
+        "HEAD_CPUS": "2",
+        "WORKER_CPUS": "1",
+        "AUTO_GAMES": "2",
+        "AUTO_MAX_STEPS": "30",
+        "LEAGUE_TOKEN": secrets.token_hex(32),
+        "MINIO_USER": "sumo-test",
+        "MINIO_PASSWORD": secrets.token_hex(24),
     }
     base = dict(os.environ, PATH=BIN + os.pathsep + os.environ["PATH"])
     base.pop("RAY_ADDRESS", None)
@@ -109,26 +125,32 @@ def test_compose_commands_run_a_cluster_that_trains_and_plays(tmp_path):
     def start(name, argv, extra_env):
         log = open(tmp_path / f"{name}.log", "w")
         # The image's WORKDIR holds the project: run from its root, as the containers do.
-        process = subprocess.Popen(argv, env=dict(base, **extra_env), stdout=log, stderr=subprocess.STDOUT,
-                                   cwd=ROOT)
+        process = subprocess.Popen(argv, env=dict(base, **extra_env), stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
         started.append(process)
         return process
 
     try:
-        moto = start("minio", [os.path.join(BIN, "moto_server"), "-H", "127.0.0.1", "-p", variables["MINIO_PORT"]],
-                     {})
+        moto = start("minio", [os.path.join(BIN, "moto_server"), "-H", "127.0.0.1", "-p", variables["MINIO_PORT"]], {})
         wait_for_http(f"http://127.0.0.1:{variables['MINIO_PORT']}/", moto, 60, "moto (MinIO's place)")
         head_env = environment(compose["ray-head"], variables)
         client_port = free_port()  # the Ray Client server's, 10001 by default: apart from other heads here
-        head_argv = command(compose["ray-head"], variables) + ["--temp-dir", temp_dir, *node_ports(),
-                                                              "--ray-client-server-port", str(client_port)]
+        head_argv = command(compose["ray-head"], variables) + [
+            "--temp-dir",
+            temp_dir,
+            *node_ports(),
+            "--ray-client-server-port",
+            str(client_port),
+        ]
         head = start("ray-head", head_argv, head_env)
         dashboard = f"http://127.0.0.1:{variables['RAY_DASHBOARD_PORT']}"
         wait_for_http(f"{dashboard}/api/version", head, 120, "the Ray head")
         wait_for_port(client_port, head, 120, "the Ray head's client server")  # its start can take the head down
         # Two nodes on one machine need their own temp dirs and agent ports (containers have theirs).
-        start("ray-worker", command(compose["ray-worker"], variables) + ["--temp-dir", worker_temp_dir, *node_ports()],
-              environment(compose["ray-worker"], variables))
+        start(
+            "ray-worker",
+            command(compose["ray-worker"], variables) + ["--temp-dir", worker_temp_dir, *node_ports()],
+            environment(compose["ray-worker"], variables),
+        )
         league_env = environment(compose["league"], variables)
         league = start("league", command(compose["league"], variables), league_env)
         api = f"http://127.0.0.1:{variables['LEAGUE_PORT']}"
@@ -136,10 +158,39 @@ def test_compose_commands_run_a_cluster_that_trains_and_plays(tmp_path):
 
         # A short training job, submitted as the compose file's comment says, registering with the league.
         s3 = ["--league", "s3://league/league", "--s3-endpoint", f"127.0.0.1:{variables['MINIO_PORT']}"]
-        job = [os.path.join(BIN, "ray"), "job", "submit", "--address", dashboard, "--",
-               "python", "selfplay/train.py", "--algo", "clip", "--num-envs", "2", "--num-workers", "2",
-               "--horizon", "64", "--minibatches", "2", "--epochs", "1", "--total-steps", "384", "--save-every", "1",
-               "--run-id", "compose-run", "--league-service", "league", "--logdir", str(tmp_path / "tb"), *s3]
+        job = [
+            os.path.join(BIN, "ray"),
+            "job",
+            "submit",
+            "--address",
+            dashboard,
+            "--",
+            "python",
+            "selfplay/train.py",
+            "--algo",
+            "clip",
+            "--num-envs",
+            "2",
+            "--num-workers",
+            "2",
+            "--horizon",
+            "64",
+            "--minibatches",
+            "2",
+            "--epochs",
+            "1",
+            "--total-steps",
+            "384",
+            "--save-every",
+            "1",
+            "--run-id",
+            "compose-run",
+            "--league-service",
+            "league",
+            "--logdir",
+            str(tmp_path / "tb"),
+            *s3,
+        ]
         done = run_ray_job(job, dict(base, **head_env), timeout=600)
         assert done.returncode == 0, done.stdout + done.stderr
         assert http_json(f"{api}/api/runs/compose-run/snapshots") == [128, 256, 384]
@@ -149,8 +200,11 @@ def test_compose_commands_run_a_cluster_that_trains_and_plays(tmp_path):
         while any(j["state"] == "running" for j in http_json(f"{api}/api/tournaments")["jobs"]):
             assert time.monotonic() < deadline
             time.sleep(0.5)
-        job_id = http_json(f"{api}/api/tournaments", {"kind": "vs_history", "run": "compose-run", "games": 2,
-                                                      "max_steps": 30}, token=variables["LEAGUE_TOKEN"])["job"]
+        job_id = http_json(
+            f"{api}/api/tournaments",
+            {"kind": "vs_history", "run": "compose-run", "games": 2, "max_steps": 30},
+            token=variables["LEAGUE_TOKEN"],
+        )["job"]
         deadline = time.monotonic() + 300
         while (state := http_json(f"{api}/api/tournaments/{job_id}"))["state"] == "running":
             assert time.monotonic() < deadline

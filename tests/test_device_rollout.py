@@ -25,7 +25,6 @@ from selfplay.shaping import DenseWeights
 from selfplay.trainer import Trainer
 
 
-
 def cascade_arrays(policy: Policy) -> list[np.ndarray]:
     return [t.detach().cpu().numpy().copy() for t in policy.cascade.state_dict().values()]
 
@@ -53,16 +52,27 @@ class TorchGames:
         fields = {}
         for f in dataclasses.fields(VectorStep):
             value = getattr(step, f.name)
-            fields[f.name] = ({k: torch.from_numpy(v) for k, v in value.items()} if isinstance(value, dict)
-                              else torch.from_numpy(np.asarray(value)))
+            fields[f.name] = (
+                {k: torch.from_numpy(v) for k, v in value.items()}
+                if isinstance(value, dict)
+                else torch.from_numpy(np.asarray(value))
+            )
         return VectorStep(**fields)
 
 
 def collectors(shaping: str, features: str, opponents: dict, learn_from: str = "seat0"):
-    settings = CollectorSettings(horizon=24, learn_from=learn_from, total_steps=400, shaping_fraction=0.5, run_games=3,
-                                 shaping=shaping, features=features, opponents=tuple(opponents.items()),
-                                 dense_weights=DenseWeights(approach=100, push=100, alive=0.5, ctrl=0.1, centre=0.2),
-                                 close_start_radius=0.8)
+    settings = CollectorSettings(
+        horizon=24,
+        learn_from=learn_from,
+        total_steps=400,
+        shaping_fraction=0.5,
+        run_games=3,
+        shaping=shaping,
+        features=features,
+        opponents=tuple(opponents.items()),
+        dense_weights=DenseWeights(approach=100, push=100, alive=0.5, ctrl=0.1, centre=0.2),
+        close_start_radius=0.8,
+    )
     c_env = SumoAntVectorEnv(3, max_cycles=30, fall_z_offset=-0.5)
     c = RolloutCollector(c_env, settings)
     c.reset(seed=11)
@@ -71,11 +81,14 @@ def collectors(shaping: str, features: str, opponents: dict, learn_from: str = "
     return c, device
 
 
-@pytest.mark.parametrize("shaping, features, opponents, learn_from", [
-    ("robosumo", "raw", {"latest": 1.0}, "seat0"),
-    ("dense", "egocentric", {"still": 1.0}, "seat0"),
-    ("dense", "raw", {"latest": 1.0}, "both"),
-])
+@pytest.mark.parametrize(
+    "shaping, features, opponents, learn_from",
+    [
+        ("robosumo", "raw", {"latest": 1.0}, "seat0"),
+        ("dense", "egocentric", {"still": 1.0}, "seat0"),
+        ("dense", "raw", {"latest": 1.0}, "both"),
+    ],
+)
 def test_the_device_rollout_collects_the_batch_of_the_c_rollout(shaping, features, opponents, learn_from):
     c, device = collectors(shaping, features, opponents, learn_from)
     torch.manual_seed(3)
@@ -87,8 +100,9 @@ def test_the_device_rollout_collects_the_batch_of_the_c_rollout(shaping, feature
             expected, got = getattr(c_batch, f.name), getattr(d_batch, f.name)
             assert isinstance(got, torch.Tensor), f.name
             assert tuple(got.shape) == expected.shape, f.name
-            np.testing.assert_allclose(got.numpy().astype(np.float64), expected.astype(np.float64),
-                                       rtol=1e-5, atol=2e-4, err_msg=f.name)
+            np.testing.assert_allclose(
+                got.numpy().astype(np.float64), expected.astype(np.float64), rtol=1e-5, atol=2e-4, err_msg=f.name
+            )
         assert c_stats.games > 0 or start == 0  # max_cycles 30: every game ends in the second
         for name in ("games", "wins", "draws", "losses", "unstable", "total_length", "by_opponent", "samples"):
             assert getattr(d_stats, name) == getattr(c_stats, name), name
@@ -101,8 +115,14 @@ def test_the_device_rollout_collects_the_batch_of_the_c_rollout(shaping, feature
 
 def test_device_opponents_are_drawn_by_the_mixture_and_play_as_their_kind():
     env = TorchGames(64, max_cycles=10)
-    settings = CollectorSettings(horizon=10, learn_from="seat0", total_steps=10_000, shaping_fraction=0.5, run_games=64,
-                                 opponents=(("latest", 0.5), ("still", 0.3), ("random", 0.2)))
+    settings = CollectorSettings(
+        horizon=10,
+        learn_from="seat0",
+        total_steps=10_000,
+        shaping_fraction=0.5,
+        run_games=64,
+        opponents=(("latest", 0.5), ("still", 0.3), ("random", 0.2)),
+    )
     collector = DeviceRolloutCollector(env, settings, opponent_seed=4)
     collector.reset(seed=0)
     kinds = collector.kind.numpy()
@@ -125,9 +145,17 @@ def test_device_opponents_are_drawn_by_the_mixture_and_play_as_their_kind():
 
 def test_the_device_rollout_refuses_history_opponents():
     with pytest.raises(ValueError, match="history"):
-        DeviceRolloutCollector(TorchGames(2), CollectorSettings(horizon=4, learn_from="seat0", total_steps=100,
-                                                                shaping_fraction=0.5, run_games=2,
-                                                                opponents=(("latest", 0.5), ("history", 0.5))))
+        DeviceRolloutCollector(
+            TorchGames(2),
+            CollectorSettings(
+                horizon=4,
+                learn_from="seat0",
+                total_steps=100,
+                shaping_fraction=0.5,
+                run_games=2,
+                opponents=(("latest", 0.5), ("history", 0.5)),
+            ),
+        )
     with pytest.raises(ValueError, match="--opponents"):
         TrainConfig(backend="warp", opponents="latest=0.5,history=0.5").validate()
 
@@ -137,8 +165,9 @@ def test_a_cuda_device_is_refused_where_there_is_none_and_on_ray_without_gpus(tm
     from selfplay.distributed import ray_backend
 
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
-    config = TrainConfig(device="cuda", league=str(tmp_path), num_envs=2, horizon=4, minibatches=1,
-                         total_steps=8).validate()
+    config = TrainConfig(
+        device="cuda", league=str(tmp_path), num_envs=2, horizon=4, minibatches=1, total_steps=8
+    ).validate()
     with pytest.raises(ValueError, match="--device cuda"):
         Trainer(config)
     assert not LeagueStore(str(tmp_path)).has_run(config.run_id)  # nothing written, the lease given back
@@ -159,7 +188,8 @@ def test_gae_and_the_normalisers_agree_on_arrays_and_tensors():
     np.testing.assert_allclose(t_adv.numpy(), adv, rtol=1e-12)
     np.testing.assert_allclose(t_ret.numpy(), ret, rtol=1e-12)
     assert explained_variance(torch.from_numpy(values[:, 0]), torch.from_numpy(ret[:, 0])) == pytest.approx(
-        explained_variance(values[:, 0], ret[:, 0]), rel=1e-12)
+        explained_variance(values[:, 0], ret[:, 0]), rel=1e-12
+    )
     a, b = ReturnNormaliser(6, 0.99), ReturnNormaliser(6, 0.99)
     for _ in range(2):
         scaled = a(rewards * 100, dones)
@@ -175,8 +205,18 @@ def test_gae_and_the_normalisers_agree_on_arrays_and_tensors():
 
 def test_the_learner_updates_alike_on_a_batch_of_tensors():
     c, _ = collectors("dense", "egocentric", {"latest": 1.0})
-    config = TrainConfig(**dict(preset("pc"), num_policies=3, num_envs=3, horizon=24, minibatches=4, epochs=2,
-                                normalise_rewards=True, features="egocentric"))
+    config = TrainConfig(
+        **dict(
+            preset("pc"),
+            num_policies=3,
+            num_envs=3,
+            horizon=24,
+            minibatches=4,
+            epochs=2,
+            normalise_rewards=True,
+            features="egocentric",
+        )
+    )
     torch.manual_seed(1)
     policy = Policy.build(config.network_spec())
     batch, _ = c.collect(policy, 0, torch.Generator().manual_seed(0))
@@ -196,10 +236,27 @@ def test_the_learner_updates_alike_on_a_batch_of_tensors():
 
 # --- training on MuJoCo Warp (its CPU device) ----------------------------------------------------
 def warp_config(tmp_path, **overrides) -> TrainConfig:
-    values = dict(preset("pc"), backend="warp", num_envs=4, horizon=8, minibatches=4, epochs=2, save_every=2,
-                  total_steps=4 * 8 * 4, max_cycles=20, league=str(tmp_path), quiet=True, torch_threads=1,
-                  shaping="dense", features="egocentric", opponents="latest=0.5,still=0.3,random=0.2",
-                  normalise_rewards=True, shaping_fraction=0.5, seed=2, run_id="warp")
+    values = dict(
+        preset("pc"),
+        backend="warp",
+        num_envs=4,
+        horizon=8,
+        minibatches=4,
+        epochs=2,
+        save_every=2,
+        total_steps=4 * 8 * 4,
+        max_cycles=20,
+        league=str(tmp_path),
+        quiet=True,
+        torch_threads=1,
+        shaping="dense",
+        features="egocentric",
+        opponents="latest=0.5,still=0.3,random=0.2",
+        normalise_rewards=True,
+        shaping_fraction=0.5,
+        seed=2,
+        run_id="warp",
+    )
     values.update(overrides)
     return TrainConfig(**values).validate()
 

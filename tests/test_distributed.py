@@ -14,16 +14,16 @@ import numpy as np
 import pytest
 import ray
 import torch
+from servers import run_ray_job
 
 from league.arrays import flatten_state
 from league.match import load_policy
 from league.store import LeagueStore
 from selfplay import distributed
-from selfplay.config import TrainConfig, preset
 from selfplay.batch import concatenate
+from selfplay.config import TrainConfig, preset
 from selfplay.distributed import RayLearner, RaySampler, ray_backend
 from selfplay.trainer import Trainer
-from servers import run_ray_job
 
 pytestmark = pytest.mark.ray
 
@@ -131,6 +131,7 @@ def test_a_killed_worker_is_restarted_and_its_fragment_collected_again(connected
                     if played[0] == 20:
                         playing.touch()
                     return step(actions)
+
                 self.env.step = reporting_step
 
     monkeypatch.setattr(distributed, "RolloutWorkerActor", ReportingWorker)  # what RaySampler starts
@@ -160,11 +161,30 @@ def test_a_killed_worker_is_restarted_and_its_fragment_collected_again(connected
 
 def driver(head, tmp_path, *flags, **kwargs):
     env = dict(head["env"], RAY_ADDRESS=head["address"])
-    command = [sys.executable, os.path.join(ROOT, "selfplay", "train.py"), "--num-envs", "4", "--num-workers", "2",
-               "--horizon", "128", "--minibatches", "4", "--epochs", "1", "--save-every", "1",
-               "--league", str(tmp_path / "league"), "--run-id", "ray-run", *flags]
-    return subprocess.Popen(command, env=env, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True, **kwargs)
+    command = [
+        sys.executable,
+        os.path.join(ROOT, "selfplay", "train.py"),
+        "--num-envs",
+        "4",
+        "--num-workers",
+        "2",
+        "--horizon",
+        "128",
+        "--minibatches",
+        "4",
+        "--epochs",
+        "1",
+        "--save-every",
+        "1",
+        "--league",
+        str(tmp_path / "league"),
+        "--run-id",
+        "ray-run",
+        *flags,
+    ]
+    return subprocess.Popen(
+        command, env=env, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **kwargs
+    )
 
 
 def wait_for(path, process, timeout=180):
@@ -208,10 +228,34 @@ def test_killed_driver_resumes_and_sigterm_saves_cleanly(head, tmp_path):
 
 def test_ray_job_submit_end_to_end(head, tmp_path):
     league = tmp_path / "league"
-    command = [os.path.join(BIN, "ray"), "job", "submit", "--address", head["dashboard"], "--working-dir", ROOT,
-               "--", "python", "selfplay/train.py", "--num-envs", "4", "--num-workers", "2", "--horizon", "128",
-               "--minibatches", "4", "--epochs", "1", "--total-steps", "1024", "--league", str(league),
-               "--run-id", "job-run"]
+    command = [
+        os.path.join(BIN, "ray"),
+        "job",
+        "submit",
+        "--address",
+        head["dashboard"],
+        "--working-dir",
+        ROOT,
+        "--",
+        "python",
+        "selfplay/train.py",
+        "--num-envs",
+        "4",
+        "--num-workers",
+        "2",
+        "--horizon",
+        "128",
+        "--minibatches",
+        "4",
+        "--epochs",
+        "1",
+        "--total-steps",
+        "1024",
+        "--league",
+        str(league),
+        "--run-id",
+        "job-run",
+    ]
     done = run_ray_job(command, head["env"], timeout=600)
     assert done.returncode == 0, done.stdout + done.stderr
     assert "succeeded" in (done.stdout + done.stderr).lower()

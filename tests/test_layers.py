@@ -48,9 +48,12 @@ def test_every_layer_is_a_package_with_modules(layer):
 
 @pytest.mark.parametrize("layer", sorted(ABOVE))
 def test_no_module_of_a_lower_layer_imports_a_higher_one(layer):
-    wrong = [f"{path.relative_to(ROOT)}:{line} imports {package}"
-             for path in modules(layer) for package, line in imported_packages(path).items()
-             if package in ABOVE[layer]]
+    wrong = [
+        f"{path.relative_to(ROOT)}:{line} imports {package}"
+        for path in modules(layer)
+        for package, line in imported_packages(path).items()
+        if package in ABOVE[layer]
+    ]
     assert not wrong, f"{layer} may import only the layers below it: " + "; ".join(wrong)
 
 
@@ -62,8 +65,10 @@ def test_the_agent_imports_only_the_environments_of_the_project():
 def test_the_check_sees_lazy_and_relative_imports(tmp_path):
     module = tmp_path / "league" / "example.py"
     module.parent.mkdir()
-    module.write_text("from . import store\n\ndef late():\n    from selfplay.config import TrainConfig\n"
-                      "    import services.league_service\n")
+    module.write_text(
+        "from . import store\n\ndef late():\n    from selfplay.config import TrainConfig\n"
+        "    import services.league_service\n"
+    )
     assert imported_packages(module, tmp_path) == {"league": 1, "selfplay": 4, "services": 5}
 
 

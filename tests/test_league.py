@@ -11,7 +11,7 @@ import torch
 
 from envs.game import GameConfig, SumoAntGames
 from league import tournament
-from league.match import MatchResult, PlayerSpec, RandomPlayer, StillPlayer, match_game_seed, load_player, play_match
+from league.match import MatchResult, PlayerSpec, RandomPlayer, StillPlayer, load_player, match_game_seed, play_match
 from league.ratings import fit_ratings
 from league.store import LeagueStore
 from selfplay.config import TrainConfig, preset
@@ -29,8 +29,9 @@ def make_run(store: LeagueStore, run: str, steps, seed: int, algo: str = "pc"):
         learner = Learner(config)
         for p in learner.cascade.parameters():  # bolder policies than the near-zero initial means
             p.data.add_(0.3 * torch.randn_like(p))
-        store.save_snapshot(run, step, learner.weights(), dict(learner.model_metadata(), algo=algo,
-                                                               config=config.to_dict(), step=step))
+        store.save_snapshot(
+            run, step, learner.weights(), dict(learner.model_metadata(), algo=algo, config=config.to_dict(), step=step)
+        )
 
 
 @pytest.fixture
@@ -42,8 +43,9 @@ def league(tmp_path):
 
 
 def test_score_counts_wins_and_half_draws():
-    result = MatchResult(PlayerSpec("a", 1), PlayerSpec("b", 1), games=10, wins=3, draws=2, losses=5, steps=0,
-                         seed=0, max_steps=10)
+    result = MatchResult(
+        PlayerSpec("a", 1), PlayerSpec("b", 1), games=10, wins=3, draws=2, losses=5, steps=0, seed=0, max_steps=10
+    )
     assert result.score == pytest.approx(0.4)
 
 
@@ -135,13 +137,20 @@ def test_a_tournament_played_under_other_rules_is_stored_beside_the_first_not_ov
     tournament: its Parquet table and plot must not replace the deterministic one's."""
     plan = tournament.plan_vs_reference(league, "pc-a", "still", at=300, **RULES)
     assert tournament.plan_vs_reference(league, "pc-a", "still", at=300, **RULES).tournament_id == plan.tournament_id
-    variants = [dict(RULES, stochastic=True), dict(RULES, max_steps=RULES["max_steps"] + 1),
-                dict(RULES, games=RULES["games"] + 1), dict(RULES, fall_z_offset=-0.5), dict(RULES, seed=9)]
+    variants = [
+        dict(RULES, stochastic=True),
+        dict(RULES, max_steps=RULES["max_steps"] + 1),
+        dict(RULES, games=RULES["games"] + 1),
+        dict(RULES, fall_z_offset=-0.5),
+        dict(RULES, seed=9),
+    ]
     ids = {tournament.plan_vs_reference(league, "pc-a", "still", at=300, **v).tournament_id for v in variants}
     assert len(ids) == len(variants) and plan.tournament_id not in ids
-    for plan_of in (lambda **r: tournament.plan_vs_history(league, "pc-a", **r),
-                    lambda **r: tournament.plan_cross(league, "pc-a", "clip-b", **r),
-                    lambda **r: tournament.plan_finals(league, "pc-a", "clip-b", **r)):
+    for plan_of in (
+        lambda **r: tournament.plan_vs_history(league, "pc-a", **r),
+        lambda **r: tournament.plan_cross(league, "pc-a", "clip-b", **r),
+        lambda **r: tournament.plan_finals(league, "pc-a", "clip-b", **r),
+    ):
         assert plan_of(**RULES).tournament_id != plan_of(**dict(RULES, stochastic=True)).tournament_id
     deterministic, _, _ = tournament.run_tournament(league, plan, progress=False)
     stochastic = tournament.plan_vs_reference(league, "pc-a", "still", at=300, **dict(RULES, stochastic=True))
@@ -156,21 +165,59 @@ def test_one_snapshot_against_a_reference_and_a_sampled_history_from_the_command
     assert one.tournament_id != tournament.plan_vs_reference(league, "pc-a", "still", **RULES).tournament_id
     sampled = tournament.plan_vs_history(league, "pc-a", history_sample=2, **RULES)
     assert [b.step for _, b in sampled.pairings] == [100, 300]  # spread evenly, keeping the latest
-    assert tournament.main(["--opponent", "still", "--run", "pc-a", "--at", "200", "--league", league.uri,
-                            "--games", "2", "--max-steps", "20", "--quiet"]) == 0
+    assert (
+        tournament.main(
+            [
+                "--opponent",
+                "still",
+                "--run",
+                "pc-a",
+                "--at",
+                "200",
+                "--league",
+                league.uri,
+                "--games",
+                "2",
+                "--max-steps",
+                "20",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     assert "pc-a@200" in capsys.readouterr().out
-    assert tournament.main(["--vs-history", "--run", "pc-a", "--history-sample", "1", "--league", league.uri,
-                            "--games", "2", "--max-steps", "20", "--quiet"]) == 0
+    assert (
+        tournament.main(
+            [
+                "--vs-history",
+                "--run",
+                "pc-a",
+                "--history-sample",
+                "1",
+                "--league",
+                league.uri,
+                "--games",
+                "2",
+                "--max-steps",
+                "20",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     out = capsys.readouterr().out
     assert "pc-a@300" in out and "pc-a@100" not in out and "pc-a@200" not in out
     assert all(header in out for header in ("won", "drawn", "frozen", "lost", "fell", "out", "score"))  # 80 columns
-    assert tournament.main(["--opponent", "still", "--run", "pc-a", "--at", "250", "--league", league.uri,
-                            "--quiet"]) == 2
+    assert (
+        tournament.main(["--opponent", "still", "--run", "pc-a", "--at", "250", "--league", league.uri, "--quiet"]) == 2
+    )
     assert "no snapshot at step 250" in capsys.readouterr().err
-    for flags, named in [(["--vs-history", "--run", "pc-a", "--history-sample", "0"], "--history-sample must be >= 1"),
-                         (["--opponent", "still", "--run", "pc-a", "--history-sample", "2"], "--vs-history only"),
-                         (["--cross", "pc-a", "clip-b", "--at", "100"], "not --cross"),
-                         (["--finals", "pc-a", "clip-b", "--at", "100"], "--finals (it plays the last ones)")]:
+    for flags, named in [
+        (["--vs-history", "--run", "pc-a", "--history-sample", "0"], "--history-sample must be >= 1"),
+        (["--opponent", "still", "--run", "pc-a", "--history-sample", "2"], "--vs-history only"),
+        (["--cross", "pc-a", "clip-b", "--at", "100"], "not --cross"),
+        (["--finals", "pc-a", "clip-b", "--at", "100"], "--finals (it plays the last ones)"),
+    ]:
         with pytest.raises(SystemExit):
             tournament.main([*flags, "--league", league.uri])
         assert named in capsys.readouterr().err
@@ -180,10 +227,15 @@ def test_the_finals_of_two_runs_ending_at_different_steps_play_one_match(league,
     make_run(league, "late", [500, 999], seed=3)
     plan = tournament.plan_finals(league, "late", "pc-a", **RULES)
     assert plan.kind == "finals" and [(a.run, a.step, b.run, b.step) for a, b in plan.pairings] == [
-        ("late", 999, "pc-a", 400)]
+        ("late", 999, "pc-a", 400)
+    ]
     assert plan.tournament_id != tournament.plan_finals(league, "pc-a", "late", **RULES).tournament_id
-    assert tournament.main(["--finals", "late", "pc-a", "--league", league.uri, "--games", "2", "--max-steps", "20",
-                            "--quiet"]) == 0
+    assert (
+        tournament.main(
+            ["--finals", "late", "pc-a", "--league", league.uri, "--games", "2", "--max-steps", "20", "--quiet"]
+        )
+        == 0
+    )
     out = capsys.readouterr().out
     assert "late@999" in out and "pc-a@400" in out and "finals_late_at999_vs_pc-a_at400" in out
     with pytest.raises(tournament.TournamentError, match="unknown run 'nope'"):
@@ -203,8 +255,10 @@ def test_refusals(league):
     with pytest.raises(ValueError, match="--policy-index 1"):
         load_player(league, PlayerSpec("clip-b", 100, 1))
     assert tournament.main(["--vs-history", "--run", "nope", "--league", league.uri, "--quiet"]) == 2
-    assert tournament.main(["--vs-history", "--run", "clip-b", "--league", league.uri, "--policy-index", "3",
-                            "--quiet"]) == 2
+    assert (
+        tournament.main(["--vs-history", "--run", "clip-b", "--league", league.uri, "--policy-index", "3", "--quiet"])
+        == 2
+    )
     with pytest.raises(SystemExit):
         tournament.main(["--vs-history", "--league", league.uri])  # no --run
     with pytest.raises(SystemExit):
@@ -212,8 +266,9 @@ def test_refusals(league):
 
 
 def test_command_line_prints_and_stores(league, capsys):
-    code = tournament.main(["--cross", "pc-a", "clip-b", "--league", league.uri, "--games", "2",
-                            "--max-steps", "30", "--quiet"])
+    code = tournament.main(
+        ["--cross", "pc-a", "clip-b", "--league", league.uri, "--games", "2", "--max-steps", "30", "--quiet"]
+    )
     assert code == 0
     out = capsys.readouterr().out
     assert "pc-a@100" in out and "clip-b@400" in out and "results:" in out and "plot:" in out
@@ -237,10 +292,10 @@ def test_local_and_ray_give_the_same_results(league, connected, kind):
         plan = tournament.plan_cross(league, "pc-a", "clip-b", **RULES)
     local = tournament.play_tournament(league, plan, progress=False)
     distributed = tournament.play_tournament(league, plan, use_ray=True, progress=False)
-    assert [(r.wins, r.draws, r.losses, r.steps) for r in local] == \
-        [(r.wins, r.draws, r.losses, r.steps) for r in distributed]
-    assert [(r.player.label, r.opponent.label) for r in distributed] == \
-        [(a.label, b.label) for a, b in plan.pairings]
+    assert [(r.wins, r.draws, r.losses, r.steps) for r in local] == [
+        (r.wins, r.draws, r.losses, r.steps) for r in distributed
+    ]
+    assert [(r.player.label, r.opponent.label) for r in distributed] == [(a.label, b.label) for a, b in plan.pairings]
 
 
 def test_ratings_order_players_as_their_true_strengths():
@@ -249,12 +304,23 @@ def test_ratings_order_players_as_their_true_strengths():
     players = list(strengths)
     rows = []
     for i, a in enumerate(players):
-        for b in players[i + 1:]:
+        for b in players[i + 1 :]:
             p = 1 / (1 + math.exp(strengths[b] - strengths[a]))
             wins = int(rng.binomial(60, p))
-            rows.append(dict(player_run=a[0], player_step=a[1], player_policy_index=0, opponent_run=b[0],
-                             opponent_step=b[1], opponent_policy_index=0, games=60, wins=wins, draws=0,
-                             losses=60 - wins))
+            rows.append(
+                dict(
+                    player_run=a[0],
+                    player_step=a[1],
+                    player_policy_index=0,
+                    opponent_run=b[0],
+                    opponent_step=b[1],
+                    opponent_policy_index=0,
+                    games=60,
+                    wins=wins,
+                    draws=0,
+                    losses=60 - wins,
+                )
+            )
     ratings = fit_ratings(pa.Table.from_pylist(rows))
     by_step = sorted(ratings, key=lambda r: r.step)
     assert [r.step for r in sorted(ratings, key=lambda r: r.rating)] == [100, 200, 300, 400, 500]
@@ -277,8 +343,20 @@ def test_the_counted_fit_is_choixs_fit_of_one_comparison_per_game():
 
 
 def test_huge_counts_are_fitted_without_listing_them():
-    rows = [dict(player_run="a", player_step=1, player_policy_index=0, opponent_run="b", opponent_step=1,
-                 opponent_policy_index=0, games=2**41, wins=2**40, draws=2**39, losses=2**39)]
+    rows = [
+        dict(
+            player_run="a",
+            player_step=1,
+            player_policy_index=0,
+            opponent_run="b",
+            opponent_step=1,
+            opponent_policy_index=0,
+            games=2**41,
+            wins=2**40,
+            draws=2**39,
+            losses=2**39,
+        )
+    ]
     a, b = fit_ratings(pa.Table.from_pylist(rows))
     assert a.rating > b.rating and a.games == 2**41  # with the draws one won each way: 3 to 2, 70 Elo points
     assert a.rating - b.rating == pytest.approx(400 * math.log10(1.5), rel=0.01)
@@ -289,8 +367,24 @@ def test_replay_renders_a_game_headless(league, tmp_path, extension, capsys):
     from league import replay
 
     out = tmp_path / f"game.{extension}"
-    code = replay.main(["--player", "pc-a@200", "--opponent", "still", "--out", str(out), "--league", league.uri,
-                        "--max-steps", "12", "--width", "160", "--height", "128"])
+    code = replay.main(
+        [
+            "--player",
+            "pc-a@200",
+            "--opponent",
+            "still",
+            "--out",
+            str(out),
+            "--league",
+            league.uri,
+            "--max-steps",
+            "12",
+            "--width",
+            "160",
+            "--height",
+            "128",
+        ]
+    )
     assert code == 0, capsys.readouterr().err
     data = out.read_bytes()
     if extension == "gif":
@@ -312,11 +406,14 @@ def test_replay_renders_a_game_headless(league, tmp_path, extension, capsys):
         replay.main(["--player", "random", "--opponent", "still", "--out", str(tmp_path / "game.avi")])
 
 
-@pytest.mark.parametrize("flags, named", [
-    (["--out", "/no/such/folder/game.gif"], "does not exist"),
-    (["--out", "game.gif", "--width", "100000"], "--width must be between 1 and 4096"),
-    (["--out", "game.gif", "--max-steps", "0"], "--max-steps must be between 1"),
-])
+@pytest.mark.parametrize(
+    "flags, named",
+    [
+        (["--out", "/no/such/folder/game.gif"], "does not exist"),
+        (["--out", "game.gif", "--width", "100000"], "--width must be between 1 and 4096"),
+        (["--out", "game.gif", "--max-steps", "0"], "--max-steps must be between 1"),
+    ],
+)
 def test_replay_refuses_bad_arguments_before_rendering(tmp_path, monkeypatch, capsys, flags, named):
     from league import replay
 
@@ -341,15 +438,18 @@ def test_junk_results_files_are_skipped_and_reported(league):
     assert len(problems) == 2 and "junk.parquet" in problems[0] and "no column" in problems[1]
 
 
-@pytest.mark.parametrize("change, named", [
-    (dict(wins=None), "column wins has 1 nulls"),
-    (dict(created_at=None), "column created_at"),
-    (dict(wins=2**40), "wins must be between 0 and the match's games"),
-    (dict(games=-4), "games must be between 1"),
-    (dict(losses=-1), "losses must be between 0"),
-    (dict(falls=-3), "falls must be between -1"),
-    (dict(wins=3, draws=1, losses=1), "exceed the games"),
-])
+@pytest.mark.parametrize(
+    "change, named",
+    [
+        (dict(wins=None), "column wins has 1 nulls"),
+        (dict(created_at=None), "column created_at"),
+        (dict(wins=2**40), "wins must be between 0 and the match's games"),
+        (dict(games=-4), "games must be between 1"),
+        (dict(losses=-1), "losses must be between 0"),
+        (dict(falls=-3), "falls must be between -1"),
+        (dict(wins=3, draws=1, losses=1), "exceed the games"),
+    ],
+)
 def test_a_results_table_that_cannot_be_true_is_skipped_and_listed(league, change, named):
     plan = tournament.plan_vs_reference(league, "pc-a", "still", **RULES)
     results, path, _ = tournament.run_tournament(league, plan, progress=False)

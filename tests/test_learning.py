@@ -6,15 +6,13 @@ not reach the policy, leaves the mean where it started (or sends it away). The s
 (bench/learning.py) does the rest.
 """
 
-import dataclasses
-
 import numpy as np
 import pytest
 import torch
 
 from agent.policy import Policy
-from selfplay.config import TrainConfig, preset
 from selfplay.batch import Batch
+from selfplay.config import TrainConfig, preset
 from selfplay.learner import Learner
 
 OBS, ACT = 6, 3
@@ -28,16 +26,26 @@ def bandit_batch(model: Policy, generator: torch.Generator, rng: np.random.Gener
     reward = -np.square(action - TARGET).sum(axis=1)
     old_mean, old_log_std = model.distributions(obs)
     one = lambda a: a.reshape((1, samples) + a.shape[1:])  # noqa: E731  one step of `samples` streams
-    return Batch(obs=one(obs), actions=one(action.astype(np.float32)), log_probs=one(log_prob.numpy()),
-                 values=one(value.numpy()), rewards=one(reward), main_rewards=one(reward),
-                 shaping_rewards=one(np.zeros(samples)), dones=np.ones((1, samples), dtype=bool),
-                 last_values=np.zeros(samples), old_mean=old_mean[:, None], old_log_std=old_log_std)
+    return Batch(
+        obs=one(obs),
+        actions=one(action.astype(np.float32)),
+        log_probs=one(log_prob.numpy()),
+        values=one(value.numpy()),
+        rewards=one(reward),
+        main_rewards=one(reward),
+        shaping_rewards=one(np.zeros(samples)),
+        dones=np.ones((1, samples), dtype=bool),
+        last_values=np.zeros(samples),
+        old_mean=old_mean[:, None],
+        old_log_std=old_log_std,
+    )
 
 
 @pytest.mark.parametrize("algo", ["pc", "fixed_kl", "adaptive_kl", "clip"])
 def test_every_algorithm_moves_its_policy_to_the_best_action(algo):
-    config = TrainConfig(**preset(algo), lr=3e-3, epochs=4, minibatches=4, num_envs=8, horizon=64,
-                         total_steps=512, seed=0).validate()
+    config = TrainConfig(
+        **preset(algo), lr=3e-3, epochs=4, minibatches=4, num_envs=8, horizon=64, total_steps=512, seed=0
+    ).validate()
     torch.manual_seed(0)
     learner = Learner(config, policy=Policy.build(config.network_spec(), obs_size=OBS, action_size=ACT))
     model = learner.policy
@@ -65,8 +73,17 @@ def test_the_bound_loss_brings_a_mean_beyond_the_motors_range_back():
 
     def train_out_of_range(coef: float):
         """30 updates without reward from a policy whose first two mean actions are about +3 and -3."""
-        config = TrainConfig(**preset("clip"), lr=1e-2, epochs=4, minibatches=4, num_envs=8, horizon=64,
-                             total_steps=512, action_bound_coef=coef, seed=0).validate()
+        config = TrainConfig(
+            **preset("clip"),
+            lr=1e-2,
+            epochs=4,
+            minibatches=4,
+            num_envs=8,
+            horizon=64,
+            total_steps=512,
+            action_bound_coef=coef,
+            seed=0,
+        ).validate()
         torch.manual_seed(0)
         learner = Learner(config, policy=Policy.build(config.network_spec(), obs_size=OBS, action_size=ACT))
         with torch.no_grad():
@@ -91,9 +108,20 @@ def test_the_bound_loss_brings_a_mean_beyond_the_motors_range_back():
 def test_the_adaptive_learning_rate_holds_the_kl_per_update_near_its_target(algo):
     """--lr-schedule adaptive: an update whose KL is beyond 2 x the target divides every step size by 1.5,
     one below half of it multiplies them; the cascade keeps its omega ratios; a reloaded learner continues."""
+
     def learner_for(kl_target: float) -> Learner:
-        config = TrainConfig(**preset(algo), lr=3e-3, epochs=4, minibatches=4, num_envs=8, horizon=64,
-                             total_steps=512, seed=0, lr_schedule="adaptive", kl_target=kl_target).validate()
+        config = TrainConfig(
+            **preset(algo),
+            lr=3e-3,
+            epochs=4,
+            minibatches=4,
+            num_envs=8,
+            horizon=64,
+            total_steps=512,
+            seed=0,
+            lr_schedule="adaptive",
+            kl_target=kl_target,
+        ).validate()
         torch.manual_seed(0)
         return Learner(config, policy=Policy.build(config.network_spec(), obs_size=OBS, action_size=ACT))
 

@@ -35,8 +35,9 @@ def test_gae_streams_are_independent():
     dones, last = rng.random((20, 3)) < 0.2, rng.normal(size=3)
     together, _ = compute_gae(rewards, values, dones, last, gamma=0.99, lam=0.95)
     for s in range(3):
-        alone, _ = compute_gae(rewards[:, s:s + 1], values[:, s:s + 1], dones[:, s:s + 1], last[s:s + 1],
-                               gamma=0.99, lam=0.95)
+        alone, _ = compute_gae(
+            rewards[:, s : s + 1], values[:, s : s + 1], dones[:, s : s + 1], last[s : s + 1], gamma=0.99, lam=0.95
+        )
         np.testing.assert_allclose(together[:, s], alone[:, 0])
 
 
@@ -114,12 +115,20 @@ def split_batch(T=30, S=3, seed=0):
     from selfplay.batch import Batch
 
     rng = np.random.default_rng(seed)
-    return Batch(obs=np.zeros((T, S, 2), np.float32), actions=np.zeros((T, S, 1), np.float32),
-                 log_probs=np.zeros((T, S), np.float32), values=rng.normal(size=(T, S, 2)),
-                 rewards=np.zeros((T, S)), main_rewards=rng.normal(size=(T, S)) * 100,
-                 shaping_rewards=rng.normal(size=(T, S)), dones=rng.random((T, S)) < 0.1,
-                 last_values=rng.normal(size=(S, 2)), old_mean=np.zeros((1, T, S, 1), np.float32),
-                 old_log_std=np.zeros((1, 1, 1), np.float32), alpha=np.linspace(0.9, 0.6, T))
+    return Batch(
+        obs=np.zeros((T, S, 2), np.float32),
+        actions=np.zeros((T, S, 1), np.float32),
+        log_probs=np.zeros((T, S), np.float32),
+        values=rng.normal(size=(T, S, 2)),
+        rewards=np.zeros((T, S)),
+        main_rewards=rng.normal(size=(T, S)) * 100,
+        shaping_rewards=rng.normal(size=(T, S)),
+        dones=rng.random((T, S)) < 0.1,
+        last_values=rng.normal(size=(S, 2)),
+        old_mean=np.zeros((1, T, S, 1), np.float32),
+        old_log_std=np.zeros((1, 1, 1), np.float32),
+        alpha=np.linspace(0.9, 0.6, T),
+    )
 
 
 @pytest.mark.parametrize("normalise", [False, True])
@@ -128,8 +137,11 @@ def test_split_value_streams_mix_each_streams_advantage_by_alpha(normalise):
     from selfplay.learner import Learner
 
     batch = split_batch()
-    learner = Learner(TrainConfig(algo="clip", num_policies=1, num_envs=3, value_streams="split",
-                                  normalise_rewards=normalise, compile=False))
+    learner = Learner(
+        TrainConfig(
+            algo="clip", num_policies=1, num_envs=3, value_streams="split", normalise_rewards=normalise, compile=False
+        )
+    )
     advantages, returns = learner.split_advantages(batch)
     main, shaping = batch.main_rewards, batch.shaping_rewards
     main_scale = shaping_scale = 1.0
@@ -140,12 +152,16 @@ def test_split_value_streams_mix_each_streams_advantage_by_alpha(normalise):
         shaping = shaping_scale(batch.shaping_rewards, batch.dones)
         main_scale, shaping_scale = main_scale.scale, shaping_scale.scale
         assert shaping_scale < 0.1 * main_scale  # the streams' scales differ: one scale would not do
-    a_main, r_main = compute_gae(main, batch.values[..., 0], batch.dones, batch.last_values[:, 0], gamma=0.995, lam=0.95)
-    a_shaping, r_shaping = compute_gae(shaping, batch.values[..., 1], batch.dones, batch.last_values[:, 1],
-                                       gamma=0.995, lam=0.95)
+    a_main, r_main = compute_gae(
+        main, batch.values[..., 0], batch.dones, batch.last_values[:, 0], gamma=0.995, lam=0.95
+    )
+    a_shaping, r_shaping = compute_gae(
+        shaping, batch.values[..., 1], batch.dones, batch.last_values[:, 1], gamma=0.995, lam=0.95
+    )
     alpha = batch.alpha[:, None]
-    np.testing.assert_allclose(advantages, alpha * shaping_scale * a_shaping + (1 - alpha) * main_scale * a_main,
-                               rtol=1e-12)
+    np.testing.assert_allclose(
+        advantages, alpha * shaping_scale * a_shaping + (1 - alpha) * main_scale * a_main, rtol=1e-12
+    )
     np.testing.assert_allclose(returns, np.stack([r_main, r_shaping], -1), rtol=1e-12)
 
 
@@ -160,9 +176,14 @@ def test_split_advantages_at_a_constant_alpha_are_the_advantages_of_the_mixed_re
     learner = Learner(TrainConfig(algo="clip", num_policies=1, num_envs=3, value_streams="split", compile=False))
     advantages, _ = learner.split_advantages(batch)
     mixed = lambda main, shaping: 0.7 * shaping + 0.3 * main  # noqa: E731
-    expected, _ = compute_gae(mixed(batch.main_rewards, batch.shaping_rewards),
-                              mixed(batch.values[..., 0], batch.values[..., 1]), batch.dones,
-                              mixed(batch.last_values[:, 0], batch.last_values[:, 1]), gamma=0.995, lam=0.95)
+    expected, _ = compute_gae(
+        mixed(batch.main_rewards, batch.shaping_rewards),
+        mixed(batch.values[..., 0], batch.values[..., 1]),
+        batch.dones,
+        mixed(batch.last_values[:, 0], batch.last_values[:, 1]),
+        gamma=0.995,
+        lam=0.95,
+    )
     np.testing.assert_allclose(advantages, expected, rtol=1e-9)
     batch.alpha = None
     with pytest.raises(ValueError, match="alpha"):

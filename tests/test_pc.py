@@ -10,8 +10,8 @@ from torch.distributions import Independent, Normal, kl_divergence
 from agent.gaussian import gaussian_entropy, gaussian_log_prob
 from agent.networks import Cascade
 from envs.game import ACTION_SIZE, OBS_SIZE
-from selfplay.config import TrainConfig, preset
 from selfplay.batch import Batch
+from selfplay.config import TrainConfig, preset
 from selfplay.learner import Learner
 from selfplay.optim import CascadeAdam
 from selfplay.pc import cascade_kl_penalty, cascade_kl_terms, gaussian_kl
@@ -33,7 +33,11 @@ def test_gaussian_kl_matches_torch():
 
 def test_log_prob_and_entropy_match_torch():
     g = torch.Generator().manual_seed(1)
-    mean, log_std, action = torch.randn(4, 8, generator=g), torch.randn(8, generator=g) * 0.3, torch.randn(4, 8, generator=g)
+    mean, log_std, action = (
+        torch.randn(4, 8, generator=g),
+        torch.randn(8, generator=g) * 0.3,
+        torch.randn(4, 8, generator=g),
+    )
     dist = Independent(Normal(mean, log_std.exp()), 1)
     torch.testing.assert_close(gaussian_log_prob(mean, log_std, action), dist.log_prob(action))
     torch.testing.assert_close(gaussian_entropy(log_std), dist.entropy()[0])
@@ -69,8 +73,9 @@ def hand_penalty(beta, omega, omega_12, reverse=True):
 @pytest.mark.parametrize("beta, omega, omega_12", [(0.1, 4.0, 0.25), (0.5, 4.0, 1.0), (2.0, 1.5, 0.0)])
 def test_penalty_matches_the_paper_formula(beta, omega, omega_12, reverse):
     mean, log_std, old_mean, old_log_std = tensors()
-    ours = cascade_kl_penalty(mean, log_std, old_mean, old_log_std, beta=beta, omega=omega, omega_12=omega_12,
-                              reverse=reverse)
+    ours = cascade_kl_penalty(
+        mean, log_std, old_mean, old_log_std, beta=beta, omega=omega, omega_12=omega_12, reverse=reverse
+    )
     assert ours.dim() == 0
     assert float(ours) == pytest.approx(hand_penalty(beta, omega, omega_12, reverse), rel=1e-12)
 
@@ -82,7 +87,9 @@ def test_penalty_is_the_batch_mean_and_broadcasts_log_std():
     log_std, old_log_std = torch.randn(n, 1, a, generator=g) * 0.2, torch.randn(n, 1, a, generator=g) * 0.2
     kwargs = dict(beta=0.1, omega=4.0, omega_12=0.25)
     whole = cascade_kl_penalty(mean, log_std, old_mean, old_log_std, **kwargs)
-    per_state = [cascade_kl_penalty(mean[:, i:i + 1], log_std, old_mean[:, i:i + 1], old_log_std, **kwargs) for i in range(b)]
+    per_state = [
+        cascade_kl_penalty(mean[:, i : i + 1], log_std, old_mean[:, i : i + 1], old_log_std, **kwargs) for i in range(b)
+    ]
     torch.testing.assert_close(whole, torch.stack(per_state).mean())
 
 
@@ -100,7 +107,9 @@ def test_penalty_is_zero_when_nothing_moved_and_all_equal():
     mean = torch.randn(8, 5, 8).expand(8, 5, 8).clone()
     mean[:] = mean[0]
     log_std = torch.zeros(8, 1, 8)
-    assert float(cascade_kl_penalty(mean, log_std, mean, log_std, beta=0.1, omega=4, omega_12=0.25)) == pytest.approx(0, abs=1e-12)
+    assert float(cascade_kl_penalty(mean, log_std, mean, log_std, beta=0.1, omega=4, omega_12=0.25)) == pytest.approx(
+        0, abs=1e-12
+    )
     terms = cascade_kl_terms(mean, log_std, mean, log_std)
     assert terms.to_deeper[-1] == 0 and terms.to_shallower[0] == 0
 
@@ -117,10 +126,18 @@ def perturbed_cascade(num_policies, value_net="shared", seed=0):
 
 def reference_policy(arrays, k, obs):
     """Level k from its stored arrays, as the per-level network of earlier code computed it."""
-    a = {name.removeprefix(f"policies.{k}."): torch.from_numpy(v) for name, v in arrays.items()
-         if name.startswith(f"policies.{k}.")}
-    trunk = torch.relu(torch.nn.functional.linear(torch.relu(torch.nn.functional.linear(
-        obs, a["layer1.weight"], a["layer1.bias"])), a["layer2.weight"], a["layer2.bias"]))
+    a = {
+        name.removeprefix(f"policies.{k}."): torch.from_numpy(v)
+        for name, v in arrays.items()
+        if name.startswith(f"policies.{k}.")
+    }
+    trunk = torch.relu(
+        torch.nn.functional.linear(
+            torch.relu(torch.nn.functional.linear(obs, a["layer1.weight"], a["layer1.bias"])),
+            a["layer2.weight"],
+            a["layer2.bias"],
+        )
+    )
     mean = torch.nn.functional.linear(trunk, a["mean_head.weight"], a["mean_head.bias"])
     return mean, a["log_std"], trunk
 
@@ -143,11 +160,22 @@ def test_the_stacked_cascade_computes_each_stored_policy(value_net):
         if k == 0:
             if value_net == "separate":
                 w = {n: torch.from_numpy(v) for n, v in arrays.items()}
-                trunk = torch.relu(torch.nn.functional.linear(torch.relu(torch.nn.functional.linear(
-                    obs, w["policies.0.value_trunk.0.weight"], w["policies.0.value_trunk.0.bias"])),
-                    w["policies.0.value_trunk.2.weight"], w["policies.0.value_trunk.2.bias"]))
-            expected_value = torch.nn.functional.linear(trunk, torch.from_numpy(arrays["policies.0.value_head.weight"]),
-                                                        torch.from_numpy(arrays["policies.0.value_head.bias"])).squeeze(-1)
+                trunk = torch.relu(
+                    torch.nn.functional.linear(
+                        torch.relu(
+                            torch.nn.functional.linear(
+                                obs, w["policies.0.value_trunk.0.weight"], w["policies.0.value_trunk.0.bias"]
+                            )
+                        ),
+                        w["policies.0.value_trunk.2.weight"],
+                        w["policies.0.value_trunk.2.bias"],
+                    )
+                )
+            expected_value = torch.nn.functional.linear(
+                trunk,
+                torch.from_numpy(arrays["policies.0.value_head.weight"]),
+                torch.from_numpy(arrays["policies.0.value_head.bias"]),
+            ).squeeze(-1)
             torch.testing.assert_close(value, expected_value)
             torch.testing.assert_close(cascade.visible(obs)[2], expected_value)
     again = Cascade(5, OBS_SIZE, ACTION_SIZE, value_net=value_net)
@@ -169,8 +197,9 @@ def test_a_separate_value_trunk_keeps_the_value_loss_off_the_policy():
 
 
 def cascade_adam(cascade, max_grad_norm=0.5, lr=1e-3, omega=4.0):
-    return CascadeAdam(cascade, lr, [omega ** -k for k in range(cascade.num_policies)], eps=1e-8,
-                       max_grad_norm=max_grad_norm, fused=True)
+    return CascadeAdam(
+        cascade, lr, [omega**-k for k in range(cascade.num_policies)], eps=1e-8, max_grad_norm=max_grad_norm, fused=True
+    )
 
 
 def test_a_separate_value_trunk_is_clipped_apart_from_the_policy():
@@ -233,14 +262,29 @@ def test_a_network_spec_is_the_configs_network_fields_with_its_defaults():
 
     defaults = TrainConfig()
     assert NetworkSpec() == defaults.network_spec()  # the spec's defaults are TrainConfig's
-    config = TrainConfig(num_policies=3, hidden=16, features="egocentric", init_log_std=-1.0, log_std_floor=-2.0,
-                         value_net="separate", value_streams="split", obs_clip=5.0)
+    config = TrainConfig(
+        num_policies=3,
+        hidden=16,
+        features="egocentric",
+        init_log_std=-1.0,
+        log_std_floor=-2.0,
+        value_net="separate",
+        value_streams="split",
+        obs_clip=5.0,
+    )
     spec = config.network_spec()
     assert dataclasses.asdict(spec) == {field.name: getattr(config, field.name) for field in dataclasses.fields(spec)}
     policy = Policy.build(spec)
-    assert policy.describe() == dict(num_policies=3, obs_size=policy.cascade.obs_size, action_size=ACTION_SIZE,
-                                     hidden=16, features="egocentric", log_std_floor=-2.0, value_net="separate",
-                                     value_streams="split")
+    assert policy.describe() == dict(
+        num_policies=3,
+        obs_size=policy.cascade.obs_size,
+        action_size=ACTION_SIZE,
+        hidden=16,
+        features="egocentric",
+        log_std_floor=-2.0,
+        value_net="separate",
+        value_streams="split",
+    )
     assert policy.normaliser.clip == 5.0
     with pytest.raises(dataclasses.FrozenInstanceError):
         spec.hidden = 32
@@ -262,7 +306,7 @@ def test_one_adam_over_the_stacked_cascade_steps_as_one_adam_and_one_clip_per_le
     levels, lr, omega, max_norm = 4, 1e-3, 4.0, 0.5
     cascade = perturbed_cascade(levels, value_net)
     optimiser = cascade_adam(cascade, max_norm, lr, omega)
-    assert optimiser.step_sizes() == pytest.approx([lr * omega ** -k for k in range(levels)])
+    assert optimiser.step_sizes() == pytest.approx([lr * omega**-k for k in range(levels)])
     start = cascade.arrays()
     names = [name for name, _, _ in cascade.level_arrays()]
     level_of = {name: int(name.split(".")[1]) for name in names}
@@ -273,9 +317,16 @@ def test_one_adam_over_the_stacked_cascade_steps_as_one_adam_and_one_clip_per_le
     else:
         groups.append(value_names)
     reference = {n: torch.nn.Parameter(torch.from_numpy(start[n].copy())) for n in names}
-    adams = [torch.optim.Adam([reference[n] for n in group], lr=lr * omega ** -min(level_of[group[0]], levels - 1)
-                              if group is not groups[-1] or value_net == "shared" else lr, eps=1e-8)
-             for group in groups]
+    adams = [
+        torch.optim.Adam(
+            [reference[n] for n in group],
+            lr=lr * omega ** -min(level_of[group[0]], levels - 1)
+            if group is not groups[-1] or value_net == "shared"
+            else lr,
+            eps=1e-8,
+        )
+        for group in groups
+    ]
     g = torch.Generator().manual_seed(1)
     for step in range(3):
         grads = {n: torch.randn(start[n].shape, generator=g) * (10.0 if step == 1 else 0.01) for n in names}
@@ -288,15 +339,19 @@ def test_one_adam_over_the_stacked_cascade_steps_as_one_adam_and_one_clip_per_le
             adam.step()
         got = cascade.arrays()
         for n in names:
-            torch.testing.assert_close(torch.from_numpy(got[n]), reference[n].detach(), rtol=1e-5, atol=1e-8,
-                                       msg=f"{n} after step {step}")
+            torch.testing.assert_close(
+                torch.from_numpy(got[n]), reference[n].detach(), rtol=1e-5, atol=1e-8, msg=f"{n} after step {step}"
+            )
     state = optimiser.state_arrays()
     assert sorted(state, key=int) == [str(k) for k in range(levels)]
     for group, adam in zip(groups, adams):
         for n in group:
             number = [m for m in names if level_of[m] == level_of[n]].index(n)
-            np.testing.assert_allclose(state[str(level_of[n])][str(number)]["exp_avg_sq"],
-                                       adam.state[reference[n]]["exp_avg_sq"].numpy(), rtol=1e-5)
+            np.testing.assert_allclose(
+                state[str(level_of[n])][str(number)]["exp_avg_sq"],
+                adam.state[reference[n]]["exp_avg_sq"].numpy(),
+                rtol=1e-5,
+            )
     again = perturbed_cascade(levels, value_net, seed=5)
     reloaded = cascade_adam(again, max_norm, lr, omega)
     again.load_arrays(cascade.arrays())
@@ -320,7 +375,10 @@ def test_a_parameter_the_loss_does_not_reach_gets_a_zero_gradient():
     cascade = perturbed_cascade(2)
     optimiser = cascade_adam(cascade)
     optimiser.backward(cascade(torch.randn(4, OBS_SIZE))[2].sum())  # the value only
-    assert optimiser.grad_of(cascade.log_std).abs().sum() == 0 and optimiser.grad_of(cascade.value_head.weights[0]).abs().sum() > 0
+    assert (
+        optimiser.grad_of(cascade.log_std).abs().sum() == 0
+        and optimiser.grad_of(cascade.value_head.weights[0]).abs().sum() > 0
+    )
     before = cascade.arrays()
     optimiser.apply()
     after = cascade.arrays()
@@ -336,12 +394,17 @@ def random_batch(seed=0, steps=64, streams=4, num_policies=1, learner=None):
         old_mean = old_mean.reshape(num_policies, steps, streams, ACTION_SIZE)
     actions = rng.normal(size=(steps, streams, ACTION_SIZE)).astype(np.float32)
     return Batch(
-        obs=obs, actions=actions,
+        obs=obs,
+        actions=actions,
         log_probs=rng.normal(-11, 0.5, size=(steps, streams)).astype(np.float32),
         values=rng.normal(size=(steps, streams)).astype(np.float32),
-        rewards=rng.normal(size=(steps, streams)), main_rewards=np.zeros((steps, streams)),
-        shaping_rewards=np.zeros((steps, streams)), dones=rng.random((steps, streams)) < 0.05,
-        last_values=np.zeros(streams), old_mean=old_mean, old_log_std=old_log_std,
+        rewards=rng.normal(size=(steps, streams)),
+        main_rewards=np.zeros((steps, streams)),
+        shaping_rewards=np.zeros((steps, streams)),
+        dones=rng.random((steps, streams)) < 0.05,
+        last_values=np.zeros(streams),
+        old_mean=old_mean,
+        old_log_std=old_log_std,
     )
 
 
@@ -363,8 +426,10 @@ def test_the_compiled_loss_updates_as_the_eager_one(algo):
         learner_config = TrainConfig(**preset(algo), **config, compile=compiled).validate()
         torch.manual_seed(0)
         learner = Learner(learner_config)
-        metrics = [learner.update(random_batch(seed=s, learner=learner, num_policies=learner_config.num_policies))
-                   for s in range(2)]
+        metrics = [
+            learner.update(random_batch(seed=s, learner=learner, num_policies=learner_config.num_policies))
+            for s in range(2)
+        ]
         results.append((learner.cascade.arrays(), metrics[-1]))
     (compiled, compiled_metrics), (eager, eager_metrics) = results
     for name in eager:

@@ -14,6 +14,7 @@ import mujoco
 import numpy as np
 import pytest
 import torch
+from test_train import cascade_arrays
 
 from agent.features import egocentric, input_size, policy_input, to_body_frame
 from envs.game import OPPONENT_XY, OWN_XY, Outcome
@@ -22,22 +23,40 @@ from envs.vector import SumoAntVectorEnv
 from league.match import PlayerSpec, load_policy, play_match
 from league.store import LeagueStore
 from league.tournament import plan_vs_history, plan_vs_reference, results_table
-from selfplay.config import (FAST, OPPONENT_KINDS, SETTINGS, TrainConfig, opponent_mixture, parse_args,
-                             parse_opponents, preset)
-from selfplay.rollout import (HISTORY_SCORE_RATE, EpisodeStats, OpponentDraw, RolloutWorker,
-                              shaping_alpha)
+from selfplay.config import (
+    FAST,
+    OPPONENT_KINDS,
+    SETTINGS,
+    TrainConfig,
+    opponent_mixture,
+    parse_args,
+    parse_opponents,
+    preset,
+)
+from selfplay.rollout import HISTORY_SCORE_RATE, EpisodeStats, OpponentDraw, RolloutWorker, shaping_alpha
 from selfplay.shaping import DENSE_TERMS, DenseWeights, dense_terms
 from selfplay.trainer import Trainer
 
-from test_train import cascade_arrays
-
-RECIPE = dict(shaping="dense", features="egocentric", fall_z_offset=-0.5,
-              opponents="latest=0.4,history=0.2,still=0.2,random=0.2")
+RECIPE = dict(
+    shaping="dense", features="egocentric", fall_z_offset=-0.5, opponents="latest=0.4,history=0.2,still=0.2,random=0.2"
+)
 
 
 def small_config(tmp_path, **overrides) -> TrainConfig:
-    values = dict(preset("pc"), num_envs=4, horizon=64, minibatches=4, epochs=1, save_every=1, quiet=True,
-                  total_steps=4 * 256, max_cycles=40, league=str(tmp_path), seed=5, **RECIPE)
+    values = dict(
+        preset("pc"),
+        num_envs=4,
+        horizon=64,
+        minibatches=4,
+        epochs=1,
+        save_every=1,
+        quiet=True,
+        total_steps=4 * 256,
+        max_cycles=40,
+        league=str(tmp_path),
+        seed=5,
+        **RECIPE,
+    )
     values.update(overrides)
     return TrainConfig(**values).validate()
 
@@ -51,24 +70,30 @@ def test_opponent_mixtures_are_parsed_and_normalised():
             parse_opponents(bad)
 
 
-@pytest.mark.parametrize("argv, named", [
-    (["--opponents", "champion=1"], "--opponents"),
-    (["--shaping", "sparse"], "--shaping"),
-    (["--features", "pixels"], "--features"),
-    (["--opponents", "still=1", "--learn-from", "both"], "--learn-from"),
-    (["--approach-coef", "inf"], "--approach-coef"),
-    (["--fall-z-offset", "nan"], "--fall-z-offset"),
-    (["--loss-penalty", "-1"], "--loss-penalty"),
-    (["--loss-penalty", "inf"], "--loss-penalty"),
-    (["--settings", "fastest"], "--settings"),
-    (["--opponents-late", "best=1", "--opponents-late-steps", "10"], "--opponents-late"),
-    (["--opponents-late", "still=1"], "--opponents-late-steps"),
-    (["--opponents-late-steps", "100"], "--opponents-late-steps"),
-    (["--history-weighting", "pfsp"], "--history-weighting"),
-    (["--zero-sum-shaping"], "--zero-sum-shaping"),  # the paper's robosumo shaping has no opponent's terms  # the paper's latest=1 draws no history
-    (["--opponents", "still=1,history=1", "--history-weighting", "hardest"], "--history-weighting"),
-    (["--opponents-late", "still=1", "--opponents-late-steps", "9", "--learn-from", "both"], "--learn-from"),
-])
+@pytest.mark.parametrize(
+    "argv, named",
+    [
+        (["--opponents", "champion=1"], "--opponents"),
+        (["--shaping", "sparse"], "--shaping"),
+        (["--features", "pixels"], "--features"),
+        (["--opponents", "still=1", "--learn-from", "both"], "--learn-from"),
+        (["--approach-coef", "inf"], "--approach-coef"),
+        (["--fall-z-offset", "nan"], "--fall-z-offset"),
+        (["--loss-penalty", "-1"], "--loss-penalty"),
+        (["--loss-penalty", "inf"], "--loss-penalty"),
+        (["--settings", "fastest"], "--settings"),
+        (["--opponents-late", "best=1", "--opponents-late-steps", "10"], "--opponents-late"),
+        (["--opponents-late", "still=1"], "--opponents-late-steps"),
+        (["--opponents-late-steps", "100"], "--opponents-late-steps"),
+        (["--history-weighting", "pfsp"], "--history-weighting"),
+        (
+            ["--zero-sum-shaping"],
+            "--zero-sum-shaping",
+        ),  # the paper's robosumo shaping has no opponent's terms  # the paper's latest=1 draws no history
+        (["--opponents", "still=1,history=1", "--history-weighting", "hardest"], "--history-weighting"),
+        (["--opponents-late", "still=1", "--opponents-late-steps", "9", "--learn-from", "both"], "--learn-from"),
+    ],
+)
 def test_bad_recipe_flags_are_refused_with_a_message_naming_them(argv, named, capsys):
     with pytest.raises(SystemExit) as exit_info:
         parse_args(["--local"] + argv)
@@ -187,15 +212,18 @@ def test_the_opponent_mixture_moves_linearly_to_the_late_one_and_stays():
 
 
 def test_games_started_later_draw_from_the_late_mixture(tmp_path):
-    config = small_config(tmp_path, opponents="still=1", opponents_late="random=1", opponents_late_steps=1000,
-                          max_cycles=5)
+    config = small_config(
+        tmp_path, opponents="still=1", opponents_late="random=1", opponents_late_steps=1000, max_cycles=5
+    )
     worker = RolloutWorker(config, 0, 0, 4)
     opponents = worker.collector.opponents
     assert np.all(opponents.kind == OPPONENT_KINDS.index("still"))  # drawn at step 0
     _, stats = worker.collect(None, 1000)  # every game ends within 5 steps and draws again, past step 1000
     assert stats.by_opponent["still"][0] > 0 and np.all(opponents.kind == OPPONENT_KINDS.index("random"))
     assert TrainConfig(**dict(dataclasses.asdict(config), opponents_late="history=1")).drawn_opponents() == {
-        "still", "history"}
+        "still",
+        "history",
+    }
 
 
 def test_each_kind_of_opponent_plays_seat_1(tmp_path):
@@ -265,8 +293,11 @@ def test_dense_terms_match_their_formulas_on_a_constructed_step():
         assert zero_sum[name].sum() == pytest.approx(0.0)  # what one seat gains the other loses
     for name in ("ctrl", "centre"):
         np.testing.assert_array_equal(zero_sum[name], terms[name])  # still the agent's own
-    torch_terms = dense_terms(dataclasses.replace(w, zero_sum=True), *(torch.from_numpy(a) for a in (
-        before, after, actions, outcome, np.array([100]))), 500)
+    torch_terms = dense_terms(
+        dataclasses.replace(w, zero_sum=True),
+        *(torch.from_numpy(a) for a in (before, after, actions, outcome, np.array([100]))),
+        500,
+    )
     for name, value in zero_sum.items():
         np.testing.assert_allclose(torch_terms[name].numpy(), value)  # the same on a device
 
@@ -290,14 +321,18 @@ def test_dense_terms_match_their_formulas_on_recorded_states():
                 approach = w.approach * ((a[0] - b[0]) * dx + (a[1] - b[1]) * dy) / norm
                 push = w.push * (max(abs(a[107]), abs(a[108])) - max(abs(b[107]), abs(b[108])))
                 outcome = step.outcome[m, seat]
-                alive = 0.0 if outcome == Outcome.LOSS else w.alive * (
-                    1 + (30 - step.episode_length[m] if outcome == Outcome.WIN else 0))
+                alive = (
+                    0.0
+                    if outcome == Outcome.LOSS
+                    else w.alive * (1 + (30 - step.episode_length[m] if outcome == Outcome.WIN else 0))
+                )
                 ctrl = -w.ctrl * sum(min(1.0, max(-1.0, x)) ** 2 for x in actions[m, seat])
                 centre = -w.centre * max(abs(a[0]), abs(a[1]))
                 loss = -w.loss if outcome == Outcome.LOSS else 0.0
                 losses += outcome == Outcome.LOSS
-                for name, value in dict(approach=approach, push=push, alive=alive, ctrl=ctrl, centre=centre,
-                                        loss=loss).items():
+                for name, value in dict(
+                    approach=approach, push=push, alive=alive, ctrl=ctrl, centre=centre, loss=loss
+                ).items():
                     assert terms[name][m, seat] == pytest.approx(value, abs=1e-9), name
         obs = step.obs
     assert losses > 0  # the loss term was met, not only its zeros
@@ -344,10 +379,15 @@ def test_egocentric_features_of_a_turned_ant():
 
 
 # --- runs, resume, evaluation under the run's rules ----------------------------------------------
-@pytest.mark.parametrize("late", [{}, dict(opponents="still=1", opponents_late="history=0.6,latest=0.2,random=0.2",
-                                                opponents_late_steps=512),
-                                  dict(opponents="history=0.8,latest=0.2", history_weighting="pfsp", max_cycles=12)],
-                         ids=["fixed", "late-mixture", "pfsp"])
+@pytest.mark.parametrize(
+    "late",
+    [
+        {},
+        dict(opponents="still=1", opponents_late="history=0.6,latest=0.2,random=0.2", opponents_late_steps=512),
+        dict(opponents="history=0.8,latest=0.2", history_weighting="pfsp", max_cycles=12),
+    ],
+    ids=["fixed", "late-mixture", "pfsp"],
+)
 def test_resume_continues_exactly_with_opponents_and_dense_shaping(tmp_path, late):
     straight = Trainer(small_config(tmp_path / "straight", **late))
     straight.run()
@@ -379,19 +419,56 @@ def test_snapshots_play_under_the_fall_rule_they_trained_with(tmp_path):
     plan = plan_vs_reference(store, config.run_id, "still", games=2, max_steps=20)
     assert plan.fall_z_offset == -0.5
     assert plan_vs_history(store, config.run_id, games=2, max_steps=20).fall_z_offset == -0.5
-    assert plan_vs_reference(store, config.run_id, "still", games=2, max_steps=20, fall_z_offset=0.0).fall_z_offset == 0.0
-    table = results_table(plan, [play_match(policy, policy, games=2, max_steps=20, player_spec=PlayerSpec("a", 1),
-                                            opponent_spec=PlayerSpec("b", 1), fall_z_offset=plan.fall_z_offset)])
+    assert (
+        plan_vs_reference(store, config.run_id, "still", games=2, max_steps=20, fall_z_offset=0.0).fall_z_offset == 0.0
+    )
+    table = results_table(
+        plan,
+        [
+            play_match(
+                policy,
+                policy,
+                games=2,
+                max_steps=20,
+                player_spec=PlayerSpec("a", 1),
+                opponent_spec=PlayerSpec("b", 1),
+                fall_z_offset=plan.fall_z_offset,
+            )
+        ],
+    )
     assert table.column("fall_z_offset").to_pylist() == [-0.5]
 
 
 @pytest.mark.multiprocess
 def test_train_command_ends_with_the_final_scores_and_a_replay(tmp_path):
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    command = [sys.executable, os.path.join(root, "selfplay", "train.py"), "--local", "--settings", "fast",
-               "--num-envs", "2", "--horizon", "64", "--minibatches", "2", "--epochs", "1", "--total-steps", "128",
-               "--league", str(tmp_path), "--run-id", "fast-cli", "--final-eval", "--final-eval-games", "3",
-               "--final-eval-max-steps", "60", "--quiet"]
+    command = [
+        sys.executable,
+        os.path.join(root, "selfplay", "train.py"),
+        "--local",
+        "--settings",
+        "fast",
+        "--num-envs",
+        "2",
+        "--horizon",
+        "64",
+        "--minibatches",
+        "2",
+        "--epochs",
+        "1",
+        "--total-steps",
+        "128",
+        "--league",
+        str(tmp_path),
+        "--run-id",
+        "fast-cli",
+        "--final-eval",
+        "--final-eval-games",
+        "3",
+        "--final-eval-max-steps",
+        "60",
+        "--quiet",
+    ]
     done = subprocess.run(command, capture_output=True, text=True, timeout=600, cwd=tmp_path)
     assert done.returncode == 0, done.stderr
     assert "fast-cli@128 vs still: score" in done.stdout and "fast-cli@128 vs random: score" in done.stdout

@@ -25,8 +25,7 @@ def no_opengl(tmp_path):
     """A PYTHONPATH whose ``OpenGL`` fails as PyOpenGL does on a machine without its library."""
     package = tmp_path / "no-gl" / "OpenGL"
     package.mkdir(parents=True)
-    (package / "__init__.py").write_text(
-        'raise AttributeError("\'NoneType\' object has no attribute \'glGetError\'")\n')
+    (package / "__init__.py").write_text("raise AttributeError(\"'NoneType' object has no attribute 'glGetError'\")\n")
     return str(tmp_path / "no-gl")
 
 
@@ -35,8 +34,9 @@ def run_python(code: str, python_path: str | None = None, **env_overrides) -> su
     env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM", "DISPLAY")}
     env["PYTHONPATH"] = os.pathsep.join(p for p in (python_path, ROOT) if p)
     env.update(env_overrides)
-    return subprocess.run([sys.executable, "-c", textwrap.dedent(code)], env=env, cwd=ROOT, capture_output=True,
-                          text=True, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-c", textwrap.dedent(code)], env=env, cwd=ROOT, capture_output=True, text=True, timeout=300
+    )
 
 
 @pytest.mark.multiprocess
@@ -88,12 +88,15 @@ def test_without_mujoco_gl_a_frame_is_drawn_with_a_backend_that_works_here():
 
 @pytest.mark.multiprocess
 def test_with_no_opengl_a_frame_asked_for_names_the_fix(no_opengl):
-    done = run_python("""
+    done = run_python(
+        """
         from envs import sumo_ant_v0
         env = sumo_ant_v0.parallel_env(render_mode="rgb_array", render_width=64, render_height=48)
         env.reset(seed=0)
         env.render()
-    """, no_opengl)
+    """,
+        no_opengl,
+    )
     assert done.returncode != 0
     last = done.stderr.strip().splitlines()[-1]
     assert last.startswith("envs.render.RenderBackendError: no OpenGL backend can render offscreen here")
@@ -116,6 +119,7 @@ def test_the_backend_is_the_users_else_egl_else_osmesa_else_an_error():
         def works(backend):
             tried.append(backend)
             return None if backend in good else f"{backend} is missing"
+
         return works
 
     assert choose_backend("osmesa", works_if()) == "osmesa" and tried == []  # the user's, untried

@@ -39,14 +39,15 @@ def test_judge_is_the_same_on_numpy_and_torch(seed):
     np.testing.assert_allclose(on_torch.main.numpy(), on_numpy.main, rtol=0, atol=0)
     np.testing.assert_allclose(on_torch.shaping.numpy(), on_numpy.shaping, rtol=1e-12, atol=1e-12)
     for name in game.SHAPING_TERMS:
-        np.testing.assert_allclose(on_torch.shaping_terms[name].numpy(), on_numpy.shaping_terms[name],
-                                   rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(
+            on_torch.shaping_terms[name].numpy(), on_numpy.shaping_terms[name], rtol=1e-12, atol=1e-12
+        )
     # float32, as the Warp backend computes: the same outcomes, rewards to float32 precision
-    in_float32 = game.judge(config, *(torch.as_tensor(x).to(torch.float32) if x.dtype == np.float64
-                                      else torch.as_tensor(x) for x in inputs))
+    in_float32 = game.judge(
+        config, *(torch.as_tensor(x).to(torch.float32) if x.dtype == np.float64 else torch.as_tensor(x) for x in inputs)
+    )
     inside = np.abs(np.abs(inputs[2]).max(axis=-1) - scene.OUT_OF_BOUNDS) > 1e-6  # not on the line
-    np.testing.assert_array_equal(in_float32.outcome.numpy()[inside.all(axis=1)],
-                                  on_numpy.outcome[inside.all(axis=1)])
+    np.testing.assert_array_equal(in_float32.outcome.numpy()[inside.all(axis=1)], on_numpy.outcome[inside.all(axis=1)])
     np.testing.assert_allclose(in_float32.shaping.numpy(), on_numpy.shaping, rtol=1e-5, atol=1e-4)
 
 
@@ -82,10 +83,11 @@ def test_observe_and_start_positions_are_the_same_on_numpy_and_torch():
     phi = rng.uniform(0, 2 * np.pi, size=4)
     noise = rng.uniform(-0.1, 0.1, size=(4, model.nq))
     qpos = game.start_qpos(model.qpos0, phi, noise, torso, 1.15)
-    qpos_torch = game.start_qpos(torch.as_tensor(model.qpos0), torch.as_tensor(phi), torch.as_tensor(noise), torso,
-                                 1.15)
+    qpos_torch = game.start_qpos(
+        torch.as_tensor(model.qpos0), torch.as_tensor(phi), torch.as_tensor(noise), torso, 1.15
+    )
     np.testing.assert_allclose(qpos_torch.numpy(), qpos, rtol=0, atol=1e-15)
     for i, adr in enumerate(torso):
-        expected = 1.15 * np.stack([np.cos(phi + i * np.pi), np.sin(phi + i * np.pi)], axis=1) + noise[:, adr:adr + 2]
-        np.testing.assert_allclose(qpos[:, adr:adr + 2], expected, atol=1e-12)
-        np.testing.assert_allclose(np.linalg.norm(qpos[:, adr + 3:adr + 7], axis=1), 1.0, atol=1e-12)
+        expected = 1.15 * np.stack([np.cos(phi + i * np.pi), np.sin(phi + i * np.pi)], axis=1) + noise[:, adr : adr + 2]
+        np.testing.assert_allclose(qpos[:, adr : adr + 2], expected, atol=1e-12)
+        np.testing.assert_allclose(np.linalg.norm(qpos[:, adr + 3 : adr + 7], axis=1), 1.0, atol=1e-12)

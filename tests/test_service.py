@@ -13,12 +13,12 @@ import pytest
 import ray
 from aiohttp import web
 from aiohttp.test_utils import TestClient, TestServer
+from servers import free_port, wait_for_http
+from test_league import make_run
 
 from league.store import LeagueStore
 from selfplay.config import TrainConfig, preset
 from services.league_service import LeagueIndex, make_app, start_actor
-from servers import free_port, wait_for_http
-from test_league import make_run
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 QUICK = {"games": 2, "max_steps": 25}
@@ -36,27 +36,33 @@ def index(tmp_path):
 
 def call(app, steps):
     """Run ``steps(client)`` against ``app`` in a test server; returns what it returns."""
+
     async def go():
         async with TestClient(TestServer(app)) as client:
             return await steps(client)
+
     return asyncio.run(go())
 
 
 def test_api_serves_the_league(index):
     async def steps(client):
         runs = await (await client.get("/api/runs")).json()
-        assert [(r["run"], r["algo"], r["snapshots"], r["latest_step"]) for r in runs] == \
-            [("clip-b", "clip", 3, 300), ("pc-a", "pc", 3, 300)]
+        assert [(r["run"], r["algo"], r["snapshots"], r["latest_step"]) for r in runs] == [
+            ("clip-b", "clip", 3, 300),
+            ("pc-a", "pc", 3, 300),
+        ]
         assert await (await client.get("/api/runs/pc-a/snapshots")).json() == [100, 200, 300]
-        started = await client.post("/api/tournaments", json={"kind": "vs_history", "run": "pc-a", **QUICK},
-                                    headers=AUTH)
+        started = await client.post(
+            "/api/tournaments", json={"kind": "vs_history", "run": "pc-a", **QUICK}, headers=AUTH
+        )
         assert started.status == 202
         job = (await started.json())["job"]
         await asyncio.get_running_loop().run_in_executor(None, index.wait, job)
         done = await (await client.get(f"/api/tournaments/{job}")).json()
         assert done["state"] == "done" and [r["opponent"] for r in done["results"]] == ["pc-a@100", "pc-a@200"]
-        cross = await client.post("/api/tournaments", json={"kind": "cross", "run": "pc-a", "run_b": "clip-b", **QUICK},
-                                  headers=AUTH)
+        cross = await client.post(
+            "/api/tournaments", json={"kind": "cross", "run": "pc-a", "run_b": "clip-b", **QUICK}, headers=AUTH
+        )
         await asyncio.get_running_loop().run_in_executor(None, index.wait, (await cross.json())["job"])
         listing = await (await client.get("/api/tournaments")).json()
         assert {t["kind"] for t in listing["stored"]} == {"vs_history", "cross"}
@@ -69,6 +75,7 @@ def test_api_serves_the_league(index):
         assert plot.status == 200 and (await plot.read()).startswith(b"\x89PNG")
         tid = done["tournament"]
         assert (await client.get(f"/plots/{tid}.png")).status == 200
+
     call(make_app(index, TOKEN), steps)
 
 
@@ -80,44 +87,58 @@ def test_the_payoff_matrix_orders_steps_as_numbers(tmp_path):
     make_run(store, "clip-b", [2048, 10240], seed=2, algo="clip")
     run_tournament(store, plan_cross(store, "pc-a", "clip-b", games=2, max_steps=10), progress=False)
     page = LeagueIndex(store.uri).page()
-    matrix = page[page.index("payoff matrix"):]
+    matrix = page[page.index("payoff matrix") :]
     assert matrix.index("pc-a@2048") < matrix.index("pc-a@10240")  # as strings, 10240 came first
     assert matrix.index("clip-b@2048") < matrix.index("clip-b@10240")
 
 
-@pytest.mark.parametrize("method, path, body, status, reason", [
-    ("get", "/api/runs/nope/snapshots", None, 404, "unknown run"),
-    ("post", "/api/runs/pc-a/snapshots", {"step": "ten"}, 400, "step must be"),
-    ("post", "/api/runs/pc-a/snapshots", {"steps": 3}, 400, "step"),
-    ("post", "/api/runs/pc-a/snapshots", {"step": 150}, 404, "no snapshot file"),
-    ("post", "/api/tournaments", {"kind": "royal-rumble", "run": "pc-a"}, 400, "kind must be"),
-    ("post", "/api/tournaments", {"kind": "vs_history", "run": "ghost"}, 404, "unknown run"),
-    ("post", "/api/tournaments", {"kind": "vs_history", "run": "pc-a", "at": 100}, 400, "history is empty"),
-    ("post", "/api/tournaments", {"kind": "cross", "run": "pc-a"}, 400, "run_b"),
-    ("post", "/api/tournaments", {"kind": "vs_still", "run": "pc-a", "games": 0}, 400, "games must be"),
-    ("post", "/api/tournaments", {"kind": "vs_still", "run": "clip-b", "policy_index": 5}, 400, "policy"),
-    ("post", "/api/tournaments", [1, 2], 400, "JSON object"),
-    ("get", "/api/tournaments/abc", None, 404, "unknown tournament job"),
-    ("get", "/plots/none.png", None, 404, "no plot"),
-    ("post", "/api/tournaments", {"kind": "vs_still", "run": "pc-a", "at": 1024}, 400, "no snapshot at step 1024"),
-    ("post", "/api/tournaments", {"kind": "vs_random", "run": "pc-a", "at": -5}, 400, "no snapshot at step -5"),
-    ("post", "/api/tournaments", {"kind": "cross", "run": "pc-a", "run_b": "clip-b", "at": 100}, 400,
-     "does not apply to a cross"),
-])
+@pytest.mark.parametrize(
+    "method, path, body, status, reason",
+    [
+        ("get", "/api/runs/nope/snapshots", None, 404, "unknown run"),
+        ("post", "/api/runs/pc-a/snapshots", {"step": "ten"}, 400, "step must be"),
+        ("post", "/api/runs/pc-a/snapshots", {"steps": 3}, 400, "step"),
+        ("post", "/api/runs/pc-a/snapshots", {"step": 150}, 404, "no snapshot file"),
+        ("post", "/api/tournaments", {"kind": "royal-rumble", "run": "pc-a"}, 400, "kind must be"),
+        ("post", "/api/tournaments", {"kind": "vs_history", "run": "ghost"}, 404, "unknown run"),
+        ("post", "/api/tournaments", {"kind": "vs_history", "run": "pc-a", "at": 100}, 400, "history is empty"),
+        ("post", "/api/tournaments", {"kind": "cross", "run": "pc-a"}, 400, "run_b"),
+        ("post", "/api/tournaments", {"kind": "vs_still", "run": "pc-a", "games": 0}, 400, "games must be"),
+        ("post", "/api/tournaments", {"kind": "vs_still", "run": "clip-b", "policy_index": 5}, 400, "policy"),
+        ("post", "/api/tournaments", [1, 2], 400, "JSON object"),
+        ("get", "/api/tournaments/abc", None, 404, "unknown tournament job"),
+        ("get", "/plots/none.png", None, 404, "no plot"),
+        ("post", "/api/tournaments", {"kind": "vs_still", "run": "pc-a", "at": 1024}, 400, "no snapshot at step 1024"),
+        ("post", "/api/tournaments", {"kind": "vs_random", "run": "pc-a", "at": -5}, 400, "no snapshot at step -5"),
+        (
+            "post",
+            "/api/tournaments",
+            {"kind": "cross", "run": "pc-a", "run_b": "clip-b", "at": 100},
+            400,
+            "does not apply to a cross",
+        ),
+    ],
+)
 def test_bad_requests_get_4xx_with_a_reason(index, method, path, body, status, reason):
     async def steps(client):
-        response = await getattr(client, method)(path, json=body, headers=AUTH) if body is not None else \
-            await getattr(client, method)(path, headers=AUTH)
+        response = (
+            await getattr(client, method)(path, json=body, headers=AUTH)
+            if body is not None
+            else await getattr(client, method)(path, headers=AUTH)
+        )
         assert response.status == status
         assert reason in (await response.json())["error"]
+
     call(make_app(index, TOKEN), steps)
 
 
 def test_a_body_that_is_not_json_is_refused(index):
     async def steps(client):
-        response = await client.post("/api/tournaments", data=b"{not json",
-                                     headers=dict(AUTH, **{"Content-Type": "application/json"}))
+        response = await client.post(
+            "/api/tournaments", data=b"{not json", headers=dict(AUTH, **{"Content-Type": "application/json"})
+        )
         assert response.status == 400 and "not JSON" in (await response.json())["error"]
+
     call(make_app(index, TOKEN), steps)
 
 
@@ -135,6 +156,7 @@ def serve_in_thread(app):
         asyncio.run_coroutine_threadsafe(runner.cleanup(), loop).result(timeout=10)
         loop.call_soon_threadsafe(loop.stop)
         thread.join(timeout=10)
+
     return f"http://127.0.0.1:{port}", stop
 
 
@@ -167,8 +189,10 @@ for step in range(first, 51, 2):
 print(json.dumps(counts))
 """
     try:
-        writers = [subprocess.Popen([sys.executable, "-c", script, first], stdout=subprocess.PIPE, text=True)
-                   for first in ("1", "2")]
+        writers = [
+            subprocess.Popen([sys.executable, "-c", script, first], stdout=subprocess.PIPE, text=True)
+            for first in ("1", "2")
+        ]
         outputs = [w.communicate(timeout=300)[0] for w in writers]
         assert [w.returncode for w in writers] == [0, 0]
         counts = sorted(c for out in outputs for c in json.loads(out))
@@ -188,10 +212,32 @@ def test_the_service_as_a_named_ray_actor_with_training_runs_registering(connect
     try:
         assert ray.get(actor.runs.remote()) == []
         env = dict(connected["env"], RAY_ADDRESS=connected["address"])
-        command = [sys.executable, os.path.join(ROOT, "selfplay", "train.py"), "--algo", "clip", "--num-envs", "2",
-                   "--num-workers", "1", "--horizon", "64", "--minibatches", "2", "--epochs", "1",
-                   "--total-steps", "384", "--save-every", "1", "--league", league, "--run-id", "served",
-                   "--league-service", "test-league"]
+        command = [
+            sys.executable,
+            os.path.join(ROOT, "selfplay", "train.py"),
+            "--algo",
+            "clip",
+            "--num-envs",
+            "2",
+            "--num-workers",
+            "1",
+            "--horizon",
+            "64",
+            "--minibatches",
+            "2",
+            "--epochs",
+            "1",
+            "--total-steps",
+            "384",
+            "--save-every",
+            "1",
+            "--league",
+            league,
+            "--run-id",
+            "served",
+            "--league-service",
+            "test-league",
+        ]
         done = subprocess.run(command, env=env, capture_output=True, text=True, timeout=300)
         assert done.returncode == 0, done.stdout + done.stderr
         assert ray.get(actor.snapshots.remote("served")) == [128, 256, 384]
@@ -206,9 +252,11 @@ def test_the_service_as_a_named_ray_actor_with_training_runs_registering(connect
             assert (await (await client.get("/api/runs/served/snapshots")).json()) == [128, 256, 384]
             refused = await client.get("/api/runs/ghost/snapshots")
             assert refused.status == 404 and "unknown run" in (await refused.json())["error"]
+
         call(make_app(actor, TOKEN), steps)
-        missing = subprocess.run(command[:-1] + ["no-such-service"], env=env, capture_output=True, text=True,
-                                 timeout=300)
+        missing = subprocess.run(
+            command[:-1] + ["no-such-service"], env=env, capture_output=True, text=True, timeout=300
+        )
         assert missing.returncode == 2 and "no actor named" in missing.stderr
         assert store.runs() == ["served"]
     finally:
@@ -220,9 +268,23 @@ def test_the_command_serves_a_league_without_ray(index, tmp_path):
     port = free_port()
     env = {k: v for k, v in os.environ.items() if k != "LEAGUE_TOKEN"}
     log = open(tmp_path / "service.log", "w")
-    process = subprocess.Popen([sys.executable, "-m", "services.league_service", "--no-ray", "--league",
-                                index.store.uri, "--http", f"127.0.0.1:{port}"], cwd=ROOT, env=env,
-                               stdout=subprocess.PIPE, stderr=log, text=True)
+    process = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "services.league_service",
+            "--no-ray",
+            "--league",
+            index.store.uri,
+            "--http",
+            f"127.0.0.1:{port}",
+        ],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=log,
+        text=True,
+    )
     try:
         wait_for_http(f"http://127.0.0.1:{port}/api/runs", process, 60, "the league service")
         with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/runs", timeout=10) as response:
@@ -231,8 +293,9 @@ def test_the_command_serves_a_league_without_ray(index, tmp_path):
         token = process.stdout.readline().split("Authorization: Bearer ")[1].strip()  # made at start, printed
         register = f"http://127.0.0.1:{port}/api/runs/pc-a/snapshots"
         for headers, status in (({}, 401), ({"Authorization": f"Bearer {token}"}, 200)):
-            request = urllib.request.Request(register, data=b'{"step": 100}', method="POST",
-                                             headers={"Content-Type": "application/json", **headers})
+            request = urllib.request.Request(
+                register, data=b'{"step": 100}', method="POST", headers={"Content-Type": "application/json", **headers}
+            )
             try:
                 answer = urllib.request.urlopen(request, timeout=10).status
             except urllib.error.HTTPError as error:
@@ -267,39 +330,54 @@ def test_mutating_requests_need_the_token_and_a_json_body(index):
         started = await client.post("/api/tournaments", json=request, headers=AUTH)
         assert started.status == 202
         await asyncio.get_running_loop().run_in_executor(None, index.wait, (await started.json())["job"])
+
     call(make_app(index, TOKEN), steps)
     with pytest.raises(ValueError, match="token"):
         make_app(index, "")
 
 
-@pytest.mark.parametrize("body, reason", [
-    ({"kind": "vs_still", "run": "pc-a", "games": 3000}, "games must be an integer in [1, 200], got 3000"),
-    ({"kind": "vs_still", "run": "pc-a", "max_steps": 10**12}, "max_steps must be an integer in [1, 20000]"),
-    ({"kind": "vs_history", "run": "pc-a", "history_sample": "abc"}, "history_sample must be an integer"),
-    ({"kind": "vs_history", "run": "pc-a", "history_sample": 10**6}, "history_sample must be an integer in [1, 64]"),
-    ({"kind": "vs_still", "run": "pc-a", "seed": -1}, "seed must be an integer in [0,"),
-    ({"kind": "vs_still", "run": "x" * 5000}, "bad run id 'xxxx"),
-    ({"kind": "vs_still", "run": "pc-a", "game": 3}, "unknown field 'game'"),
-])
+@pytest.mark.parametrize(
+    "body, reason",
+    [
+        ({"kind": "vs_still", "run": "pc-a", "games": 3000}, "games must be an integer in [1, 200], got 3000"),
+        ({"kind": "vs_still", "run": "pc-a", "max_steps": 10**12}, "max_steps must be an integer in [1, 20000]"),
+        ({"kind": "vs_history", "run": "pc-a", "history_sample": "abc"}, "history_sample must be an integer"),
+        (
+            {"kind": "vs_history", "run": "pc-a", "history_sample": 10**6},
+            "history_sample must be an integer in [1, 64]",
+        ),
+        ({"kind": "vs_still", "run": "pc-a", "seed": -1}, "seed must be an integer in [0,"),
+        ({"kind": "vs_still", "run": "x" * 5000}, "bad run id 'xxxx"),
+        ({"kind": "vs_still", "run": "pc-a", "game": 3}, "unknown field 'game'"),
+    ],
+)
 def test_requests_beyond_the_limits_are_refused(index, body, reason):
     async def steps(client):
         response = await client.post("/api/tournaments", json=body, headers=AUTH)
         assert response.status == 400
         error = (await response.json())["error"]
         assert reason in error and len(error) < 400
+
     call(make_app(index, TOKEN), steps)
 
 
 def test_deep_json_and_long_names_get_4xx(index):
     async def steps(client):
-        deep = await client.post("/api/tournaments", data=b"[" * 100_000 + b"]" * 100_000,
-                                 headers=dict(AUTH, **{"Content-Type": "application/json"}))
+        deep = await client.post(
+            "/api/tournaments",
+            data=b"[" * 100_000 + b"]" * 100_000,
+            headers=dict(AUTH, **{"Content-Type": "application/json"}),
+        )
         assert deep.status == 400 and "nested" in (await deep.json())["error"]
         assert (await client.get("/api/runs/" + "r" * 5000 + "/snapshots")).status == 400
         assert (await client.get("/plots/" + "p" * 5000 + ".png")).status == 400
-        huge = await client.post("/api/tournaments", data=b'{"games": ' + b"9" * 5000 + b"}",
-                                 headers=dict(AUTH, **{"Content-Type": "application/json"}))
+        huge = await client.post(
+            "/api/tournaments",
+            data=b'{"games": ' + b"9" * 5000 + b"}",
+            headers=dict(AUTH, **{"Content-Type": "application/json"}),
+        )
         assert huge.status == 400 and "number too long" in (await huge.json())["error"]
+
     call(make_app(index, TOKEN), steps)
 
 
@@ -331,6 +409,7 @@ def test_running_jobs_are_capped_and_can_be_cancelled(tmp_path):
         short = await client.post("/api/tournaments", json=dict(endless, max_steps=20), headers=AUTH)
         assert short.status == 202  # the slot is free again
         await asyncio.get_running_loop().run_in_executor(None, index.wait, (await short.json())["job"])
+
     call(make_app(index, TOKEN), steps)
 
 
@@ -348,8 +427,13 @@ def test_registering_a_snapshot_again_starts_nothing_new(tmp_path):
     make_run(store, "pc-a", [300], seed=1)
     from services.league_service import Limits
 
-    busy = LeagueIndex(store.uri, auto_tournaments=True, history_sample=2, limits=Limits(jobs=1),
-                       auto_rules={"games": 2, "max_steps": 20_000})
+    busy = LeagueIndex(
+        store.uri,
+        auto_tournaments=True,
+        history_sample=2,
+        limits=Limits(jobs=1),
+        auto_rules={"games": 2, "max_steps": 20_000},
+    )
     busy.start_tournament(LONG_JOB)
     registered = busy.register_snapshot("pc-a", 300)  # the league is busy: the training run is not refused
     assert registered["job"] is None and "--limit-jobs 1" in registered["tournament_skipped"]
@@ -382,6 +466,7 @@ def test_bad_entries_are_skipped_and_reported_not_fatal(tmp_path):
         assert any("broken" in p and "not valid JSON" in p for p in problems)
         page = await (await client.get("/")).text()
         assert "Skipped entries" in page and "junk.parquet" in page and "Standings" in page
+
     call(make_app(index, TOKEN), steps)
     from league import ratings
 
@@ -396,14 +481,33 @@ def test_a_damaged_snapshot_is_refused_by_name_and_the_service_lives_on(index):
     open(path, "wb").write(bytes(data))
 
     async def steps(client):
-        refused = await client.post("/api/tournaments", json={"kind": "vs_still", "run": "pc-a", **QUICK},
-                                    headers=AUTH)
+        refused = await client.post("/api/tournaments", json={"kind": "vs_still", "run": "pc-a", **QUICK}, headers=AUTH)
         assert refused.status == 422 and "step-000000000300.arrow" in (await refused.json())["error"]
         assert (await client.get("/api/runs")).status == 200
+
     call(make_app(index, TOKEN), steps)
-    done = subprocess.run([sys.executable, "-m", "league.tournament", "--opponent", "still", "--run", "pc-a",
-                           "--league", index.store.uri, "--quiet", "--games", "2", "--max-steps", "5"],
-                          cwd=ROOT, capture_output=True, text=True, timeout=300)
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "league.tournament",
+            "--opponent",
+            "still",
+            "--run",
+            "pc-a",
+            "--league",
+            index.store.uri,
+            "--quiet",
+            "--games",
+            "2",
+            "--max-steps",
+            "5",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert done.returncode == 2 and "step-000000000300.arrow" in done.stderr, done.stderr
 
 
@@ -415,9 +519,22 @@ def test_a_port_in_use_is_refused_before_any_work(index):
         busy.bind(("127.0.0.1", 0))
         busy.listen()
         port = busy.getsockname()[1]
-        done = subprocess.run([sys.executable, "-m", "services.league_service", "--no-ray", "--league",
-                               index.store.uri, "--http", f"127.0.0.1:{port}"], cwd=ROOT, capture_output=True,
-                              text=True, timeout=120)
+        done = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "services.league_service",
+                "--no-ray",
+                "--league",
+                index.store.uri,
+                "--http",
+                f"127.0.0.1:{port}",
+            ],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
     assert done.returncode == 2 and "cannot listen there" in done.stderr and "Traceback" not in done.stderr
 
 
@@ -436,46 +553,57 @@ def test_links_and_fifos_in_the_store_are_not_read(index, tmp_path):
         listing = await asyncio.wait_for(client.get("/api/tournaments"), timeout=60)
         assert listing.status == 200
         problems = await asyncio.wait_for(client.get("/api/problems"), timeout=60)
-        assert "x.parquet" in json.dumps(await problems.json()) and "not a regular file" in json.dumps(await problems.json())
+        assert "x.parquet" in json.dumps(await problems.json()) and "not a regular file" in json.dumps(
+            await problems.json()
+        )
+
     call(make_app(index, TOKEN), steps)
 
 
 def test_an_authorization_header_that_is_not_utf8_is_refused_with_401(index):
     async def steps(client):
         reader, writer = await asyncio.open_connection(client.host, client.port)
-        writer.write(b"POST /api/tournaments HTTP/1.1\r\nHost: localhost\r\nAuthorization: Bearer \xff\xfe\r\n"
-                     b"Content-Type: application/json\r\nContent-Length: 2\r\nConnection: close\r\n\r\n{}")
+        writer.write(
+            b"POST /api/tournaments HTTP/1.1\r\nHost: localhost\r\nAuthorization: Bearer \xff\xfe\r\n"
+            b"Content-Type: application/json\r\nContent-Length: 2\r\nConnection: close\r\n\r\n{}"
+        )
         await writer.drain()
         status = await asyncio.wait_for(reader.readline(), timeout=30)
         writer.close()
         assert status.split()[1] == b"401", status
+
     call(make_app(index, TOKEN), steps)
 
 
 def test_a_reference_tournament_at_one_step_plays_that_snapshot_only(index):
     async def steps(client):
-        started = await client.post("/api/tournaments", json={"kind": "vs_still", "run": "pc-a", "at": 200, **QUICK},
-                                    headers=AUTH)
+        started = await client.post(
+            "/api/tournaments", json={"kind": "vs_still", "run": "pc-a", "at": 200, **QUICK}, headers=AUTH
+        )
         assert started.status == 202
         job = (await started.json())["job"]
         await asyncio.get_running_loop().run_in_executor(None, index.wait, job)
         done = await (await client.get(f"/api/tournaments/{job}")).json()
         assert done["state"] == "done" and [r["player"] for r in done["results"]] == ["pc-a@200"]
+
     call(make_app(index, TOKEN), steps)
 
 
-@pytest.mark.parametrize("offset", ["[1]", "NaN", "\"low\""])
+@pytest.mark.parametrize("offset", ["[1]", "NaN", '"low"'])
 def test_a_run_json_whose_fall_rule_is_not_a_number_is_refused_naming_it(index, tmp_path, offset):
     path = tmp_path / "league" / "pc-a" / "run.json"
     config = path.read_text()
-    path.write_text(config.replace(config[config.index('"fall_z_offset"'):].split(",")[0],
-                                   f'"fall_z_offset": {offset}') if '"fall_z_offset"' in config
-                    else config.rstrip().rstrip("}") + f', "fall_z_offset": {offset}}}')
+    path.write_text(
+        config.replace(config[config.index('"fall_z_offset"') :].split(",")[0], f'"fall_z_offset": {offset}')
+        if '"fall_z_offset"' in config
+        else config.rstrip().rstrip("}") + f', "fall_z_offset": {offset}}}'
+    )
 
     async def steps(client):
         refused = await client.post("/api/tournaments", json={"kind": "vs_still", "run": "pc-a", **QUICK}, headers=AUTH)
         assert refused.status == 400, await refused.text()
         assert "fall_z_offset must be a finite number" in (await refused.json())["error"]
+
     call(make_app(index, TOKEN), steps)
 
 
@@ -488,6 +616,7 @@ def test_a_snapshot_that_is_a_fifo_or_a_folder_is_neither_registered_nor_listed(
         refused = await client.post("/api/runs/pc-a/snapshots", json={"step": 400}, headers=AUTH)
         assert refused.status == 422 and "not a regular file" in (await refused.json())["error"]
         assert await (await client.get("/api/runs/pc-a/snapshots")).json() == [100, 200, 300]
+
     call(make_app(index, TOKEN), steps)
 
 
@@ -499,13 +628,15 @@ def test_ratings_and_tables_are_computed_again_only_when_the_results_change(inde
     fit = league_service.fit_ratings
     monkeypatch.setattr(league_service, "fit_ratings", lambda table: fits.append(1) or fit(table))
     read = tournament.ResultsCache._read
-    monkeypatch.setattr(tournament.ResultsCache, "_read", staticmethod(lambda store, path: reads.append(path)
-                                                                         or read(store, path)))
+    monkeypatch.setattr(
+        tournament.ResultsCache, "_read", staticmethod(lambda store, path: reads.append(path) or read(store, path))
+    )
     plan = tournament.plan_vs_reference(index.store, "pc-a", "still", games=2, max_steps=10)
     tournament.run_tournament(index.store, plan, progress=False)
     first = index.ratings()
     assert index.ratings() == first and index.page() and len(fits) == 1 and len(reads) == 1  # read and fitted once
-    tournament.run_tournament(index.store, tournament.plan_vs_reference(index.store, "clip-b", "still", games=2,
-                                                                       max_steps=10), progress=False)
+    tournament.run_tournament(
+        index.store, tournament.plan_vs_reference(index.store, "clip-b", "still", games=2, max_steps=10), progress=False
+    )
     assert {r["run"] for r in index.ratings()} == {"pc-a", "clip-b", "still"}
     assert len(fits) == 2 and len(reads) == 2  # the new table alone was read

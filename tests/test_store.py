@@ -14,12 +14,12 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.fs as pafs
 import pytest
+from servers import free_port, wait_for_http
 
 from league.arrays import CheckpointError, decode_arrays, encode_arrays
 from league.lease import RunBusyError
 from league.match import load_policy
 from league.store import LeagueStore
-from servers import free_port, wait_for_http
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -145,6 +145,7 @@ def test_a_failed_write_keeps_the_old_file_and_leaves_no_debris(tmp_path, monkey
             store.save_snapshot("run", 1, {"weights": -weights["weights"]}, {"v": 2})
         assert raised.value.errno == errno.EFBIG  # refused with half the new file written
     else:
+
         def disk_full(fd):
             raise OSError(errno.ENOSPC, "No space left on device")
 
@@ -162,8 +163,9 @@ def s3_server():
     """moto's S3-compatible server on 127.0.0.1, started and stopped by this test."""
     port = free_port()
     moto = os.path.join(os.path.dirname(sys.executable), "moto_server")
-    process = subprocess.Popen([moto, "-H", "127.0.0.1", "-p", str(port)],
-                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    process = subprocess.Popen(
+        [moto, "-H", "127.0.0.1", "-p", str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
     try:
         wait_for_http(f"http://127.0.0.1:{port}/", process, 30, "moto_server")
         env = {"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing", "AWS_DEFAULT_REGION": "us-east-1"}
@@ -236,8 +238,9 @@ def policy_snapshot(store, run="victim", step=100, **metadata):
     store.write_run_config(run, config.to_dict())
     torch.manual_seed(0)
     learner = Learner(config)
-    return store.save_snapshot(run, step, learner.weights(), dict(learner.model_metadata(), algo="clip",
-                                                                  config=config.to_dict(), **metadata))
+    return store.save_snapshot(
+        run, step, learner.weights(), dict(learner.model_metadata(), algo="clip", config=config.to_dict(), **metadata)
+    )
 
 
 @pytest.mark.multiprocess
@@ -249,10 +252,17 @@ def test_every_flipped_byte_is_refused_and_nothing_crashes(tmp_path):
     size = os.path.getsize(path)
     before = np.random.default_rng(0).choice(np.arange(0, size - 2048), 100, replace=False)
     offsets = sorted(set(range(size - 2048, size)) | set(before.tolist()))
-    halves = [offsets[:len(offsets) // 2], offsets[len(offsets) // 2:]]
-    children = [subprocess.Popen([sys.executable, "-c", FLIP_CHILD, path, ",".join(map(str, half))],
-                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
-                for half in halves]
+    halves = [offsets[: len(offsets) // 2], offsets[len(offsets) // 2 :]]
+    children = [
+        subprocess.Popen(
+            [sys.executable, "-c", FLIP_CHILD, path, ",".join(map(str, half))],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            cwd=ROOT,
+        )
+        for half in halves
+    ]
     outcomes = {}
     for child in children:
         out, _ = child.communicate(timeout=300)
@@ -270,11 +280,17 @@ def test_a_compressed_file_is_refused_before_it_inflates():
 
     zeros = np.zeros(20_000_000, np.uint8)
     names, dtypes, shapes, blobs = ["weights"], [zeros.dtype.str], [list(zeros.shape)], [zeros.tobytes()]
-    schema = format_._COLUMNS.with_metadata({
-        "format": format_.FORMAT, "kind": "snapshot", "metadata": "{}",
-        "sha256": format_._checksum("snapshot", "{}", names, dtypes, shapes, blobs)})
-    bomb = format_.seal_ipc_file(pa.table([names, dtypes, shapes, blobs], schema=schema),
-                                 pa.ipc.IpcWriteOptions(compression="zstd"))
+    schema = format_._COLUMNS.with_metadata(
+        {
+            "format": format_.FORMAT,
+            "kind": "snapshot",
+            "metadata": "{}",
+            "sha256": format_._checksum("snapshot", "{}", names, dtypes, shapes, blobs),
+        }
+    )
+    bomb = format_.seal_ipc_file(
+        pa.table([names, dtypes, shapes, blobs], schema=schema), pa.ipc.IpcWriteOptions(compression="zstd")
+    )
     assert len(bomb) < 100_000  # 20 MB of zeros in a few kB: a valid file in every other respect
     with pytest.raises(CheckpointError, match="compressed"):
         decode_arrays(bomb, where="bomb.arrow", kind="snapshot")
@@ -368,8 +384,9 @@ def test_the_lease_of_a_dead_process_lapses_at_once_and_debris_is_cleared(tmp_pa
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
     pid = int(dead.stdout)
     os.makedirs(tmp_path / "run" / "snapshots")
-    (tmp_path / "run" / "owner.json").write_text(json.dumps(
-        {"token": "theirs", "host": socket.gethostname(), "pid": pid, "renewed": time.time()}))
+    (tmp_path / "run" / "owner.json").write_text(
+        json.dumps({"token": "theirs", "host": socket.gethostname(), "pid": pid, "renewed": time.time()})
+    )
     (tmp_path / "run" / "snapshots" / ".tmp-0123").write_bytes(b"half a file")
     lease = store.lease_run("run")
     assert not (tmp_path / "run" / "snapshots" / ".tmp-0123").exists()
@@ -399,9 +416,14 @@ def test_files_of_the_first_format_are_still_read():
 
     names, dtypes, shapes, blobs = ["x"], ["<f8"], [[3]], [np.arange(3.0).tobytes()]
     old = "sumo-pc-arrays/1"
-    schema = format_._COLUMNS.with_metadata({"format": old, "kind": "snapshot", "metadata": '{"step": 5}',
-                                             "sha256": format_._checksum("snapshot", '{"step": 5}', names, dtypes,
-                                                                         shapes, blobs, fmt=old)})
+    schema = format_._COLUMNS.with_metadata(
+        {
+            "format": old,
+            "kind": "snapshot",
+            "metadata": '{"step": 5}',
+            "sha256": format_._checksum("snapshot", '{"step": 5}', names, dtypes, shapes, blobs, fmt=old),
+        }
+    )
     sink = pa.BufferOutputStream()
     with pa.ipc.new_file(sink, schema) as writer:
         writer.write_table(pa.table([names, dtypes, shapes, blobs], schema=schema))
@@ -505,7 +527,9 @@ def test_a_paused_holder_that_lost_its_lease_writes_nothing_when_it_resumes(tmp_
         with pytest.raises(RunBusyError, match="taken over"):
             first.write_run_config(run, {"by": "first, resumed"})
         owner = json.loads((tmp_path / run / "owner.json").read_text())
-        assert owner["token"] == taken.token and json.loads((tmp_path / run / "run.json").read_text()) == {"by": "second"}
+        assert owner["token"] == taken.token and json.loads((tmp_path / run / "run.json").read_text()) == {
+            "by": "second"
+        }
         taken.release()
 
 

@@ -66,8 +66,12 @@ def test_a_study_plays_measures_ships_and_rechecks(league, tmp_path):
             expected[f"{a} vs {b}"] = np.mean(scores)
     cross = m["cross"]["pc vs clip"]
     assert cross["stages"] == [500] and cross["pairs"] == pytest.approx(expected)
-    assert cross["per_seed"] == pytest.approx([np.mean([expected["pc-s1 vs clip-s1"], expected["pc-s1 vs clip-s2"]]),
-                                               np.mean([expected["pc-s2 vs clip-s1"], expected["pc-s2 vs clip-s2"]])])
+    assert cross["per_seed"] == pytest.approx(
+        [
+            np.mean([expected["pc-s1 vs clip-s1"], expected["pc-s1 vs clip-s2"]]),
+            np.mean([expected["pc-s2 vs clip-s1"], expected["pc-s2 vs clip-s2"]]),
+        ]
+    )
     # history: two earlier stages, the slope of score against the opponent's age
     h = m["history"]["pc-s1"]
     assert [step for step, _ in h["curve"]] == [100, 300]
@@ -79,7 +83,9 @@ def test_a_study_plays_measures_ships_and_rechecks(league, tmp_path):
     assert set(m["references"]) == {"still", "random"}
     # how games ended: the counts add up
     for e in m["games_ended"].values():
-        assert e["wins"] + e["draws"] + e["losses"] <= e["games"] and e["opponent_falls"] + e["opponent_outs"] == e["wins"]
+        assert (
+            e["wins"] + e["draws"] + e["losses"] <= e["games"] and e["opponent_falls"] + e["opponent_outs"] == e["wins"]
+        )
     assert m["by_algo"]["pc"]["vs_still"]["n"] == 2
     lines = study.write_report(m, str(tmp_path / "out"))
     assert any(line.startswith("| pc | 2 |") for line in lines) and (tmp_path / "out" / "study.png").stat().st_size

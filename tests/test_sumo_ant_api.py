@@ -92,8 +92,15 @@ def test_non_finite_actions_raise_before_anything_moves(bad):
     assert env.data.time == before[2] and env.num_steps == before[3]
 
 
-@pytest.mark.parametrize("bad, named", [(np.full(8, 1 + 1j), "complex128"), (["1"] * 8, "<U1"),
-                                        (np.ones(8, dtype=bool), "bool"), ([object()] * 8, "object")])
+@pytest.mark.parametrize(
+    "bad, named",
+    [
+        (np.full(8, 1 + 1j), "complex128"),
+        (["1"] * 8, "<U1"),
+        (np.ones(8, dtype=bool), "bool"),
+        ([object()] * 8, "object"),
+    ],
+)
 def test_actions_that_are_not_real_numbers_are_refused_not_converted(bad, named):
     env = sumo_ant_v0.parallel_env()
     env.reset(seed=0)

@@ -127,7 +127,7 @@ def test_reset_layout():
         assert abs(gap - math.pi) < 0.2
         angles.append(a0)
         for adr in (3, 18):  # quaternions: near identity, normalised
-            assert np.linalg.norm(q[adr:adr + 4]) == pytest.approx(1.0, abs=1e-12)
+            assert np.linalg.norm(q[adr : adr + 4]) == pytest.approx(1.0, abs=1e-12)
             assert q[adr] > 0.98
         for hinge in list(range(7, 15)) + list(range(22, 30)):
             assert abs(q[hinge]) <= 0.1  # joint angles: qpos0 = 0 plus U(-0.1, 0.1)
@@ -153,10 +153,10 @@ def test_observation_layout_and_contact_forces():
         opp = 1 - me
         own_torso = m.body(scene.ANT_PREFIXES[me] + "torso").id
         opp_torso = m.body(scene.ANT_PREFIXES[opp] + "torso").id
-        assert np.array_equal(obs[0:15], d.qpos[15 * me:15 * me + 15])
-        assert np.array_equal(obs[15:29], d.qvel[14 * me:14 * me + 14])
-        assert np.array_equal(obs[29:107], forces[own_torso:own_torso + 13].ravel())
-        assert np.array_equal(obs[107:114], d.qpos[15 * opp:15 * opp + 7])
+        assert np.array_equal(obs[0:15], d.qpos[15 * me : 15 * me + 15])
+        assert np.array_equal(obs[15:29], d.qvel[14 * me : 14 * me + 14])
+        assert np.array_equal(obs[29:107], forces[own_torso : own_torso + 13].ravel())
+        assert np.array_equal(obs[107:114], d.qpos[15 * opp : 15 * opp + 7])
         assert np.array_equal(obs[114:120], forces[opp_torso])
         # Standing on the mat: the feet carry the ant's weight, so the force block is not empty.
         assert obs[29:107].sum() > 1.0
@@ -175,8 +175,10 @@ def test_contact_forces_while_the_ants_touch_each_other():
     v[14] = -1.5
     mujoco.mj_forward(env.model, env.data)
     m = env.model
-    ant_of_body = {b: (0 if m.body(b).name.startswith("ant0/") else 1 if m.body(b).name.startswith("ant1/") else None)
-                   for b in range(m.nbody)}
+    ant_of_body = {
+        b: (0 if m.body(b).name.startswith("ant0/") else 1 if m.body(b).name.startswith("ant1/") else None)
+        for b in range(m.nbody)
+    }
     touching = 0
     for _ in range(20):
         observations, *_ = env.step(ZERO)
@@ -199,11 +201,11 @@ def test_contact_forces_while_the_ants_touch_each_other():
 def place(env, ant, xy=None, quat=None):
     """Move ant ``ant``'s torso, at rest (its velocities zeroed)."""
     adr = 15 * ant
-    env.data.qvel[14 * ant:14 * ant + 14] = 0.0
+    env.data.qvel[14 * ant : 14 * ant + 14] = 0.0
     if xy is not None:
-        env.data.qpos[adr:adr + 2] = xy
+        env.data.qpos[adr : adr + 2] = xy
     if quat is not None:
-        env.data.qpos[adr + 3:adr + 7] = quat
+        env.data.qpos[adr + 3 : adr + 7] = quat
     mujoco.mj_forward(env.model, env.data)
 
 
@@ -304,8 +306,18 @@ def test_a_simulation_mujoco_resets_as_unstable_ends_with_no_result(caplog, tmp_
     assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
     from league.match import MatchResult, PlayerSpec
 
-    result = MatchResult(PlayerSpec("a", 1), PlayerSpec("b", 1), games=4, wins=1, draws=1, losses=1, steps=0,
-                         seed=0, max_steps=10, unstable=1)
+    result = MatchResult(
+        PlayerSpec("a", 1),
+        PlayerSpec("b", 1),
+        games=4,
+        wins=1,
+        draws=1,
+        losses=1,
+        steps=0,
+        seed=0,
+        max_steps=10,
+        unstable=1,
+    )
     assert result.score == pytest.approx(0.5)  # over the three games with a result
 
 
@@ -330,8 +342,8 @@ def test_shaping_terms_equal_their_formulas_on_recorded_states():
         after = env.data.qpos.copy()
         for me, agent in enumerate(("ant_0", "ant_1")):
             opp = 1 - me
-            own_before, own_after = before[15 * me:15 * me + 2], after[15 * me:15 * me + 2]
-            opp_after = after[15 * opp:15 * opp + 2]
+            own_before, own_after = before[15 * me : 15 * me + 2], after[15 * me : 15 * me + 2]
+            opp_after = after[15 * opp : 15 * opp + 2]
             ctrl = -0.1 * np.sum(actions[agent] ** 2)
             push = -10 * math.exp(-np.linalg.norm(opp_after))
             v = (own_after - own_before) / 0.05

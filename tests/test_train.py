@@ -53,26 +53,29 @@ def test_presets_reproduce_the_papers_self_play_column():
     assert adaptive.d_targ == 0.01
 
 
-@pytest.mark.parametrize("argv, named", [
-    (["--gamma", "1.5"], "--gamma"),
-    (["--algo", "ppo"], "--algo"),
-    (["--num-envs", "0"], "--num-envs"),
-    (["--algo", "clip", "--num-policies", "4"], "--num-policies"),
-    (["--minibatches", "7"], "--minibatches"),
-    (["--learn-from", "seat1"], "--learn-from"),
-    (["--kl-direction", "sideways"], "--kl-direction"),
-    (["--run-id", "a/b"], "--run-id"),
-    (["--total-steps", "100"], "--total-steps"),
-    (["--lr", "-1"], "--lr"),
-    (["--horizon", "many"], "--horizon"),
-    (["--init-log-std", "nan"], "--init-log-std"),
-    (["--torch-threads", "100000"], "--torch-threads"),
-    (["--omega-12", "1e308"], "--omega-12"),
-    (["--omega", "1e40"], "--omega"),
-    (["--run-id", "a" * 300], "--run-id"),
-    (["--seed", "-1"], "--seed"),
-    (["--hidden", "5000"], "--hidden"),
-])
+@pytest.mark.parametrize(
+    "argv, named",
+    [
+        (["--gamma", "1.5"], "--gamma"),
+        (["--algo", "ppo"], "--algo"),
+        (["--num-envs", "0"], "--num-envs"),
+        (["--algo", "clip", "--num-policies", "4"], "--num-policies"),
+        (["--minibatches", "7"], "--minibatches"),
+        (["--learn-from", "seat1"], "--learn-from"),
+        (["--kl-direction", "sideways"], "--kl-direction"),
+        (["--run-id", "a/b"], "--run-id"),
+        (["--total-steps", "100"], "--total-steps"),
+        (["--lr", "-1"], "--lr"),
+        (["--horizon", "many"], "--horizon"),
+        (["--init-log-std", "nan"], "--init-log-std"),
+        (["--torch-threads", "100000"], "--torch-threads"),
+        (["--omega-12", "1e308"], "--omega-12"),
+        (["--omega", "1e40"], "--omega"),
+        (["--run-id", "a" * 300], "--run-id"),
+        (["--seed", "-1"], "--seed"),
+        (["--hidden", "5000"], "--hidden"),
+    ],
+)
 def test_bad_flags_are_refused_with_a_message_naming_them(argv, named, capsys):
     with pytest.raises(SystemExit) as exit_info:
         parse_args(["--local"] + argv)
@@ -90,14 +93,16 @@ def test_initial_log_std_and_reward_scaling_are_set_from_the_flags():
 
 
 def test_rewards_are_mixed_by_alpha_and_both_seats_can_be_learnt():
-    config = TrainConfig(**preset("clip"), num_envs=2, horizon=64, total_steps=500, minibatches=4,
-                         learn_from="both").validate()
+    config = TrainConfig(
+        **preset("clip"), num_envs=2, horizon=64, total_steps=500, minibatches=4, learn_from="both"
+    ).validate()
     learner = Learner(config)
-    collector = RolloutCollector(SumoAntVectorEnv(2), CollectorSettings(horizon=64, learn_from="both", total_steps=500,
-                                                                        shaping_fraction=0.15, run_games=2))
+    collector = RolloutCollector(
+        SumoAntVectorEnv(2),
+        CollectorSettings(horizon=64, learn_from="both", total_steps=500, shaping_fraction=0.15, run_games=2),
+    )
     collector.reset(seed=0)
-    batch, stats = collector.collect(learner.policy, 0,
-                                     torch.Generator().manual_seed(0))
+    batch, stats = collector.collect(learner.policy, 0, torch.Generator().manual_seed(0))
     assert batch.obs.shape == (64, 4, 120) and batch.old_mean.shape == (1, 64, 4, 8)
     alpha = np.array([shaping_alpha(t * 2, 500, 0.15) for t in range(64)])[:, None]
     np.testing.assert_allclose(batch.rewards, alpha * batch.shaping_rewards + (1 - alpha) * batch.main_rewards)
@@ -118,14 +123,18 @@ def test_short_seeded_run_saves_snapshots_that_load_and_act(tmp_path):
     policy = load_policy(store, config.run_id)
     assert policy.step == 2048 and policy.algo == "pc" and policy.metadata["config"]["seed"] == 3
     assert policy.cascade.num_policies == 8
-    for k, (a, b) in enumerate(zip(policy.cascade.state_dict().values(), trainer.learner.cascade.state_dict().values())):
+    for k, (a, b) in enumerate(
+        zip(policy.cascade.state_dict().values(), trainer.learner.cascade.state_dict().values())
+    ):
         assert torch.equal(a, b)
     env = sumo_ant_v0.parallel_env(max_cycles=50)
     observations, _ = env.reset(seed=0)
     generator = torch.Generator().manual_seed(0)
     while env.agents:
-        actions = {"ant_0": policy.act(observations["ant_0"]),
-                   "ant_1": policy.act(observations["ant_1"], deterministic=False, policy_index=7, generator=generator)}
+        actions = {
+            "ant_0": policy.act(observations["ant_0"]),
+            "ant_1": policy.act(observations["ant_1"], deterministic=False, policy_index=7, generator=generator),
+        }
         assert actions["ant_0"].shape == (8,) and np.all(np.isfinite(actions["ant_0"]))
         observations, *_ = env.step(actions)
     batch_actions = policy.act(np.zeros((5, 120)))
@@ -146,11 +155,16 @@ def test_seeded_runs_are_reproducible(tmp_path):
     assert not all(torch.equal(wa[k], wc[k]) for k in wa)
 
 
-@pytest.mark.parametrize("algo, first, options", [("pc", 2, {}), ("adaptive_kl", 1, {}),
-                                                  ("clip", 1, dict(normalise_rewards=True, init_log_std=-0.5)),
-                                                  ("pc", 1, dict(value_net="separate")),
-                                                  ("pc", 2, dict(value_streams="split", normalise_rewards=True,
-                                                                 opponents="latest=0.5,history=0.5"))])
+@pytest.mark.parametrize(
+    "algo, first, options",
+    [
+        ("pc", 2, {}),
+        ("adaptive_kl", 1, {}),
+        ("clip", 1, dict(normalise_rewards=True, init_log_std=-0.5)),
+        ("pc", 1, dict(value_net="separate")),
+        ("pc", 2, dict(value_streams="split", normalise_rewards=True, opponents="latest=0.5,history=0.5")),
+    ],
+)
 def test_resume_continues_exactly(tmp_path, algo, first, options):
     overrides = dict(preset(algo), **options)
     straight = Trainer(tiny_config(tmp_path / "straight", **overrides))
@@ -248,10 +262,36 @@ def test_a_non_finite_loss_stops_training_and_keeps_the_last_good_snapshot(tmp_p
 @pytest.mark.multiprocess
 def test_non_finite_rewards_stop_the_command_with_nothing_saved(tmp_path):
     league = tmp_path / "league"
-    command = [sys.executable, os.path.join(ROOT, "selfplay", "train.py"), "--local", "--algo", "clip",
-               "--num-envs", "2", "--horizon", "64", "--minibatches", "2", "--epochs", "1", "--total-steps", "256",
-               "--save-every", "1", "--max-cycles", "5", "--shaping-fraction", "0", "--draw-reward", "1e308",
-               "--league", str(league), "--run-id", "huge", "--quiet"]
+    command = [
+        sys.executable,
+        os.path.join(ROOT, "selfplay", "train.py"),
+        "--local",
+        "--algo",
+        "clip",
+        "--num-envs",
+        "2",
+        "--horizon",
+        "64",
+        "--minibatches",
+        "2",
+        "--epochs",
+        "1",
+        "--total-steps",
+        "256",
+        "--save-every",
+        "1",
+        "--max-cycles",
+        "5",
+        "--shaping-fraction",
+        "0",
+        "--draw-reward",
+        "1e308",
+        "--league",
+        str(league),
+        "--run-id",
+        "huge",
+        "--quiet",
+    ]
     done = subprocess.run(command, capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert done.returncode == 1, done.stdout + done.stderr
     assert "non-finite loss" in done.stderr and "none (none was saved yet)" in done.stderr
@@ -274,10 +314,33 @@ def test_a_second_trainer_of_a_run_is_refused_and_a_stopped_run_exits_non_zero(t
     league = tmp_path / "league"
 
     def trainer(*flags):
-        command = [sys.executable, os.path.join(ROOT, "selfplay", "train.py"), "--local", "--algo", "clip",
-                   "--num-envs", "2", "--horizon", "128", "--minibatches", "2", "--epochs", "1",
-                   "--total-steps", str(200 * 256), "--save-every", "1", "--league", str(league),
-                   "--run-id", "shared", "--seed", "1", "--quiet", *flags]
+        command = [
+            sys.executable,
+            os.path.join(ROOT, "selfplay", "train.py"),
+            "--local",
+            "--algo",
+            "clip",
+            "--num-envs",
+            "2",
+            "--horizon",
+            "128",
+            "--minibatches",
+            "2",
+            "--epochs",
+            "1",
+            "--total-steps",
+            str(200 * 256),
+            "--save-every",
+            "1",
+            "--league",
+            str(league),
+            "--run-id",
+            "shared",
+            "--seed",
+            "1",
+            "--quiet",
+            *flags,
+        ]
         return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
 
     first = trainer()
@@ -322,8 +385,9 @@ print("the write went on")
 
 @pytest.mark.multiprocess
 def test_a_second_signal_during_a_save_leaves_no_debris(tmp_path):
-    done = subprocess.run([sys.executable, "-c", SECOND_SIGNAL, str(tmp_path)], capture_output=True, text=True,
-                          timeout=120, cwd=ROOT)
+    done = subprocess.run(
+        [sys.executable, "-c", SECOND_SIGNAL, str(tmp_path)], capture_output=True, text=True, timeout=120, cwd=ROOT
+    )
     assert done.returncode == 128 + signal.SIGTERM, done.stdout + done.stderr
     assert "the write went on" not in done.stdout
     assert os.listdir(tmp_path / "run") == ["state.arrow"]  # no .tmp-* file
@@ -333,9 +397,29 @@ def test_a_second_signal_during_a_save_leaves_no_debris(tmp_path):
 @pytest.mark.multiprocess
 def test_command_line_trains_and_writes_tensorboard(tmp_path):
     league = tmp_path / "league"
-    command = [sys.executable, os.path.join(ROOT, "selfplay", "train.py"), "--local", "--algo", "clip",
-               "--num-envs", "2", "--horizon", "128", "--minibatches", "2", "--epochs", "1",
-               "--total-steps", "512", "--save-every", "1", "--league", str(league), "--run-id", "cli-run"]
+    command = [
+        sys.executable,
+        os.path.join(ROOT, "selfplay", "train.py"),
+        "--local",
+        "--algo",
+        "clip",
+        "--num-envs",
+        "2",
+        "--horizon",
+        "128",
+        "--minibatches",
+        "2",
+        "--epochs",
+        "1",
+        "--total-steps",
+        "512",
+        "--save-every",
+        "1",
+        "--league",
+        str(league),
+        "--run-id",
+        "cli-run",
+    ]
     done = subprocess.run(command, capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert done.returncode == 0, done.stderr
     assert "snapshot" in done.stdout and "steps/s" in done.stdout and "win" in done.stdout
@@ -386,11 +470,34 @@ def test_the_command_starts_a_ray_of_its_own_without_the_dashboard(tmp_path):
     sys.path.insert(0, os.path.join(ROOT, "bench"))
     from train_throughput import descendants
 
-    command = [sys.executable, os.path.join(ROOT, "selfplay", "train.py"), "--algo", "clip", "--num-workers", "1",
-               "--num-envs", "2", "--horizon", "64", "--minibatches", "2", "--epochs", "1", "--total-steps", "256",
-               "--league", str(tmp_path), "--run-id", "own-ray", "--quiet", "--no-compile"]
+    command = [
+        sys.executable,
+        os.path.join(ROOT, "selfplay", "train.py"),
+        "--algo",
+        "clip",
+        "--num-workers",
+        "1",
+        "--num-envs",
+        "2",
+        "--horizon",
+        "64",
+        "--minibatches",
+        "2",
+        "--epochs",
+        "1",
+        "--total-steps",
+        "256",
+        "--league",
+        str(tmp_path),
+        "--run-id",
+        "own-ray",
+        "--quiet",
+        "--no-compile",
+    ]
     env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
-    process = subprocess.Popen(command, cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    process = subprocess.Popen(
+        command, cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
     seen = set()
     while process.poll() is None:
         for pid in descendants(process.pid):

@@ -55,8 +55,22 @@ def recorded():
     for m in range(C_GAMES):
         games.reset_game(m, reset_rng)
     rng = np.random.default_rng(1)
-    rows = {key: [] for key in ("qpos", "qvel", "qacc_warmstart", "xy", "steps", "actions", "final_obs", "outcome",
-                                "reward", "terminated", "ncon")}
+    rows = {
+        key: []
+        for key in (
+            "qpos",
+            "qvel",
+            "qacc_warmstart",
+            "xy",
+            "steps",
+            "actions",
+            "final_obs",
+            "outcome",
+            "reward",
+            "terminated",
+            "ncon",
+        )
+    }
     for t in range(1, max(RECORD_AT) + 1):
         actions = _actions(rng, C_GAMES)
         if t in RECORD_AT:
@@ -124,8 +138,15 @@ def test_warp_rewards_are_the_c_rules_on_warp_states(recorded, one_step):
     xy = np.stack([obs[:, 0, 0:2], obs[:, 1, 0:2]], axis=1)
     torso_z = np.stack([obs[:, 0, 2], obs[:, 1, 2]], axis=1)
     unstable = np.zeros(len(obs), dtype=bool)
-    judged = game.judge(env.config, recorded["actions"], before["xy"].numpy().astype(np.float64), xy, torso_z,
-                        recorded["steps"] + 1, unstable)
+    judged = game.judge(
+        env.config,
+        recorded["actions"],
+        before["xy"].numpy().astype(np.float64),
+        xy,
+        torso_z,
+        recorded["steps"] + 1,
+        unstable,
+    )
     np.testing.assert_array_equal(result.outcome.numpy(), judged.outcome)
     np.testing.assert_allclose(result.reward.numpy(), judged.main + judged.shaping, rtol=1e-5, atol=1e-4)
     for name in game.SHAPING_TERMS:
@@ -159,8 +180,12 @@ def test_the_ends_of_games_are_those_of_the_c_backend(case):
     warp_env.set_state(state)
     c_result = c_env.step(np.zeros((1, 2, 8)))
     warp_result = warp_env.step(torch.zeros((1, 2, 8)))
-    expected = {"ant0_out": [Outcome.LOSS, Outcome.WIN], "ant1_out": [Outcome.WIN, Outcome.LOSS],
-                "both_out": [Outcome.DRAW, Outcome.DRAW], "step_limit": [Outcome.DRAW, Outcome.DRAW]}[case]
+    expected = {
+        "ant0_out": [Outcome.LOSS, Outcome.WIN],
+        "ant1_out": [Outcome.WIN, Outcome.LOSS],
+        "both_out": [Outcome.DRAW, Outcome.DRAW],
+        "step_limit": [Outcome.DRAW, Outcome.DRAW],
+    }[case]
     assert c_result.outcome[0].tolist() == expected
     assert warp_result.outcome[0].tolist() == expected
     np.testing.assert_array_equal(warp_result.main_reward.numpy(), c_result.main_reward)
