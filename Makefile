@@ -79,6 +79,7 @@ bench: $(STAMP)
 	$(VPY) bench/learner_update.py
 	$(VPY) bench/distributed_throughput.py
 	$(VPY) bench/tournament_throughput.py
+	$(VPY) bench/service_load.py
 	$(VPY) bench/train_throughput.py
 
 # Each algorithm trained for 2M steps and evaluated (about 40 minutes here).
