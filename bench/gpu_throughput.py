@@ -172,6 +172,7 @@ def warp_training(games: int, batch: int, device: torch.device, updates: int) ->
     from selfplay.learner import Learner
 
     config = training_config(games, batch, device=str(device.type), backend="warp")
+    torch.set_num_threads(config.torch_threads)  # as the trainer does: on a busy CPU more threads spin, not work
     torch.manual_seed(0)
     learner = Learner(config, device=device)
     worker = DeviceRolloutWorker(config, device)

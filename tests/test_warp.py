@@ -380,3 +380,36 @@ def test_a_world_out_of_constraint_room_ends_its_game_as_unstable(capfd):
     assert any((o == int(Outcome.UNSTABLE)).any() for o in outcomes)
     # the overflow is counted, not printed by every world that hits it (thousands on a GPU)
     assert "overflow" not in capfd.readouterr().out
+
+
+def test_the_gpu_check_runs_on_warps_cpu_device_and_writes_each_section(tmp_path):
+    import json
+    import os
+    import subprocess
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    done = subprocess.run(
+        [
+            sys.executable,
+            os.path.join(root, "bench", "gpu_check.py"),
+            "--device",
+            "cpu",
+            "--out",
+            str(tmp_path),
+            "--steps",
+            "2",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=900,
+        cwd=root,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    report = json.loads((tmp_path / "gpu_check.json").read_text())
+    assert set(report) == {"versions", "sizes", "parity", "training", "host_syncs", "seconds"}
+    assert [s["games"] for s in report["sizes"]] == [8, 32]
+    for size in report["sizes"]:
+        assert size["graphs"] == ["forward", "physics", "reset"] and size["physics_steps_per_s"] > 0
+        assert size["solver_iterations_max"] >= 1 and size["worlds_overflowed"] == 0
+    assert report["parity"]["largest_gap_standard_errors"] < 3  # 16 games: the same rules on both backends
+    assert report["training"]["steps_per_s"] > 0 and report["host_syncs"] is None  # no CUDA here
