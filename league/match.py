@@ -19,6 +19,7 @@ mat by itself, so it has to be pushed).
 from __future__ import annotations
 
 import dataclasses
+import typing
 
 import numpy as np
 import torch
@@ -72,6 +73,14 @@ class PlayerSpec:
         return f"{self.run}@{self.step}{hidden}"
 
 
+class Player(typing.Protocol):
+    """What plays a seat of a match: actions (B, 8) for observations (B, 120) of B games, drawing any randomness
+    from the match's ``generator`` (so a seeded match repeats). A snapshot's ``agent.policy.Policy`` is one
+    (``playing`` chooses its policy and whether it samples), and so are the references below."""
+
+    def act(self, obs: np.ndarray, generator: torch.Generator) -> np.ndarray: ...
+
+
 class RandomPlayer:
     """Uniform random actions in [-1, 1], from the match's generator."""
 
@@ -97,7 +106,8 @@ def load_policy(store: LeagueStore, run_id: str, step: int | None = None) -> Pol
         ) from None
 
 
-def load_player(store: LeagueStore | None, spec: PlayerSpec, stochastic: bool = False):
+def load_player(store: LeagueStore | None, spec: PlayerSpec, stochastic: bool = False) -> Player:
+    """The player ``spec`` names: a reference, or a snapshot of the store playing as it asks."""
     if spec.run == "random":
         return RandomPlayer()
     if spec.run == "still":
@@ -151,8 +161,8 @@ class MatchResult:
 
 
 def play_match(
-    player,
-    opponent,
+    player: Player,
+    opponent: Player,
     *,
     games: int = MatchRules.games,
     max_steps: int = MatchRules.max_steps,

@@ -469,3 +469,10 @@ def test_a_results_table_of_too_many_rows_is_skipped():
     rows = {name: [0] * (tournament.MAX_RESULT_ROWS + 1) for name in ("games",)}
     with pytest.raises(ValueError, match="rows, more than"):
         tournament.checked_results(pa.table(rows))
+
+
+def test_every_kind_of_player_acts_on_a_batch_with_the_matchs_generator(league):
+    for spec in (PlayerSpec("random"), PlayerSpec("still"), PlayerSpec("pc-a", 200)):
+        player = load_player(league, spec, stochastic=True)
+        first, again = (player.act(np.zeros((3, 120)), torch.Generator().manual_seed(0)) for _ in range(2))
+        assert np.asarray(first).shape == (3, 8) and np.array_equal(first, again)  # the same seed, the same actions
