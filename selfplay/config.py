@@ -446,15 +446,23 @@ value loss grew fivefold and the learnt skills drifted away; with alpha above 0.
 their best yet, and clip's still turned, later and softer, from about 4M steps)."""
 
 
-SELFPLAY = dict(FAST, opponents="latest=0.5,history=0.5", shaping_fraction=0.8, value_streams="split", save_every=40)
+SELFPLAY = dict(
+    FAST,
+    opponents="latest=0.5,history=0.5",
+    shaping_fraction=0.8,
+    value_streams="split",
+    zero_sum_shaping=True,
+    save_every=40,
+)
 """Self-play alone (docs/learning.md, the self-play study): ``fast``'s network, noise, bound loss, reward
-scaling and dense shaping, but seat 1 is the current policy in half the games and one of the run's own
+scaling and dense terms, but seat 1 is the current policy in half the games and one of the run's own
 snapshots (uniform over all of them, Bansal et al.'s best for ants) in the other half: no scripted
-opponent is ever met. Alpha falls from 1 to 0 over the first 80 % of the budget (8M of 10M steps), so
-the last 2M steps optimise winning the game alone; the value head predicts the main reward's return and
-the shaping's apart (``value_streams=split``), so that neither target moves as alpha falls (with one value
-of the mixed reward the value loss grew fivefold as the main reward's weight grew and the approach faded).
-A snapshot every 40 updates (81,920 steps): the history pool and the study's measures get a fine grid."""
+opponent is ever met. Alpha falls from 1 to 0 over the first 80 % of the budget (8M of 10M steps), so the
+last 2M steps optimise winning the game alone; the value head predicts the main reward's return and the
+shaping's apart (``value_streams=split``: neither target moves as alpha falls); the dense terms are paid
+zero-sum (``zero_sum_shaping``: own minus the opponent's, so a stand-off pays nothing). A snapshot every
+40 updates (81,920 steps): the history pool and the study's stages get a fine grid. Chosen by three
+screens of PC to 1.8-2.8M steps (seed 0, docs/learning.md)."""
 
 
 SETTINGS = {"paper": {}, "small-budget": SMALL_BUDGET, "fast": FAST, "selfplay": SELFPLAY}

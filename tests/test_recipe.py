@@ -115,7 +115,7 @@ def test_defaults_are_the_papers_and_the_fast_preset_applies_under_flags():
 def test_the_selfplay_preset_meets_no_scripted_opponent_and_ends_on_the_main_reward():
     config, _ = parse_args(["--local", "--settings", "selfplay"])
     assert config.drawn_opponents() == {"latest", "history"}
-    assert config.value_streams == "split" and config.features == "egocentric"
+    assert config.value_streams == "split" and config.features == "egocentric" and config.zero_sum_shaping
     assert shaping_alpha(int(0.8 * config.total_steps), config.total_steps, config.shaping_fraction) == 0.0
 
 
