@@ -55,7 +55,7 @@ STUDY_JOBS ?= $(shell nproc)
 study: $(STAMP)
 	mkdir -p $(STUDY_LEAGUE)
 	printf '%s\n' $(STUDY_RUNS) | xargs -P $(STUDY_JOBS) -I RUN sh -c '\
-		algo=$$(echo RUN | sed "s/-seed.*//"); seed=$$(echo RUN | sed "s/.*-seed//"); \
+		algo=$$(echo RUN | sed "s/-.*//"); seed=$$(echo RUN | sed "s/.*-seed//"); \
 		resume=$$(test -f $(STUDY_LEAGUE)/RUN/run.json && echo --resume); \
 		$(VPY) selfplay/train.py --local --settings selfplay --algo $$algo --seed $$seed --run-id RUN \
 			--league $(STUDY_LEAGUE) --torch-threads 1 $$resume $(ARGS) > $(STUDY_LEAGUE)/RUN.log 2>&1; \
