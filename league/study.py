@@ -145,7 +145,8 @@ class Study:
             common = steps if common is None else common & steps
         if not common:
             raise TournamentError(f"runs {runs} have no snapshot step in common")
-        return cls(store, by_algo, sample_evenly(sorted(common), stages), rules)
+        ordered = dict(sorted(by_algo.items(), key=lambda item: (item[0] != "pc", item[0])))  # PC first: "pc vs clip"
+        return cls(store, ordered, sample_evenly(sorted(common), stages), rules)
 
     @property
     def all_runs(self) -> list[str]:

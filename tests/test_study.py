@@ -47,7 +47,7 @@ def test_the_ladder_ties_runs_at_equal_stages_and_each_run_along_its_stages(leag
 
 
 def test_a_study_plays_measures_ships_and_rechecks(league, tmp_path):
-    runs = ["pc-s1", "pc-s2", "clip-s1", "clip-s2"]
+    runs = ["clip-s1", "pc-s1", "clip-s2", "pc-s2"]  # in any order: PC's runs come first, each algorithm's in order
     s = study.Study.of(league, runs, stages=3, rules=RULES)
     assert s.runs == {"pc": ["pc-s1", "pc-s2"], "clip": ["clip-s1", "clip-s2"]} and s.stages == [100, 300, 500]
     with pytest.raises(TournamentError, match="not stored: play them first"):
