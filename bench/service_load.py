@@ -27,51 +27,37 @@ from aiohttp import ClientSession, web
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+from league.match import MatchResult, PlayerSpec  # noqa: E402
 from league.store import LeagueStore  # noqa: E402
-from league.tournament import RESULT_COLUMNS, checked_results, save_results  # noqa: E402
+from league.tournament import TournamentPlan, results_table, save_results  # noqa: E402
 from services.league_service import LeagueIndex, make_app  # noqa: E402
 
 TOKEN = "bench-token-0123456789abcdef"
 
 
-def results_table(tournament: int, matches: int, games: int, rng: np.random.Generator) -> pa.Table:
-    """``matches`` synthetic results between snapshots of runs a and b (strength grows with the step)."""
-    rows = []
-    for m in range(matches):
+def synthetic_results(tournament: int, matches: int, games: int, rng: np.random.Generator) -> pa.Table:
+    """``matches`` synthetic results between snapshots of runs a and b (strength grows with the step), as
+    ``league.tournament.results_table`` stores a tournament's."""
+    results = []
+    for _ in range(matches):
         a_step, b_step = (int(s) for s in rng.integers(1, 21, size=2) * 10_000)
         p = 1.0 / (1.0 + np.exp(-(a_step - b_step) / 50_000))
         wins = int(rng.binomial(games, p * 0.8))
         draws = int(rng.binomial(games - wins, 0.2))
-        rows.append(
-            dict(
-                tournament=f"t{tournament:04d}",
-                kind="cross",
-                player_run="a",
-                player_step=a_step,
-                player_policy_index=0,
-                opponent_run="b",
-                opponent_step=b_step,
-                opponent_policy_index=0,
-                games=games,
-                wins=wins,
-                draws=draws,
-                losses=games - wins - draws,
-                score=0.5,
-                closest_approach=1.0,
+        results.append(
+            MatchResult(
+                PlayerSpec("a", a_step),
+                PlayerSpec("b", b_step),
+                games,
+                wins,
+                draws,
+                games - wins - draws,
+                steps=0,
                 seed=0,
                 max_steps=500,
-                stochastic=False,
-                created_at=f"2026-01-01T00:{tournament // 60:02d}:{tournament % 60:02d}+00:00",
-                unstable=0,
-                fall_z_offset=0.0,
-                falls=0,
-                outs=0,
-                frozen_draws=0,
-                opponent_falls=0,
-                opponent_outs=0,
             )
         )
-    return checked_results(pa.Table.from_pylist(rows).select(list(RESULT_COLUMNS)))
+    return results_table(TournamentPlan(f"t{tournament:04d}", "cross", []), results)
 
 
 async def measure(url: str, store: LeagueStore, args) -> dict:
@@ -90,7 +76,7 @@ async def measure(url: str, store: LeagueStore, args) -> dict:
             later = [await get(path) for _ in range(5)]
             figures[path] = (first, statistics.median(later))
         rng = np.random.default_rng(1)
-        save_results(store, results_table(args.tournaments, args.matches, args.games, rng))  # every read fits again
+        save_results(store, synthetic_results(args.tournaments, args.matches, args.games, rng))  # every read fits again
         reads = [asyncio.create_task(get("/")) for _ in range(10)]
         await asyncio.sleep(0.05)  # the reads under way
         begin = time.perf_counter()
@@ -129,7 +115,7 @@ def main() -> int:
             store.write_run_config(run, {"algo": "pc", "seed": 0})
         rng = np.random.default_rng(0)
         for t in range(args.tournaments):
-            save_results(store, results_table(t, args.matches, args.games, rng))
+            save_results(store, synthetic_results(t, args.matches, args.games, rng))
         figures = asyncio.run(serve_and_measure(store, args))
     print(f"league: {args.tournaments} tournaments x {args.matches} matches x {args.games} games")
     for path in ("/", "/api/ratings"):

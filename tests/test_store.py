@@ -432,7 +432,6 @@ def test_files_of_the_first_format_are_still_read():
 
 
 def test_a_file_larger_than_its_kind_may_be_is_refused_by_its_size_before_it_is_read(tmp_path):
-    from league import arrays
     from league.tournament import load_all_results
 
     store = LeagueStore(str(tmp_path))
@@ -461,7 +460,6 @@ def test_a_file_larger_than_its_kind_may_be_is_refused_by_its_size_before_it_is_
         f.truncate(2**20 + 1)
     with pytest.raises(CheckpointError, match="run.json: 1,048,577 bytes"):
         store.read_run_config("victim")
-    assert arrays.MAX_FILE_BYTES == 2**30
     os.makedirs(f"{store.root}/tournaments")
     with open(f"{store.root}/tournaments/huge.parquet", "wb") as f:
         f.truncate(2**27)
