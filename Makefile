@@ -58,7 +58,7 @@ study: $(STAMP)
 		algo=$$(echo RUN | sed "s/-.*//"); seed=$$(echo RUN | sed "s/.*-seed//"); \
 		resume=$$(test -f $(STUDY_LEAGUE)/RUN/run.json && echo --resume); \
 		$(VPY) selfplay/train.py --local --settings selfplay --algo $$algo --seed $$seed --run-id RUN \
-			--league $(STUDY_LEAGUE) --torch-threads 1 $$resume $(ARGS) > $(STUDY_LEAGUE)/RUN.log 2>&1; \
+			--league $(STUDY_LEAGUE) --torch-threads 1 $$resume $(ARGS) >> $(STUDY_LEAGUE)/RUN.log 2>&1; \
 		echo "RUN: exit $$? (log: $(STUDY_LEAGUE)/RUN.log)"'
 
 # Debian's OSMesa, for headless rendering on the CPU (MUJOCO_GL=osmesa); needs root.
