@@ -177,22 +177,37 @@ class StackedMLP(nn.Module):
             biases.append(nn.Parameter(torch.zeros(levels, fan_out)))
         self.weights = nn.ParameterList(weights)
         self.biases = nn.ParameterList(biases)
+        self._refresh_layers()
 
-    def _activate(self, i: int, x: torch.Tensor) -> torch.Tensor:
-        return torch.relu(x) if i < len(self.weights) - 1 or self.relu_last else x
+    def _refresh_layers(self) -> None:
+        # (weight, bias, ReLU after it) per layer in a plain tuple: the rollout evaluates one level per
+        # control step, and iterating the ParameterLists costs more than the layers' arithmetic
+        last = len(self.weights) - 1
+        self._layers = tuple(
+            (weight, bias, i < last or self.relu_last)
+            for i, (weight, bias) in enumerate(zip(self.weights, self.biases))
+        )
+
+    def _apply(self, fn, recurse=True):
+        # a move to another device or dtype may put new Parameter objects in the lists
+        super()._apply(fn, recurse)
+        self._refresh_layers()
+        return self
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Every level on the same inputs ``x`` (B, in), or each on its own (levels, B, in): (levels, B, out)."""
         if x.dim() == 2:
             x = x.expand(self.levels, *x.shape)  # a view: the inputs are not copied per level
-        for i, (weight, bias) in enumerate(zip(self.weights, self.biases)):
-            x = self._activate(i, torch.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2)))
+        for weight, bias, relu in self._layers:
+            x = torch.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2))
+            x = torch.relu(x) if relu else x
         return x
 
     def level(self, k: int, x: torch.Tensor) -> torch.Tensor:
         """Level ``k`` alone on inputs ``x`` (B, in): (B, out)."""
-        for i, (weight, bias) in enumerate(zip(self.weights, self.biases)):
-            x = self._activate(i, torch.nn.functional.linear(x, weight[k], bias[k]))
+        for weight, bias, relu in self._layers:
+            x = torch.nn.functional.linear(x, weight[k], bias[k])
+            x = torch.relu(x) if relu else x
         return x
 
 

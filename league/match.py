@@ -24,13 +24,15 @@ import typing
 import numpy as np
 import torch
 
+from agent.opponents import SCRIPTED
 from agent.policy import Policy
 from envs.game import ACTION_SIZE, OPPONENT_XY, OWN_XY, GameConfig, Outcome, SumoAntGames
 from envs.scene import OUT_OF_BOUNDS
 from league.arrays import CheckpointError
 from league.store import LeagueStore
 
-REFERENCE_PLAYERS = ("random", "still")
+REFERENCE_PLAYERS = tuple(SCRIPTED)
+"""The players that are no snapshot (``agent.opponents``): a match or tournament names them as a run."""
 FROZEN_DISTANCE = 0.05
 """A drawn game counts as frozen when the player's torso moved less than this (x, y) over its last tenth."""
 
@@ -81,20 +83,6 @@ class Player(typing.Protocol):
     def act(self, obs: np.ndarray, generator: torch.Generator) -> np.ndarray: ...
 
 
-class RandomPlayer:
-    """Uniform random actions in [-1, 1], from the match's generator."""
-
-    def act(self, obs: np.ndarray, generator: torch.Generator) -> np.ndarray:
-        return (torch.rand((obs.shape[0], ACTION_SIZE), generator=generator) * 2.0 - 1.0).numpy()
-
-
-class StillPlayer:
-    """Zero actions: the ant stands where it landed."""
-
-    def act(self, obs: np.ndarray, generator: torch.Generator) -> np.ndarray:
-        return np.zeros((obs.shape[0], ACTION_SIZE))
-
-
 def load_policy(store: LeagueStore, run_id: str, step: int | None = None) -> Policy:
     """A run's snapshot (default: the latest) as a ``Policy``; ``CheckpointError`` if it cannot be built."""
     state, metadata = store.load_snapshot(run_id, step)
@@ -108,10 +96,8 @@ def load_policy(store: LeagueStore, run_id: str, step: int | None = None) -> Pol
 
 def load_player(store: LeagueStore | None, spec: PlayerSpec, stochastic: bool = False) -> Player:
     """The player ``spec`` names: a reference, or a snapshot of the store playing as it asks."""
-    if spec.run == "random":
-        return RandomPlayer()
-    if spec.run == "still":
-        return StillPlayer()
+    if spec.run in SCRIPTED:
+        return SCRIPTED[spec.run]
     if store is None:
         raise ValueError(f"player {spec.label} is a snapshot: a store is needed to load it")
     return load_policy(store, spec.run, spec.step).playing(spec.policy_index, stochastic)

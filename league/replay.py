@@ -19,7 +19,7 @@ import torch
 
 from envs import sumo_ant_v0
 from league.arrays import CheckpointError
-from league.match import PlayerSpec, load_player
+from league.match import REFERENCE_PLAYERS, PlayerSpec, load_player
 from league.store import LeagueStore, add_store_arguments
 from league.tournament import training_fall_z_offset
 
@@ -29,8 +29,8 @@ MAX_STEPS = 100_000
 
 
 def parse_player(text: str, store: LeagueStore, policy_index: int = 0) -> PlayerSpec:
-    """``random``, ``still``, ``RUN`` (its latest snapshot) or ``RUN@STEP``."""
-    if text in ("random", "still"):
+    """A reference player (``random``, ``still``), ``RUN`` (its latest snapshot) or ``RUN@STEP``."""
+    if text in REFERENCE_PLAYERS:
         return PlayerSpec(text)
     run, _, step = text.partition("@")
     if not store.has_run(run):

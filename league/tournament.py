@@ -39,7 +39,15 @@ from rich.progress import Progress
 from rich.table import Table
 
 from league.arrays import CheckpointError
-from league.match import MatchCancelled, MatchResult, MatchRules, PlayerSpec, load_player, play_match
+from league.match import (
+    REFERENCE_PLAYERS,
+    MatchCancelled,
+    MatchResult,
+    MatchRules,
+    PlayerSpec,
+    load_player,
+    play_match,
+)
 from league.store import LeagueStore, add_store_arguments
 
 RESULT_COLUMNS = (
@@ -239,8 +247,8 @@ def plan_vs_reference(
     store: LeagueStore, run: str, opponent: str, policy_index: int = 0, at: int | None = None, **rules
 ) -> TournamentPlan:
     """Every snapshot of ``run`` against a reference opponent, or only the one at step ``at``."""
-    if opponent not in ("random", "still"):
-        raise TournamentError(f"--opponent must be random or still, got {opponent!r}")
+    if opponent not in REFERENCE_PLAYERS:
+        raise TournamentError(f"--opponent must be one of {', '.join(REFERENCE_PLAYERS)}, got {opponent!r}")
     steps = _steps(store, run)
     if at is not None:
         steps = [_check_step(steps, run, at)]
@@ -590,7 +598,7 @@ def build_parser() -> argparse.ArgumentParser:
     kind.add_argument("--vs-history", action="store_true", help="the run's final snapshot against its history")
     kind.add_argument("--cross", nargs=2, metavar=("RUN_A", "RUN_B"), help="A against B at equal steps")
     kind.add_argument("--finals", nargs=2, metavar=("RUN_A", "RUN_B"), help="A's final snapshot against B's")
-    kind.add_argument("--opponent", choices=("random", "still"), help="every snapshot of --run against a reference")
+    kind.add_argument("--opponent", choices=REFERENCE_PLAYERS, help="every snapshot of --run against a reference")
     parser.add_argument("--run", help="the run under test (--vs-history, --opponent)")
     parser.add_argument(
         "--at",

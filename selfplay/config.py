@@ -20,6 +20,9 @@ from typing import TYPE_CHECKING, Annotated, Literal
 
 import tyro
 
+from agent.opponents import DEVICE_KINDS
+from agent.opponents import KINDS as OPPONENT_KINDS
+
 if TYPE_CHECKING:
     from agent.policy import NetworkSpec
 
@@ -38,7 +41,6 @@ HistoryWeighting = Literal["uniform", "pfsp"]
 ALGORITHMS = typing.get_args(Algorithm)
 SHAPINGS = typing.get_args(Shaping)
 FEATURES = typing.get_args(Features)
-OPPONENT_KINDS = ("latest", "history", "still", "random")
 MAX_TORCH_THREADS = 1024
 """More threads than this are refused (torch crashes creating 100,000)."""
 FLOAT32_MAX = 3.4028234663852886e38
@@ -337,10 +339,10 @@ class TrainConfig:
                 bad(name, "must be a finite number >= 0")
         if self.backend == "warp" and late:
             bad("opponents_late", "is not played by --backend warp (its opponents' weights are fixed)")
-        if self.backend == "warp" and not drawn <= {"latest", "still", "random"}:
+        if self.backend == "warp" and not drawn <= set(DEVICE_KINDS):
             bad(
                 "opponents",
-                "must name only latest, still and random with --backend warp (a history opponent "
+                f"must name only {', '.join(DEVICE_KINDS)} with --backend warp (a history opponent "
                 "needs its own network per game on the device)",
             )
         if self.algo != "pc" and self.num_policies != 1:

@@ -27,23 +27,22 @@ import numpy as np
 import torch
 
 from agent.features import input_size, policy_input
+from agent.opponents import DEVICE_KINDS, SCRIPTED
 from agent.policy import Policy
 from envs.game import ACTION_SIZE, Outcome
 from selfplay.batch import Batch, assemble_batch
 from selfplay.config import OPPONENT_KINDS, TrainConfig
 from selfplay.rollout import CollectorSettings, EpisodeStats
 
-DEVICE_OPPONENTS = ("latest", "still", "random")
-"""The opponent kinds the device rollout plays (``history`` needs a snapshot's network per game)."""
 OUTCOMES = len(Outcome)
 
 
 def check_device_opponents(mixture: dict[str, float]) -> None:
     """``ValueError`` naming an opponent kind the device rollout does not play."""
-    unsupported = [kind for kind in mixture if kind not in DEVICE_OPPONENTS]
+    unsupported = [kind for kind in mixture if kind not in DEVICE_KINDS]
     if unsupported:
         raise ValueError(
-            f"--backend warp plays opponents {', '.join(DEVICE_OPPONENTS)} only, got "
+            f"--backend warp plays opponents {', '.join(DEVICE_KINDS)} only, got "
             f"{', '.join(unsupported)} (a history opponent needs its own network per game)"
         )
 
@@ -66,7 +65,8 @@ class DeviceRolloutCollector:
         self.device = env.device
         self.kinds = torch.tensor([OPPONENT_KINDS.index(k) for k in settings.mixture], device=self.device)
         self.probabilities = torch.tensor(list(settings.mixture.values()), dtype=torch.float64, device=self.device)
-        self.plays_random = "random" in settings.mixture
+        self.scripted = [(OPPONENT_KINDS.index(name), SCRIPTED[name]) for name in settings.mixture if name in SCRIPTED]
+        """(code, player) of the scripted kinds the mixture draws."""
         self.opponent_rng = torch.Generator(device=self.device).manual_seed(opponent_seed)
         """Draws of opponents and the random opponent's actions."""
         self.kind = torch.zeros(env.num_games, dtype=torch.int64, device=self.device)
@@ -96,10 +96,9 @@ class DeviceRolloutCollector:
         if self.settings.latest_only:
             return action
         seat1 = action[:, 1]
-        seat1 = torch.where((self.kind == OPPONENT_KINDS.index("still"))[:, None], 0.0, seat1)
-        if self.plays_random:
-            uniform = 2.0 * torch.rand(seat1.shape, generator=self.opponent_rng, device=self.device) - 1.0
-            seat1 = torch.where((self.kind == OPPONENT_KINDS.index("random"))[:, None], uniform, seat1)
+        for code, scripted in self.scripted:  # masks, not indices: nothing waits for the device
+            actions = scripted.torch_actions(tuple(seat1.shape), self.opponent_rng, self.device)
+            seat1 = torch.where((self.kind == code)[:, None], actions, seat1)
         return torch.stack([action[:, 0], seat1], dim=1)
 
     @torch.no_grad()

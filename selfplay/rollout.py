@@ -22,7 +22,9 @@ import numpy as np
 import torch
 
 from agent.features import input_size, policy_input
+from agent.opponents import SCRIPTED
 from agent.policy import Policy
+from agent.pool import SnapshotPool
 from envs.game import START_RADIUS, Outcome
 from envs.vector import SumoAntVectorEnv
 from selfplay.batch import Batch, assemble_batch
@@ -372,7 +374,7 @@ class RolloutCollector:
         self.env = env
         self.settings = settings
         self.opponents = settings.opponent_draw(env.num_games, opponent_seed)
-        self.pool: list[Policy] = []
+        self.pool = SnapshotPool()
         """Stored snapshots that history opponents are drawn from, oldest first."""
         self.obs: np.ndarray | None = None
         self.main_return = np.zeros(env.num_games)
@@ -390,14 +392,13 @@ class RolloutCollector:
     def opponent_actions(self, action: np.ndarray, inputs: np.ndarray, generator: torch.Generator) -> None:
         """Replace seat 1's actions (M, 2, A) of the games whose opponent is not the current policy."""
         kind, index = self.opponents.kind, self.opponents.index
-        action[kind == OPPONENT_KINDS.index("still"), 1] = 0.0
-        random_games = np.flatnonzero(kind == OPPONENT_KINDS.index("random"))
-        if len(random_games):
-            action[random_games, 1] = self.opponents.rng.uniform(-1.0, 1.0, (len(random_games), action.shape[-1]))
-        history = kind == OPPONENT_KINDS.index("history")
-        for snapshot in np.unique(index[history]):
-            games = np.flatnonzero(history & (index == snapshot))
-            action[games, 1] = self.pool[snapshot].sample(inputs[games, 1], generator)[0].numpy()
+        for name, scripted in SCRIPTED.items():
+            games = np.flatnonzero(kind == OPPONENT_KINDS.index(name))
+            if len(games):
+                action[games, 1] = scripted.numpy_actions((len(games), action.shape[-1]), self.opponents.rng)
+        history = np.flatnonzero(kind == OPPONENT_KINDS.index("history"))
+        if len(history):  # one forward for all of them, each game against its own snapshot
+            action[history, 1] = self.pool.sample(inputs[history, 1], index[history], generator).numpy()
 
     def collect(self, policy: Policy, start_step: int, generator: torch.Generator) -> tuple[Batch, EpisodeStats]:
         """``horizon`` control steps of every game, from env step ``start_step`` of the run."""
@@ -524,11 +525,11 @@ class RolloutWorker:
         """A snapshot's weights (``Policy.state_dict``) join the history opponents' pool."""
         opponent = Policy.build(self.config.network_spec())
         opponent.load_state_dict(weights)
-        self.collector.pool.append(opponent)
+        self.collector.pool.add(opponent)
 
     def set_opponent_pool(self, *pool: dict) -> None:
         """The whole pool at once (after a restart)."""
-        self.collector.pool = []
+        self.collector.pool = SnapshotPool()
         for weights in pool:
             self.add_opponent(weights)
 

@@ -57,7 +57,7 @@ from aiohttp import web
 from aiohttp.abc import AbstractAccessLogger
 
 from league.arrays import CheckpointError, short
-from league.match import MatchCancelled, MatchRules, PlayerSpec, load_player
+from league.match import REFERENCE_PLAYERS, MatchCancelled, MatchRules, PlayerSpec, load_player
 from league.ratings import fit_ratings, plot_ratings
 from league.store import LeagueStore, add_store_arguments
 from league.tournament import (
@@ -70,7 +70,7 @@ from league.tournament import (
     tournament_path,
 )
 
-KINDS = ("vs_history", "cross", "vs_random", "vs_still")
+KINDS = ("vs_history", "cross", *(f"vs_{player}" for player in REFERENCE_PLAYERS))
 NAMESPACE = "sumo-pc"
 """Ray namespace of the league actor, so that every driver of the cluster finds it by name."""
 TOKEN_VARIABLE = "LEAGUE_TOKEN"

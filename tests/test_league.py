@@ -9,9 +9,10 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
+from agent.opponents import Random, Still
 from envs.game import GameConfig, SumoAntGames
 from league import tournament
-from league.match import MatchResult, PlayerSpec, RandomPlayer, StillPlayer, load_player, match_game_seed, play_match
+from league.match import MatchResult, PlayerSpec, load_player, match_game_seed, play_match
 from league.ratings import fit_ratings
 from league.store import LeagueStore
 from selfplay.config import TrainConfig, preset
@@ -52,13 +53,13 @@ def test_score_counts_wins_and_half_draws():
 def test_seats_alternate_and_every_game_is_counted():
     seen = []
 
-    class Recorder(StillPlayer):
+    class Recorder(Still):
         def act(self, obs, generator):
             if not seen:
                 seen.append(obs.copy())
             return super().act(obs, generator)
 
-    result = play_match(Recorder(), RandomPlayer(), games=4, max_steps=20, seed=9)
+    result = play_match(Recorder(), Random(), games=4, max_steps=20, seed=9)
     core = SumoAntGames(4, GameConfig(max_cycles=20))
     starts = [core.reset_game(g, np.random.default_rng(match_game_seed(9, g))) for g in range(4)]
     expected = np.stack([starts[g][g % 2] for g in range(4)])  # seat 0 in even games, seat 1 in odd ones
@@ -68,26 +69,26 @@ def test_seats_alternate_and_every_game_is_counted():
 
 
 def test_a_match_is_reproducible_and_the_draw_fires_at_max_steps():
-    a = play_match(StillPlayer(), StillPlayer(), games=3, max_steps=15, seed=1)
+    a = play_match(Still(), Still(), games=3, max_steps=15, seed=1)
     assert (a.wins, a.draws, a.losses, a.steps) == (0, 3, 0, 45)  # nobody moves: three draws at the limit
     assert a.frozen_draws == 3 and a.falls == a.outs == 0
     assert abs(a.closest_approach - 2 * 1.15) < 0.25  # they start 2.3 apart and stay there
-    r1 = play_match(RandomPlayer(), StillPlayer(), games=6, max_steps=200, seed=4)
-    r2 = play_match(RandomPlayer(), StillPlayer(), games=6, max_steps=200, seed=4)
+    r1 = play_match(Random(), Still(), games=6, max_steps=200, seed=4)
+    r2 = play_match(Random(), Still(), games=6, max_steps=200, seed=4)
     assert (r1.wins, r1.draws, r1.losses, r1.steps) == (r2.wins, r2.draws, r2.losses, r2.steps)
     assert r1.losses > 0  # a random ant walks off the mat, the still one stays
 
 
 def test_losses_are_told_apart_as_falls_and_steps_out():
     # Under the lowest fall rule a random ant falls inside the ring in one game of these and walks out in others.
-    r = play_match(RandomPlayer(), StillPlayer(), games=6, max_steps=200, seed=0, fall_z_offset=-0.5)
+    r = play_match(Random(), Still(), games=6, max_steps=200, seed=0, fall_z_offset=-0.5)
     assert r.losses == 6 and r.falls >= 1 and r.outs >= 1 and r.falls + r.outs == r.losses
     assert r.frozen_draws == 0
     assert r.opponent_falls == r.opponent_outs == 0  # no wins, so no opponent's losses
-    still = play_match(StillPlayer(), RandomPlayer(), games=6, max_steps=200, seed=1)
+    still = play_match(Still(), Random(), games=6, max_steps=200, seed=1)
     assert still.losses == still.falls == still.outs == 0 and still.wins > 0
     assert still.opponent_falls + still.opponent_outs == still.wins  # each win told apart by how the opponent lost
-    toppled = play_match(StillPlayer(), RandomPlayer(), games=6, max_steps=200, seed=0, fall_z_offset=-0.5)
+    toppled = play_match(Still(), Random(), games=6, max_steps=200, seed=0, fall_z_offset=-0.5)
     assert toppled.wins == 6 and toppled.opponent_falls >= 1 and toppled.opponent_outs >= 1
     assert 0 < still.frozen_draws <= still.draws  # a bumped still ant moved in some of its draws, not all
 

@@ -241,8 +241,8 @@ def test_each_kind_of_opponent_plays_seat_1(tmp_path):
     collector.opponent_actions(action, inputs, generator)
     np.testing.assert_array_equal(action[:, 0], latest[:, 0])  # seat 0 is always the learner
     np.testing.assert_array_equal(action[0, 1], latest[0, 1])  # latest: the current policy's action
-    expected = collector.pool[0].sample(inputs[[1], 1], torch.Generator().manual_seed(0))[0].numpy()[0]
-    np.testing.assert_array_equal(action[1, 1], expected)  # history: the stored policy, sampled
+    expected = other.policy.sample(inputs[[1], 1], torch.Generator().manual_seed(0))[0].numpy()[0]
+    np.testing.assert_allclose(action[1, 1], expected, rtol=1e-5, atol=1e-6)  # history: the stored policy, sampled
     assert np.all(action[2, 1] == 0.0)  # still
     assert np.all(np.abs(action[3, 1]) <= 1.0) and not np.allclose(action[3, 1], 0.3)  # random
 
