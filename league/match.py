@@ -145,6 +145,17 @@ class MatchResult:
         decided = self.wins + self.draws + self.losses
         return (self.wins + 0.5 * self.draws) / decided if decided else float("nan")
 
+    def summary(self) -> dict:
+        """The result as JSON: the two players' labels, the games' counts and the score."""
+        counts = ("wins", "draws", "losses", "unstable", "score", "falls", "outs", "frozen_draws")
+        return {
+            "player": self.player.label,
+            "opponent": self.opponent.label,
+            **{name: getattr(self, name) for name in counts},
+            "opponent_falls": self.opponent_falls,
+            "opponent_outs": self.opponent_outs,
+        }
+
 
 def play_match(
     player: Player,

@@ -388,7 +388,7 @@ request; 200 games, the most a request may ask, take about a hundred times as lo
 
 
 def test_running_jobs_are_capped_and_can_be_cancelled(tmp_path):
-    from services.league_service import Limits
+    from services.requests import Limits
 
     store = LeagueStore(str(tmp_path / "league"))
     make_run(store, "pc-a", [100], seed=1)
@@ -425,7 +425,7 @@ def test_registering_a_snapshot_again_starts_nothing_new(tmp_path):
     assert restarted.register_snapshot("pc-a", 200)["job"] is None  # its tournament is stored already
     assert len(index.tournaments()["jobs"]) == 1 and restarted.tournaments()["jobs"] == []
     make_run(store, "pc-a", [300], seed=1)
-    from services.league_service import Limits
+    from services.requests import Limits
 
     busy = LeagueIndex(
         store.uri,
@@ -622,11 +622,11 @@ def test_a_snapshot_that_is_a_fifo_or_a_folder_is_neither_registered_nor_listed(
 
 def test_ratings_and_tables_are_computed_again_only_when_the_results_change(index, monkeypatch):
     from league import tournament
-    from services import league_service
+    from services import index as league_index
 
     fits, reads = [], []
-    fit = league_service.fit_ratings
-    monkeypatch.setattr(league_service, "fit_ratings", lambda table: fits.append(1) or fit(table))
+    fit = league_index.fit_ratings
+    monkeypatch.setattr(league_index, "fit_ratings", lambda table: fits.append(1) or fit(table))
     read = tournament.ResultsCache._read
     monkeypatch.setattr(
         tournament.ResultsCache, "_read", staticmethod(lambda store, path: reads.append(path) or read(store, path))
@@ -640,3 +640,53 @@ def test_ratings_and_tables_are_computed_again_only_when_the_results_change(inde
     )
     assert {r["run"] for r in index.ratings()} == {"pc-a", "clip-b", "still"}
     assert len(fits) == 2 and len(reads) == 2  # the new table alone was read
+
+
+def test_a_request_is_parsed_into_a_typed_value_or_refused_naming_the_field():
+    from services.requests import Limits, RequestError, TournamentRequest
+
+    limits = Limits(games=50)
+    request = TournamentRequest.parse({"kind": "cross", "run": "a", "run_b": "b", "games": 10}, limits)
+    assert request == TournamentRequest(kind="cross", run="a", run_b="b", games=10)
+    assert request.rules == {"games": 10, "max_steps": 5000, "seed": 0}
+    assert TournamentRequest.parse(request, limits) == request  # a parsed request passes again unchanged
+    for body, named in (
+        ({"kind": "cross", "run": "a", "run_b": "b", "games": 51}, r"games must be an integer in \[1, 50\]"),
+        ({"kind": "vs_still", "run": "a", "run_b": "b"}, "run_b"),
+        ({"kind": "vs_history", "run": "a", "seed": True}, "seed"),
+        ({"kind": "vs_history", "run": "a", "colour": 1}, "unknown field 'colour'"),
+        (["vs_history"], "JSON object"),
+    ):
+        with pytest.raises(RequestError, match=named):
+            TournamentRequest.parse(body, limits)
+
+
+def test_a_job_that_fails_says_why_and_one_that_ends_cannot_be_cancelled():
+    import threading
+
+    from services.jobs import JobRunner
+    from services.requests import RequestError
+
+    runner = JobRunner(max_running=1)
+    release = threading.Event()
+    slow = runner.submit({"kind": "slow"}, lambda should_stop: release.wait(10) and {"results": [1]})
+    with pytest.raises(RequestError, match="--limit-jobs 1") as refused:
+        runner.submit({"kind": "second"}, lambda should_stop: {})
+    assert refused.value.status == 429
+    with pytest.raises(TimeoutError):
+        runner.wait(slow, timeout=0.05)
+    release.set()
+    assert runner.wait(slow) == {"job": slow, "kind": "slow", "state": "done", "results": [1]}
+    assert runner.jobs() == [{"job": slow, "kind": "slow", "state": "done"}]  # the list leaves results out
+    with pytest.raises(RequestError, match="is done, not running") as late:
+        runner.cancel(slow)
+    assert late.value.status == 409
+
+    def broken(should_stop):
+        raise OSError("disk full")
+
+    failed = runner.wait(runner.submit({"kind": "broken"}, broken))
+    assert failed["state"] == "failed" and failed["error"] == "OSError: disk full"
+    with pytest.raises(RequestError, match="unknown tournament job") as unknown:
+        runner.job("nope")
+    assert unknown.value.status == 404
