@@ -28,8 +28,9 @@ from aiohttp import ClientSession, web
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from league.match import MatchResult, PlayerSpec  # noqa: E402
+from league.results import results_table, save_results  # noqa: E402
 from league.store import LeagueStore  # noqa: E402
-from league.tournament import TournamentPlan, results_table, save_results  # noqa: E402
+from league.tournament import TournamentPlan  # noqa: E402
 from services.league_service import LeagueIndex, make_app  # noqa: E402
 
 TOKEN = "bench-token-0123456789abcdef"
@@ -37,7 +38,7 @@ TOKEN = "bench-token-0123456789abcdef"
 
 def synthetic_results(tournament: int, matches: int, games: int, rng: np.random.Generator) -> pa.Table:
     """``matches`` synthetic results between snapshots of runs a and b (strength grows with the step), as
-    ``league.tournament.results_table`` stores a tournament's."""
+    ``league.results.results_table`` stores a tournament's."""
     results = []
     for _ in range(matches):
         a_step, b_step = (int(s) for s in rng.integers(1, 21, size=2) * 10_000)

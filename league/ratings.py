@@ -141,7 +141,7 @@ def plot_ratings(ratings: list[Rating]) -> bytes:
 
 
 def main(argv=None) -> int:
-    from league.tournament import load_all_results
+    from league.results import load_all_results
 
     parser = argparse.ArgumentParser(prog="python -m league.ratings", description=__doc__.split("\n\n")[0])
     add_store_arguments(parser)

@@ -52,19 +52,17 @@ from scipy import stats
 
 from league.match import PlayerSpec
 from league.ratings import fit_ratings
+from league.results import checked_results, load_all_results, tournament_path
 from league.store import LeagueStore, add_store_arguments, write_file_atomically
 from league.tournament import (
     TournamentError,
     TournamentPlan,
-    checked_results,
-    load_all_results,
     plan_ladder,
     plan_vs_history,
     plan_vs_reference,
     play_tournament,
     run_tournament,
     sample_evenly,
-    tournament_path,
 )
 
 

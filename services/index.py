@@ -19,16 +19,15 @@ import numpy as np
 from league.arrays import CheckpointError, short
 from league.match import MatchRules, load_player
 from league.ratings import fit_ratings, plot_ratings
+from league.results import ResultsCache, tournament_path
 from league.store import LeagueStore
 from league.tournament import (
-    ResultsCache,
     TournamentError,
     TournamentPlan,
     plan_cross,
     plan_vs_history,
     plan_vs_reference,
     run_tournament,
-    tournament_path,
 )
 from services.jobs import JobRunner
 from services.page import render_page

@@ -11,6 +11,7 @@ import torch
 
 from agent.opponents import Random, Still
 from envs.game import GameConfig, SumoAntGames
+from league import results as result_tables
 from league import tournament
 from league.match import MatchResult, PlayerSpec, load_player, match_game_seed, play_match
 from league.ratings import fit_ratings
@@ -100,8 +101,8 @@ def test_tables_stored_before_game_ends_were_counted_load_with_them_unknown(leag
     assert table.column("frozen_draws").to_pylist() == [r.frozen_draws for r in results]
     assert table.column("opponent_outs").to_pylist() == [r.opponent_outs for r in results]
     older = table.drop_columns(["falls", "outs", "frozen_draws", "opponent_falls", "opponent_outs"])
-    loaded = tournament.checked_results(older)
-    assert loaded.column_names == list(tournament.RESULT_COLUMNS)
+    loaded = result_tables.checked_results(older)
+    assert loaded.column_names == list(result_tables.RESULT_COLUMNS)
     assert set(loaded.column("falls").to_pylist()) == set(loaded.column("opponent_falls").to_pylist()) == {-1}
 
 
@@ -110,7 +111,7 @@ def test_vs_history_tournament_stores_results_and_plot(league):
     assert [(a.step, b.step) for a, b in plan.pairings] == [(400, 100), (400, 200), (400, 300)]
     results, table_path, plot_path = tournament.run_tournament(league, plan, progress=False)
     table = pq.read_table(io.BytesIO(league.read_bytes(table_path)))
-    assert table.column_names == list(tournament.RESULT_COLUMNS)
+    assert table.column_names == list(result_tables.RESULT_COLUMNS)
     assert table.column("opponent_step").to_pylist() == [100, 200, 300]
     for row, r in zip(table.to_pylist(), results):
         assert row["wins"] + row["draws"] + row["losses"] == row["games"] == 4
@@ -157,7 +158,7 @@ def test_a_tournament_played_under_other_rules_is_stored_beside_the_first_not_ov
     stochastic = tournament.plan_vs_reference(league, "pc-a", "still", at=300, **dict(RULES, stochastic=True))
     tournament.run_tournament(league, stochastic, progress=False)
     for name in (plan.tournament_id, stochastic.tournament_id):
-        assert league.exists(tournament.tournament_path(league, name, "parquet"))
+        assert league.exists(result_tables.tournament_path(league, name, "parquet"))
 
 
 def test_one_snapshot_against_a_reference_and_a_sampled_history_from_the_command_line(league, capsys):
@@ -273,7 +274,7 @@ def test_command_line_prints_and_stores(league, capsys):
     assert code == 0
     out = capsys.readouterr().out
     assert "pc-a@100" in out and "clip-b@400" in out and "results:" in out and "plot:" in out
-    assert tournament.load_all_results(league).num_rows == 3
+    assert result_tables.load_all_results(league).num_rows == 3
     from league import ratings
 
     assert ratings.main(["--league", league.uri]) == 0
@@ -428,13 +429,13 @@ def test_replay_refuses_bad_arguments_before_rendering(tmp_path, monkeypatch, ca
 def test_junk_results_files_are_skipped_and_reported(league):
     plan = tournament.plan_vs_reference(league, "clip-b", "still", **RULES)
     tournament.run_tournament(league, plan, progress=False)
-    league.write_bytes(tournament.tournament_path(league, "junk", "parquet"), b"not a parquet file")
+    league.write_bytes(result_tables.tournament_path(league, "junk", "parquet"), b"not a parquet file")
     old = pa.table({"tournament": ["old"], "wins": [1]})  # a table of something else
     sink = io.BytesIO()
     pq.write_table(old, sink)
-    league.write_bytes(tournament.tournament_path(league, "other", "parquet"), sink.getvalue())
+    league.write_bytes(result_tables.tournament_path(league, "other", "parquet"), sink.getvalue())
     problems = []
-    table = tournament.load_all_results(league, problems)
+    table = result_tables.load_all_results(league, problems)
     assert table.num_rows == 3 and set(table.column("tournament").to_pylist()) == {plan.tournament_id}
     assert len(problems) == 2 and "junk.parquet" in problems[0] and "no column" in problems[1]
 
@@ -461,15 +462,15 @@ def test_a_results_table_that_cannot_be_true_is_skipped_and_listed(league, chang
     pq.write_table(pa.Table.from_pylist(rows, schema=good.schema), sink)
     league.write_bytes(f"{league.root}/tournaments/bad.parquet", sink.getvalue().to_pybytes())
     problems = []
-    loaded = tournament.load_all_results(league, problems)
+    loaded = result_tables.load_all_results(league, problems)
     assert loaded.num_rows == good.num_rows  # the good table stays
     assert len(problems) == 1 and "bad.parquet" in problems[0] and named in problems[0]
 
 
 def test_a_results_table_of_too_many_rows_is_skipped():
-    rows = {name: [0] * (tournament.MAX_RESULT_ROWS + 1) for name in ("games",)}
+    rows = {name: [0] * (result_tables.MAX_RESULT_ROWS + 1) for name in ("games",)}
     with pytest.raises(ValueError, match="rows, more than"):
-        tournament.checked_results(pa.table(rows))
+        result_tables.checked_results(pa.table(rows))
 
 
 def test_every_kind_of_player_acts_on_a_batch_with_the_matchs_generator(league):

@@ -21,8 +21,9 @@ from envs.game import OPPONENT_XY, OWN_XY, Outcome
 from envs.scene import OUT_OF_BOUNDS
 from envs.vector import SumoAntVectorEnv
 from league.match import PlayerSpec, load_policy, play_match
+from league.results import results_table
 from league.store import LeagueStore
-from league.tournament import plan_vs_history, plan_vs_reference, results_table
+from league.tournament import plan_vs_history, plan_vs_reference
 from selfplay.config import (
     FAST,
     OPPONENT_KINDS,

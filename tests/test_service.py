@@ -621,15 +621,15 @@ def test_a_snapshot_that_is_a_fifo_or_a_folder_is_neither_registered_nor_listed(
 
 
 def test_ratings_and_tables_are_computed_again_only_when_the_results_change(index, monkeypatch):
-    from league import tournament
+    from league import results, tournament
     from services import index as league_index
 
     fits, reads = [], []
     fit = league_index.fit_ratings
     monkeypatch.setattr(league_index, "fit_ratings", lambda table: fits.append(1) or fit(table))
-    read = tournament.ResultsCache._read
+    read = results.ResultsCache._read
     monkeypatch.setattr(
-        tournament.ResultsCache, "_read", staticmethod(lambda store, path: reads.append(path) or read(store, path))
+        results.ResultsCache, "_read", staticmethod(lambda store, path: reads.append(path) or read(store, path))
     )
     plan = tournament.plan_vs_reference(index.store, "pc-a", "still", games=2, max_steps=10)
     tournament.run_tournament(index.store, plan, progress=False)

@@ -432,7 +432,7 @@ def test_files_of_the_first_format_are_still_read():
 
 
 def test_a_file_larger_than_its_kind_may_be_is_refused_by_its_size_before_it_is_read(tmp_path):
-    from league.tournament import load_all_results
+    from league.results import load_all_results
 
     store = LeagueStore(str(tmp_path))
     path = policy_snapshot(store)

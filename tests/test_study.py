@@ -9,8 +9,9 @@ from scipy import stats
 from agent.policy import Policy, visible_policy
 from league import study
 from league.match import PlayerSpec, load_player, load_policy
+from league.results import load_all_results
 from league.store import LeagueStore
-from league.tournament import TournamentError, load_all_results, plan_ladder
+from league.tournament import TournamentError, plan_ladder
 from tests.test_league import make_run
 
 STEPS = [100, 200, 300, 400, 500]
