@@ -31,9 +31,10 @@ import ray
 import torch
 
 from envs.vector import SumoAntVectorEnv
-from selfplay.config import SETTINGS, TrainConfig, preset
+from selfplay.config import TrainConfig
 from selfplay.distributed import RayLearner, RaySampler, ray_backend
 from selfplay.learner import Learner
+from selfplay.presets import SETTINGS, preset
 from selfplay.rollout import RolloutWorker
 from selfplay.trainer import Trainer
 

@@ -65,7 +65,8 @@ def _c_rate(job: tuple[str, int, int, int]) -> float:
 
 def training_config(games: int, batch: int, device: str = "cpu", backend: str = "mujoco", threads: int = 1):
     """The paper's PC preset on ``games`` games with a horizon of batch / games."""
-    from selfplay.config import TrainConfig, preset
+    from selfplay.config import TrainConfig
+    from selfplay.presets import preset
 
     horizon = max(1, batch // games)
     return TrainConfig(

@@ -35,8 +35,9 @@ import torch
 from envs.game import ACTION_SIZE
 from envs.vector import SumoAntVectorEnv
 from selfplay.batch import Batch
-from selfplay.config import SETTINGS, TrainConfig, preset
+from selfplay.config import TrainConfig
 from selfplay.learner import Learner
+from selfplay.presets import SETTINGS, preset
 from selfplay.rollout import CollectorSettings, RolloutCollector
 
 

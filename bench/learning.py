@@ -22,7 +22,7 @@ A run already complete in the league is not trained again (delete it, or pass an
 that stopped before its budget (Ctrl-C or SIGTERM save its state and its curve first), or that is asked
 for more ``--total-steps``, continues where it stopped: the same command picks a long bench up again
 (a complete run's evaluation is reused too while its snapshots and the match settings are the same).
-``--settings NAME`` applies one of ``selfplay.config.SETTINGS`` on top of every preset (``fast``:
+``--settings NAME`` applies one of ``selfplay.presets.SETTINGS`` on top of every preset (``fast``:
 the recipe that learns within 10M steps; ``small-budget``: what learnt best in 2M steps with the
 paper's rules and shaping); ``--set KEY=VALUE`` overrides any training field (e.g. ``--set
 horizon=2048``). Matches are played under the fall rule each run trained with.
@@ -62,8 +62,9 @@ from league.tournament import (
     training_fall_z_offset,
 )
 from selfplay.backend import local_backend
-from selfplay.config import ALGORITHMS, OPPONENT_KINDS, SETTINGS, TrainConfig, preset
+from selfplay.config import ALGORITHMS, OPPONENT_KINDS, TrainConfig
 from selfplay.distributed import ray_backend
+from selfplay.presets import SETTINGS, preset
 from selfplay.train import StopRequest, format_levels
 from selfplay.trainer import Trainer
 
@@ -590,7 +591,7 @@ def main() -> int:
         "--settings",
         choices=sorted(SETTINGS),
         default="paper",
-        help="named settings on top of every preset (selfplay.config.SETTINGS)",
+        help="named settings on top of every preset (selfplay.presets.SETTINGS)",
     )
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a training field")
     parser.add_argument(

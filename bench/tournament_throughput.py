@@ -22,8 +22,9 @@ import torch
 from envs.vector import SumoAntVectorEnv
 from league.store import LeagueStore
 from league.tournament import plan_vs_history, play_tournament
-from selfplay.config import TrainConfig, preset
+from selfplay.config import TrainConfig
 from selfplay.learner import Learner
+from selfplay.presets import preset
 
 
 def bare_rate(num_games: int, steps: int, max_steps: int) -> float:

@@ -1,9 +1,9 @@
-"""The trainer's configuration: one typed dataclass, the registry of named presets, and its command line.
+"""The trainer's configuration: one typed dataclass and its command line.
 
 ``TrainConfig`` holds every knob with a docstring (choices as ``Literal`` types; the fields a
-resumed run may change are marked ``resumable``); ``preset(algo, settings)`` gives the paper's
-self-play column of table S1 for each algorithm, with a named preset of ``SETTINGS`` on top;
-``parse_args`` makes the command line from the dataclass with ``tyro`` (``--algo`` and
+resumed run may change are marked ``resumable``); its defaults on the command line come from
+``selfplay.presets`` (``preset(algo, settings)``: the paper's column for the algorithm, a named
+preset on top); ``parse_args`` makes the command line from the dataclass with ``tyro`` (``--algo`` and
 ``--settings`` pick the defaults, every other flag overrides one field) and refuses a bad value
 with a message naming it before anything starts.
 """
@@ -22,6 +22,7 @@ import tyro
 
 from agent.opponents import DEVICE_KINDS
 from agent.opponents import KINDS as OPPONENT_KINDS
+from selfplay.presets import SETTINGS, preset
 
 if TYPE_CHECKING:
     from agent.policy import NetworkSpec
@@ -398,86 +399,6 @@ class TrainConfig:
         if unknown:
             raise ValueError(f"unknown configuration keys: {sorted(unknown)}")
         return cls(**values)
-
-
-# --- the presets -------------------------------------------------------------------------------
-PAPER = {
-    "pc": dict(num_policies=8, beta=0.1, omega=4.0, omega_12=0.25),
-    "fixed_kl": dict(num_policies=1, beta=1.0, omega_12=0.0),
-    "adaptive_kl": dict(num_policies=1, beta=1.0, omega_12=0.0, d_targ=0.01),
-    "clip": dict(num_policies=1, clip_coef=0.2, omega_12=0.0),
-}
-"""The paper's self-play settings (table S1) of each algorithm, as overrides of ``TrainConfig``."""
-
-SMALL_BUDGET = dict(horizon=512, lr=3e-4, normalise_rewards=True, shaping_fraction=0.5, init_log_std=-0.5)
-"""For a budget of a few million steps: 245 updates of 8,192 steps instead of 16 of 131,072 in 2M steps,
-a 3x step size, rewards scaled by the std of the return (the value loss shares pi_1's trunk and gradient
-clip), alpha falling over half the run instead of 15 %, and an initial action std of 0.61 instead of 1."""
-
-FAST = dict(
-    SMALL_BUDGET,
-    total_steps=10_000_000,
-    horizon=128,
-    lr=1e-4,
-    init_log_std=-1.5,
-    log_std_floor=-2.0,
-    shaping_fraction=5.0,
-    action_bound_coef=1.0,
-    save_every=80,
-    fall_z_offset=-0.5,
-    shaping="dense",
-    approach_coef=100.0,
-    push_coef=100.0,
-    alive_bonus=0.5,
-    opponents="still=0.7,latest=0.1,history=0.1,random=0.1",
-    features="egocentric",
-)
-"""The best measured recipe for a laptop's 10M steps (docs/learning.md; PC's final snapshot, with its mean
-action, walks up to a still opponent and pushes it out in 25 of 30 games, and beats its first 3M steps
-but not its last 5M): updates of 2,048
-steps at the paper's step size (PC's unclipped surrogate collapses its entropy at 3e-4), an initial
-action std of 0.22 (with more noise the policy moves by shuffling and its mean stands), a flipped ant
-loses (fall offset -0.5), the dense shaping with the approach and push terms at 100 per metre and
-survival at 0.5 per step, mostly still opponents (walking up and pushing as a single-agent task;
-self-play holds the approach back) with some latest, history and random ones, egocentric inputs, a
-log-std floor of -2 (an action std of at least 0.14: PC's entropy otherwise falls steadily and its
-KL penalty, measured in units of the std, comes to dominate the loss), the bound loss (mean actions
-stay in the motors' range), and alpha falling slowly, to 0.8 at the end of the run (with alpha
-falling to 0, the approach faded from about 2M steps on, as the main reward's weight grew: the
-value loss grew fivefold and the learnt skills drifted away; with alpha above 0.9 the runs reached
-their best yet, and clip's still turned, later and softer, from about 4M steps)."""
-
-
-SELFPLAY = dict(
-    FAST,
-    opponents="latest=0.5,history=0.5",
-    shaping_fraction=0.8,
-    value_streams="split",
-    zero_sum_shaping=True,
-    save_every=40,
-)
-"""Self-play alone (docs/learning.md, the self-play study): ``fast``'s network, noise, bound loss, reward
-scaling and dense terms, but seat 1 is the current policy in half the games and one of the run's own
-snapshots (uniform over all of them, Bansal et al.'s best for ants) in the other half: no scripted
-opponent is ever met. Alpha falls from 1 to 0 over the first 80 % of the budget (8M of 10M steps), so the
-last 2M steps optimise winning the game alone; the value head predicts the main reward's return and the
-shaping's apart (``value_streams=split``: neither target moves as alpha falls); the dense terms are paid
-zero-sum (``zero_sum_shaping``: own minus the opponent's, so a stand-off pays nothing). A snapshot every
-40 updates (81,920 steps): the history pool and the study's stages get a fine grid. Chosen by three
-screens of PC to 1.8-2.8M steps (seed 0, docs/learning.md)."""
-
-
-SETTINGS = {"paper": {}, "small-budget": SMALL_BUDGET, "fast": FAST, "selfplay": SELFPLAY}
-"""Named presets applied on top of the algorithm's paper preset; flags given on the command line win."""
-
-
-def preset(algo: str, settings: str = "paper") -> dict:
-    """The overrides of ``TrainConfig`` for ``algo``: its paper column, then the named ``settings``."""
-    if algo not in PAPER:
-        raise ValueError(f"--algo must be one of {', '.join(ALGORITHMS)}, got {algo!r}")
-    if settings not in SETTINGS:
-        raise ValueError(f"--settings must be one of {', '.join(SETTINGS)}, got {settings!r}")
-    return dict(algo=algo, **PAPER[algo], **SETTINGS[settings])
 
 
 # --- the command line ----------------------------------------------------------------------------

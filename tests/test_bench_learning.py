@@ -76,7 +76,7 @@ def test_the_self_play_draw_rate_is_that_of_the_games_against_latest_even_if_the
 
 
 def test_each_ablation_knob_but_lr_reverts_something_the_fast_settings_change_and_lr_is_refused(tmp_path):
-    from selfplay.config import SETTINGS, preset
+    from selfplay.presets import SETTINGS, preset
 
     bench_module = load_bench()
     fast = preset("pc", "fast")
@@ -294,7 +294,8 @@ def test_the_recent_score_averages_the_last_snapshots_and_the_row_has_a_cell_for
 
 
 def test_an_ablation_row_of_another_batch_saves_its_snapshots_as_far_apart_in_steps_as_the_settings():
-    from selfplay.config import SETTINGS, TrainConfig, preset
+    from selfplay.config import TrainConfig
+    from selfplay.presets import SETTINGS, preset
 
     module = load_bench()
     settings = dict(preset("pc"), **dict(SETTINGS["fast"], total_steps=3_000_000))
@@ -309,7 +310,8 @@ def test_an_ablation_row_of_another_batch_saves_its_snapshots_as_far_apart_in_st
 
 
 def test_a_bench_run_keeps_its_save_interval_when_it_continues():
-    from selfplay.config import SETTINGS, TrainConfig, preset
+    from selfplay.config import TrainConfig
+    from selfplay.presets import SETTINGS, preset
 
     module = load_bench()
     fast = TrainConfig(**dict(preset("pc"), **dict(SETTINGS["fast"], total_steps=3_000_000)))

@@ -17,9 +17,10 @@ from agent.networks import ReturnNormaliser, RunningNormaliser
 from agent.policy import Policy
 from envs.vector import SumoAntVectorEnv, VectorStep
 from selfplay.batch import Batch
-from selfplay.config import TrainConfig, preset
+from selfplay.config import TrainConfig
 from selfplay.device_rollout import DeviceRolloutCollector
 from selfplay.learner import Learner, compute_gae, explained_variance
+from selfplay.presets import preset
 from selfplay.rollout import CollectorSettings, RolloutCollector
 from selfplay.shaping import DenseWeights
 from selfplay.trainer import Trainer

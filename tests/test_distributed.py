@@ -21,8 +21,9 @@ from league.match import load_policy
 from league.store import LeagueStore
 from selfplay import distributed
 from selfplay.batch import concatenate
-from selfplay.config import TrainConfig, preset
+from selfplay.config import TrainConfig
 from selfplay.distributed import RayLearner, RaySampler, ray_backend
+from selfplay.presets import preset
 from selfplay.trainer import Trainer
 
 pytestmark = pytest.mark.ray

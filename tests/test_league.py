@@ -16,8 +16,9 @@ from league import tournament
 from league.match import MatchResult, PlayerSpec, load_player, match_game_seed, play_match
 from league.ratings import fit_ratings
 from league.store import LeagueStore
-from selfplay.config import TrainConfig, preset
+from selfplay.config import TrainConfig
 from selfplay.learner import Learner
+from selfplay.presets import preset
 
 RULES = dict(games=4, max_steps=40, seed=3)
 

@@ -12,8 +12,9 @@ import torch
 
 from agent.policy import Policy
 from selfplay.batch import Batch
-from selfplay.config import TrainConfig, preset
+from selfplay.config import TrainConfig
 from selfplay.learner import Learner
+from selfplay.presets import preset
 
 OBS, ACT = 6, 3
 TARGET = np.array([0.6, -0.4, 0.3])

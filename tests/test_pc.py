@@ -11,10 +11,11 @@ from agent.gaussian import gaussian_entropy, gaussian_log_prob
 from agent.networks import Cascade
 from envs.game import ACTION_SIZE, OBS_SIZE
 from selfplay.batch import Batch
-from selfplay.config import TrainConfig, preset
+from selfplay.config import TrainConfig
 from selfplay.learner import Learner
 from selfplay.optim import CascadeAdam
 from selfplay.pc import cascade_kl_penalty, cascade_kl_terms, gaussian_kl
+from selfplay.presets import preset
 
 
 def kl_1d(mp, sp, mq, sq):

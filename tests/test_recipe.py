@@ -24,17 +24,10 @@ from league.match import PlayerSpec, load_policy, play_match
 from league.results import results_table
 from league.store import LeagueStore
 from league.tournament import plan_vs_history, plan_vs_reference
-from selfplay.config import (
-    FAST,
-    OPPONENT_KINDS,
-    SETTINGS,
-    TrainConfig,
-    opponent_mixture,
-    parse_args,
-    parse_opponents,
-    preset,
-)
-from selfplay.rollout import HISTORY_SCORE_RATE, EpisodeStats, OpponentDraw, RolloutWorker, shaping_alpha
+from selfplay.config import OPPONENT_KINDS, TrainConfig, opponent_mixture, parse_args, parse_opponents
+from selfplay.opponent_draw import HISTORY_SCORE_RATE, OpponentDraw
+from selfplay.presets import FAST, SETTINGS, preset
+from selfplay.rollout import EpisodeStats, RolloutWorker, shaping_alpha
 from selfplay.shaping import DENSE_TERMS, DenseWeights, dense_terms
 from selfplay.trainer import Trainer
 

@@ -17,7 +17,8 @@ from servers import free_port, wait_for_http
 from test_league import make_run
 
 from league.store import LeagueStore
-from selfplay.config import TrainConfig, preset
+from selfplay.config import TrainConfig
+from selfplay.presets import preset
 from services.league_service import LeagueIndex, make_app, start_actor
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -175,7 +176,8 @@ def test_two_writers_of_one_run_register_every_snapshot_with_one_service(index, 
 import json, sys, urllib.request
 sys.path.insert(0, {ROOT!r})
 from league.store import LeagueStore
-from selfplay.config import TrainConfig, preset
+from selfplay.config import TrainConfig
+from selfplay.presets import preset
 from selfplay.learner import Learner
 first = int(sys.argv[1])
 store = LeagueStore({store.uri!r})

@@ -18,8 +18,9 @@ from envs.vector import SumoAntVectorEnv
 from league.arrays import flatten_state
 from league.match import load_policy
 from league.store import LeagueStore
-from selfplay.config import TrainConfig, parse_args, preset
+from selfplay.config import TrainConfig, parse_args
 from selfplay.learner import Learner
+from selfplay.presets import preset
 from selfplay.rollout import CollectorSettings, RolloutCollector, shaping_alpha
 from selfplay.trainer import Trainer, TrainingDiverged
 

@@ -25,7 +25,8 @@ import tempfile
 import numpy as np
 
 from league.store import LeagueStore
-from selfplay.config import TrainConfig, preset
+from selfplay.config import TrainConfig
+from selfplay.presets import preset
 from selfplay.trainer import Trainer
 
 CONFIG = dict(preset("pc"), num_policies=3, hidden=8, num_envs=2, horizon=32, minibatches=2, epochs=1,
