@@ -7,7 +7,7 @@ import pytest
 from scipy import stats
 
 from agent.policy import Policy, visible_policy
-from league import study
+from league import study, study_report
 from league.match import PlayerSpec, load_player, load_policy
 from league.results import load_all_results
 from league.store import LeagueStore
@@ -29,11 +29,11 @@ def league(tmp_path):
 
 def test_the_interval_is_students_t_over_seeds():
     values = [0.6, 0.7, 0.9]
-    interval = study.Interval.of(values)
+    interval = study_report.Interval.of(values)
     half = stats.t.ppf(0.975, 2) * np.std(values, ddof=1) / math.sqrt(3)
     assert interval.mean == pytest.approx(0.7333333) and interval.high - interval.mean == pytest.approx(half)
-    assert interval.excludes_zero() and not study.Interval.of([-0.2, 0.1, 0.4]).excludes_zero()
-    one = study.Interval.of([0.5, math.nan])  # a missing value is not a seed
+    assert interval.excludes_zero() and not study_report.Interval.of([-0.2, 0.1, 0.4]).excludes_zero()
+    one = study_report.Interval.of([0.5, math.nan])  # a missing value is not a seed
     assert one.n == 1 and math.isnan(one.low) and str(one) == "0.50 (n=1)"
 
 
@@ -88,7 +88,7 @@ def test_a_study_plays_measures_ships_and_rechecks(league, tmp_path):
             e["wins"] + e["draws"] + e["losses"] <= e["games"] and e["opponent_falls"] + e["opponent_outs"] == e["wins"]
         )
     assert m["by_algo"]["pc"]["vs_still"]["n"] == 2
-    lines = study.write_report(m, str(tmp_path / "out"))
+    lines = study_report.write_report(m, str(tmp_path / "out"))
     assert any(line.startswith("| pc | 2 |") for line in lines) and (tmp_path / "out" / "study.png").stat().st_size
 
     shipped = LeagueStore(str(tmp_path / "shipped"))
