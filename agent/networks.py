@@ -148,6 +148,8 @@ class ReturnNormaliser:
         self.returns = np.array(state["returns"], dtype=np.float64)
 
 
+ACTIVATION = torch.relu
+"""The nonlinearity after every hidden layer of every network (``StackedMLP``; ``agent.pool`` reads it too)."""
 VALUE_NETS = ("shared", "separate")
 """Where the visible policy's value head sits: on the policy's trunk (the paper), or on its own one."""
 VALUE_STREAMS = {"combined": 1, "split": 2}
@@ -159,7 +161,7 @@ NO_LOG_STD_FLOOR = -20.0
 
 class StackedMLP(nn.Module):
     """``levels`` MLPs of one shape evaluated at once: layer i is a ``(levels, out, in)`` weight and a
-    ``(levels, out)`` bias, ReLU between layers (and after the last with ``relu_last``).
+    ``(levels, out)`` bias, ``ACTIVATION`` between layers (and after the last with ``relu_last``).
 
     Every level starts as the same orthogonally initialised network (gain ``gains[i]`` for layer i,
     zero biases): the cascade's hidden policies start as copies of the visible one.
@@ -180,10 +182,10 @@ class StackedMLP(nn.Module):
         self._refresh_layers()
 
     def _refresh_layers(self) -> None:
-        # (weight, bias, ReLU after it) per layer in a plain tuple: the rollout evaluates one level per
-        # control step, and iterating the ParameterLists costs more than the layers' arithmetic
+        # (weight, bias, activated after it) per layer in a plain tuple: the rollout evaluates one level
+        # per control step, and iterating the ParameterLists costs more than the layers' arithmetic
         last = len(self.weights) - 1
-        self._layers = tuple(
+        self.layers = tuple(
             (weight, bias, i < last or self.relu_last)
             for i, (weight, bias) in enumerate(zip(self.weights, self.biases))
         )
@@ -198,16 +200,16 @@ class StackedMLP(nn.Module):
         """Every level on the same inputs ``x`` (B, in), or each on its own (levels, B, in): (levels, B, out)."""
         if x.dim() == 2:
             x = x.expand(self.levels, *x.shape)  # a view: the inputs are not copied per level
-        for weight, bias, relu in self._layers:
+        for weight, bias, activated in self.layers:
             x = torch.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2))
-            x = torch.relu(x) if relu else x
+            x = ACTIVATION(x) if activated else x
         return x
 
     def level(self, k: int, x: torch.Tensor) -> torch.Tensor:
         """Level ``k`` alone on inputs ``x`` (B, in): (B, out)."""
-        for weight, bias, relu in self._layers:
+        for weight, bias, activated in self.layers:
             x = torch.nn.functional.linear(x, weight[k], bias[k])
-            x = torch.relu(x) if relu else x
+            x = ACTIVATION(x) if activated else x
         return x
 
 

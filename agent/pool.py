@@ -16,6 +16,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from agent.networks import ACTIVATION
 from agent.policy import Policy
 
 
@@ -32,8 +33,9 @@ class SnapshotPool:
         self.device = torch.device(device)
         self.describe: dict | None = None
         """The shape every snapshot of the pool has (``Policy.describe`` less its cascade's depth)."""
-        self.layers: list[tuple[torch.Tensor, torch.Tensor]] = []
-        """(weight (P, out, in), bias (P, out)) of the trunk's layers, then of the mean head."""
+        self.layers: list[tuple[torch.Tensor, torch.Tensor, bool]] = []
+        """(weight (P, out, in), bias (P, out), activated after it) of the trunk's layers, then of the mean
+        head's, as ``agent.networks.StackedMLP`` has them."""
         self.log_std = torch.zeros(0)
         """(P, A): each snapshot's log-std, floored as it acts."""
         self.obs_mean = torch.zeros(0)
@@ -53,9 +55,7 @@ class SnapshotPool:
         cascade, normaliser = policy.cascade, policy.normaliser
         with torch.no_grad():
             layers = [
-                (mlp.weights[i][0], mlp.biases[i][0])
-                for mlp in (cascade.trunk, cascade.mean_head)
-                for i in range(len(mlp.weights))
+                (w[0], b[0], activated) for mlp in (cascade.trunk, cascade.mean_head) for w, b, activated in mlp.layers
             ]
             log_std = cascade._log_std()[0]
         # the normaliser's tensors as RunningNormaliser.normalise makes them (float64 statistics, cast once)
@@ -64,11 +64,11 @@ class SnapshotPool:
         clip = torch.tensor([normaliser.clip], dtype=torch.float32)
         if self.describe is None:
             self.describe = shape
-            self.layers = [(self._one(w), self._one(b)) for w, b in layers]
+            self.layers = [(self._one(w), self._one(b), activated) for w, b, activated in layers]
             self.log_std, self.obs_mean, self.obs_std = self._one(log_std), self._one(mean), self._one(std)
             self.obs_clip = self._one(clip)
             return
-        self.layers = [(self._grow(w0, w), self._grow(b0, b)) for (w0, b0), (w, b) in zip(self.layers, layers)]
+        self.layers = [(self._grow(w0, w), self._grow(b0, b), a) for (w0, b0, a), (w, b, _) in zip(self.layers, layers)]
         self.log_std = self._grow(self.log_std, log_std)
         self.obs_mean, self.obs_std = self._grow(self.obs_mean, mean), self._grow(self.obs_std, std)
         self.obs_clip = self._grow(self.obs_clip, clip)
@@ -91,11 +91,9 @@ class SnapshotPool:
         x = torch.as_tensor(inputs, dtype=torch.float32, device=self.device)
         clip = self.obs_clip[index]
         x = torch.clamp((x - self.obs_mean[index]) / self.obs_std[index], -clip, clip).unsqueeze(1)
-        last = len(self.layers) - 1
-        for i, (weight, bias) in enumerate(self.layers):
+        for weight, bias, activated in self.layers:
             x = torch.baddbmm(bias[index].unsqueeze(1), x, weight[index].transpose(1, 2))
-            if i < last:
-                x = torch.relu(x)
+            x = ACTIVATION(x) if activated else x
         mean = x.squeeze(1)
         noise = torch.randn(mean.shape, generator=generator, device=mean.device)
         return mean + torch.exp(self.log_std[index]) * noise
