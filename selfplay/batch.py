@@ -63,6 +63,66 @@ def concatenate(fragments: list[Batch]) -> Batch:
     return Batch(**fields)
 
 
+class StepBuffers:
+    """A collection's buffers (T, M, S, ...), filled one control step at a time, then made its ``Batch``.
+
+    One class for both rollouts: NumPy arrays on the host (``on_host``, the C rollout: rewards in
+    float64) or tensors on a device (``on_device``, the rollout on MuJoCo Warp: nothing leaves the
+    device). ``write`` takes a step as the env and the policy give it, for all M games and both seats,
+    and keeps the learnt-from ``seats``.
+    """
+
+    def __init__(self, zeros, horizon: int, games: int, seats: slice, input_size: int, action_size: int, values: int):
+        S = len(range(2)[seats])
+        self.games, self.seats = games, seats
+        shape = (horizon, games, S)
+        self.obs = zeros(shape + (input_size,), "float32")
+        self.actions = zeros(shape + (action_size,), "float32")
+        self.log_probs = zeros(shape, "float32")
+        self.values = zeros(shape + (values,), "float32")
+        self.main_rewards = zeros(shape, "reward")
+        self.shaping_rewards = zeros(shape, "reward")
+        self.dones = zeros(shape, "bool")
+
+    @classmethod
+    def on_host(cls, *sizes) -> "StepBuffers":
+        dtypes = {"float32": np.float32, "reward": np.float64, "bool": bool}
+        return cls(lambda shape, kind: np.zeros(shape, dtype=dtypes[kind]), *sizes)
+
+    @classmethod
+    def on_device(cls, device, *sizes) -> "StepBuffers":
+        dtypes = {"float32": torch.float32, "reward": torch.float32, "bool": torch.bool}
+        return cls(lambda shape, kind: torch.zeros(shape, dtype=dtypes[kind], device=device), *sizes)
+
+    def write(self, t: int, inputs, actions, log_probs, values, main_rewards, shaping_rewards, terminated) -> None:
+        """Control step ``t``: inputs (M, 2, input), actions (M, 2, A), log-probs (M * 2,), values (M * 2, V),
+        main and shaping rewards (M, 2), and which games ended (M,)."""
+        seats, M = self.seats, self.games
+        self.obs[t] = inputs[:, seats]
+        self.actions[t] = actions[:, seats]
+        self.log_probs[t] = log_probs.reshape(M, 2)[:, seats]
+        self.values[t] = values.reshape(M, 2, -1)[:, seats]
+        self.main_rewards[t] = main_rewards[:, seats]
+        self.shaping_rewards[t] = shaping_rewards[:, seats]
+        self.dones[t] = terminated[:, None]
+
+    def batch(self, policy, last_inputs, alpha) -> Batch:
+        """The collection's ``Batch`` (``assemble_batch``), with ``last_inputs`` (M, 2, input) after its last step."""
+        return assemble_batch(
+            policy,
+            last_inputs,
+            self.seats,
+            obs=self.obs,
+            actions=self.actions,
+            log_probs=self.log_probs,
+            values=self.values,
+            main_rewards=self.main_rewards,
+            shaping_rewards=self.shaping_rewards,
+            dones=self.dones,
+            alpha=alpha,
+        )
+
+
 def assemble_batch(
     policy, last_inputs, seats: slice, *, obs, actions, log_probs, values, main_rewards, shaping_rewards, dones, alpha
 ) -> Batch:

@@ -30,7 +30,7 @@ from agent.features import input_size, policy_input
 from agent.opponents import DEVICE_KINDS, SCRIPTED
 from agent.policy import Policy
 from envs.game import ACTION_SIZE, Outcome
-from selfplay.batch import Batch, assemble_batch
+from selfplay.batch import Batch, StepBuffers
 from selfplay.config import OPPONENT_KINDS, TrainConfig
 from selfplay.rollout import CollectorSettings, EpisodeStats
 
@@ -112,10 +112,7 @@ class DeviceRolloutCollector:
         M, S = env.num_games, settings.seats_learnt
         in_size = input_size(features)
         zeros = lambda *shape, dtype=torch.float32: torch.zeros(shape, dtype=dtype, device=device)  # noqa: E731
-        obs_buf, act_buf = zeros(T, M, S, in_size), zeros(T, M, S, ACTION_SIZE)
-        logp_buf, value_buf = zeros(T, M, S), zeros(T, M, S, policy.cascade.value_outputs)
-        main_buf, shaping_buf = zeros(T, M, S), zeros(T, M, S)
-        done_buf = zeros(T, M, S, dtype=torch.bool)
+        buffers = StepBuffers.on_device(device, T, M, seats, in_size, ACTION_SIZE, policy.cascade.value_outputs)
         alpha = np.zeros(T)
         counts = zeros(len(OPPONENT_KINDS) * OUTCOMES, dtype=torch.int64)
         """Seat 0's finished games by (opponent kind, outcome)."""
@@ -130,13 +127,7 @@ class DeviceRolloutCollector:
             action = self.opponent_actions(action.reshape(M, 2, ACTION_SIZE))
             step = env.step(action)
             terms, shaping = settings.step_shaping(self.obs, step, action, env.config.max_cycles)
-            obs_buf[t] = inputs[:, seats]
-            act_buf[t] = action[:, seats]
-            logp_buf[t] = logp.reshape(M, 2)[:, seats]
-            value_buf[t] = value.reshape(M, 2, -1)[:, seats]
-            main_buf[t] = step.main_reward[:, seats]
-            shaping_buf[t] = shaping[:, seats]
-            done_buf[t] = step.terminated[:, None]
+            buffers.write(t, inputs, action, logp, value, step.main_reward, shaping, step.terminated)
             for name, term in terms.items():
                 term_sums[name] = term_sums.get(name, 0.0) + term[:, seats].sum(dtype=torch.float64)
             self.main_return += step.main_reward[:, 0]
@@ -150,18 +141,8 @@ class DeviceRolloutCollector:
             self.shaping_return.masked_fill_(ended, 0.0)
             self.draw_opponents(ended)
             self.obs = step.obs
-        batch = assemble_batch(
-            policy,
-            policy_input(self.obs, features),
-            seats,
-            obs=obs_buf,
-            actions=act_buf,
-            log_probs=logp_buf,
-            values=value_buf,
-            main_rewards=main_buf,
-            shaping_rewards=shaping_buf,
-            dones=done_buf,
-            alpha=torch.as_tensor(alpha, dtype=torch.float32, device=device),
+        batch = buffers.batch(
+            policy, policy_input(self.obs, features), torch.as_tensor(alpha, dtype=torch.float32, device=device)
         )
         stats = self._stats(counts, total_length, total_main, total_shaping, term_sums, M * S * T, float(alpha[-1]))
         stats.seconds = time.perf_counter() - begin

@@ -27,7 +27,7 @@ from agent.policy import Policy
 from agent.pool import SnapshotPool
 from envs.game import START_RADIUS, Outcome
 from envs.vector import SumoAntVectorEnv
-from selfplay.batch import Batch, assemble_batch
+from selfplay.batch import Batch, StepBuffers
 from selfplay.config import OPPONENT_KINDS, TrainConfig, parse_opponents, plays_latest_only, shaping_span
 from selfplay.opponent_draw import GAME_SCORE, OpponentDraw
 from selfplay.shaping import DENSE_TERMS, DenseWeights, dense_terms
@@ -293,13 +293,7 @@ class RolloutCollector:
         seats, T, features = settings.seats, settings.horizon, settings.features
         M, S = env.num_games, settings.seats_learnt
         in_size, action_size = input_size(features), env.single_action_space.shape[0]
-        obs_buf = np.zeros((T, M, S, in_size), dtype=np.float32)
-        act_buf = np.zeros((T, M, S, action_size), dtype=np.float32)
-        logp_buf = np.zeros((T, M, S), dtype=np.float32)
-        value_buf = np.zeros((T, M, S, policy.cascade.value_outputs), dtype=np.float32)
-        main_buf = np.zeros((T, M, S))
-        shaping_buf = np.zeros((T, M, S))
-        done_buf = np.zeros((T, M, S), dtype=bool)
+        buffers = StepBuffers.on_host(T, M, seats, in_size, action_size, policy.cascade.value_outputs)
         alpha = np.zeros(T)
         stats = EpisodeStats(by_opponent={}, term_sums={})
         max_cycles = env.config.max_cycles
@@ -313,13 +307,7 @@ class RolloutCollector:
                 self.opponent_actions(action, inputs, generator)
             step = env.step(action)
             terms, shaping = settings.step_shaping(self.obs, step, action, max_cycles)
-            obs_buf[t] = inputs[:, seats]
-            act_buf[t] = action[:, seats]
-            logp_buf[t] = logp.numpy().reshape(M, 2)[:, seats]
-            value_buf[t] = value.numpy().reshape(M, 2, -1)[:, seats]
-            main_buf[t] = step.main_reward[:, seats]
-            shaping_buf[t] = shaping[:, seats]
-            done_buf[t] = step.terminated[:, None]
+            buffers.write(t, inputs, action, logp.numpy(), value.numpy(), step.main_reward, shaping, step.terminated)
             for name, term in terms.items():
                 stats.term_sums[name] = stats.term_sums.get(name, 0.0) + float(term[:, seats].sum())
             stats.samples += M * S
@@ -346,19 +334,7 @@ class RolloutCollector:
         stats.alpha = float(alpha[-1])
         if self.pool:
             stats.history_hardest = float(self.opponents.scores(len(self.pool)).min())
-        batch = assemble_batch(
-            policy,
-            policy_input(self.obs, features),
-            seats,
-            obs=obs_buf,
-            actions=act_buf,
-            log_probs=logp_buf,
-            values=value_buf,
-            main_rewards=main_buf,
-            shaping_rewards=shaping_buf,
-            dones=done_buf,
-            alpha=alpha,
-        )
+        batch = buffers.batch(policy, policy_input(self.obs, features), alpha)
         stats.seconds = time.perf_counter() - begin
         return batch, stats
 
