@@ -27,7 +27,7 @@ from selfplay.batch import Batch, concatenate
 from selfplay.config import TrainConfig
 from selfplay.device_rollout import DeviceRolloutWorker
 from selfplay.learner import Learner, UpdateMetrics
-from selfplay.rollout import EpisodeStats, RolloutWorker, restart_game_seed, split_games
+from selfplay.rollout import EpisodeStats, RolloutWorker, split_games
 
 
 def set_torch_threads(config: TrainConfig, default: int) -> None:
@@ -48,12 +48,6 @@ class RolloutWorkerActor(RolloutWorker, ActorProcess):
     def __init__(self, config: TrainConfig, worker_index: int, first_game: int, num_games: int):
         set_torch_threads(config, 1)  # one CPU per worker
         super().__init__(config, worker_index, first_game, num_games)
-
-    def restart_games(self, generation: int, first_game: int, run_step: int = 0) -> None:
-        """New games after a restart, seeded apart from the ones the dead process played; their start
-        radius and opponents as at env step ``run_step`` of the run."""
-        seeds = [restart_game_seed(self.config.seed, generation, first_game + m) for m in range(self.env.num_games)]
-        self.collector.reset(seed=seeds, alpha=self.collector.settings.alpha(run_step), run_step=run_step)
 
 
 class DeviceRolloutWorkerActor(DeviceRolloutWorker, ActorProcess):

@@ -393,6 +393,12 @@ class RolloutWorker:
         for weights in pool:
             self.add_opponent(weights)
 
+    def restart_games(self, generation: int, first_game: int, run_step: int = 0) -> None:
+        """New games after a restart of this worker's process, seeded apart from the ones the dead process
+        played; their start radius and opponents as at env step ``run_step`` of the run."""
+        seeds = [restart_game_seed(self.config.seed, generation, first_game + m) for m in range(self.env.num_games)]
+        self.collector.reset(seed=seeds, alpha=self.collector.settings.alpha(run_step), run_step=run_step)
+
     def collect(self, weights: dict | None, start_step: int) -> tuple[Batch, EpisodeStats]:
         if weights is not None:
             self.set_weights(weights)
