@@ -16,6 +16,9 @@ Prints, from one run in this process:
 
 Goals: the update takes <= 15 % of the time to collect its batch (fast; paper: <= 5 %); sampling >= 0.92 of bare.
 
+While sampling, history opponents play snapshots of a pool of ``--history-pool`` of them (40: a run
+after 40 saves), as a run's do once it has saved some.
+
 ``--settings fast`` times the ``fast`` preset instead (its batch of 2,048 samples unless ``--samples``
 says otherwise, its inputs and opponents): 192 minibatches of 64 samples, where the update's cost is
 mostly per-step overhead.
@@ -49,18 +52,20 @@ def synthetic_batch(learner: Learner, samples: int, streams: int, rng: np.random
     begin = time.perf_counter()
     old_mean, old_log_std = learner.policy.distributions(obs.reshape(-1, inputs))
     seconds = time.perf_counter() - begin
+    streams_shape = (streams,) if learner.policy.cascade.value_outputs == 1 else (streams, 2)  # split: main, shaping
     batch = Batch(
         obs=obs,
         actions=rng.normal(size=(steps, streams, ACTION_SIZE)).astype(np.float32),
         log_probs=rng.normal(-11, 1, size=(steps, streams)).astype(np.float32),
-        values=rng.normal(size=(steps, streams)).astype(np.float32),
+        values=rng.normal(size=(steps, *streams_shape)).astype(np.float32),
         rewards=rng.normal(size=(steps, streams)),
         main_rewards=np.zeros((steps, streams)),
         shaping_rewards=np.zeros((steps, streams)),
         dones=rng.random((steps, streams)) < 0.005,
-        last_values=np.zeros(streams),
+        last_values=np.zeros(streams_shape),
         old_mean=old_mean.reshape(old_mean.shape[0], steps, streams, ACTION_SIZE),
         old_log_std=old_log_std,
+        alpha=np.full(steps, 0.5),
     )
     return batch, seconds
 
@@ -88,18 +93,18 @@ def bare_batched_rate(steps: int) -> float:
     return steps * 16 / (time.perf_counter() - begin)
 
 
-def trainer_sampling_rate(steps: int, settings_name: str) -> tuple[float, float]:
+def trainer_sampling_rate(steps: int, settings_name: str, pool: int = 0) -> tuple[float, float]:
     """One rollout worker's rate, as a worker runs (one torch thread: a worker has one core), and the share
     of its time inside the batched env's ``step`` (physics and rules: the rest is the collector's own)."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        return _sampling_rate(steps, settings_name)
+        return _sampling_rate(steps, settings_name, pool)
     finally:
         torch.set_num_threads(threads)
 
 
-def _sampling_rate(steps: int, settings_name: str) -> tuple[float, float]:
+def _sampling_rate(steps: int, settings_name: str, pool: int) -> tuple[float, float]:
     config = TrainConfig(**preset("pc", settings_name))
     learner = Learner(config)
     settings = dataclasses.replace(
@@ -117,6 +122,13 @@ def _sampling_rate(steps: int, settings_name: str) -> tuple[float, float]:
 
     env.step = timed_step
     collector = RolloutCollector(env, settings)
+    generator = torch.Generator().manual_seed(1)
+    for _ in range(pool):  # snapshots unlike each other and the learner's: history games as a run plays them
+        snapshot = learner.policy.copy()
+        with torch.no_grad():
+            for parameter in snapshot.cascade.parameters():
+                parameter.add_(0.05 * torch.randn(parameter.shape, generator=generator))
+        collector.pool.add(snapshot)
     collector.reset(seed=0)
     begin = time.perf_counter()
     collector.collect(learner.policy, 0, torch.Generator().manual_seed(0))
@@ -139,6 +151,13 @@ def main() -> None:
         help="samples per update, a multiple of 512 (default: the preset's batch; paper: 131,072)",
     )
     parser.add_argument("--sampling-steps", type=int, default=512, help="control steps of 16 games to time sampling")
+    parser.add_argument(
+        "--history-pool",
+        type=int,
+        default=40,
+        help="snapshots in the history pool while sampling (a run's pool after 40 saves; 0: none, history "
+        "games fall back to the current policy)",
+    )
     args = parser.parse_args()
     if args.samples is None:
         args.samples = 16 * 8192 if args.settings == "paper" else TrainConfig(**preset("pc", args.settings)).batch_steps
@@ -148,7 +167,9 @@ def main() -> None:
         parser.error(f"--sampling-steps must be >= 8, got {args.sampling_steps}")
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
     bare = bare_batched_rate(args.sampling_steps)
-    sampling, env_share = trainer_sampling_rate(args.sampling_steps, args.settings)
+    if args.history_pool < 0:
+        parser.error(f"--history-pool must be >= 0, got {args.history_pool}")
+    sampling, env_share = trainer_sampling_rate(args.sampling_steps, args.settings, args.history_pool)
     bare_after = bare_batched_rate(args.sampling_steps)
     bare = (bare + bare_after) / 2  # measured before and after, against drift of the machine's load
     pc = time_update("pc", args.samples, args.settings)
@@ -166,7 +187,7 @@ def main() -> None:
     print(f"  pc, eager loss    {pc_eager:8.2f} s   compiled / eager {pc / pc_eager:.2f}")
     print(f"  clip (1 policy)   {clip:8.2f} s")
     print(f"  pc / clip         {pc / clip:8.2f}")
-    print("sampling, 16 games:")
+    print(f"sampling, 16 games, a history pool of {args.history_pool} snapshots:")
     print(f"  batched env, random actions  {bare:8.0f} steps/s")
     print(f"  trainer (policy acts)        {sampling:8.0f} steps/s   ratio {sampling / bare:.3f}")
     print(f"  the env's share of the trainer's time (its own step, the same actions)   {env_share:.3f}")
