@@ -10,7 +10,7 @@ still       zero actions: the ant stands where it landed, so it has to be pushed
 random      uniform actions in [-1, 1]
 ==========  ===============================================================================
 
-The scripted kinds (``SCRIPTED``) need no network: each has a NumPy form (the C rollout, from the
+Both rollouts, on C and on the device, play every kind. The scripted kinds (``SCRIPTED``) need no network: each has a NumPy form (the C rollout, from the
 opponent draw's NumPy generator), a torch form (the device rollout, from a torch generator on its
 device) and, as a ``league.match.Player``, ``act(obs, generator)``, which matches and tournaments use
 as reference players. A new scripted kind is a class here and an entry in ``SCRIPTED``; its name
@@ -71,5 +71,3 @@ SCRIPTED = {"still": Still(), "random": Random()}
 """The kinds that play without a network, by name."""
 KINDS = ("latest", "history", "still", "random")
 """Every kind, in the order of their codes (an index into this tuple is what a training state stores)."""
-DEVICE_KINDS = ("latest", *SCRIPTED)
-"""The kinds the device rollout plays (a history opponent there waits for a pool on the device)."""

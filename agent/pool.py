@@ -80,13 +80,14 @@ class SnapshotPool:
         return torch.cat([stacked, self._one(tensor)])
 
     @torch.no_grad()
-    def sample(self, inputs, snapshot, generator: torch.Generator) -> torch.Tensor:
+    def sample(self, inputs, snapshot, generator: torch.Generator, check: bool = True) -> torch.Tensor:
         """Stochastic actions (n, A) for policy inputs (n, input), game i played by snapshot ``snapshot[i]``.
 
         ``inputs`` and ``snapshot`` are NumPy arrays or tensors on the pool's device; the noise is drawn
-        from ``generator`` there."""
+        from ``generator`` there. ``check=False`` skips the check of the indices (a read of them back to
+        the host: the device rollout draws its own, in range)."""
         index = torch.as_tensor(snapshot, dtype=torch.long, device=self.device)
-        if len(index) and (int(index.min()) < 0 or int(index.max()) >= len(self)):
+        if check and len(index) and (int(index.min()) < 0 or int(index.max()) >= len(self)):
             raise IndexError(f"snapshot indices must be in [0, {len(self)}), got {index.tolist()}")
         x = torch.as_tensor(inputs, dtype=torch.float32, device=self.device)
         clip = self.obs_clip[index]

@@ -20,7 +20,6 @@ from typing import TYPE_CHECKING, Annotated, Literal
 
 import tyro
 
-from agent.opponents import DEVICE_KINDS
 from agent.opponents import KINDS as OPPONENT_KINDS
 from selfplay.presets import SETTINGS, preset
 
@@ -340,11 +339,11 @@ class TrainConfig:
                 bad(name, "must be a finite number >= 0")
         if self.backend == "warp" and late:
             bad("opponents_late", "is not played by --backend warp (its opponents' weights are fixed)")
-        if self.backend == "warp" and not drawn <= set(DEVICE_KINDS):
+        if self.backend == "warp" and self.history_weighting != "uniform":
             bad(
-                "opponents",
-                f"must name only {', '.join(DEVICE_KINDS)} with --backend warp (a history opponent "
-                "needs its own network per game on the device)",
+                "history_weighting",
+                "must be uniform with --backend warp (pfsp keeps a running score per snapshot from every "
+                "finished game, read on the host)",
             )
         if self.algo != "pc" and self.num_policies != 1:
             bad("num_policies", f"must be 1 for {self.algo} (only pc has a cascade)")

@@ -10,10 +10,12 @@ waiting for Python. The ``Batch`` it returns holds tensors on the device, which
 
 What differs from the C rollout, and why:
 
-- Opponents: ``latest``, ``still`` and ``random``. ``history`` is refused: each game would need
-  its own snapshot's network evaluated, which on a device means a network per snapshot over
-  every game, or a read of the games' opponents every step; the paper's self-play (latest only)
-  needs neither.
+- Opponents: every kind, one mixture for the whole run (no ``--opponents-late``), history
+  snapshots drawn uniformly (no pfsp, whose running scores would be read on the host). The
+  history games are played by the snapshot pool on the device (``agent.pool``): its forward runs
+  over every game each step and its actions are kept where the game's opponent is a snapshot, so
+  no step waits to learn which games those are (the cost: a pool's forward over all M games,
+  gathering each game's snapshot weights, about 52 kB a game for the 64-wide network).
 - Random streams are torch generators on the device (the games' resets, the action noise, the
   opponents' draws and actions), so a seeded run repeats on the same device and software, and
   differs from the same seed on the C backend (whose physics differ anyway: float32).
@@ -27,24 +29,15 @@ import numpy as np
 import torch
 
 from agent.features import input_size, policy_input
-from agent.opponents import DEVICE_KINDS, SCRIPTED
+from agent.opponents import SCRIPTED
 from agent.policy import Policy
+from agent.pool import SnapshotPool
 from envs.game import ACTION_SIZE, Outcome
 from selfplay.batch import Batch, StepBuffers
 from selfplay.config import OPPONENT_KINDS, TrainConfig
 from selfplay.rollout import CollectorSettings, EpisodeStats
 
 OUTCOMES = len(Outcome)
-
-
-def check_device_opponents(mixture: dict[str, float]) -> None:
-    """``ValueError`` naming an opponent kind the device rollout does not play."""
-    unsupported = [kind for kind in mixture if kind not in DEVICE_KINDS]
-    if unsupported:
-        raise ValueError(
-            f"--backend warp plays opponents {', '.join(DEVICE_KINDS)} only, got "
-            f"{', '.join(unsupported)} (a history opponent needs its own network per game)"
-        )
 
 
 def device_seed(run_seed: int, worker: int, stream: int) -> int:
@@ -57,9 +50,10 @@ class DeviceRolloutCollector:
     """Plays self-play games on the device of a ``WarpSumoAntVectorEnv`` and gathers the batch of one update."""
 
     def __init__(self, env, settings: CollectorSettings, opponent_seed: int = 0):
-        check_device_opponents(settings.mixture)
         if settings.opponents_late:
             raise ValueError("--backend warp plays one opponent mixture (no --opponents-late)")
+        if settings.history_weighting != "uniform":
+            raise ValueError("--backend warp draws history opponents uniformly (no --history-weighting pfsp)")
         self.env = env
         self.settings = settings
         self.device = env.device
@@ -71,6 +65,11 @@ class DeviceRolloutCollector:
         """Draws of opponents and the random opponent's actions."""
         self.kind = torch.zeros(env.num_games, dtype=torch.int64, device=self.device)
         """Index into OPPONENT_KINDS of each game's opponent in seat 1."""
+        self.plays_history = "history" in settings.mixture
+        self.pool = SnapshotPool(self.device)
+        """The run's stored snapshots, oldest first, that history opponents are drawn from."""
+        self.snapshot = torch.zeros(env.num_games, dtype=torch.int64, device=self.device)
+        """For history opponents: the snapshot's place in the pool (0 for the other games)."""
         self.obs: torch.Tensor | None = None
         self.main_return = torch.zeros(env.num_games, dtype=torch.float64, device=self.device)
         self.shaping_return = torch.zeros(env.num_games, dtype=torch.float64, device=self.device)
@@ -79,9 +78,15 @@ class DeviceRolloutCollector:
         """New opponents for the games of the mask ``games`` (M,) (drawn for all, kept where the mask is set)."""
         if self.settings.latest_only:
             return
-        drawn = self.kinds[
-            torch.multinomial(self.probabilities, self.env.num_games, replacement=True, generator=self.opponent_rng)
-        ]
+        M = self.env.num_games
+        drawn = self.kinds[torch.multinomial(self.probabilities, M, replacement=True, generator=self.opponent_rng)]
+        if self.plays_history:
+            history = drawn == OPPONENT_KINDS.index("history")
+            if len(self.pool):  # the pool's size is known here: nothing is read from the device
+                snapshot = torch.randint(len(self.pool), (M,), generator=self.opponent_rng, device=self.device)
+                self.snapshot = torch.where(games & history, snapshot, self.snapshot)
+            else:  # nothing stored yet: the current policy, as on C
+                drawn = torch.where(history, OPPONENT_KINDS.index("latest"), drawn)
         self.kind = torch.where(games, drawn, self.kind)
 
     def reset(self, seed: int, alpha: float = 1.0) -> None:
@@ -91,11 +96,15 @@ class DeviceRolloutCollector:
         self.shaping_return.zero_()
         self.draw_opponents(torch.ones(self.env.num_games, dtype=torch.bool, device=self.device))
 
-    def opponent_actions(self, action: torch.Tensor) -> torch.Tensor:
-        """Seat 1's actions (M, 2, A) replaced in the games whose opponent is not the current policy."""
+    def opponent_actions(self, action: torch.Tensor, inputs: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        """Seat 1's actions (M, 2, A) replaced in the games whose opponent is not the current policy;
+        ``inputs`` (M, 2, input) the step's policy inputs, ``generator`` the action noise's."""
         if self.settings.latest_only:
             return action
         seat1 = action[:, 1]
+        if self.plays_history and len(self.pool):
+            pooled = self.pool.sample(inputs[:, 1], self.snapshot, generator, check=False)
+            seat1 = torch.where((self.kind == OPPONENT_KINDS.index("history"))[:, None], pooled, seat1)
         for code, scripted in self.scripted:  # masks, not indices: nothing waits for the device
             actions = scripted.torch_actions(tuple(seat1.shape), self.opponent_rng, self.device)
             seat1 = torch.where((self.kind == code)[:, None], actions, seat1)
@@ -124,7 +133,7 @@ class DeviceRolloutCollector:
             env.start_radius = settings.start_radius(alpha[t])  # for the games that end at this step
             inputs = policy_input(self.obs, features)
             action, logp, value = policy.sample(inputs.reshape(M * 2, in_size), generator)
-            action = self.opponent_actions(action.reshape(M, 2, ACTION_SIZE))
+            action = self.opponent_actions(action.reshape(M, 2, ACTION_SIZE), inputs, generator)
             step = env.step(action)
             terms, shaping = settings.step_shaping(self.obs, step, action, env.config.max_cycles)
             buffers.write(t, inputs, action, logp, value, step.main_reward, shaping, step.terminated)
@@ -204,6 +213,7 @@ class DeviceRolloutCollector:
             main_return=self.main_return.cpu().numpy(),
             shaping_return=self.shaping_return.cpu().numpy(),
             opponent_kind=self.kind.cpu().numpy(),
+            opponent_snapshot=self.snapshot.cpu().numpy(),
             opponent_rng=self.opponent_rng.get_state().numpy(),
         )
         return arrays
@@ -218,6 +228,8 @@ class DeviceRolloutCollector:
         self.main_return.copy_(tensor("main_return"))
         self.shaping_return.copy_(tensor("shaping_return"))
         self.kind.copy_(tensor("opponent_kind"))
+        if "opponent_snapshot" in arrays:  # states saved before history opponents played here hold none
+            self.snapshot.copy_(tensor("opponent_snapshot"))
         self.opponent_rng.set_state(torch.from_numpy(np.array(arrays["opponent_rng"])))
 
 
@@ -264,12 +276,16 @@ class DeviceRolloutWorker:
         )
 
     def add_opponent(self, weights: dict) -> None:
-        raise ValueError("--backend warp plays no history opponents")  # TrainConfig.validate refuses them first
+        """A snapshot's weights (``Policy.state_dict``) join the history opponents' pool on the device."""
+        opponent = Policy.build(self.config.network_spec())
+        opponent.load_state_dict(weights)
+        self.collector.pool.add(opponent)
 
     def set_opponent_pool(self, *pool: dict) -> None:
-        """The pool of history opponents (after a restart): none, as this rollout plays no history opponent."""
-        if pool:
-            raise ValueError("--backend warp plays no history opponents")
+        """The whole pool at once (after a restart)."""
+        self.collector.pool = SnapshotPool(self.device)
+        for weights in pool:
+            self.add_opponent(weights)
 
     def state_dict(self) -> tuple[dict[str, np.ndarray], dict]:
         arrays = self.collector.state_dict()

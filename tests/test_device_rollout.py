@@ -130,7 +130,7 @@ def test_device_opponents_are_drawn_by_the_mixture_and_play_as_their_kind():
     assert set(kinds) == {0, 2, 3}  # latest, still, random (OPPONENT_KINDS' indices)
     assert abs((kinds == 0).mean() - 0.5) < 0.2
     action = torch.full((64, 2, 8), 0.7)
-    played = collector.opponent_actions(action).numpy()
+    played = collector.opponent_actions(action, torch.zeros(64, 2, 120), torch.Generator()).numpy()
     np.testing.assert_array_equal(played[:, 0], np.float32(0.7))
     np.testing.assert_array_equal(played[kinds == 0, 1], np.float32(0.7))
     np.testing.assert_array_equal(played[kinds == 2, 1], 0.0)
@@ -144,21 +144,37 @@ def test_device_opponents_are_drawn_by_the_mixture_and_play_as_their_kind():
     assert not np.array_equal(collector.kind.numpy(), kinds)  # the games that ended drew again
 
 
-def test_the_device_rollout_refuses_history_opponents():
-    with pytest.raises(ValueError, match="history"):
-        DeviceRolloutCollector(
-            TorchGames(2),
-            CollectorSettings(
-                horizon=4,
-                learn_from="seat0",
-                total_steps=100,
-                shaping_fraction=0.5,
-                run_games=2,
-                opponents=(("latest", 0.5), ("history", 0.5)),
-            ),
-        )
-    with pytest.raises(ValueError, match="--opponents"):
-        TrainConfig(backend="warp", opponents="latest=0.5,history=0.5").validate()
+def test_device_history_opponents_play_their_snapshot_from_the_pool_on_the_device():
+    settings = CollectorSettings(
+        horizon=4,
+        learn_from="seat0",
+        total_steps=100,
+        shaping_fraction=0.5,
+        run_games=64,
+        opponents=(("latest", 0.5), ("history", 0.5)),
+    )
+    collector = DeviceRolloutCollector(TorchGames(64, max_cycles=10), settings, opponent_seed=1)
+    collector.reset(seed=0)
+    history, latest = 1, 0  # OPPONENT_KINDS' indices
+    assert set(collector.kind.tolist()) == {latest}  # nothing stored yet: the current policy, as on C
+    torch.manual_seed(0)
+    snapshots = [Policy.build(TrainConfig(num_policies=1).network_spec()) for _ in range(3)]
+    for snapshot in snapshots:
+        collector.pool.add(snapshot)
+    collector.draw_opponents(torch.ones(64, dtype=torch.bool))
+    kinds, drawn = collector.kind.numpy(), collector.snapshot.numpy()
+    assert set(kinds) == {latest, history} and set(drawn[kinds == history]) == {0, 1, 2}
+    inputs = torch.randn(64, 2, 120)
+    action = torch.full((64, 2, 8), 0.7)
+    played = collector.opponent_actions(action, inputs, torch.Generator().manual_seed(5)).numpy()
+    np.testing.assert_array_equal(played[:, 0], np.float32(0.7))
+    np.testing.assert_array_equal(played[kinds == latest, 1], np.float32(0.7))
+    expected = collector.pool.sample(inputs[:, 1], drawn, torch.Generator().manual_seed(5)).numpy()
+    np.testing.assert_array_equal(played[kinds == history, 1], expected[kinds == history])
+    with pytest.raises(ValueError, match="pfsp"):
+        DeviceRolloutCollector(TorchGames(2), dataclasses.replace(settings, history_weighting="pfsp"))
+    with pytest.raises(ValueError, match="--history-weighting must be uniform with --backend warp"):
+        TrainConfig(backend="warp", opponents="latest=0.5,history=0.5", history_weighting="pfsp").validate()
 
 
 def test_a_cuda_device_is_refused_where_there_is_none_and_on_ray_without_gpus(tmp_path, monkeypatch):
@@ -307,10 +323,17 @@ def test_games_saved_on_another_kind_of_device_are_not_continued(tmp_path):
     assert torch.equal(worker.collector.obs, other.collector.obs)
 
 
+SELFPLAY_ON_WARP = dict(opponents="latest=0.5,history=0.5", value_streams="split", zero_sum_shaping=True)
+"""The self-play study's own levers: history opponents (played from the pool on the device), split values."""
+
+
 @pytest.mark.warp
-def test_a_warp_run_resumed_continues_exactly(tmp_path):
-    _, whole = train(warp_config(tmp_path / "whole"))
-    train(warp_config(tmp_path / "split"), stop_after=1)  # stops after update 1: the state is saved there
-    _, resumed = train(warp_config(tmp_path / "split", resume=True))
+@pytest.mark.parametrize("recipe, stop_after", [({}, 1), (SELFPLAY_ON_WARP, 3)])
+def test_a_warp_run_resumed_continues_exactly(tmp_path, recipe, stop_after):
+    # with history opponents it stops after update 3, past the first snapshot (update 2): the resumed
+    # run rebuilds its pool from the stored snapshots
+    _, whole = train(warp_config(tmp_path / "whole", **recipe))
+    train(warp_config(tmp_path / "split", **recipe), stop_after=stop_after)
+    _, resumed = train(warp_config(tmp_path / "split", resume=True, **recipe))
     for x, y in zip(whole, resumed):
         np.testing.assert_array_equal(x, y)
