@@ -43,6 +43,18 @@ class Batch:
     def num_samples(self) -> int:
         return self.obs.shape[0] * self.obs.shape[1]
 
+    def to(self, device) -> "Batch":
+        """This batch with its tensors on ``device`` (NumPy arrays stay as they are). Between Ray actors a
+        device rollout's batch travels as CPU tensors, which Ray's serialiser sends as plain buffers, and
+        the learner puts it on its own device: one copy each way, said where it happens."""
+        return Batch(
+            **{
+                f.name: value.to(device) if isinstance(value, torch.Tensor) else value
+                for f in dataclasses.fields(self)
+                for value in (getattr(self, f.name),)
+            }
+        )
+
 
 def concatenate(fragments: list[Batch]) -> Batch:
     """One batch from workers' fragments of the same horizon, streams side by side (NumPy or torch, as given)."""

@@ -58,6 +58,12 @@ class DeviceRolloutWorkerActor(DeviceRolloutWorker, ActorProcess):
         set_torch_threads(config, 1)
         super().__init__(config, config.device, worker_index, num_games)
 
+    def collect(self, weights: dict | None, start_step: int) -> tuple[Batch, EpisodeStats]:
+        """The fragment as CPU tensors: Ray sends those as buffers (a CUDA tensor would be pickled through
+        the host all the same, by a slower path), and the learner actor puts them on its device."""
+        batch, stats = super().collect(weights, start_step)
+        return batch.to("cpu"), stats
+
 
 class RaySampler:
     """Collects each batch with ``num_workers`` rollout actors."""
@@ -164,7 +170,8 @@ class LearnerActor(Learner):
         )
 
     def update(self, *fragments: Batch) -> UpdateMetrics:
-        return super().update(concatenate(list(fragments)))
+        """The update on the fragments joined, on this learner's device (a device rollout's come as CPU tensors)."""
+        return super().update(concatenate([fragment.to(self.device) for fragment in fragments]))
 
 
 class RayLearner:

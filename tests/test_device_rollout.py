@@ -337,3 +337,12 @@ def test_a_warp_run_resumed_continues_exactly(tmp_path, recipe, stop_after):
     _, resumed = train(warp_config(tmp_path / "split", resume=True, **recipe))
     for x, y in zip(whole, resumed):
         np.testing.assert_array_equal(x, y)
+
+
+def test_a_batch_moves_its_tensors_and_leaves_its_arrays():
+    tensors = {f.name: torch.zeros(2, 3) for f in dataclasses.fields(Batch) if f.name != "alpha"}
+    batch = Batch(**dict(tensors, obs=np.zeros((2, 3, 4), dtype=np.float32)))
+    moved = batch.to("meta")  # a device this machine has without a GPU: the tensors go, the arrays stay
+    assert all(getattr(moved, name).device.type == "meta" for name in tensors if name != "obs")
+    assert moved.obs is batch.obs and moved.alpha is None
+    assert all(getattr(batch, name).device.type == "cpu" for name in tensors if name != "obs")  # a copy
