@@ -19,6 +19,10 @@ import torch
 from agent.networks import ACTIVATION
 from agent.policy import Policy
 
+SHAPE_KEYS = ("features", "obs_size", "action_size", "hidden")
+"""What every snapshot of a pool must share (``Policy.describe``'s entries that shape its acting layers); its
+depth, log-std floor and value head may differ: only the visible policy acts, its log-std floored as its own."""
+
 
 class SnapshotPool:
     """The visible policies of stored snapshots, oldest first, stacked to act for many games at once.
@@ -32,7 +36,7 @@ class SnapshotPool:
     def __init__(self, device: str | torch.device = "cpu"):
         self.device = torch.device(device)
         self.describe: dict | None = None
-        """The shape every snapshot of the pool has (``Policy.describe`` less its cascade's depth)."""
+        """The shape every snapshot of the pool has (``SHAPE_KEYS``)."""
         self.layers: list[tuple[torch.Tensor, torch.Tensor, bool]] = []
         """(weight (P, out, in), bias (P, out), activated after it) of the trunk's layers, then of the mean
         head's, as ``agent.networks.StackedMLP`` has them."""
@@ -48,7 +52,7 @@ class SnapshotPool:
 
     def add(self, policy: Policy) -> None:
         """Append ``policy``'s visible policy to the pool (a copy of its weights)."""
-        shape = {k: v for k, v in policy.describe().items() if k != "num_policies"}
+        shape = {k: policy.describe()[k] for k in SHAPE_KEYS}
         if self.describe is not None and shape != self.describe:
             differing = {k: (self.describe[k], shape[k]) for k in shape if shape[k] != self.describe[k]}
             raise ValueError(f"a snapshot of another shape cannot join the pool: (pool's, its) {differing}")
