@@ -95,22 +95,19 @@ class CollectorSettings:
     close_start_radius: float = START_RADIUS
     """Start radius of games reset while alpha is 1; it moves out to the rules' as alpha falls."""
 
+    DERIVED = ("run_games", "dense_weights", "opponents", "opponents_late")
+    """The fields made from the configuration's; every other is ``TrainConfig``'s field of the same name, so a new
+    rollout knob is a field here and there (and its use), nothing in ``from_config``."""
+
     @classmethod
     def from_config(cls, config: TrainConfig) -> "CollectorSettings":
+        same = {f.name: getattr(config, f.name) for f in dataclasses.fields(cls) if f.name not in cls.DERIVED}
         return cls(
-            horizon=config.horizon,
-            learn_from=config.learn_from,
-            total_steps=config.total_steps,
-            shaping_fraction=config.shaping_fraction,
+            **same,
             run_games=config.num_envs,
-            shaping=config.shaping,
             dense_weights=DenseWeights.from_config(config),
-            features=config.features,
             opponents=tuple(parse_opponents(config.opponents).items()),
             opponents_late=tuple(parse_opponents(config.opponents_late).items()) if config.opponents_late else (),
-            opponents_late_steps=config.opponents_late_steps,
-            history_weighting=config.history_weighting,
-            close_start_radius=config.close_start_radius,
         )
 
     @property
