@@ -261,10 +261,21 @@ class TrainConfig:
 
         return NetworkSpec(**{field.name: getattr(self, field.name) for field in dataclasses.fields(NetworkSpec)})
 
+    def opponent_mixtures(self) -> tuple[dict[str, float], dict[str, float]]:
+        """``--opponents`` and ``--opponents-late`` as {kind: probability} (the late one empty when not given);
+        ``ValueError`` naming the flag of a bad one. The one place the mixtures' text is read."""
+        mixtures = []
+        for flag, text in (("--opponents", self.opponents), ("--opponents-late", self.opponents_late)):
+            try:
+                mixtures.append(parse_opponents(text) if text or flag == "--opponents" else {})
+            except ValueError as error:
+                raise ValueError(f"{flag} {error}") from None
+        return mixtures[0], mixtures[1]
+
     def drawn_opponents(self) -> set[str]:
         """Every opponent kind a training game may draw, early or late."""
-        late = parse_opponents(self.opponents_late) if self.opponents_late else {}
-        return set(parse_opponents(self.opponents)) | set(late)
+        early, late = self.opponent_mixtures()
+        return set(early) | set(late)
 
     def validate(self) -> "TrainConfig":
         """Raise ``ValueError`` naming the first bad value; return self."""
@@ -278,14 +289,7 @@ class TrainConfig:
             choices = typing.get_args(hints[field.name]) if typing.get_origin(hints[field.name]) is Literal else ()
             if choices and getattr(self, field.name) not in choices:
                 bad(field.name, f"must be one of {', '.join(choices)}")
-        try:
-            parse_opponents(self.opponents)
-        except ValueError as error:
-            raise ValueError(f"--opponents {error}") from None
-        try:
-            late = parse_opponents(self.opponents_late) if self.opponents_late else {}
-        except ValueError as error:
-            raise ValueError(f"--opponents-late {error}") from None
+        _, late = self.opponent_mixtures()
         if late and self.opponents_late_steps < 1:
             bad("opponents_late_steps", "must be >= 1 with --opponents-late (the step at which it is reached)")
         if self.opponents_late_steps and not late:

@@ -28,7 +28,7 @@ from agent.pool import SnapshotPool
 from envs.game import START_RADIUS, Outcome
 from envs.vector import SumoAntVectorEnv
 from selfplay.batch import Batch, StepBuffers
-from selfplay.config import OPPONENT_KINDS, TrainConfig, parse_opponents, plays_latest_only, shaping_span
+from selfplay.config import OPPONENT_KINDS, TrainConfig, plays_latest_only, shaping_span
 from selfplay.opponent_draw import GAME_SCORE, OpponentDraw
 from selfplay.shaping import DENSE_TERMS, DenseWeights, dense_terms
 
@@ -102,12 +102,13 @@ class CollectorSettings:
     @classmethod
     def from_config(cls, config: TrainConfig) -> "CollectorSettings":
         same = {f.name: getattr(config, f.name) for f in dataclasses.fields(cls) if f.name not in cls.DERIVED}
+        early, late = config.opponent_mixtures()
         return cls(
             **same,
             run_games=config.num_envs,
             dense_weights=DenseWeights.from_config(config),
-            opponents=tuple(parse_opponents(config.opponents).items()),
-            opponents_late=tuple(parse_opponents(config.opponents_late).items()) if config.opponents_late else (),
+            opponents=tuple(early.items()),
+            opponents_late=tuple(late.items()),
         )
 
     @property
