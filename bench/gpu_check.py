@@ -14,7 +14,10 @@ It installs nothing (the `gpu` extra and a CUDA torch must be there: docs/gpu.md
 3. ``parity``: seat 0's outcomes of games played to their end under uniform random actions on the C
    backend and on Warp, each share with its standard error, and the largest gap in standard errors;
 4. ``training``: whole PC training (collection and update on the device) at the paper's batch, steps/s;
-5. ``host_syncs``: on CUDA, the synchronisations torch reports (``torch.cuda.set_sync_debug_mode``)
+5. ``learner``: PC's update of the paper's batch on the device, its loss eager, compiled (default mode) and
+   compiled with ``--compile-mode reduce-overhead`` (CUDA graphs), seconds each (the second update of
+   each: the first compiles): which mode ``make train`` should take on a GPU;
+6. ``host_syncs``: on CUDA, the synchronisations torch reports (``torch.cuda.set_sync_debug_mode``)
    over the env's control steps, per step.
 
 The goal on one H100-class GPU (docs/gpu.md): physics >= 250,000 control steps/s, whole training >=
@@ -24,6 +27,7 @@ The goal on one H100-class GPU (docs/gpu.md): physics >= 250,000 control steps/s
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -38,7 +42,16 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from gpu_throughput import SEAT0_OUTCOMES, _c_outcomes, _standard_error, warp_outcomes, warp_rates, warp_training  # noqa: E402
+from gpu_throughput import (  # noqa: E402
+    SEAT0_OUTCOMES,
+    _c_outcomes,
+    _standard_error,
+    training_config,
+    warp_outcomes,
+    warp_rates,
+    warp_training,
+)
+from learner_update import synthetic_batch  # noqa: E402
 
 GPU_SIZES = (1024, 4096, 16384)
 CPU_SIZES = (8, 32)
@@ -133,6 +146,29 @@ def host_sync_section(games: int, device: torch.device, steps: int) -> dict | No
     return {"steps": steps, "syncs": len(caught), "syncs_per_step": len(caught) / steps}
 
 
+def learner_section(batch: int, device: torch.device) -> dict:
+    """Seconds of PC's update of ``batch`` synthetic samples on ``device`` for each way of running its loss."""
+    from selfplay.learner import Learner
+
+    seconds = {}
+    for name, options in (
+        ("eager", dict(compile=False)),
+        ("compiled", dict(compile=True, compile_mode="default")),
+        ("reduce_overhead", dict(compile=True, compile_mode="reduce-overhead")),
+    ):
+        config = dataclasses.replace(training_config(8, batch, device=str(device.type), backend="warp"), **options)
+        torch.manual_seed(0)
+        learner = Learner(config, device=device)
+        fragment, _ = synthetic_batch(learner, batch, 16, np.random.default_rng(0))
+        learner.update(fragment)  # the first compiles (and records the CUDA graphs)
+        synchronize(device)
+        begin = time.perf_counter()
+        learner.update(fragment)
+        synchronize(device)
+        seconds[name] = time.perf_counter() - begin
+    return {"batch": batch, "update_seconds": seconds}
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", required=True, help="folder of gpu_check.json")
@@ -184,6 +220,9 @@ def main() -> int:
     }
     write(args.out, report)
     print("training:", json.dumps(report["training"]), flush=True)
+    report["learner"] = learner_section(batch, device)
+    write(args.out, report)
+    print("learner:", json.dumps(report["learner"]), flush=True)
     report["host_syncs"] = host_sync_section(4096 if cuda else 8, device, 20)
     report["seconds"] = time.perf_counter() - begin
     write(args.out, report)

@@ -37,6 +37,7 @@ SettingsName = Literal["paper", "small-budget", "fast", "selfplay"]
 PhysicsBackend = Literal["mujoco", "warp"]
 Device = Literal["cpu", "cuda"]
 LrSchedule = Literal["constant", "adaptive"]
+CompileMode = Literal["default", "reduce-overhead"]
 HistoryWeighting = Literal["uniform", "pfsp"]
 ALGORITHMS = typing.get_args(Algorithm)
 SHAPINGS = typing.get_args(Shaping)
@@ -217,6 +218,8 @@ class TrainConfig:
     """Threads of torch's CPU kernels; 0: torch's default."""
     compile: bool = resumable(True)
     """Compile the learner's minibatch loss, forward and backward, with torch.compile: its many small operations fused into a few kernels (the update about twice as fast on a CPU, docs/benchmarks.md), at a one-off cost of about 20 s per learner process (seconds once torch's cache in /tmp holds the graph). --no-compile: eager PyTorch."""
+    compile_mode: CompileMode = resumable("default")
+    """torch.compile's mode for the learner's loss: default, or reduce-overhead (on CUDA its kernels are replayed as a CUDA graph, one launch per minibatch instead of one per kernel; on a CPU the same as default). bench/gpu_check.py times both on the GPU."""
     quiet: bool = resumable(False)
     """Print no progress lines (TensorBoard still gets the metrics)."""
 

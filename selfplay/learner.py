@@ -163,7 +163,10 @@ class Learner:
             # 8 runs the rest eagerly (other float roundings, unannounced): a process that builds learners of
             # many configurations (the tests, a local bench of every algorithm) keeps them all compiled.
             torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, COMPILED_VARIANTS)
-        self.minibatch_loss = torch.compile(self.loss_terms, dynamic=False) if config.compile else self.loss_terms
+        mode = None if config.compile_mode == "default" else config.compile_mode
+        self.minibatch_loss = (
+            torch.compile(self.loss_terms, dynamic=False, mode=mode) if config.compile else self.loss_terms
+        )
         """``loss_terms``, compiled with ``config.compile`` (on the first minibatch of each shape)."""
 
     @property

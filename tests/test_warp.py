@@ -406,10 +406,12 @@ def test_the_gpu_check_runs_on_warps_cpu_device_and_writes_each_section(tmp_path
     )
     assert done.returncode == 0, done.stderr[-2000:]
     report = json.loads((tmp_path / "gpu_check.json").read_text())
-    assert set(report) == {"versions", "sizes", "parity", "training", "host_syncs", "seconds"}
+    assert set(report) == {"versions", "sizes", "parity", "training", "learner", "host_syncs", "seconds"}
     assert [s["games"] for s in report["sizes"]] == [8, 32]
     for size in report["sizes"]:
         assert size["graphs"] == ["forward", "physics", "reset"] and size["physics_steps_per_s"] > 0
         assert size["solver_iterations_max"] >= 1 and size["worlds_overflowed"] == 0
     assert report["parity"]["largest_gap_standard_errors"] < 3  # 16 games: the same rules on both backends
     assert report["training"]["steps_per_s"] > 0 and report["host_syncs"] is None  # no CUDA here
+    assert set(report["learner"]["update_seconds"]) == {"eager", "compiled", "reduce_overhead"}
+    assert all(seconds > 0 for seconds in report["learner"]["update_seconds"].values())
