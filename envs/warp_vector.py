@@ -56,6 +56,11 @@ NCONMAX = 24
 """Contacts allocated per world (games seen so far used at most 6)."""
 NJMAX = 128
 """Constraint rows allocated per world (games seen so far used at most 44)."""
+SOLVER_ITERATIONS = (20, 10)
+"""The constraint solver's limits on the device: iterations and line-search iterations (MuJoCo's defaults:
+100 and 50). On a GPU the slowest world sets every world's count; the C backend's games under random
+actions never used more than 7 (bench/solver_accuracy.py, 256 games: with 20 / 10 every game ended as with
+100 / 50, bit for bit; with 10 / 5, 99 % did; docs/gpu.md)."""
 MAX_VALUE = 1e10
 """MuJoCo's mjMAXVAL: a qpos, qvel or qacc beyond it (or not finite) is an unstable simulation."""
 _CAPACITY_OVERFLOWS = int(
@@ -117,7 +122,8 @@ class WarpSumoAntVectorEnv:
         self.num_games = int(num_games)
         self.check_actions = bool(check_actions)
         self.model = scene.compile_scene()
-        """The C model the worlds are built from (the scene of ``envs.scene``)."""
+        """The C model the worlds are built from (the scene of ``envs.scene``, with ``SOLVER_ITERATIONS``)."""
+        self.model.opt.iterations, self.model.opt.ls_iterations = SOLVER_ITERATIONS
         with self._on_device():
             self._m = mjw.put_model(self.model)
             if deterministic:  # contact order and atomic sums fixed: a seeded run repeats on the GPU too

@@ -19,7 +19,7 @@ if sys.version_info < (3, 11):  # the gpu extra installs nothing there
 from envs import game, scene  # noqa: E402
 from envs.game import MAX_ACTION, GameConfig, Outcome, SumoAntGames  # noqa: E402
 from envs.vector import SumoAntVectorEnv  # noqa: E402
-from envs.warp_vector import WarpSumoAntVectorEnv  # noqa: E402
+from envs.warp_vector import SOLVER_ITERATIONS, WarpSumoAntVectorEnv  # noqa: E402
 
 pytestmark = pytest.mark.warp
 
@@ -218,6 +218,9 @@ def test_two_seeded_runs_are_bit_identical():
     _assert_identical(runs[0], runs[1])
     other = WarpSumoAntVectorEnv(3, "cpu", max_cycles=4)
     assert not torch.equal(other.reset(seed=12), runs[0][0][0])
+    # the device's solver limits (the C backend keeps MuJoCo's 100 / 50)
+    assert (other._m.opt.iterations, other._m.opt.ls_iterations) == SOLVER_ITERATIONS
+    assert (other.model.opt.iterations, other.model.opt.ls_iterations) == SOLVER_ITERATIONS != (100, 50)
 
 
 def test_recorded_graphs_play_as_kernel_by_kernel_launches():
@@ -415,3 +418,21 @@ def test_the_gpu_check_runs_on_warps_cpu_device_and_writes_each_section(tmp_path
     assert report["training"]["steps_per_s"] > 0 and report["host_syncs"] is None  # no CUDA here
     assert set(report["learner"]["update_seconds"]) == {"eager", "compiled", "reduce_overhead"}
     assert all(seconds > 0 for seconds in report["learner"]["update_seconds"].values())
+
+
+def test_the_device_solver_limits_change_no_c_game_under_random_actions():
+    """``SOLVER_ITERATIONS`` against MuJoCo's defaults on the C backend (bench/solver_accuracy.py's measure, small)."""
+    import os
+
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "bench"))
+    from solver_accuracy import play
+
+    iterations, ls_iterations = SOLVER_ITERATIONS
+    reference = play({}, games=8, steps=120, seed=3)
+    limited = play(dict(iterations=iterations, ls_iterations=ls_iterations), games=8, steps=120, seed=3)
+    np.testing.assert_array_equal(limited[0], reference[0])  # outcomes
+    np.testing.assert_array_equal(limited[1], reference[1])  # lengths
+    np.testing.assert_array_equal(limited[2], reference[2])  # every torso position, bit for bit
+    assert reference[3] < iterations  # the solver never reached the device's limit
+    cut = play(dict(iterations=2, ls_iterations=1), games=8, steps=120, seed=3)
+    assert not np.array_equal(cut[2], reference[2], equal_nan=True)  # a limit that binds does change games
