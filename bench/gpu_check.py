@@ -11,13 +11,15 @@ It installs nothing (the `gpu` extra and a CUDA torch must be there: docs/gpu.md
    graph capture) in seconds, the graphs captured (asserted: a missing one means launching kernel by
    kernel), device memory per game, physics and env control steps/s, the solver's iterations per
    world over the timed steps (max and mean of the last step) and the worlds that overflowed;
-3. ``parity``: seat 0's outcomes of games played to their end under uniform random actions on the C
+3. ``determinism``: physics and env control steps/s at 4,096 games with MuJoCo Warp's deterministic mode
+   on (this project's default) and off, and their ratio: what a repeatable run costs;
+4. ``parity``: seat 0's outcomes of games played to their end under uniform random actions on the C
    backend and on Warp, each share with its standard error, and the largest gap in standard errors;
-4. ``training``: whole PC training (collection and update on the device) at the paper's batch, steps/s;
-5. ``learner``: PC's update of the paper's batch on the device, its loss eager, compiled (default mode) and
+5. ``training``: whole PC training (collection and update on the device) at the paper's batch, steps/s;
+6. ``learner``: PC's update of the paper's batch on the device, its loss eager, compiled (default mode) and
    compiled with ``--compile-mode reduce-overhead`` (CUDA graphs), seconds each (the second update of
    each: the first compiles): which mode ``make train`` should take on a GPU;
-6. ``host_syncs``: on CUDA, the synchronisations torch reports (``torch.cuda.set_sync_debug_mode``)
+7. ``host_syncs``: on CUDA, the synchronisations torch reports (``torch.cuda.set_sync_debug_mode``)
    over the env's control steps, per step.
 
 The goal on one H100-class GPU (docs/gpu.md): physics >= 250,000 control steps/s, whole training >=
@@ -146,6 +148,19 @@ def host_sync_section(games: int, device: torch.device, steps: int) -> dict | No
     return {"steps": steps, "syncs": len(caught), "syncs_per_step": len(caught) / steps}
 
 
+def determinism_section(games: int, device: torch.device, steps: int) -> dict:
+    """Physics and env control steps/s of ``games`` worlds with MuJoCo Warp's deterministic mode on (the default:
+    fixed contact order and atomic sums, so a seeded run repeats) and off."""
+    from envs.warp_vector import WarpSumoAntVectorEnv
+
+    rates = {}
+    for deterministic in (True, False):
+        env = WarpSumoAntVectorEnv(games, device, deterministic=deterministic)
+        measured = warp_rates(env, steps)
+        rates["on" if deterministic else "off"] = {"physics": measured["physics"], "env": measured["env"]}
+    return {"games": games, "steps_per_s": rates, "off_over_on": rates["off"]["physics"] / rates["on"]["physics"]}
+
+
 def learner_section(batch: int, device: torch.device) -> dict:
     """Seconds of PC's update of ``batch`` synthetic samples on ``device`` for each way of running its loss."""
     from selfplay.learner import Learner
@@ -205,6 +220,9 @@ def main() -> int:
         report["sizes"].append(size_section(games, device, steps))
         write(args.out, report)
         print(json.dumps(report["sizes"][-1]), flush=True)
+    report["determinism"] = determinism_section(4096 if cuda else 8, device, steps)
+    write(args.out, report)
+    print("determinism:", json.dumps(report["determinism"]), flush=True)
     report["parity"] = parity_section(1024 if cuda else 16, device, 500 if cuda else 40)
     write(args.out, report)
     print("parity:", json.dumps(report["parity"]), flush=True)

@@ -409,7 +409,8 @@ def test_the_gpu_check_runs_on_warps_cpu_device_and_writes_each_section(tmp_path
     )
     assert done.returncode == 0, done.stderr[-2000:]
     report = json.loads((tmp_path / "gpu_check.json").read_text())
-    assert set(report) == {"versions", "sizes", "parity", "training", "learner", "host_syncs", "seconds"}
+    assert set(report) == {"versions", "sizes", "determinism", "parity", "training", "learner", "host_syncs", "seconds"}
+    assert report["determinism"]["steps_per_s"]["on"]["physics"] > 0 and report["determinism"]["off_over_on"] > 0
     assert [s["games"] for s in report["sizes"]] == [8, 32]
     for size in report["sizes"]:
         assert size["graphs"] == ["forward", "physics", "reset"] and size["physics_steps_per_s"] > 0
