@@ -306,7 +306,9 @@ class TrainConfig:
                 "must be seat0 when --opponents or --opponents-late hold others than latest "
                 "(seat 1 is then not the learner)",
             )
-        for name in ("approach_coef", "push_coef", "alive_bonus", "ctrl_coef", "centre_coef", "loss_penalty"):
+        from selfplay.shaping import DenseWeights  # here, not above: --help imports no MuJoCo
+
+        for name in DenseWeights.weight_fields():
             if not math.isfinite(getattr(self, name)):
                 bad(name, "must be finite")
         if self.zero_sum_shaping and self.shaping != "dense":

@@ -35,35 +35,41 @@ import dataclasses
 
 from envs.game import OPPONENT_XY, OWN_XY, Outcome, array_namespace
 
-DENSE_TERMS = ("approach", "push", "alive", "ctrl", "centre", "loss")
-ZERO_SUM_TERMS = ("approach", "push", "alive", "loss")
-"""The terms that ``zero_sum`` pays as the agent's own minus its opponent's."""
+
+def _from(config_field: str, default):
+    """A field of ``DenseWeights`` read from ``TrainConfig``'s field ``config_field``."""
+    return dataclasses.field(default=default, metadata={"config": config_field})
 
 
 @dataclasses.dataclass(frozen=True)
 class DenseWeights:
-    """The weights of the dense terms (``TrainConfig``'s approach_coef ... centre_coef, loss_penalty)."""
+    """The weights of the dense terms, one field per term in ``DENSE_TERMS``' order, each read from the
+    ``TrainConfig`` field its metadata names (``from_config``): a new term is a field here, its computation in
+    ``dense_terms``, and its ``TrainConfig`` field."""
 
-    approach: float = 20.0
-    push: float = 20.0
-    alive: float = 1.0
-    ctrl: float = 0.1
-    centre: float = 0.0
-    loss: float = 0.0
-    zero_sum: bool = False
+    approach: float = _from("approach_coef", 20.0)
+    push: float = _from("push_coef", 20.0)
+    alive: float = _from("alive_bonus", 1.0)
+    ctrl: float = _from("ctrl_coef", 0.1)
+    centre: float = _from("centre_coef", 0.0)
+    loss: float = _from("loss_penalty", 0.0)
+    zero_sum: bool = _from("zero_sum_shaping", False)
     """Pay ``ZERO_SUM_TERMS`` as own minus the opponent's."""
 
     @classmethod
     def from_config(cls, config) -> "DenseWeights":
-        return cls(
-            approach=config.approach_coef,
-            push=config.push_coef,
-            alive=config.alive_bonus,
-            ctrl=config.ctrl_coef,
-            centre=config.centre_coef,
-            loss=config.loss_penalty,
-            zero_sum=config.zero_sum_shaping,
-        )
+        return cls(**{f.name: getattr(config, f.metadata["config"]) for f in dataclasses.fields(cls)})
+
+    @classmethod
+    def weight_fields(cls) -> tuple[str, ...]:
+        """The ``TrainConfig`` fields of the terms' weights (each must be finite)."""
+        return tuple(f.metadata["config"] for f in dataclasses.fields(cls) if f.name in DENSE_TERMS)
+
+
+DENSE_TERMS = tuple(f.name for f in dataclasses.fields(DenseWeights) if f.name != "zero_sum")
+"""The dense terms by name, in the order ``dense_terms`` computes them."""
+ZERO_SUM_TERMS = ("approach", "push", "alive", "loss")
+"""The terms that ``zero_sum`` pays as the agent's own minus its opponent's."""
 
 
 def dense_terms(weights: DenseWeights, obs_before, obs_after, actions, outcome, steps, max_cycles: int) -> dict:
