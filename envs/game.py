@@ -54,6 +54,10 @@ _INSTABILITY_WARNINGS = (
     mujoco.mjtWarning.mjWARN_BADQACC,
 )
 """MuJoCo's warnings of a simulation it found unstable and reset to the model's initial state."""
+_INSTABILITY_SLICE = slice(min(map(int, _INSTABILITY_WARNINGS)), max(map(int, _INSTABILITY_WARNINGS)) + 1)
+"""Those warnings' counts in ``MjData.warning.number`` (consecutive in MuJoCo's enum: read as one slice)."""
+if _INSTABILITY_SLICE.stop - _INSTABILITY_SLICE.start != len(_INSTABILITY_WARNINGS):
+    raise RuntimeError(f"MuJoCo's instability warnings are no longer consecutive: {_INSTABILITY_WARNINGS}")
 _log = logging.getLogger(__name__)
 _mujoco_log = logging.getLogger("mujoco")
 """Where MuJoCo's own warnings go (``route_mujoco_warnings``)."""
@@ -343,6 +347,8 @@ class SumoAntGames:
         self.config = config if config is not None else GameConfig()
         self.model = model if model is not None else scene.compile_scene()
         self.datas = [mujoco.MjData(self.model) for _ in range(num_games)]
+        self._warnings = [data.warning.number for data in self.datas]
+        """Each game's warning counts, as live views of its MjData (read once per step for all games)."""
         self.num_games = int(num_games)
         self._torso_qpos = torso_columns(self.model)
         self._torso_xy = self._torso_qpos[:, None] + np.arange(2)
@@ -403,14 +409,14 @@ class SumoAntGames:
             mujoco.mj_rnePostConstraint(model, data)
             self._read(game)
             # A game's warnings start at zero (mj_resetData), and it ends at its first instability.
-            unstable[game] = any(data.warning[w].number > 0 for w in _INSTABILITY_WARNINGS)
-            if unstable[game]:
-                _log.warning(
-                    "game %d: MuJoCo found the simulation unstable at step %d and reset it; the game "
-                    "ends with outcome 'unstable' (no result)",
-                    game,
-                    self.steps[game] + 1,
-                )
+            unstable[game] = any(self._warnings[game][_INSTABILITY_SLICE].tolist())
+        for game in np.flatnonzero(unstable):
+            _log.warning(
+                "game %d: MuJoCo found the simulation unstable at step %d and reset it; the game "
+                "ends with outcome 'unstable' (no result)",
+                game,
+                self.steps[game] + 1,
+            )
         if active is None:
             self.steps += 1
         else:
