@@ -4,7 +4,7 @@ VENV := .venv
 VPY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: venv test test-fast lint train study bench bench-learning system-deps render-deps clean-venv
+.PHONY: venv test test-fast lint train study study-keep bench bench-learning system-deps render-deps clean-venv
 
 # The tests draw frames with MUJOCO_GL=osmesa (on the CPU, the same on every machine) unless the user
 # chose another backend. FAST: every test but the Ray, compose, multi-process and MuJoCo Warp ones.
@@ -48,18 +48,29 @@ train: $(STAMP)
 
 # The self-play study (docs/learning.md): each run of STUDY_RUNS (ALGO-seedN) trained with --settings selfplay,
 # STUDY_JOBS at a time, one process and one torch thread each, its log beside it; a run already in the league
-# continues (--resume). Then its measures: python bench/learning.py study --league $(STUDY_LEAGUE) --play.
+# continues (--resume), and one that is only in STUDY_KEPT (the repository's copy, made by `make study-keep`)
+# is first copied from there. Then its measures: python bench/learning.py study --league $(STUDY_LEAGUE) --play.
 STUDY_LEAGUE ?= runs/study
+STUDY_KEPT ?= league/pretrained
 STUDY_RUNS ?= pc-seed0 clip-seed0 pc-seed1 clip-seed1 pc-seed2 clip-seed2
 STUDY_JOBS ?= $(shell nproc)
 study: $(STAMP)
 	mkdir -p $(STUDY_LEAGUE)
 	printf '%s\n' $(STUDY_RUNS) | xargs -P $(STUDY_JOBS) -I RUN sh -c '\
 		algo=$$(echo RUN | sed "s/-.*//"); seed=$$(echo RUN | sed "s/.*-seed//"); \
+		if ! test -f $(STUDY_LEAGUE)/RUN/run.json && test -f $(STUDY_KEPT)/RUN/run.json; then \
+			$(VPY) -m league.study --league $(STUDY_KEPT) --runs RUN --keep $(STUDY_LEAGUE) || exit 1; fi; \
 		resume=$$(test -f $(STUDY_LEAGUE)/RUN/run.json && echo --resume); \
 		$(VPY) selfplay/train.py --local --settings selfplay --algo $$algo --seed $$seed --run-id RUN \
 			--league $(STUDY_LEAGUE) --torch-threads 1 $$resume $(ARGS) >> $(STUDY_LEAGUE)/RUN.log 2>&1; \
 		echo "RUN: exit $$? (log: $(STUDY_LEAGUE)/RUN.log)"'
+
+# The study's runs as they stand, into the repository (stop them first, or copy while they train: each run's
+# training state and the snapshots up to it): run.json, training state, log, the latest snapshot whole and the
+# earlier ones as their visible policy (about 60 kB each), so that `make study` continues them on a fresh clone.
+study-keep: $(STAMP)
+	$(VPY) -m league.study --league $(STUDY_LEAGUE) --runs $$(printf '%s\n' $(STUDY_RUNS) | \
+		while read run; do test -f $(STUDY_LEAGUE)/$$run/run.json && printf '%s,' $$run; done) --keep $(STUDY_KEPT)
 
 # Debian's OSMesa, for headless rendering on the CPU (MUJOCO_GL=osmesa); needs root.
 system-deps:

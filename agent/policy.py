@@ -296,9 +296,14 @@ def visible_policy(state: dict, metadata: dict) -> tuple[dict, dict]:
     its runs' history this way). The metadata keeps everything else and says ``visible_of`` (the cascade's
     policies before); the hidden policies are gone, so ``playing(k)`` for k > 0 is refused."""
     check_model(state, metadata)
+    if int(metadata["num_policies"]) == 1:  # already one policy: as it is (its visible_of kept)
+        return state, metadata
+    return visible_state(state), dict(metadata, num_policies=1, visible_of=int(metadata["num_policies"]))
+
+
+def visible_state(state: dict) -> dict:
+    """``Policy.state_dict`` output (any cascade's) reduced to the visible policy's arrays and the normaliser:
+    the state of a one-policy cascade that acts as the whole one does by default."""
     prefix = "policies.0."
     cascade = {name: array for name, array in state["cascade"].items() if name.startswith(prefix)}
-    return (
-        {"cascade": cascade, "normaliser": dict(state["normaliser"])},
-        dict(metadata, num_policies=1, visible_of=int(metadata["num_policies"])),
-    )
+    return {"cascade": cascade, "normaliser": dict(state["normaliser"])}

@@ -13,11 +13,13 @@ policies and the value head play no part in an opponent's action.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import torch
 
 from agent.networks import ACTIVATION
-from agent.policy import Policy
+from agent.policy import NetworkSpec, Policy, visible_state
 
 SHAPE_KEYS = ("features", "obs_size", "action_size", "hidden")
 """What every snapshot of a pool must share (``Policy.describe``'s entries that shape its acting layers); its
@@ -49,6 +51,13 @@ class SnapshotPool:
 
     def __len__(self) -> int:
         return int(self.log_std.shape[0]) if self.describe is not None else 0
+
+    def add_state(self, spec: NetworkSpec, state: dict) -> None:
+        """Append a snapshot of a run made by ``spec`` from its state (``Policy.state_dict``: the whole cascade, or
+        its visible policy alone, as ``agent.policy.visible_policy`` keeps a stored history)."""
+        opponent = Policy.build(dataclasses.replace(spec, num_policies=1))
+        opponent.load_state_dict(visible_state(state))
+        self.add(opponent)
 
     def add(self, policy: Policy) -> None:
         """Append ``policy``'s visible policy to the pool (a copy of its weights)."""

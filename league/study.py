@@ -47,6 +47,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from league.arrays import decode_arrays
 from league.match import PlayerSpec
 from league.ratings import fit_ratings
 from league.results import checked_results, load_all_results, tournament_path
@@ -358,6 +359,44 @@ def ship(study: Study, into: LeagueStore) -> list[str]:
     return written
 
 
+def keep(store: LeagueStore, into: LeagueStore, run: str) -> list[str]:
+    """Copy ``run`` as it stands into ``into``, so that ``--resume`` continues it there exactly: its run.json,
+    training state and log byte for byte, its latest snapshot whole and every earlier one reduced to its visible
+    policy (all a history opponent plays; ``visible_policy``), about 60 kB each. Snapshots ``into`` already has
+    are left alone. Safe while the run trains: the training state is read first and only the snapshots up to its
+    step are copied (a trainer writes a snapshot before the state of its step). Returns the paths written."""
+    from agent.policy import visible_policy
+
+    if not store.has_run(run):
+        raise TournamentError(f"unknown run {run!r} in the league {store.uri!r} (runs: {store.runs()})")
+    written = []
+    into.write_run_config(run, store.read_run_config(run))
+    written.append(into.run_path(run) + "/run.json")
+    state_path = store.training_state_path(run)
+    if store.exists(state_path):
+        state = store.read_bytes(state_path)
+        saved_step = int(decode_arrays(state, where=state_path, kind="training_state")[1]["step"])  # checked
+        into.write_bytes(into.training_state_path(run), state)
+        written.append(into.training_state_path(run))
+        snapshots = [s for s in store.snapshots(run) if s.step <= saved_step]
+    else:
+        snapshots = store.snapshots(run)
+    for index, snapshot in enumerate(snapshots):
+        target = into.snapshot_path(run, snapshot.step)
+        if into.exists(target):
+            continue
+        if index == len(snapshots) - 1:
+            into.write_bytes(target, store.read_bytes(snapshot.path))
+        else:
+            into.save_snapshot(run, snapshot.step, *visible_policy(*store.load_snapshot(run, snapshot.step)))
+        written.append(target)
+    log = f"{store.root}/{run}.log"
+    if store.exists(log):
+        into.write_bytes(f"{into.root}/{run}.log", store.read_bytes(log, limit=1 << 30))
+        written.append(f"{into.root}/{run}.log")
+    return written
+
+
 # --- the command -------------------------------------------------------------------------------
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(
@@ -373,6 +412,12 @@ def main(argv=None) -> int:
         help="play the stored matches again (those whose snapshots are stored) and compare",
     )
     parser.add_argument("--ship", default="", metavar="LEAGUE", help="copy what the study rests on into LEAGUE")
+    parser.add_argument(
+        "--keep",
+        default="",
+        metavar="LEAGUE",
+        help="only copy each run as it stands into LEAGUE, to continue there (its state, snapshots and log)",
+    )
     parser.add_argument("--ray", action="store_true", help="spread the matches over Ray (ray.init())")
     parser.add_argument("--out", default="bench-results/study", help="folder of report.md, study.json, study.png")
     args = parser.parse_args(argv)
@@ -381,6 +426,11 @@ def main(argv=None) -> int:
     try:
         store = LeagueStore(args.league, args.s3_endpoint)
         runs = [r for r in args.runs.split(",") if r] or store.runs()
+        if args.keep:
+            target = LeagueStore(args.keep)
+            for run in runs:
+                print(f"{run}: kept {len(keep(store, target, run))} files in {target.uri}")
+            return 0
         study = Study.of(store, runs, args.stages)
         if args.ray:
             import ray

@@ -380,10 +380,9 @@ class RolloutWorker:
         self.policy.load_state_dict(weights)
 
     def add_opponent(self, weights: dict) -> None:
-        """A snapshot's weights (``Policy.state_dict``) join the history opponents' pool."""
-        opponent = Policy.build(self.config.network_spec())
-        opponent.load_state_dict(weights)
-        self.collector.pool.add(opponent)
+        """A snapshot's weights (``Policy.state_dict``: the whole cascade or its visible policy) join the history
+        opponents' pool."""
+        self.collector.pool.add_state(self.config.network_spec(), weights)
 
     def set_opponent_pool(self, *pool: dict) -> None:
         """The whole pool at once (after a restart)."""

@@ -21,6 +21,7 @@ from typing import Callable
 import numpy as np
 import torch
 
+from agent.policy import visible_state
 from league.arrays import CheckpointError
 from league.store import LeagueStore
 from selfplay.backend import Backend, local_backend
@@ -192,8 +193,8 @@ class Trainer:
         weights = self.learner.weights()
         path = self.store.save_snapshot(self.config.run_id, self.steps, weights, self.snapshot_metadata())
         self.save_training_state()
-        if self.uses_history:
-            self.sampler.add_opponent(weights)
+        if self.uses_history:  # only its visible policy plays (an eighth of a PC snapshot to send to the workers)
+            self.sampler.add_opponent(visible_state(weights))
         return path
 
     def save_training_state(self) -> str:
@@ -218,10 +219,11 @@ class Trainer:
             self.sampler.load_state_dict(states)
         self.steps = int(metadata["step"])
         self.updates = int(metadata["updates"])
-        if self.uses_history:  # the pool as it was: every snapshot saved up to this step, in order
+        if self.uses_history:  # the pool as it was: every snapshot saved up to this step, in order (kept whole or
+            # reduced to its visible policy, as league.study --keep keeps a run in progress: the same opponent)
             for info in self.store.snapshots(self.config.run_id):
                 if info.step <= self.steps:
-                    self.sampler.add_opponent(self.store.load_snapshot(self.config.run_id, info.step)[0])
+                    self.sampler.add_opponent(visible_state(self.store.load_snapshot(self.config.run_id, info.step)[0]))
 
     def close(self) -> None:
         """Stop the workers (a collection still under way is dropped) and give the run's lease back."""

@@ -23,7 +23,8 @@ from envs.vector import SumoAntVectorEnv
 from league.match import PlayerSpec, load_policy, play_match
 from league.results import results_table
 from league.store import LeagueStore
-from league.tournament import plan_vs_history, plan_vs_reference
+from league.study import keep
+from league.tournament import TournamentError, plan_vs_history, plan_vs_reference
 from selfplay.config import OPPONENT_KINDS, TrainConfig, opponent_mixture, parse_args, parse_opponents
 from selfplay.opponent_draw import HISTORY_SCORE_RATE, OpponentDraw
 from selfplay.presets import FAST, SETTINGS, preset
@@ -399,6 +400,34 @@ def test_resume_continues_exactly_with_opponents_and_dense_shaping(tmp_path, lat
     assert np.array_equal(a.kind, b.kind) and a.rng.bit_generator.state == b.rng.bit_generator.state
     assert len(a.history_score) and np.array_equal(a.history_score, b.history_score)  # the running scores too
     assert len(resumed.sampler.worker.collector.pool) == 4
+
+
+def test_a_run_kept_in_another_league_continues_there_exactly(tmp_path):
+    """league.study --keep: a run copied with its earlier snapshots reduced to their visible policy (as the
+    repository keeps the study in progress) resumes in the copy as it would have gone on where it was."""
+    history = dict(opponents="history=0.7,latest=0.3", total_steps=5 * 256)
+    straight = Trainer(small_config(tmp_path / "straight", **history))
+    straight.run()
+    split = Trainer(small_config(tmp_path / "split", **history))
+    split.run(stop_after=3)
+    split.close()
+    run = split.config.run_id
+    source, kept = LeagueStore(str(tmp_path / "split")), LeagueStore(str(tmp_path / "kept"))
+    (tmp_path / "split" / f"{run}.log").write_text("the run's log\n")
+    written = keep(source, kept, run)
+    assert len(written) == 1 + 1 + 3 + 1  # run.json, training state, three snapshots, the log
+    steps = [s.step for s in kept.snapshots(run)]
+    assert [kept.load_snapshot(run, step)[1]["num_policies"] for step in steps] == [1, 1, 8]  # the latest whole
+    assert os.path.getsize(kept.snapshot_path(run, steps[0])) * 4 < os.path.getsize(source.snapshot_path(run, steps[0]))
+    assert (tmp_path / "kept" / f"{run}.log").read_text() == "the run's log\n"
+    assert keep(source, kept, run)[2:] == [str(tmp_path / "kept" / f"{run}.log")]  # snapshots it has: left alone
+    resumed = Trainer(small_config(tmp_path / "kept", resume=True, **history))
+    assert len(resumed.sampler.worker.collector.pool) == 3
+    resumed.run()
+    ws, wr = cascade_arrays(straight), cascade_arrays(resumed)
+    assert all(torch.equal(ws[k], wr[k]) for k in ws)
+    with pytest.raises(TournamentError, match="nobody"):
+        keep(source, kept, "nobody")
 
 
 def test_snapshots_play_under_the_fall_rule_they_trained_with(tmp_path):

@@ -114,3 +114,16 @@ def test_a_snapshot_reduced_to_its_visible_policy_plays_as_the_full_one(league):
         small.playing(3)
     league.save_snapshot("small", 300, small_state, small_metadata)
     load_player(league, PlayerSpec("small", 300))
+
+
+def test_keep_copies_a_run_to_continue_elsewhere_without_measuring(league, tmp_path, capsys):
+    kept = LeagueStore(str(tmp_path / "kept"))
+    assert study.main(["--league", league.uri, "--runs", "pc-s1,clip-s2", "--keep", kept.uri]) == 0
+    assert "pc-s1: kept 6 files" in capsys.readouterr().out  # run.json and five snapshots (no state, no log here)
+    assert kept.runs() == ["clip-s2", "pc-s1"] and [s.step for s in kept.snapshots("pc-s1")] == STEPS
+    for step in STEPS:  # each plays as the original does: the earlier ones reduced to their visible policy
+        original, copy = load_policy(league, "pc-s1", step), load_policy(kept, "pc-s1", step)
+        obs = np.random.default_rng(step).normal(size=(3, 120))
+        np.testing.assert_array_equal(original.act(obs), copy.act(obs))
+    assert study.main(["--league", league.uri, "--runs", "nobody", "--keep", kept.uri]) == 2
+    assert "unknown run 'nobody'" in capsys.readouterr().err
