@@ -1,6 +1,7 @@
 """Control steps per second of the sumo-ant scene: bare physics, PettingZoo form, batched form.
 
-Everything runs in this one process, pinned to one core, in interleaved rounds; the figure of
+Everything runs in this one process, pinned to one core, in interleaved rounds, timed by the CPU time
+of this process (``time.process_time``: other processes sharing the core do not count); the figure of
 each form is its median over the rounds, and each is printed as a ratio of the bare physics
 rate measured in the same run. Bare physics is what any form must do per control step: five
 ``mj_step`` and one ``mj_rnePostConstraint`` on the compiled scene. Games last at most
@@ -31,26 +32,26 @@ def bare_physics(steps: int, actions: np.ndarray, max_cycles: int) -> float:
     sig = mujoco.mjtState.mjSTATE_INTEGRATION
     start_state = np.zeros(mujoco.mj_stateSize(model, sig))
     mujoco.mj_getState(model, data, start_state, sig)
-    begin = time.perf_counter()
+    begin = time.process_time()
     for t in range(steps):
         if t % max_cycles == 0:
             mujoco.mj_setState(model, data, start_state, sig)
         data.ctrl[:] = actions[t % len(actions)].reshape(-1)
         mujoco.mj_step(model, data, nstep=scene.FRAME_SKIP)
         mujoco.mj_rnePostConstraint(model, data)
-    return steps / (time.perf_counter() - begin)
+    return steps / (time.process_time() - begin)
 
 
 def pettingzoo_form(steps: int, actions: np.ndarray, max_cycles: int) -> float:
     env = sumo_ant_v0.parallel_env(max_cycles=max_cycles)
     env.reset(seed=0)
-    begin = time.perf_counter()
+    begin = time.process_time()
     for t in range(steps):
         if not env.agents:
             env.reset()
         a = actions[t % len(actions)]
         env.step({"ant_0": a[0], "ant_1": a[1]})
-    return steps / (time.perf_counter() - begin)
+    return steps / (time.process_time() - begin)
 
 
 def batched_form(steps: int, actions: np.ndarray, max_cycles: int, num_games: int) -> float:
@@ -58,10 +59,10 @@ def batched_form(steps: int, actions: np.ndarray, max_cycles: int, num_games: in
     env.reset(seed=0)
     batches = max(1, steps // num_games)
     stacked = [actions[(np.arange(num_games) + b * num_games) % len(actions)] for b in range(64)]
-    begin = time.perf_counter()
+    begin = time.process_time()
     for b in range(batches):
         env.step(stacked[b % 64])
-    return batches * num_games / (time.perf_counter() - begin)
+    return batches * num_games / (time.process_time() - begin)
 
 
 def main() -> None:

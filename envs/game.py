@@ -190,20 +190,20 @@ def check_actions(actions, num_games: int) -> np.ndarray:
     expected = (num_games, NUM_AGENTS, ACTION_SIZE)
     if actions.shape != expected:
         raise ValueError(f"actions must have shape {expected}, got {actions.shape}")
+    if (np.abs(actions) <= MAX_ACTION).all():  # finite and physical: one test for both (NaN <= x is false)
+        return actions
     if not np.isfinite(actions).all():
         game, agent, motor = np.argwhere(~np.isfinite(actions))[0]
         raise ValueError(
             f"action of agent {agent} in game {game} is not finite: motor {motor} = "
             f"{actions[game, agent, motor]} (actions must be finite; out-of-range values are clamped)"
         )
-    if np.abs(actions).max(initial=0.0) > MAX_ACTION:
-        game, agent, motor = np.argwhere(np.abs(actions) > MAX_ACTION)[0]
-        raise ValueError(
-            f"action of agent {agent} in game {game} is not physical: motor {motor} = "
-            f"{actions[game, agent, motor]:.3g} (the control range is [-1, 1]; values beyond +-{MAX_ACTION:g} "
-            "are refused, as their control cost would overflow)"
-        )
-    return actions
+    game, agent, motor = np.argwhere(np.abs(actions) > MAX_ACTION)[0]
+    raise ValueError(
+        f"action of agent {agent} in game {game} is not physical: motor {motor} = "
+        f"{actions[game, agent, motor]:.3g} (the control range is [-1, 1]; values beyond +-{MAX_ACTION:g} "
+        "are refused, as their control cost would overflow)"
+    )
 
 
 def observation_index(model: mujoco.MjModel) -> np.ndarray:
@@ -269,7 +269,7 @@ def observe(state, index, offset):
     clipped to +-FORCE_CLIP and taken in absolute value, gathered by ``observation_index``,
     plus ``observation_offset``."""
     xp = array_namespace(state)
-    forces = xp.abs(xp.clip(state[:, _FORCE_AT:], min=-FORCE_CLIP, max=FORCE_CLIP))
+    forces = xp.minimum(xp.abs(state[:, _FORCE_AT:]), FORCE_CLIP)  # abs(clip(f, -c, c)), in one ufunc less
     state = xp.concat([state[:, :_FORCE_AT], forces], axis=1)
     return state[:, index] + offset
 
@@ -288,6 +288,10 @@ class Judgement:
     """(G, 2) win, loss or draw reward; 0 while the game runs."""
 
 
+_SWAP = [1, 0]
+"""Indexes each game's pair of agents the other way round (each agent's view of its opponent)."""
+
+
 def judge(config: GameConfig, actions, xy_before, xy, torso_z, steps, unstable) -> Judgement:
     """The rewards and the end of G games after a control step.
 
@@ -296,38 +300,38 @@ def judge(config: GameConfig, actions, xy_before, xy, torso_z, steps, unstable) 
     ``fall_z_offset``; ``steps`` (G,) control steps played, this one included; ``unstable`` (G,)
     bool, games whose physics failed (no result, no shaping).
     """
-    # Few array operations, and reductions over the short axes written as vecdot or a pair of slices:
-    # for one game every call costs more than its arithmetic (the PettingZoo form's step).
+    # Few array operations, each a ufunc called directly (np.clip, np.flip and np.astype are Python functions
+    # around one: for one game each costs more than its arithmetic), reductions over the short axes as vecdot
+    # or a pair of slices, masks turned into values by where: the PettingZoo form's step is mostly these calls.
     xp = array_namespace(xy)
     stable = ~unstable[:, None]  # (G, 1): a game whose physics failed gets no shaping and no result
     # Shaping: control cost, pushing the opponent away from the centre, moving towards it.
-    opp_xy = xp.flip(xy, axis=1)
+    opp_xy = xy[:, _SWAP]
     ctrl = -CTRL_COST * xp.vecdot(actions, actions)
     push = -PUSH_COEF * xp.exp(-xp.sqrt(xp.vecdot(opp_xy, opp_xy)))
     direction = opp_xy - xy_before  # towards the opponent, whose speed along it is paid
     distance = xp.sqrt(xp.vecdot(direction, direction))
-    speed = xp.vecdot(xy - xy_before, direction) / (scene.CONTROL_DT * xp.clip(distance, min=1e-12))
-    move = MOVE_COEF * xp.clip(speed, min=0.0)
-    zero = xp.zeros_like(ctrl)
-    ctrl, push, move = (xp.where(stable, term, zero) for term in (ctrl, push, move))
+    speed = xp.vecdot(xy - xy_before, direction) / (scene.CONTROL_DT * xp.maximum(distance, 1e-12))
+    move = MOVE_COEF * xp.maximum(speed, 0.0)
+    ctrl, push, move = xp.where(stable, ctrl, 0.0), xp.where(stable, push, 0.0), xp.where(stable, move, 0.0)
     shaping = ctrl + push + move
 
     # The end of a game: out of bounds or fallen loses; both at once, or the step limit, draws.
     out = xp.maximum(xp.abs(xy[..., 0]), xp.abs(xy[..., 1])) >= scene.OUT_OF_BOUNDS
     lost = (torso_z < FALL_Z) | out  # (G, 2)
-    one_lost, both_lost = lost[:, :1] | lost[:, 1:], lost[:, :1] & lost[:, 1:]  # (G, 1)
+    first, second = lost[:, :1], lost[:, 1:]  # (G, 1)
     timeout = (steps >= config.max_cycles)[:, None]
-    draw = (both_lost | (timeout & ~one_lost)) & stable
-    decided = one_lost & ~draw & stable  # one of the two lost
+    draw = ((first & second) | (timeout & ~(first | second))) & stable
+    decided = (first ^ second) & stable  # one of the two lost (at the step limit too)
     # The codes as sums of masks: WIN 1 (+1 for the one who lost: LOSS 2), DRAW 3, UNSTABLE 4, NONE 0.
     outcome = xp.astype(
-        decided * (int(Outcome.WIN) + lost) + draw * int(Outcome.DRAW) + ~stable * int(Outcome.UNSTABLE), xp.int8
+        decided * (int(Outcome.WIN) + lost) + draw * int(Outcome.DRAW) + unstable[:, None] * int(Outcome.UNSTABLE),
+        xp.int8,
     )
-    as_float = lambda mask: xp.astype(mask, ctrl.dtype)  # noqa: E731
-    main = (
-        as_float(decided) * (config.win_reward + as_float(lost) * (config.lose_reward - config.win_reward))
-        + as_float(draw) * config.draw_reward
+    main = xp.where(
+        decided, xp.where(lost, config.lose_reward, config.win_reward), xp.where(draw, config.draw_reward, 0.0)
     )
+    main = xp.astype(main, ctrl.dtype, copy=False)  # where of numbers alone gives the library's default float
     return Judgement(
         shaping_terms=dict(zip(SHAPING_TERMS, (ctrl, push, move))), shaping=shaping, outcome=outcome, main=main
     )
@@ -352,6 +356,7 @@ class SumoAntGames:
         self.num_games = int(num_games)
         self._torso_qpos = torso_columns(self.model)
         self._torso_xy = self._torso_qpos[:, None] + np.arange(2)
+        self._torso_z = self._torso_qpos + 2
         self._obs_index = observation_index(self.model)
         self._obs_offset = observation_offset(self.config)
         self._state = np.zeros((num_games, _STATE_SIZE))
@@ -399,7 +404,7 @@ class SumoAntGames:
         """
         actions = self.check_actions(actions)
         model = self.model
-        xy_before = self._xy.copy()
+        xy_before = self._xy  # replaced, not written into, below
         playing = range(self.num_games) if active is None else np.flatnonzero(active)
         unstable = np.zeros(self.num_games, dtype=bool)
         for game in playing:
@@ -410,7 +415,7 @@ class SumoAntGames:
             self._read(game)
             # A game's warnings start at zero (mj_resetData), and it ends at its first instability.
             unstable[game] = any(self._warnings[game][_INSTABILITY_SLICE].tolist())
-        for game in np.flatnonzero(unstable):
+        for game in np.flatnonzero(unstable) if unstable.any() else ():
             _log.warning(
                 "game %d: MuJoCo found the simulation unstable at step %d and reset it; the game "
                 "ends with outcome 'unstable' (no result)",
@@ -422,9 +427,8 @@ class SumoAntGames:
         else:
             self.steps[active] += 1
         qpos = self._state[:, :_QVEL_AT]
-        xy = qpos[:, self._torso_xy]
-        self._xy[:] = xy
-        torso_z = qpos[:, self._torso_qpos + 2] + self.config.fall_z_offset
+        xy = self._xy = qpos[:, self._torso_xy]  # a new array (an index array's gather)
+        torso_z = qpos[:, self._torso_z] + self.config.fall_z_offset
         obs = observe(self._state, self._obs_index, self._obs_offset)
         judged = judge(self.config, actions, xy_before, xy, torso_z, self.steps, unstable)
         return StepResult(
@@ -433,7 +437,7 @@ class SumoAntGames:
             main_reward=judged.main,
             shaping_reward=judged.shaping,
             shaping_terms=judged.shaping_terms,
-            terminated=judged.outcome[:, 0] != Outcome.NONE,
+            terminated=judged.outcome[:, 0] != int(Outcome.NONE),  # an int: an enum member costs a conversion
             outcome=judged.outcome,
             episode_length=self.steps.copy(),
         )

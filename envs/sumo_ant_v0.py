@@ -260,21 +260,24 @@ class SumoAntParallelEnv(ParallelEnv):
             joint[0, i] = action
         result = self._games.step(joint)
         ended = bool(result.terminated[0])
+        # Each of the game's rows to Python numbers at once (one tolist each rather than a float() per number).
+        reward, main, shaping = (
+            values[0].tolist() for values in (result.reward, result.main_reward, result.shaping_reward)
+        )
+        terms = {name: values[0].tolist() for name, values in result.shaping_terms.items()}
+        step = int(result.episode_length[0])
+        outcome = result.outcome[0].tolist() if ended else None
         observations, rewards, terminations, truncations, infos = {}, {}, {}, {}, {}
         for i, agent in enumerate(AGENTS):
             observations[agent] = result.obs[0, i]
-            rewards[agent] = float(result.reward[0, i])
+            rewards[agent] = reward[i]
             terminations[agent] = ended
             truncations[agent] = False
-            info = {
-                "main_reward": float(result.main_reward[0, i]),
-                "shaping_reward": float(result.shaping_reward[0, i]),
-                "step": int(result.episode_length[0]),
-            }
+            info = {"main_reward": main[i], "shaping_reward": shaping[i], "step": step}
             for name in SHAPING_TERMS:
-                info[name] = float(result.shaping_terms[name][0, i])
+                info[name] = terms[name][i]
             if ended:
-                info["outcome"] = Outcome(int(result.outcome[0, i])).label
+                info["outcome"] = Outcome(outcome[i]).label
             infos[agent] = info
         if ended:
             self.agents = []

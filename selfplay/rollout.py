@@ -189,10 +189,10 @@ class EpisodeStats:
         """Seat 0's games that ended at one step: their ``Outcome`` codes, lengths, returns and the index in
         ``OPPONENT_KINDS`` of each one's opponent (arrays over those games)."""
         self.games += len(outcomes)
-        self.wins += int(np.count_nonzero(outcomes == Outcome.WIN))
-        self.draws += int(np.count_nonzero(outcomes == Outcome.DRAW))
-        self.losses += int(np.count_nonzero(outcomes == Outcome.LOSS))
-        self.unstable += int(np.count_nonzero(outcomes == Outcome.UNSTABLE))
+        self.wins += int(np.count_nonzero(outcomes == int(Outcome.WIN)))
+        self.draws += int(np.count_nonzero(outcomes == int(Outcome.DRAW)))
+        self.losses += int(np.count_nonzero(outcomes == int(Outcome.LOSS)))
+        self.unstable += int(np.count_nonzero(outcomes == int(Outcome.UNSTABLE)))
         self.total_length += int(np.sum(lengths))
         self.total_main_return += float(np.sum(main_returns))
         self.total_shaping_return += float(np.sum(shaping_returns))

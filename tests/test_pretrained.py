@@ -1,0 +1,46 @@
+"""The repository's league, ``league/pretrained`` (the self-play study's runs, docs/learning.md): every snapshot in
+it loads and plays a game under its run's rules, and each run's training state reads back, so that
+``make study`` continues it and ``--league league/pretrained`` plays it from a fresh clone."""
+
+import math
+import pathlib
+
+import pytest
+
+from league.match import PlayerSpec, load_player, load_policy, play_match
+from league.store import LeagueStore
+
+PRETRAINED = LeagueStore(str(pathlib.Path(__file__).resolve().parent.parent / "league" / "pretrained"))
+PROBLEMS: list[str] = []
+RUNS = PRETRAINED.runs(PROBLEMS)
+
+
+def test_the_repository_league_holds_the_study_runs_and_nothing_else():
+    assert RUNS and not PROBLEMS, (RUNS, PROBLEMS)
+    for run in RUNS:
+        config = PRETRAINED.read_run_config(run)
+        assert run == f"{config['algo']}-seed{config['seed']}"  # the study's names (Makefile: STUDY_RUNS)
+
+
+@pytest.mark.parametrize("run", RUNS)
+def test_every_snapshot_of_a_shipped_run_loads_and_plays(run):
+    config = PRETRAINED.read_run_config(run)
+    still = load_player(None, PlayerSpec("still"))
+    steps = [snapshot.step for snapshot in PRETRAINED.snapshots(run)]
+    assert steps, f"{run} has no snapshot"
+    for step in steps:
+        policy = load_policy(PRETRAINED, run, step)
+        assert (policy.step, policy.algo) == (step, config["algo"])
+        result = play_match(
+            policy,
+            still,
+            games=2,
+            max_steps=6,
+            player_spec=PlayerSpec(run, step),
+            opponent_spec=PlayerSpec("still"),
+            fall_z_offset=config["fall_z_offset"],
+        )
+        assert result.games == 2 and 0 < result.steps <= 12 and math.isfinite(result.closest_approach)
+    if PRETRAINED.exists(PRETRAINED.training_state_path(run)):  # a run in progress: it continues from here
+        _, metadata = PRETRAINED.load_training_state(run)
+        assert metadata["step"] == steps[-1]
