@@ -397,6 +397,33 @@ def keep(store: LeagueStore, into: LeagueStore, run: str) -> list[str]:
     return written
 
 
+def agents_table(store: LeagueStore, runs: list[str]) -> list[str]:
+    """A Markdown table of ``runs`` as the league holds them: algorithm, seed, steps trained of the run's budget
+    (its training state's step, else its latest snapshot's), snapshots (count, first and last step), and
+    which of them are whole (the others reduced to their visible policy, as ``keep`` and ``ship`` store them)."""
+    lines = [
+        "| run | algorithm | seed | steps trained | of | snapshots | first, last | whole |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for run in runs:
+        if not store.has_run(run):
+            raise TournamentError(f"unknown run {run!r} in the league {store.uri!r} (runs: {store.runs()})")
+        config = store.read_run_config(run)
+        snapshots = store.snapshots(run)
+        if store.exists(store.training_state_path(run)):
+            trained = int(store.load_training_state(run)[1]["step"])
+        else:
+            trained = snapshots[-1].step if snapshots else 0
+        whole = [s.step for s in snapshots if store.load_snapshot(run, s.step)[1].get("visible_of") is None]
+        whole_text = "all" if len(whole) == len(snapshots) else ", ".join(f"{step:,}" for step in whole) or "none"
+        span = f"{snapshots[0].step:,}, {snapshots[-1].step:,}" if snapshots else "-"
+        lines.append(
+            f"| {run} | {config.get('algo')} | {config.get('seed')} | {trained:,} | {int(config.get('total_steps', 0)):,} "
+            f"| {len(snapshots)} | {span} | {whole_text} |"
+        )
+    return lines
+
+
 # --- the command -------------------------------------------------------------------------------
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(
@@ -418,6 +445,7 @@ def main(argv=None) -> int:
         metavar="LEAGUE",
         help="only copy each run as it stands into LEAGUE, to continue there (its state, snapshots and log)",
     )
+    parser.add_argument("--agents", action="store_true", help="only print a table of the runs as the league holds them")
     parser.add_argument("--ray", action="store_true", help="spread the matches over Ray (ray.init())")
     parser.add_argument("--out", default="bench-results/study", help="folder of report.md, study.json, study.png")
     args = parser.parse_args(argv)
@@ -426,6 +454,9 @@ def main(argv=None) -> int:
     try:
         store = LeagueStore(args.league, args.s3_endpoint)
         runs = [r for r in args.runs.split(",") if r] or store.runs()
+        if args.agents:
+            print("\n".join(agents_table(store, runs)))
+            return 0
         if args.keep:
             target = LeagueStore(args.keep)
             for run in runs:

@@ -116,7 +116,7 @@ def test_a_snapshot_reduced_to_its_visible_policy_plays_as_the_full_one(league):
     load_player(league, PlayerSpec("small", 300))
 
 
-def test_keep_copies_a_run_to_continue_elsewhere_without_measuring(league, tmp_path, capsys):
+def test_keep_copies_a_run_to_continue_elsewhere_and_agents_tables_it(league, tmp_path, capsys):
     kept = LeagueStore(str(tmp_path / "kept"))
     assert study.main(["--league", league.uri, "--runs", "pc-s1,clip-s2", "--keep", kept.uri]) == 0
     assert "pc-s1: kept 6 files" in capsys.readouterr().out  # run.json and five snapshots (no state, no log here)
@@ -125,5 +125,12 @@ def test_keep_copies_a_run_to_continue_elsewhere_without_measuring(league, tmp_p
         original, copy = load_policy(league, "pc-s1", step), load_policy(kept, "pc-s1", step)
         obs = np.random.default_rng(step).normal(size=(3, 120))
         np.testing.assert_array_equal(original.act(obs), copy.act(obs))
+    table = study.agents_table(kept, ["pc-s1", "clip-s2"])
+    assert table[2].startswith("| pc-s1 | pc | 1 | 500 |") and table[2].endswith("| 5 | 100, 500 | 500 |")
+    assert table[3].endswith("| 5 | 100, 500 | all |")  # clip's one policy is its visible one: kept whole
+    assert (
+        study.main(["--league", kept.uri, "--agents"]) == 0
+        and "| clip-s2 | clip | 12 | 500 |" in capsys.readouterr().out
+    )
     assert study.main(["--league", league.uri, "--runs", "nobody", "--keep", kept.uri]) == 2
     assert "unknown run 'nobody'" in capsys.readouterr().err
