@@ -124,7 +124,13 @@ class OffscreenRenderer:
             )
         self.backend, context_class = gl_context_class()
         self._model = model
-        self._gl = context_class(width, height)
+        try:  # PyOpenGL loads its library lazily: a missing one may first fail here
+            self._gl = context_class(width, height)
+        except Exception as error:  # noqa: BLE001  (as in gl_context_class)
+            raise RenderBackendError(
+                f"the {self.backend} backend cannot make an OpenGL context ({type(error).__name__}: {error}). "
+                f"{FIXES.get(self.backend, '')}"
+            ) from error
         self._gl.make_current()
         self._scene = mujoco.MjvScene(model, maxgeom=max_geom)
         self._option = mujoco.MjvOption()

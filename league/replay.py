@@ -18,6 +18,7 @@ import sys
 import torch
 
 from envs import sumo_ant_v0
+from envs.render import RenderBackendError
 from league.arrays import CheckpointError
 from league.match import REFERENCE_PLAYERS, PlayerSpec, load_player
 from league.store import LeagueStore, add_store_arguments
@@ -140,16 +141,20 @@ def main(argv=None) -> int:
     except (ValueError, CheckpointError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    frames, outcome, steps = record_game(
-        player,
-        opponent,
-        max_steps=args.max_steps,
-        seed=args.seed,
-        width=args.width,
-        height=args.height,
-        every=args.every,
-        fall_z_offset=fall_z_offset,
-    )
+    try:  # the first frame is drawn before the first step: a backend that cannot draw stops it there
+        frames, outcome, steps = record_game(
+            player,
+            opponent,
+            max_steps=args.max_steps,
+            seed=args.seed,
+            width=args.width,
+            height=args.height,
+            every=args.every,
+            fall_z_offset=fall_z_offset,
+        )
+    except RenderBackendError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
     fps = sumo_ant_v0.SumoAntParallelEnv.metadata["render_fps"] / args.every
     write_video(frames, args.out, fps)
     print(f"{args.out}: {len(frames)} frames, {steps} steps; the player's {outcome}")

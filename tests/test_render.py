@@ -13,8 +13,9 @@ import textwrap
 
 import pytest
 
-from envs import scene
+from envs import render, scene
 from envs.render import AUTOMATIC, OffscreenRenderer, RenderBackendError, choose_backend
+from league import replay
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 GL_LIBRARIES = ("libGL.", "libGLX", "libEGL", "libOSMesa")
@@ -140,3 +141,16 @@ def test_a_frame_larger_than_the_offscreen_buffer_is_refused_before_any_opengl()
     model = scene.compile_scene()
     with pytest.raises(ValueError, match="larger than the model's offscreen buffer"):
         OffscreenRenderer(model, model.vis.global_.offwidth + 1, 10)
+
+
+def test_a_backend_whose_library_fails_at_its_first_context_names_the_fix(monkeypatch, tmp_path, capsys):
+    class Missing:  # PyOpenGL loads its library lazily: OSMesa without libOSMesa fails at the first context
+        def __init__(self, width, height):
+            raise RuntimeError("Attempt to call an undefined function OSMesaCreateContextExt")
+
+    monkeypatch.setattr(render, "gl_context_class", lambda: ("osmesa", Missing))
+    with pytest.raises(RenderBackendError, match="osmesa backend cannot make an OpenGL context.*libosmesa6"):
+        OffscreenRenderer(scene.compile_scene(), 64, 48)
+    out = tmp_path / "game.gif"
+    assert replay.main(["--player", "still", "--opponent", "random", "--out", str(out), "--max-steps", "5"]) == 2
+    assert "error: the osmesa backend cannot make an OpenGL context" in capsys.readouterr().err and not out.exists()
