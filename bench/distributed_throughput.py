@@ -56,7 +56,7 @@ def one_worker_rate(config: TrainConfig, num_games: int) -> float:
     worker.collect(weights, 0)  # warm-up
     begin = time.perf_counter()
     worker.collect(weights, 0)
-    return config.horizon * num_games / (time.perf_counter() - begin)
+    return config.recipe.horizon * num_games / (time.perf_counter() - begin)
 
 
 def ray_workers_rate(config: TrainConfig, rounds: int) -> float:
@@ -71,19 +71,19 @@ def ray_workers_rate(config: TrainConfig, rounds: int) -> float:
     finally:
         sampler.close()
         learner.close()
-    return config.batch_steps / statistics.median(times)
+    return config.recipe.batch_steps / statistics.median(times)
 
 
 def overlap_steps_per_second(config: TrainConfig) -> tuple[float, float]:
     """The ``--overlap`` loop's env steps per second (median iteration after the first) and that iteration's seconds."""
-    ends = [t for _, t in training_loop(TrainConfig(**dict(config.to_dict(), overlap=True)))]
+    ends = [t for _, t in training_loop(config.replace(overlap=True))]
     iteration = statistics.median(np.diff(ends))
-    return config.batch_steps / iteration, iteration
+    return config.recipe.batch_steps / iteration, iteration
 
 
 def training_loop(config: TrainConfig) -> list:
     with tempfile.TemporaryDirectory() as league:
-        trainer = Trainer(TrainConfig(**dict(config.to_dict(), league=league)), backend=ray_backend)
+        trainer = Trainer(config.replace(league=league), backend=ray_backend)
         reports = []
         try:
             trainer.run(on_update=lambda report, path: reports.append((report, time.perf_counter())))
@@ -113,17 +113,16 @@ def main() -> None:
     args = parser.parse_args()
     if args.updates < 2:
         parser.error(f"--updates must be >= 2 (the first is a warm-up), got {args.updates}")
-    overrides = preset(args.algo, args.settings)
-    horizon = args.horizon or overrides.get("horizon", 512)
-    overrides.update(
+    chosen = preset(args.algo, args.settings)
+    horizon = args.horizon or (chosen.recipe.horizon if args.settings != "paper" else 512)
+    config = chosen.replace(
         num_envs=args.num_envs,
         num_workers=args.num_workers,
         horizon=horizon,
         total_steps=args.updates * args.num_envs * horizon,
         save_every=10**9,
         quiet=True,
-    )
-    config = TrainConfig(**overrides).validate()
+    ).validate()
     share = args.num_envs // args.num_workers
     ray.init(num_cpus=args.num_workers, include_dashboard=False, log_to_driver=False)
     bare = bare_rate(share, horizon)
@@ -132,7 +131,7 @@ def main() -> None:
     sync = training_loop(config)
     overlap_rate, overlap_iteration = overlap_steps_per_second(config)
     if args.num_workers > 1:
-        one_worker_overlap, _ = overlap_steps_per_second(TrainConfig(**dict(config.to_dict(), num_workers=1)))
+        one_worker_overlap, _ = overlap_steps_per_second(config.replace(num_workers=1))
     bare_after = bare_rate(share, horizon)
     bare = (bare + bare_after) / 2
     ray.shutdown()
@@ -140,11 +139,11 @@ def main() -> None:
     steady = [r for r, _ in sync[1:]]
     wall = sum(r.collect_seconds + r.update_seconds for r in steady)
     inside = sum(r.worker_seconds + r.learner.update_seconds for r in steady)
-    sync_rate = config.batch_steps * len(steady) / wall
-    sampling_alone = config.batch_steps / together
+    sync_rate = config.recipe.batch_steps * len(steady) / wall
+    sampling_alone = config.recipe.batch_steps / together
     print(
         f"{args.num_envs} games, {args.num_workers} workers ({share} games each), horizon {horizon}, "
-        f"{args.algo} ({config.num_policies} policies), settings {args.settings}, {config.batch_steps:,} steps per update"
+        f"{args.algo} ({config.algo.num_policies} policies), settings {args.settings}, {config.recipe.batch_steps:,} steps per update"
     )
     print(f"{'':44} {'steps/s':>9} {'/ bare':>8} {'/ bare x workers':>17}")
     rows = [

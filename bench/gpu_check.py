@@ -29,7 +29,6 @@ The goal on one H100-class GPU (docs/gpu.md): physics >= 250,000 control steps/s
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import math
 import os
@@ -171,7 +170,7 @@ def learner_section(batch: int, device: torch.device) -> dict:
         ("compiled", dict(compile=True, compile_mode="default")),
         ("reduce_overhead", dict(compile=True, compile_mode="reduce-overhead")),
     ):
-        config = dataclasses.replace(training_config(8, batch, device=str(device.type), backend="warp"), **options)
+        config = training_config(8, batch, device=str(device.type), backend="warp").replace(**options)
         torch.manual_seed(0)
         learner = Learner(config, device=device)
         fragment, _ = synthetic_batch(learner, batch, 16, np.random.default_rng(0))

@@ -65,13 +65,12 @@ def _c_rate(job: tuple[str, int, int, int]) -> float:
 
 def training_config(games: int, batch: int, device: str = "cpu", backend: str = "mujoco", threads: int = 1):
     """The paper's PC preset on ``games`` games with a horizon of batch / games."""
-    from selfplay.config import TrainConfig
     from selfplay.presets import preset
 
     horizon = max(1, batch // games)
-    return TrainConfig(
-        **dict(
-            preset("pc"),
+    return (
+        preset("pc")
+        .replace(
             num_envs=games,
             horizon=horizon,
             total_steps=games * horizon * 1000,
@@ -80,7 +79,8 @@ def training_config(games: int, batch: int, device: str = "cpu", backend: str = 
             torch_threads=threads,
             quiet=True,
         )
-    ).validate()
+        .validate()
+    )
 
 
 def _c_collect_rate(job: tuple[int, int, int]) -> float:
@@ -108,7 +108,9 @@ def _c_update_seconds(job: tuple[int, int]) -> float:
     torch.set_num_threads(threads)
     config = training_config(16, batch, threads=threads)
     learner = Learner(config)
-    fake, _ = synthetic_batch(learner, config.num_envs * config.horizon, config.num_envs, np.random.default_rng(0))
+    fake, _ = synthetic_batch(
+        learner, config.recipe.num_envs * config.recipe.horizon, config.recipe.num_envs, np.random.default_rng(0)
+    )
     begin = time.perf_counter()
     learner.update(fake)
     return time.perf_counter() - begin
@@ -173,7 +175,9 @@ def warp_training(games: int, batch: int, device: torch.device, updates: int) ->
     from selfplay.learner import Learner
 
     config = training_config(games, batch, device=str(device.type), backend="warp")
-    torch.set_num_threads(config.torch_threads)  # as the trainer does: on a busy CPU more threads spin, not work
+    torch.set_num_threads(
+        config.cluster.torch_threads
+    )  # as the trainer does: on a busy CPU more threads spin, not work
     torch.manual_seed(0)
     learner = Learner(config, device=device)
     worker = DeviceRolloutWorker(config, device)
@@ -181,7 +185,7 @@ def warp_training(games: int, batch: int, device: torch.device, updates: int) ->
     for u in range(updates + 1):  # the first: warm-up (graph uploads, torch's kernels)
         _synchronize(device)
         begin = time.perf_counter()
-        fragment, _ = worker.collect(learner.weights(), u * config.batch_steps)
+        fragment, _ = worker.collect(learner.weights(), u * config.recipe.batch_steps)
         _synchronize(device)
         collected = time.perf_counter()
         learner.update(fragment)
@@ -189,7 +193,7 @@ def warp_training(games: int, batch: int, device: torch.device, updates: int) ->
         if u:
             collect += collected - begin
             update += time.perf_counter() - collected
-    steps = updates * config.batch_steps
+    steps = updates * config.recipe.batch_steps
     return steps / (collect + update), steps / collect, update / updates
 
 

@@ -38,7 +38,6 @@ import torch
 from envs.game import ACTION_SIZE
 from envs.vector import SumoAntVectorEnv
 from selfplay.batch import Batch
-from selfplay.config import TrainConfig
 from selfplay.learner import Learner
 from selfplay.presets import SETTINGS, preset
 from selfplay.rollout import CollectorSettings, RolloutCollector
@@ -73,7 +72,7 @@ def synthetic_batch(learner: Learner, samples: int, streams: int, rng: np.random
 def time_update(algo: str, samples: int, settings: str, compiled: bool = True) -> float:
     """Seconds of one update of ``samples`` synthetic samples (its second: the first compiles the loss);
     ``compiled=False``: the loss in eager PyTorch (``--no-compile``)."""
-    config = TrainConfig(**preset(algo, settings), compile=compiled)
+    config = preset(algo, settings).replace(compile=compiled)
     torch.manual_seed(0)
     learner = Learner(config)
     batch, old_seconds = synthetic_batch(learner, samples, 16, np.random.default_rng(0))
@@ -105,7 +104,7 @@ def trainer_sampling_rate(steps: int, settings_name: str, pool: int = 0) -> tupl
 
 
 def _sampling_rate(steps: int, settings_name: str, pool: int) -> tuple[float, float]:
-    config = TrainConfig(**preset("pc", settings_name))
+    config = preset("pc", settings_name)
     learner = Learner(config)
     settings = dataclasses.replace(
         CollectorSettings.from_config(config), horizon=steps, learn_from="seat0", run_games=16
@@ -160,7 +159,7 @@ def main() -> None:
     )
     args = parser.parse_args()
     if args.samples is None:
-        args.samples = 16 * 8192 if args.settings == "paper" else TrainConfig(**preset("pc", args.settings)).batch_steps
+        args.samples = 16 * 8192 if args.settings == "paper" else preset("pc", args.settings).recipe.batch_steps
     if args.samples < 512 or args.samples % 512:
         parser.error(f"--samples must be a positive multiple of 512, got {args.samples}")
     if args.sampling_steps < 8:
@@ -178,7 +177,7 @@ def main() -> None:
     pc = (pc + pc_again) / 2  # around the eager one, against drift
     clip = time_update("clip", args.samples, args.settings)
     collect_seconds = args.samples / sampling
-    minibatches = TrainConfig(**preset("pc", args.settings)).minibatches
+    minibatches = preset("pc", args.settings).recipe.minibatches
     print(
         f"settings {args.settings}: update of {args.samples:,} samples ({minibatches} minibatches per epoch), "
         f"{torch.get_num_threads()} torch threads:"

@@ -40,7 +40,6 @@ the same command run again once both are done writes the report with every row.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import hashlib
 import io
 import json
@@ -51,7 +50,7 @@ import time
 import numpy as np
 
 from league.lease import RunBusyError
-from league.store import LeagueStore, write_file_atomically
+from league.store import LeagueStore, run_config_value, write_file_atomically
 from league.tournament import (
     plan_cross,
     plan_finals,
@@ -62,9 +61,9 @@ from league.tournament import (
     training_fall_z_offset,
 )
 from selfplay.backend import local_backend
-from selfplay.config import ALGORITHMS, OPPONENT_KINDS, TrainConfig
+from selfplay.config import ALGORITHMS, OPPONENT_KINDS, RunConfig, TrainConfig, format_opponents
 from selfplay.distributed import ray_backend
-from selfplay.presets import SETTINGS, preset
+from selfplay.presets import SETTINGS, preset, settings_changes
 from selfplay.train import StopRequest, format_levels
 from selfplay.trainer import Trainer
 
@@ -85,20 +84,26 @@ ABLATION_KNOBS = {
 
 
 def paper_value(algo: str, field: str):
-    return dict(dataclasses.asdict(TrainConfig()), **preset(algo))[field]
+    return preset(algo).flat()[field]
 
 
 def parse_overrides(pairs: list[str]) -> dict:
-    fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
+    """``--set KEY=VALUE`` pairs as {field: value}, each value of its field's type (an opponent mixture read
+    by ``TrainConfig.replace``: its text form, as the trainer's flag takes it)."""
+    defaults = TrainConfig().flat()
     values = {}
     for pair in pairs:
         key, _, text = pair.partition("=")
         key = key.replace("-", "_")
-        if key not in fields or not text:
+        if key not in defaults or not text:
             raise ValueError(f"--set {pair!r}: expected KEY=VALUE with KEY a TrainConfig field")
-        default = fields[key].default
-        kind = (lambda t: t.lower() in ("1", "true", "yes")) if isinstance(default, bool) else type(default)
-        values[key] = kind(text)
+        default = defaults[key]
+        if isinstance(default, bool):
+            values[key] = text.lower() in ("1", "true", "yes")
+        elif isinstance(default, dict):
+            values[key] = text  # a mixture's text, which TrainConfig.replace reads
+        else:
+            values[key] = type(default)(text)
     return values
 
 
@@ -106,7 +111,7 @@ def ablation_save_every(row: TrainConfig, settings: TrainConfig) -> int:
     """The save interval, in updates, that stores a row of the ablation's snapshots as far apart in steps as
     the settings' own: a knob that changes the batch (the paper's horizon, 64 times `fast`'s) would otherwise
     save its final snapshot only, leaving it no curve and no history to play."""
-    return max(1, round(settings.save_every * settings.batch_steps / row.batch_steps))
+    return max(1, round(settings.run.save_every * settings.recipe.batch_steps / row.recipe.batch_steps))
 
 
 def save_interval(config: TrainConfig, settings: TrainConfig | None, stored: dict | None) -> int:
@@ -118,13 +123,11 @@ def save_interval(config: TrainConfig, settings: TrainConfig | None, stored: dic
     interval, which a resumed run keeps). An interval asked with --set stays."""
     if settings is not None:
         if stored:
-            return stored["save_every"]
-        return ablation_save_every(
-            config, dataclasses.replace(settings, save_every=save_interval(settings, None, None))
-        )
-    if config.save_every == TrainConfig.save_every:  # the preset's default
-        return stored["save_every"] if stored else max(1, config.num_updates // 10)
-    return config.save_every
+            return run_config_value(stored, "save_every")
+        return ablation_save_every(config, settings.replace(save_every=save_interval(settings, None, None)))
+    if config.run.save_every == RunConfig.save_every:  # the preset's default
+        return run_config_value(stored, "save_every") if stored else max(1, config.num_updates // 10)
+    return config.run.save_every
 
 
 def train(
@@ -135,7 +138,6 @@ def train(
     ``variant`` names a run of the ablation (the knob reverted); empty for the settings as they are."""
     run_id = f"{algo}-seed{args.seed}" + (f"-{variant}" if variant else "")
     base = dict(
-        preset(algo),
         total_steps=2_000_000,
         seed=args.seed,
         league=store.uri,
@@ -147,32 +149,34 @@ def train(
     values = dict(base, **overrides)
     if args.total_steps:
         values["total_steps"] = args.total_steps
-    config = TrainConfig(**values).validate()
+    config = preset(algo).replace(**values).validate()
     stored = store.has_run(run_id)
     settings = (
-        TrainConfig(**dict(base, **args.overrides) | {"total_steps": values["total_steps"]}) if variant else None
+        preset(algo).replace(**dict(base, **args.overrides) | {"total_steps": values["total_steps"]})
+        if variant
+        else None
     )  # the settings' own run, whose snapshot spacing a row of the ablation keeps
-    config.save_every = save_interval(config, settings, store.read_run_config(run_id) if stored else None)
-    curve_path = os.path.join(args.out, f"{config.run_id}-curves.json")
+    config.run.save_every = save_interval(config, settings, store.read_run_config(run_id) if stored else None)
+    curve_path = os.path.join(args.out, f"{config.run.run_id}-curves.json")
     saved = {"steps": 0, "points": [], "seconds": 0.0}
     if stored:
         if os.path.exists(curve_path):
             with open(curve_path) as handle:
                 saved = json.load(handle)
-        if saved["steps"] >= config.num_updates * config.batch_steps:
-            print(f"{config.run_id}: reusing the complete run", flush=True)
+        if saved["steps"] >= config.num_updates * config.recipe.batch_steps:
+            print(f"{config.run.run_id}: reusing the complete run", flush=True)
             return config, saved["points"], saved["seconds"]
-        config.resume = True  # stopped before its budget (or asked for more steps): it continues
+        config.run.resume = True  # stopped before its budget (or asked for more steps): it continues
     from torch.utils.tensorboard import SummaryWriter
 
     from selfplay.trainer import report_scalars
 
     trainer = Trainer(config, backend=local_backend if args.local else ray_backend)
-    if config.resume:
-        print(f"{config.run_id}: continuing from step {trainer.steps:,}", flush=True)
+    if config.run.resume:
+        print(f"{config.run.run_id}: continuing from step {trainer.steps:,}", flush=True)
         if trainer.resume_warning:
-            print(f"{config.run_id}: warning: {trainer.resume_warning}", flush=True)
-    writer = SummaryWriter(config.logdir)
+            print(f"{config.run.run_id}: warning: {trainer.resume_warning}", flush=True)
+    writer = SummaryWriter(config.run.logdir)
     points = [p for p in saved["points"] if p["steps"] <= trainer.steps]  # the curve up to the saved state
     begin = time.perf_counter() - saved["seconds"]
 
@@ -200,12 +204,12 @@ def train(
                 **{k: v for k, v in g.items() if k.startswith("vs_")},
             }
         )
-        for tag, value in report_scalars(report, config.batch_steps).items():
+        for tag, value in report_scalars(report, config.recipe.batch_steps).items():
             writer.add_scalar(tag, value, report.steps)
         scores = "".join(f" vs_{k} {g[f'vs_{k}_score']:.2f}" for k in OPPONENT_KINDS if f"vs_{k}_score" in g)
         print(
-            f"{config.run_id}: update {report.update}/{config.num_updates} steps {report.steps:,} "
-            f"{config.batch_steps / report.sampling_seconds:,.0f} steps/s alpha {g['alpha']:.2f} "
+            f"{config.run.run_id}: update {report.update}/{config.num_updates} steps {report.steps:,} "
+            f"{config.recipe.batch_steps / report.sampling_seconds:,.0f} steps/s alpha {g['alpha']:.2f} "
             f"len {g['episode_length']:.0f} draw {g['draw_rate']:.2f}{scores} ent {m.entropy:.2f} "
             f"vf {m.value_loss:.3g} KL self {format_levels(m.kl_self)} ({time.perf_counter() - begin:.0f} s)",
             flush=True,
@@ -219,7 +223,7 @@ def train(
         trainer.run(on_update=on_update, should_stop=lambda: stop.requested)
         if trainer.updates < config.num_updates:  # stopped by a signal: the state is saved at this step
             save_curves(trainer.steps)
-            raise SystemExit(f"{config.run_id}: stopped at step {trainer.steps:,}; the same command continues it")
+            raise SystemExit(f"{config.run.run_id}: stopped at step {trainer.steps:,}; the same command continues it")
     finally:
         trainer.close()
         writer.close()
@@ -235,7 +239,7 @@ def evaluate(config: TrainConfig, store: LeagueStore, args, against: str | None 
     use_ray = not args.local
     out = {"curves": {}, "final": {}, "approach": {}, "faults": {}}
     for opponent in ("random", "still"):
-        plan = plan_vs_reference(store, config.run_id, opponent, stochastic=args.modes[0] == "stochastic", **rules)
+        plan = plan_vs_reference(store, config.run.run_id, opponent, stochastic=args.modes[0] == "stochastic", **rules)
         results, _, _ = run_tournament(store, plan, use_ray=use_ray, progress=False)
         out["curves"][opponent] = [(r.player.step, r.score) for r in results]
         for mode in args.modes:
@@ -243,17 +247,22 @@ def evaluate(config: TrainConfig, store: LeagueStore, args, against: str | None 
                 last = results[-1]
             else:
                 final = plan_vs_reference(
-                    store, config.run_id, opponent, at=results[-1].player.step, stochastic=mode == "stochastic", **rules
+                    store,
+                    config.run.run_id,
+                    opponent,
+                    at=results[-1].player.step,
+                    stochastic=mode == "stochastic",
+                    **rules,
                 )
                 last = play_tournament(store, final, use_ray=use_ray, progress=False)[0]
             out["final"][(opponent, mode)] = last.score
             out["approach"][(opponent, mode)] = last.closest_approach
             out["faults"][(opponent, mode)] = faults([last])
     out["history"] = []
-    if args.history_max_steps and len(store.snapshots(config.run_id)) > 1:
+    if args.history_max_steps and len(store.snapshots(config.run.run_id)) > 1:
         history = plan_vs_history(
             store,
-            config.run_id,
+            config.run.run_id,
             stochastic=args.modes[0] == "stochastic",
             history_sample=args.history_sample,
             **dict(rules, max_steps=args.history_max_steps),
@@ -264,7 +273,7 @@ def evaluate(config: TrainConfig, store: LeagueStore, args, against: str | None 
     if against:  # under the settings' fall rule: the `fall_rule` knob's run trained under another
         finals = plan_finals(
             store,
-            config.run_id,
+            config.run.run_id,
             against,
             stochastic=args.modes[0] == "stochastic",
             **dict(
@@ -291,8 +300,8 @@ def evaluation_settings(config: TrainConfig, store: LeagueStore, args, against: 
     """What an evaluation depends on: the snapshots played (their steps and bytes), those of the run it is
     compared with (``against``), and the bench's match settings."""
     return {
-        "snapshots": [s.step for s in store.snapshots(config.run_id)],
-        "snapshots_sha256": snapshots_digest(store, config.run_id),
+        "snapshots": [s.step for s in store.snapshots(config.run.run_id)],
+        "snapshots_sha256": snapshots_digest(store, config.run.run_id),
         "games": args.games,
         "max_steps": args.max_steps,
         "history_max_steps": args.history_max_steps,
@@ -312,13 +321,13 @@ def stored_evaluation(config: TrainConfig, store: LeagueStore, args, against: st
     """``evaluate``'s figures, reused from ``--out`` when the run's snapshots and the match settings are those they
     were measured with (a bench picked up again does not replay the tournaments of its complete runs), else
     measured and stored there (atomically)."""
-    path = os.path.join(args.out, f"{config.run_id}-evaluation.json")
+    path = os.path.join(args.out, f"{config.run.run_id}-evaluation.json")
     settings = evaluation_settings(config, store, args, against)
     if os.path.exists(path):
         with open(path) as handle:
             stored = json.load(handle)
         if stored["settings"] == settings:
-            print(f"{config.run_id}: reusing its evaluation ({path})", flush=True)
+            print(f"{config.run.run_id}: reusing its evaluation ({path})", flush=True)
             e = stored["evaluation"]
             return {
                 "curves": {o: [tuple(p) for p in points] for o, points in e["curves"].items()},
@@ -383,7 +392,9 @@ def settings_note(args) -> str:
     if not overrides:
         return "the paper's self-play presets"
     return f"`--settings {args.settings}`: " + ", ".join(
-        f"`{k}={v}`" for k, v in overrides.items() if k != "torch_threads"
+        f"`{k}={format_opponents(dict(v)) if isinstance(v, list) else v}`"
+        for k, v in overrides.items()
+        if k != "torch_threads"
     )
 
 
@@ -622,12 +633,12 @@ def main() -> int:
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     try:
-        args.overrides = dict(SETTINGS[args.settings], **parse_overrides(args.set))
+        args.overrides = dict(settings_changes(args.settings), **parse_overrides(args.set))
         for algo in algos:  # every run's configuration is checked before the first one starts
-            TrainConfig(**dict(preset(algo), **args.overrides)).validate()
+            preset(algo).replace(**args.overrides).validate()
     except ValueError as error:
         parser.error(str(error))
-    trained = dict(preset(algos[0]), **args.overrides)
+    trained = preset(algos[0]).replace(**args.overrides).flat()
     for knob in knobs:  # a knob the settings leave at the paper's value would train the same run twice
         if all(trained.get(f, paper_value(algos[0], f)) == paper_value(algos[0], f) for f in ABLATION_KNOBS[knob]):
             parser.error(
@@ -655,9 +666,9 @@ def main() -> int:
         evaluation = stored_evaluation(config, store, args, against)
         into.append(
             {
-                "label": config.run_id,
+                "label": config.run.run_id,
                 "algo": algo,
-                "steps": config.num_updates * config.batch_steps,
+                "steps": config.num_updates * config.recipe.batch_steps,
                 "seconds": seconds,
                 "points": points,
                 "eval": evaluation,

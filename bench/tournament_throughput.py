@@ -22,7 +22,6 @@ import torch
 from envs.vector import SumoAntVectorEnv
 from league.store import LeagueStore
 from league.tournament import plan_vs_history, play_tournament
-from selfplay.config import TrainConfig
 from selfplay.learner import Learner
 from selfplay.presets import preset
 
@@ -40,7 +39,7 @@ def bare_rate(num_games: int, steps: int, max_steps: int) -> float:
 
 
 def make_history(store: LeagueStore, snapshots: int) -> None:
-    config = TrainConfig(**preset("pc"), run_id="bench")
+    config = preset("pc").replace(run_id="bench")
     store.write_run_config("bench", config.to_dict())
     for i in range(snapshots):
         torch.manual_seed(i)

@@ -118,6 +118,25 @@ def check_run_id(run_id) -> str:
     return run_id
 
 
+def run_config_value(config: dict, name: str, default=None):
+    """The value of the configuration's field ``name`` (a number or a string, not a mapping) in a stored
+    ``run.json``, either form: flat (every field at the top level, runs stored before the configuration had
+    groups) or nested (each field in its group's object, groups within groups); ``default`` when absent.
+    Field names are unique across the groups, so the first one found is the field."""
+    value = config.get(name, default)
+    if name in config and not isinstance(value, dict):
+        return value
+    for group in config.values():
+        if isinstance(group, dict):
+            found = run_config_value(group, name, _ABSENT)
+            if found is not _ABSENT:
+                return found
+    return default
+
+
+_ABSENT = object()
+
+
 class LeagueStore:
     """Runs, their snapshots in step order, and their training state, under one URI."""
 
@@ -265,20 +284,27 @@ class LeagueStore:
         return config
 
     def open_run(
-        self, run_id: str, config: dict, *, resume: bool, may_change: Callable[[dict], Collection[str]]
+        self,
+        run_id: str,
+        config: dict,
+        *,
+        resume: bool,
+        may_change: Callable[[dict], Collection[str]],
+        stored_fields: Callable[[dict], dict] = dict,
     ) -> tuple[RunLease, bool]:
         """Check that the run may start (new) or continue (``resume``), then take its lease.
 
         A new run must not exist; a resumed one must exist, with the stored configuration equal to
-        ``config`` but for the fields ``may_change(stored configuration)`` names (some fields may
-        change only together with others), and a training state if it has snapshots.
+        ``config`` (a flat {field: value}) but for the fields ``may_change(stored configuration)`` names
+        (some fields may change only together with others), and a training state if it has snapshots.
+        ``stored_fields`` reads a stored ``run.json`` into ``config``'s form (the keys it holds).
         Returns the lease and whether a training state is there to continue from.
         """
         saved_state = self.exists(self.training_state_path(run_id))
         if resume:
             if not self.has_run(run_id):
                 raise FileNotFoundError(f"--resume: run {run_id!r} is not in the league {self.uri!r}")
-            stored = self.read_run_config(run_id)
+            stored = stored_fields(self.read_run_config(run_id))
             allowed = may_change(stored)
             changed = [k for k in config if k not in allowed and k in stored and stored[k] != config[k]]
             if changed:

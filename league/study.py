@@ -51,7 +51,7 @@ from league.arrays import decode_arrays
 from league.match import PlayerSpec
 from league.ratings import fit_ratings
 from league.results import checked_results, load_all_results, tournament_path
-from league.store import LeagueStore, add_store_arguments
+from league.store import LeagueStore, add_store_arguments, run_config_value
 from league.study_report import Interval, write_report
 from league.tournament import (
     TournamentError,
@@ -106,7 +106,7 @@ class Study:
         for run in runs:
             if not store.has_run(run):
                 raise TournamentError(f"unknown run {run!r} in the league {store.uri!r} (runs: {store.runs()})")
-            algo = store.read_run_config(run).get("algo")
+            algo = run_config_value(store.read_run_config(run), "algo")
             by_algo.setdefault(str(algo), []).append(run)
             steps = {s.step for s in store.snapshots(run)}
             common = steps if common is None else common & steps

@@ -45,7 +45,7 @@ from league.match import (
     play_match,
 )
 from league.results import results_table, save_results, tournament_path
-from league.store import LeagueStore, add_store_arguments
+from league.store import LeagueStore, add_store_arguments, run_config_value
 
 
 @dataclasses.dataclass
@@ -79,7 +79,7 @@ def training_fall_z_offset(store: LeagueStore, runs: list[str]) -> float:
     offsets = {}
     for run in runs:
         try:
-            offset = store.read_run_config(run).get("fall_z_offset", 0.0)
+            offset = run_config_value(store.read_run_config(run), "fall_z_offset", 0.0)
         except FileNotFoundError:  # a run written by hand, without run.json
             offset = 0.0
         if isinstance(offset, bool) or not isinstance(offset, (int, float)) or not math.isfinite(offset):

@@ -121,22 +121,22 @@ class LocalSampler:
 
 
 def local_backend(config: TrainConfig) -> Backend:
-    """Everything in this process: a ``Learner`` on ``config.device`` (networks from ``config.seed``) and
+    """Everything in this process: a ``Learner`` on ``config.cluster.device`` (networks from ``config.run.seed``) and
     a ``LocalSampler`` of every game: C games, or with ``--backend warp`` games on the device."""
-    if config.overlap:
+    if config.cluster.overlap:
         raise ValueError("--overlap needs Ray: one process cannot collect while it updates (drop --local)")
-    if config.league_service:
+    if config.cluster.league_service:
         raise ValueError("--league-service needs Ray: the service is a Ray actor (drop --local)")
-    if config.device == "cuda" and not torch.cuda.is_available():
+    if config.cluster.device == "cuda" and not torch.cuda.is_available():
         raise ValueError(
             "--device cuda needs a CUDA GPU and a CUDA build of torch; this process sees none (docs/gpu.md)"
         )
-    torch.manual_seed(config.seed)  # network initialisation: the learner's first, as the Ray learner's
-    learner = Learner(config, device=config.device)
-    if config.backend == "warp":
+    torch.manual_seed(config.run.seed)  # network initialisation: the learner's first, as the Ray learner's
+    learner = Learner(config, device=config.cluster.device)
+    if config.cluster.backend == "warp":
         from selfplay.device_rollout import DeviceRolloutWorker
 
-        return Backend(LocalSampler(DeviceRolloutWorker(config, config.device)), learner)
+        return Backend(LocalSampler(DeviceRolloutWorker(config, config.cluster.device)), learner)
     return Backend(
-        LocalSampler(RolloutWorker(config, worker_index=0, first_game=0, num_games=config.num_envs)), learner
+        LocalSampler(RolloutWorker(config, worker_index=0, first_game=0, num_games=config.recipe.num_envs)), learner
     )

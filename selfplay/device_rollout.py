@@ -244,22 +244,22 @@ class DeviceRolloutWorker:
 
         self.config = config
         self.worker_index = worker_index
-        num_games = config.num_envs if num_games is None else num_games
+        num_games = config.recipe.num_envs if num_games is None else num_games
         self.env = WarpSumoAntVectorEnv(
             num_games,
             device,
             check_actions=False,
-            max_cycles=config.max_cycles,
-            draw_reward=config.draw_reward,
-            fall_z_offset=config.fall_z_offset,
+            max_cycles=config.recipe.max_cycles,
+            draw_reward=config.recipe.draw_reward,
+            fall_z_offset=config.recipe.fall_z_offset,
         )
         self.device = self.env.device
         self.collector = DeviceRolloutCollector(
-            self.env, CollectorSettings.from_config(config), opponent_seed=device_seed(config.seed, worker_index, 2)
+            self.env, CollectorSettings.from_config(config), opponent_seed=device_seed(config.run.seed, worker_index, 2)
         )
-        self.collector.reset(seed=device_seed(config.seed, worker_index, 0))
+        self.collector.reset(seed=device_seed(config.run.seed, worker_index, 0))
         self.policy = Policy.build(config.network_spec(), self.device)
-        self.generator = torch.Generator(device=self.device).manual_seed(device_seed(config.seed, worker_index, 1))
+        self.generator = torch.Generator(device=self.device).manual_seed(device_seed(config.run.seed, worker_index, 1))
         """The action noise."""
 
     def collect(self, weights: dict | None, start_step: int) -> tuple[Batch, EpisodeStats]:
@@ -271,7 +271,7 @@ class DeviceRolloutWorker:
         """New games after a restart of this worker, seeded apart from the ones it played before; their
         start radius as at env step ``run_step`` of the run."""
         self.collector.reset(
-            seed=device_seed(self.config.seed, self.worker_index, 3 + generation),
+            seed=device_seed(self.config.run.seed, self.worker_index, 3 + generation),
             alpha=self.collector.settings.alpha(run_step),
         )
 

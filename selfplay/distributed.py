@@ -32,7 +32,7 @@ from selfplay.rollout import EpisodeStats, RolloutWorker, split_games
 
 def set_torch_threads(config: TrainConfig, default: int) -> None:
     """Torch threads of an actor's process: ``torch_threads`` if set, else ``default``."""
-    torch.set_num_threads(config.torch_threads or default)
+    torch.set_num_threads(config.cluster.torch_threads or default)
 
 
 class ActorProcess:
@@ -56,7 +56,7 @@ class DeviceRolloutWorkerActor(DeviceRolloutWorker, ActorProcess):
 
     def __init__(self, config: TrainConfig, worker_index: int, first_game: int, num_games: int):
         set_torch_threads(config, 1)
-        super().__init__(config, config.device, worker_index, num_games)
+        super().__init__(config, config.cluster.device, worker_index, num_games)
 
     def collect(self, weights: dict | None, start_step: int) -> tuple[Batch, EpisodeStats]:
         """The fragment as CPU tensors: Ray sends those as buffers (a CUDA tensor would be pickled through
@@ -74,12 +74,12 @@ class RaySampler:
 
     def __init__(self, config: TrainConfig):
         self.config = config
-        if config.backend == "warp":
-            resources = {"num_gpus": config.rollout_gpus} if config.device == "cuda" else {}
+        if config.cluster.backend == "warp":
+            resources = {"num_gpus": config.cluster.rollout_gpus} if config.cluster.device == "cuda" else {}
             actor = ray.remote(num_cpus=1, max_restarts=-1, max_task_retries=0, **resources)(DeviceRolloutWorkerActor)
         else:
             actor = ray.remote(num_cpus=1, max_restarts=-1, max_task_retries=0)(RolloutWorkerActor)
-        self.shares = split_games(config.num_envs, config.num_workers)
+        self.shares = split_games(config.recipe.num_envs, config.cluster.num_workers)
         self.workers = [actor.remote(config, w, first, count) for w, (first, count) in enumerate(self.shares)]
         self.generations = [0] * len(self.workers)
         self.opponent_refs: list = []
@@ -163,10 +163,11 @@ class LearnerActor(Learner):
         # The learner asks Ray for no CPU: in the synchronous loop it works while the workers wait, and
         # uses every core; with --overlap it leaves the workers theirs (on a shared machine).
         cores = os.cpu_count() or 1
-        set_torch_threads(config, max(1, cores - config.num_workers) if config.overlap else cores)
-        torch.manual_seed(config.seed)  # the same initial networks as a local run
+        set_torch_threads(config, max(1, cores - config.cluster.num_workers) if config.cluster.overlap else cores)
+        torch.manual_seed(config.run.seed)  # the same initial networks as a local run
         super().__init__(
-            config, device="cuda" if config.learner_gpus > 0 and torch.cuda.is_available() else config.device
+            config,
+            device="cuda" if config.cluster.learner_gpus > 0 and torch.cuda.is_available() else config.cluster.device,
         )
 
     def update(self, *fragments: Batch) -> UpdateMetrics:
@@ -178,7 +179,7 @@ class RayLearner:
     """The driver's handle on the learner actor (``selfplay.backend.TrainingLearner``)."""
 
     def __init__(self, config: TrainConfig):
-        options = {"num_gpus": config.learner_gpus} if config.learner_gpus > 0 else {"num_cpus": 0}
+        options = {"num_gpus": config.cluster.learner_gpus} if config.cluster.learner_gpus > 0 else {"num_cpus": 0}
         self.actor = ray.remote(**options)(LearnerActor).remote(config)
         self._weights: dict | None = None
         """The current weights, fetched once per update."""
@@ -213,15 +214,15 @@ def ray_backend(config: TrainConfig) -> Backend:
     With ``--device cuda`` the actors that use it must be given GPUs: ``--learner-gpus`` (and with
     ``--backend warp`` ``--rollout-gpus``), so Ray places them on a node that has them.
     """
-    if config.device == "cuda" and not config.learner_gpus > 0:
+    if config.cluster.device == "cuda" and not config.cluster.learner_gpus > 0:
         raise ValueError(
             "--device cuda on Ray needs --learner-gpus > 0 (a GPU for the learner actor), got "
-            f"--learner-gpus {config.learner_gpus}"
+            f"--learner-gpus {config.cluster.learner_gpus}"
         )
-    if config.device == "cuda" and config.backend == "warp" and not config.rollout_gpus > 0:
+    if config.cluster.device == "cuda" and config.cluster.backend == "warp" and not config.cluster.rollout_gpus > 0:
         raise ValueError(
             "--backend warp --device cuda on Ray needs --rollout-gpus > 0 (a GPU share for each "
-            f"rollout actor), got --rollout-gpus {config.rollout_gpus}"
+            f"rollout actor), got --rollout-gpus {config.cluster.rollout_gpus}"
         )
     learner = RayLearner(config)
     try:

@@ -126,48 +126,50 @@ class Learner:
 
     def __init__(self, config: TrainConfig, device: str = "cpu", *, policy: Policy | None = None):
         """``policy``: what to learn, by default ``Policy.build(config.network_spec())`` (networks initialised from
-        torch's global generator: seed it first). Minibatches are drawn from ``config.seed``."""
+        torch's global generator: seed it first). Minibatches are drawn from ``config.run.seed``."""
         self.config = config
         self.device = torch.device(device)
         self.policy = policy if policy is not None else Policy.build(config.network_spec(), self.device)
         """What is learnt: the cascade and the observation normaliser."""
         self.policy.cascade.to(self.device)  # a policy given on another device is learnt on this one
         self.reward_normaliser = (
-            ReturnNormaliser(config.num_envs * config.seats_learnt, config.gamma) if config.normalise_rewards else None
+            ReturnNormaliser(config.recipe.num_envs * config.recipe.seats_learnt, config.recipe.gamma)
+            if config.recipe.normalise_rewards
+            else None
         )
         """Scales the rewards of each batch (``--normalise-rewards``; split value streams: the main rewards);
         None: rewards as collected."""
         self.shaping_normaliser = (
-            ReturnNormaliser(config.num_envs * config.seats_learnt, config.gamma)
-            if config.normalise_rewards and config.value_streams == "split"
+            ReturnNormaliser(config.recipe.num_envs * config.recipe.seats_learnt, config.recipe.gamma)
+            if config.recipe.normalise_rewards and config.recipe.value_streams == "split"
             else None
         )
         """With split value streams: scales the shaping rewards on their own."""
         self.optimiser = CascadeAdam(
             self.cascade,
             self.learning_rate(0),
-            [config.omega ** (-k) for k in range(self.cascade.num_policies)],
-            eps=config.adam_eps,
-            max_grad_norm=config.max_grad_norm,
+            [config.algo.omega ** (-k) for k in range(self.cascade.num_policies)],
+            eps=config.recipe.adam_eps,
+            max_grad_norm=config.recipe.max_grad_norm,
             fused=self.device.type in ("cpu", "cuda"),
         )
         """Adam over the stacked cascade: policy k at step size ``learning_rate(k - 1)``, clipped on its own."""
-        self.beta = float(config.beta)
+        self.beta = float(config.algo.beta)
         """The KL coefficient in force (adaptive_kl changes it after each update)."""
         self.lr_scale = 1.0
         """Every policy's step size over ``learning_rate(k)`` (``lr_schedule`` adaptive changes it after each update)."""
-        self.generator = torch.Generator().manual_seed(config.seed)
+        self.generator = torch.Generator().manual_seed(config.run.seed)
         """Random stream of the minibatch order."""
-        if config.compile:
+        if config.cluster.compile:
             # torch compiles one graph per configuration and shape of this one function, and past its default of
             # 8 runs the rest eagerly (other float roundings, unannounced): a process that builds learners of
             # many configurations (the tests, a local bench of every algorithm) keeps them all compiled.
             torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, COMPILED_VARIANTS)
-        mode = None if config.compile_mode == "default" else config.compile_mode
+        mode = None if config.cluster.compile_mode == "default" else config.cluster.compile_mode
         self.minibatch_loss = (
-            torch.compile(self.loss_terms, dynamic=False, mode=mode) if config.compile else self.loss_terms
+            torch.compile(self.loss_terms, dynamic=False, mode=mode) if config.cluster.compile else self.loss_terms
         )
-        """``loss_terms``, compiled with ``config.compile`` (on the first minibatch of each shape)."""
+        """``loss_terms``, compiled with ``config.cluster.compile`` (on the first minibatch of each shape)."""
 
     @property
     def cascade(self) -> Cascade:
@@ -179,14 +181,16 @@ class Learner:
 
     def learning_rate(self, index: int) -> float:
         """Adam step size of policy k = index + 1: omega^(1-k) * lr."""
-        return self.config.lr * self.config.omega ** (-index)
+        return self.config.recipe.lr * self.config.algo.omega ** (-index)
 
     SUMMED = ("loss", "policy_loss", "kl_penalty", "value_loss", "entropy", "bound_loss", "clip_fraction")
     """The loss terms an update reports as means over its minibatch steps (``UpdateMetrics``)."""
 
     # --- the loss -------------------------------------------------------------------------
     def kl_terms(self, mean, log_std, old_mean, old_log_std) -> CascadeKL:
-        return cascade_kl_terms(mean, log_std, old_mean, old_log_std, reverse=self.config.kl_direction == "reverse")
+        return cascade_kl_terms(
+            mean, log_std, old_mean, old_log_std, reverse=self.config.algo.kl_direction == "reverse"
+        )
 
     def loss_terms(self, obs, actions, old_log_probs, advantages, returns, old_mean, old_log_std, beta=None) -> dict:
         """The named terms of the loss on one minibatch of normalised observations; ``beta`` the KL coefficient
@@ -198,25 +202,29 @@ class Learner:
         log_probs = gaussian_log_prob(mean[0], log_std[0], actions)
         ratio = torch.exp(log_probs - old_log_probs)
         advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
-        if c.algo == "clip":
-            clipped = torch.clamp(ratio, 1.0 - c.clip_coef, 1.0 + c.clip_coef)
+        if c.algo.algo == "clip":
+            clipped = torch.clamp(ratio, 1.0 - c.algo.clip_coef, 1.0 + c.algo.clip_coef)
             policy_loss = -torch.min(ratio * advantages, clipped * advantages).mean()
         else:
             policy_loss = -(ratio * advantages).mean()
         terms = self.kl_terms(mean, log_std, old_mean, old_log_std)
-        if c.algo == "clip":
+        if c.algo.algo == "clip":
             kl_penalty = torch.zeros((), dtype=mean.dtype)
         else:
-            kl_penalty = penalty_from_terms(terms, beta=beta, omega=c.omega, omega_12=c.omega_12)
+            kl_penalty = penalty_from_terms(terms, beta=beta, omega=c.algo.omega, omega_12=c.algo.omega_12)
         squared_error = (value - returns) ** 2
         value_loss = (squared_error.sum(-1) if squared_error.dim() > 1 else squared_error).mean()  # split: both
         entropy = gaussian_entropy(log_std[0]).mean()
         bound_loss = torch.square(torch.clamp(mean[0].abs() - MOTOR_RANGE, min=0.0)).sum(dim=-1).mean()
         loss = (
-            policy_loss + kl_penalty + c.vf_coef * value_loss - c.ent_coef * entropy + c.action_bound_coef * bound_loss
+            policy_loss
+            + kl_penalty
+            + c.recipe.vf_coef * value_loss
+            - c.recipe.ent_coef * entropy
+            + c.recipe.action_bound_coef * bound_loss
         )
         with torch.no_grad():
-            clip_fraction = ((ratio - 1.0).abs() > c.clip_coef).float().mean()
+            clip_fraction = ((ratio - 1.0).abs() > c.algo.clip_coef).float().mean()
         named = dict(
             loss=loss,
             policy_loss=policy_loss,
@@ -237,14 +245,14 @@ class Learner:
         c = self.config
         begin = time.perf_counter()
         generator = self.generator
-        if c.value_streams == "split":
+        if c.recipe.value_streams == "split":
             advantages, returns = self.split_advantages(batch)
         else:
             rewards = batch.rewards
             if self.reward_normaliser is not None:
                 rewards = self.reward_normaliser(batch.rewards, batch.dones)
             advantages, returns = compute_gae(
-                rewards, batch.values, batch.dones, batch.last_values, gamma=c.gamma, lam=c.gae_lambda
+                rewards, batch.values, batch.dones, batch.last_values, gamma=c.recipe.gamma, lam=c.recipe.gae_lambda
             )
         n = batch.num_samples
         obs_size = batch.obs.shape[-1]
@@ -253,20 +261,20 @@ class Learner:
         actions = tensor(batch.actions.reshape(n, -1))
         old_log_probs = tensor(batch.log_probs.reshape(n))
         adv = tensor(advantages.reshape(n))
-        ret = tensor(returns.reshape((n, -1) if c.value_streams == "split" else (n,)))
+        ret = tensor(returns.reshape((n, -1) if c.recipe.value_streams == "split" else (n,)))
         old_mean = tensor(batch.old_mean.reshape(batch.old_mean.shape[0], n, -1))
         old_log_std = tensor(batch.old_log_std)
-        size = n // c.minibatches
+        size = n // c.recipe.minibatches
         beta = torch.tensor(self.beta, dtype=torch.float32, device=self.device)
         sums = torch.zeros(len(self.SUMMED), dtype=torch.float32, device=self.device)
         kl_sums = torch.zeros((3, self.cascade.num_policies), dtype=torch.float32, device=self.device)
         steps = 0
-        for _ in range(c.epochs):
+        for _ in range(c.recipe.epochs):
             order = torch.randperm(n, generator=generator).to(self.device)
             # The epoch's samples in its order, once: each minibatch is then a slice (no gather per minibatch).
             epoch = [t[order] for t in (obs, actions, old_log_probs, adv, ret)]
             epoch_old_mean = old_mean[:, order]
-            for start in range(0, size * c.minibatches, size):
+            for start in range(0, size * c.recipe.minibatches, size):
                 part = slice(start, start + size)
                 terms = self.minibatch_loss(*(t[part] for t in epoch), epoch_old_mean[:, part], old_log_std, beta)
                 self.optimiser.step(terms["loss"])
@@ -287,9 +295,9 @@ class Learner:
         )
         if self.reward_normaliser is not None:
             metrics.reward_scale = self.reward_normaliser.scale
-        if c.algo == "adaptive_kl":
+        if c.algo.algo == "adaptive_kl":
             metrics.kl_after_update = self.adapt_beta(obs, old_mean[:1], old_log_std[:1])
-        if c.lr_schedule == "adaptive":
+        if c.recipe.lr_schedule == "adaptive":
             self.adapt_learning_rate(float(kl_means[0][0]))
         metrics.learning_rate = self.learning_rate(0) * self.lr_scale
         metrics.explained_variance = explained_variance(batch.values.reshape(-1), returns.reshape(-1))
@@ -313,7 +321,12 @@ class Learner:
         xp = array_namespace(batch.values)
         (main_advantages, main_returns), (shaping_advantages, shaping_returns) = (
             compute_gae(
-                rewards, batch.values[..., i], batch.dones, batch.last_values[..., i], gamma=c.gamma, lam=c.gae_lambda
+                rewards,
+                batch.values[..., i],
+                batch.dones,
+                batch.last_values[..., i],
+                gamma=c.recipe.gamma,
+                lam=c.recipe.gae_lambda,
             )
             for i, rewards in enumerate((main, shaping))
         )
@@ -328,12 +341,12 @@ class Learner:
             mean, log_std, _ = self.cascade.visible(obs)
             log_std = torch.broadcast_to(log_std, mean.shape)
             old_ls = torch.broadcast_to(old_log_std[0], mean.shape)
-            if self.config.kl_direction == "reverse":
+            if self.config.algo.kl_direction == "reverse":
                 kl = gaussian_kl(mean, log_std, old_mean[0], old_ls).mean()
             else:
                 kl = gaussian_kl(old_mean[0], old_ls, mean, log_std).mean()
         kl = float(kl)
-        d = self.config.d_targ
+        d = self.config.algo.d_targ
         if kl > 1.5 * d:
             self.beta *= 2.0
         elif kl < d / 1.5:
@@ -345,7 +358,7 @@ class Learner:
 
     def adapt_learning_rate(self, kl: float) -> None:
         """rl_games' adaptive rule: step sizes / 1.5 when the update's KL exceeded 2 x kl_target, x 1.5 below half."""
-        target = self.config.kl_target
+        target = self.config.recipe.kl_target
         if kl > 2.0 * target:
             self.lr_scale /= 1.5
         elif kl < 0.5 * target:

@@ -101,14 +101,14 @@ class CollectorSettings:
 
     @classmethod
     def from_config(cls, config: TrainConfig) -> "CollectorSettings":
-        same = {f.name: getattr(config, f.name) for f in dataclasses.fields(cls) if f.name not in cls.DERIVED}
-        early, late = config.opponent_mixtures()
+        fields = config.flat()
+        same = {f.name: fields[f.name] for f in dataclasses.fields(cls) if f.name not in cls.DERIVED}
         return cls(
             **same,
-            run_games=config.num_envs,
-            dense_weights=DenseWeights.from_config(config),
-            opponents=tuple(early.items()),
-            opponents_late=tuple(late.items()),
+            run_games=config.recipe.num_envs,
+            dense_weights=DenseWeights.from_config(config.recipe.dense),
+            opponents=tuple(config.recipe.opponents.items()),
+            opponents_late=tuple(config.recipe.opponents_late.items()),
         )
 
     @property
@@ -367,14 +367,17 @@ class RolloutWorker:
         self.config = config
         self.worker_index = worker_index
         self.env = SumoAntVectorEnv(
-            num_games, max_cycles=config.max_cycles, draw_reward=config.draw_reward, fall_z_offset=config.fall_z_offset
+            num_games,
+            max_cycles=config.recipe.max_cycles,
+            draw_reward=config.recipe.draw_reward,
+            fall_z_offset=config.recipe.fall_z_offset,
         )
         self.collector = RolloutCollector(
-            self.env, CollectorSettings.from_config(config), opponent_seed=opponent_seed(config.seed, worker_index)
+            self.env, CollectorSettings.from_config(config), opponent_seed=opponent_seed(config.run.seed, worker_index)
         )
-        self.collector.reset(seed=[training_game_seed(config.seed, first_game + m) for m in range(num_games)])
+        self.collector.reset(seed=[training_game_seed(config.run.seed, first_game + m) for m in range(num_games)])
         self.policy = Policy.build(config.network_spec())
-        self.generator = torch.Generator().manual_seed(worker_seed(config.seed, worker_index))
+        self.generator = torch.Generator().manual_seed(worker_seed(config.run.seed, worker_index))
 
     def set_weights(self, weights: dict) -> None:
         self.policy.load_state_dict(weights)
@@ -393,7 +396,7 @@ class RolloutWorker:
     def restart_games(self, generation: int, first_game: int, run_step: int = 0) -> None:
         """New games after a restart of this worker's process, seeded apart from the ones the dead process
         played; their start radius and opponents as at env step ``run_step`` of the run."""
-        seeds = [restart_game_seed(self.config.seed, generation, first_game + m) for m in range(self.env.num_games)]
+        seeds = [restart_game_seed(self.config.run.seed, generation, first_game + m) for m in range(self.env.num_games)]
         self.collector.reset(seed=seeds, alpha=self.collector.settings.alpha(run_step), run_step=run_step)
 
     def collect(self, weights: dict | None, start_step: int) -> tuple[Batch, EpisodeStats]:

@@ -6,7 +6,7 @@ cost on the sampled action, -10 exp(-opponent's distance from the centre), and 0
 towards the opponent; at its published weights standing still pays best (docs/learning.md).
 
 ``dense`` is computed here, from the observations before and after a control step (both seats),
-the actions and the outcome. Its terms, each with its weight in ``TrainConfig``:
+the actions and the outcome. Its terms, each with its weight in ``TrainConfig.recipe.dense``:
 
 | term | per control step |
 | --- | --- |
@@ -37,15 +37,15 @@ from envs.game import OPPONENT_XY, OWN_XY, Outcome, array_namespace
 
 
 def _from(config_field: str, default):
-    """A field of ``DenseWeights`` read from ``TrainConfig``'s field ``config_field``."""
+    """A field of ``DenseWeights`` read from the field ``config_field`` of ``TrainConfig``'s ``recipe.dense``."""
     return dataclasses.field(default=default, metadata={"config": config_field})
 
 
 @dataclasses.dataclass(frozen=True)
 class DenseWeights:
     """The weights of the dense terms, one field per term in ``DENSE_TERMS``' order, each read from the
-    ``TrainConfig`` field its metadata names (``from_config``): a new term is a field here, its computation in
-    ``dense_terms``, and its ``TrainConfig`` field."""
+    field of ``TrainConfig.recipe.dense`` (``selfplay.config.DenseConfig``) its metadata names (``from_config``):
+    a new term is a field here, its computation in ``dense_terms``, and its ``DenseConfig`` field."""
 
     approach: float = _from("approach_coef", 20.0)
     push: float = _from("push_coef", 20.0)
@@ -57,12 +57,13 @@ class DenseWeights:
     """Pay ``ZERO_SUM_TERMS`` as own minus the opponent's."""
 
     @classmethod
-    def from_config(cls, config) -> "DenseWeights":
-        return cls(**{f.name: getattr(config, f.metadata["config"]) for f in dataclasses.fields(cls)})
+    def from_config(cls, dense) -> "DenseWeights":
+        """The weights of ``dense``, a configuration's ``recipe.dense``."""
+        return cls(**{f.name: getattr(dense, f.metadata["config"]) for f in dataclasses.fields(cls)})
 
     @classmethod
     def weight_fields(cls) -> tuple[str, ...]:
-        """The ``TrainConfig`` fields of the terms' weights (each must be finite)."""
+        """The ``DenseConfig`` fields of the terms' weights (each must be finite)."""
         return tuple(f.metadata["config"] for f in dataclasses.fields(cls) if f.name in DENSE_TERMS)
 
 

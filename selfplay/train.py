@@ -32,18 +32,18 @@ def progress_line(report, config: TrainConfig) -> str:
     seconds = report.collect_seconds + report.update_seconds
     line = (
         f"update {report.update}/{config.num_updates}  steps {report.steps:,}  "
-        f"{config.batch_steps / seconds:,.0f} steps/s (sampling {config.batch_steps / report.sampling_seconds:,.0f}, "
+        f"{config.recipe.batch_steps / seconds:,.0f} steps/s (sampling {config.recipe.batch_steps / report.sampling_seconds:,.0f}, "
         f"update {report.update_seconds:.1f}s)  alpha {g['alpha']:.2f}  "
         f"games {g['games']}: win {g['win_rate']:.2f} draw {g['draw_rate']:.2f} loss {g['loss_rate']:.2f} "
         f"len {g['episode_length']:.0f}\n"
         f"  loss {m.loss:.3g}  pg {m.policy_loss:.3g}  kl_pen {m.kl_penalty:.3g}  "
         f"vf {m.value_loss:.3g}  ent {m.entropy:.3g}  beta {m.beta:.3g}"
-        + (f"  bound {m.bound_loss:.3g}" if config.action_bound_coef else "")
-        + (f"  lr {m.learning_rate:.3g}" if config.lr_schedule == "adaptive" else "")
+        + (f"  bound {m.bound_loss:.3g}" if config.recipe.action_bound_coef else "")
+        + (f"  lr {m.learning_rate:.3g}" if config.recipe.lr_schedule == "adaptive" else "")
         + "\n"
         f"  KL self {format_levels(m.kl_self)}"
     )
-    if config.num_policies > 1:
+    if config.algo.num_policies > 1:
         line += f"  to_deeper {format_levels(m.kl_to_deeper)}  to_shallower {format_levels(m.kl_to_shallower)}"
     kinds = [k for k in OPPONENT_KINDS if f"vs_{k}_games" in g]
     if kinds and kinds != ["latest"]:  # after the first line: seat 0's score against each kind met
@@ -55,7 +55,7 @@ def progress_line(report, config: TrainConfig) -> str:
             opponents += f"  hardest past self {g['vs_history_hardest_score']:.2f}"
         line = first + "\n  opponents: " + opponents + "\n" + rest
     terms = {k[len("shaping_") :]: v for k, v in g.items() if k.startswith("shaping_") and k != "shaping_return"}
-    if terms and config.shaping == "dense":
+    if terms and config.recipe.shaping == "dense":
         line += "\n  shaping per step: " + "  ".join(f"{k} {v:.3g}" for k, v in terms.items())
     return line
 
@@ -102,11 +102,11 @@ def final_evaluation(config: TrainConfig, console: Console, games: int = 30, max
     from league.store import LeagueStore
     from league.tournament import plan_vs_reference, play_tournament
 
-    store = LeagueStore(config.league, config.s3_endpoint)
-    final = store.snapshots(config.run_id)[-1]
+    store = LeagueStore(config.run.league, config.run.s3_endpoint)
+    final = store.snapshots(config.run.run_id)[-1]
     for opponent in ("still", "random"):
         plan = plan_vs_reference(
-            store, config.run_id, opponent, at=final.step, games=games, max_steps=max_steps, seed=config.seed
+            store, config.run.run_id, opponent, at=final.step, games=games, max_steps=max_steps, seed=config.run.seed
         )
         result = play_tournament(store, plan, progress=False)[0]
         console.print(
@@ -114,17 +114,21 @@ def final_evaluation(config: TrainConfig, console: Console, games: int = 30, max
             f"({result.wins} wins, {result.draws} draws, {result.losses} losses of {games}; "
             f"closest approach {result.closest_approach:.2f})"
         )
-    path = os.path.join(config.league, config.run_id, "final-vs-still.gif") if store.is_local else "final-vs-still.gif"
+    path = (
+        os.path.join(config.run.league, config.run.run_id, "final-vs-still.gif")
+        if store.is_local
+        else "final-vs-still.gif"
+    )
     try:
         frames, outcome, steps = record_game(
-            load_player(store, PlayerSpec(config.run_id, final.step)),
+            load_player(store, PlayerSpec(config.run.run_id, final.step)),
             load_player(store, PlayerSpec("still")),
             max_steps=max_steps,
-            seed=config.seed,
+            seed=config.run.seed,
             width=320,
             height=240,
             every=2,
-            fall_z_offset=config.fall_z_offset,
+            fall_z_offset=config.recipe.fall_z_offset,
         )
         write_video(frames, path, fps=25)
         console.print(f"replay of the final policy against still ({outcome} in {steps} steps): {path}")
@@ -144,16 +148,16 @@ def train(config: TrainConfig, use_ray: bool = False, console: Console | None = 
 
     console = console or Console(soft_wrap=True)
     service = None
-    if config.league_service and use_ray:
+    if config.cluster.league_service and use_ray:
         import ray
 
         from services.league_service import NAMESPACE
 
         try:
-            service = ray.get_actor(config.league_service, namespace=NAMESPACE)
+            service = ray.get_actor(config.cluster.league_service, namespace=NAMESPACE)
         except ValueError:
             raise ValueError(
-                f"--league-service: no actor named {config.league_service!r} on this Ray cluster "
+                f"--league-service: no actor named {config.cluster.league_service!r} on this Ray cluster "
                 "(start it with python -m services.league_service)"
             ) from None
     if use_ray:
@@ -176,11 +180,11 @@ def run_with_progress(trainer, console: Console, service) -> int:
     stop.install()
     logdir = default_logdir(config, trainer.store)
     writer = SummaryWriter(logdir, purge_step=trainer.steps or None)
-    where = f"{config.league}/{config.run_id}"
+    where = f"{config.run.league}/{config.run.run_id}"
     console.print(
-        f"[bold]{config.algo}[/] run [bold]{config.run_id}[/]: {config.num_updates} updates of "
-        f"{config.batch_steps:,} steps; snapshots in {where}; TensorBoard: {logdir}"
-        + (f"; resumed at step {trainer.steps:,}" if config.resume else "")
+        f"[bold]{config.algo.algo}[/] run [bold]{config.run.run_id}[/]: {config.num_updates} updates of "
+        f"{config.recipe.batch_steps:,} steps; snapshots in {where}; TensorBoard: {logdir}"
+        + (f"; resumed at step {trainer.steps:,}" if config.run.resume else "")
     )
     if trainer.resume_warning:
         console.print(f"[yellow]warning:[/] {trainer.resume_warning}")
@@ -191,21 +195,23 @@ def run_with_progress(trainer, console: Console, service) -> int:
         TimeElapsedColumn(),
         TimeRemainingColumn(),
     ]
-    with Progress(*columns, console=console, disable=config.quiet) as progress:
-        task = progress.add_task("training", total=config.num_updates * config.batch_steps, completed=trainer.steps)
+    with Progress(*columns, console=console, disable=config.run.quiet) as progress:
+        task = progress.add_task(
+            "training", total=config.num_updates * config.recipe.batch_steps, completed=trainer.steps
+        )
 
         def on_update(report, snapshot_path):
-            for tag, value in report_scalars(report, config.batch_steps).items():
+            for tag, value in report_scalars(report, config.recipe.batch_steps).items():
                 writer.add_scalar(tag, value, report.steps)
             writer.flush()
             progress.update(task, completed=report.steps)
             if snapshot_path and service is not None:
                 import ray
 
-                ray.get(service.register_snapshot.remote(config.run_id, report.steps))
+                ray.get(service.register_snapshot.remote(config.run.run_id, report.steps))
             for note in report.notes:
                 progress.console.print(f"[yellow]  note: {note}[/]")
-            if not config.quiet:
+            if not config.run.quiet:
                 progress.console.print(progress_line(report, config))
                 if snapshot_path:
                     progress.console.print(f"  snapshot: {snapshot_path}")
@@ -216,11 +222,11 @@ def run_with_progress(trainer, console: Console, service) -> int:
             writer.close()
     if stop.requested:
         console.print(
-            f"stopped at step {trainer.steps:,}; training state saved: continue with --run-id {config.run_id} --resume"
+            f"stopped at step {trainer.steps:,}; training state saved: continue with --run-id {config.run.run_id} --resume"
         )
-    snapshots = trainer.store.snapshots(config.run_id)
+    snapshots = trainer.store.snapshots(config.run.run_id)
     console.print(
-        f"done: {trainer.steps:,} steps; {len(snapshots)} snapshots of run {config.run_id} in "
+        f"done: {trainer.steps:,} steps; {len(snapshots)} snapshots of run {config.run.run_id} in "
         f"{trainer.store.uri} (latest: {snapshots[-1].path if snapshots else 'none'})"
     )
     return 128 + stop.signum if stop.requested else 0
@@ -256,7 +262,7 @@ def main(argv=None) -> int:
         if not args.local and type(error).__module__.startswith("ray"):
             print(
                 f"error: Ray failed ({type(error).__name__}: {error}); the run can continue from its last saved "
-                f"state with --run-id {config.run_id} --resume",
+                f"state with --run-id {config.run.run_id} --resume",
                 file=sys.stderr,
             )
             return 1

@@ -25,7 +25,7 @@ from agent.policy import visible_state
 from league.arrays import CheckpointError
 from league.store import LeagueStore
 from selfplay.backend import Backend, local_backend
-from selfplay.config import TrainConfig, resumable_fields, resume_schedule_changes
+from selfplay.config import TrainConfig, resumable_fields, resume_schedule_changes, stored_fields
 from selfplay.learner import UpdateMetrics
 
 
@@ -68,9 +68,9 @@ class Trainer:
         """``backend(config)`` builds the sampler and learner (``local_backend``, or
         ``selfplay.distributed.ray_backend``) once the store has said the run may start and its lease is held."""
         self.config = config.validate()
-        self.store = store if store is not None else LeagueStore(config.league, config.s3_endpoint)
-        if config.torch_threads:
-            torch.set_num_threads(config.torch_threads)
+        self.store = store if store is not None else LeagueStore(config.run.league, config.run.s3_endpoint)
+        if config.cluster.torch_threads:
+            torch.set_num_threads(config.cluster.torch_threads)
         self.resume_warning = ""
         """For the caller to print before training: a resumed run's alpha schedule moved (``resume_schedule_changes``)."""
 
@@ -80,7 +80,11 @@ class Trainer:
             return resumable_fields() + schedule_fields
 
         self.lease, saved_state = self.store.open_run(
-            config.run_id, config.to_dict(), resume=config.resume, may_change=may_change
+            config.run.run_id,
+            config.flat(),
+            resume=config.run.resume,
+            may_change=may_change,
+            stored_fields=stored_fields,
         )
         """This trainer's right to write the run (``RunBusyError`` here if another trainer holds it)."""
         try:
@@ -93,21 +97,21 @@ class Trainer:
         self.updates = 0
         self._pending = None
         """With ``overlap``: the collection under way for the next update."""
-        self.uses_history = "history" in config.drawn_opponents()
+        self.uses_history = "history" in config.recipe.drawn_opponents()
         """Whether each snapshot joins the pool of history opponents of the rollout workers."""
-        if config.resume and saved_state:
+        if config.run.resume and saved_state:
             try:
                 self._load_training_state()
             except (CheckpointError, KeyError, TypeError, ValueError, RuntimeError) as error:
                 self.close()
-                path = self.store.training_state_path(config.run_id)
+                path = self.store.training_state_path(config.run.run_id)
                 raise CheckpointError(
                     error
                     if isinstance(error, CheckpointError)
                     else f"{path}: not a training state this run can continue from: {error!r}"
                 ) from None
         else:  # a new run, or one resumed that had saved nothing yet: it starts from the beginning
-            self.store.write_run_config(config.run_id, config.to_dict())
+            self.store.write_run_config(config.run.run_id, config.to_dict())
 
     # --- the loop --------------------------------------------------------------------------
     def train_one_update(self) -> UpdateReport:
@@ -124,12 +128,12 @@ class Trainer:
         self._pending = None
         batch, stats = self.sampler.gather(pending)
         collected = time.perf_counter()
-        if self.config.overlap and self.updates + 1 < self.config.num_updates:
-            self._pending = self.sampler.submit(self.learner.weights(), self.steps + self.config.batch_steps)
+        if self.config.cluster.overlap and self.updates + 1 < self.config.num_updates:
+            self._pending = self.sampler.submit(self.learner.weights(), self.steps + self.config.recipe.batch_steps)
         metrics = self.learner.update(batch)
         self._check_finite(metrics)
         done = time.perf_counter()
-        self.steps += self.config.batch_steps
+        self.steps += self.config.recipe.batch_steps
         self.updates += 1
         notes, self.sampler.notes = list(self.sampler.notes), []
         if stats.unstable:
@@ -157,7 +161,7 @@ class Trainer:
             report = self.train_one_update()
             stopping = self.updates == target or (should_stop is not None and should_stop())
             path = None
-            if self.updates % c.save_every == 0 or self.updates == c.num_updates:
+            if self.updates % c.run.save_every == 0 or self.updates == c.num_updates:
                 path = self.save()
             elif stopping:
                 self.save_training_state()  # stopped early: keep what --resume needs
@@ -170,9 +174,9 @@ class Trainer:
         """Stop (``TrainingDiverged``) on a non-finite loss, before anything of this update is saved."""
         bad = {name: getattr(metrics, name) for name in UpdateMetrics.LOSSES if not np.isfinite(getattr(metrics, name))}
         if bad:
-            snapshots = self.store.snapshots(self.config.run_id)
+            snapshots = self.store.snapshots(self.config.run.run_id)
             raise TrainingDiverged(
-                f"update {self.updates + 1} of run {self.config.run_id!r} gave a non-finite loss "
+                f"update {self.updates + 1} of run {self.config.run.run_id!r} gave a non-finite loss "
                 f"({', '.join(f'{k} {v}' for k, v in bad.items())}): training stopped and nothing of it was saved; "
                 f"the last good snapshot is {snapshots[-1].path if snapshots else 'none (none was saved yet)'}"
             )
@@ -181,7 +185,7 @@ class Trainer:
     def snapshot_metadata(self) -> dict:
         return dict(
             self.learner.model_metadata(),
-            algo=self.config.algo,
+            algo=self.config.algo.algo,
             config=self.config.to_dict(),
             step=self.steps,
             updates=self.updates,
@@ -191,7 +195,7 @@ class Trainer:
     def save(self) -> str:
         """A snapshot at the current step, and the training state beside it."""
         weights = self.learner.weights()
-        path = self.store.save_snapshot(self.config.run_id, self.steps, weights, self.snapshot_metadata())
+        path = self.store.save_snapshot(self.config.run.run_id, self.steps, weights, self.snapshot_metadata())
         self.save_training_state()
         if self.uses_history:  # only its visible policy plays (an eighth of a PC snapshot to send to the workers)
             self.sampler.add_opponent(visible_state(weights))
@@ -206,11 +210,11 @@ class Trainer:
         if worker_states:
             state["worker"] = {str(w): arrays for w, (arrays, _) in enumerate(worker_states)}
         metadata = dict(self.snapshot_metadata(), learner=learner_meta, workers=[meta for _, meta in worker_states])
-        return self.store.save_training_state(self.config.run_id, state, metadata)
+        return self.store.save_training_state(self.config.run.run_id, state, metadata)
 
     def _load_training_state(self) -> None:
-        state, metadata = self.store.load_training_state(self.config.run_id)
-        if metadata["num_policies"] != self.config.num_policies:
+        state, metadata = self.store.load_training_state(self.config.run.run_id)
+        if metadata["num_policies"] != self.config.algo.num_policies:
             raise CheckpointError("training state holds another cascade than the configuration asks for")
         self.learner.load_state_dict(state, metadata["learner"])
         workers = state.get("worker", {})
@@ -221,9 +225,11 @@ class Trainer:
         self.updates = int(metadata["updates"])
         if self.uses_history:  # the pool as it was: every snapshot saved up to this step, in order (kept whole or
             # reduced to its visible policy, as league.study --keep keeps a run in progress: the same opponent)
-            for info in self.store.snapshots(self.config.run_id):
+            for info in self.store.snapshots(self.config.run.run_id):
                 if info.step <= self.steps:
-                    self.sampler.add_opponent(visible_state(self.store.load_snapshot(self.config.run_id, info.step)[0]))
+                    self.sampler.add_opponent(
+                        visible_state(self.store.load_snapshot(self.config.run.run_id, info.step)[0])
+                    )
 
     def close(self) -> None:
         """Stop the workers (a collection still under way is dropped) and give the run's lease back."""
@@ -233,11 +239,11 @@ class Trainer:
 
 
 def default_logdir(config: TrainConfig, store: LeagueStore) -> str:
-    if config.logdir:
-        return config.logdir
+    if config.run.logdir:
+        return config.run.logdir
     if store.is_local:
-        return os.path.join(store.root, config.run_id, "tensorboard")
-    return os.path.join("runs", config.run_id, "tensorboard")
+        return os.path.join(store.root, config.run.run_id, "tensorboard")
+    return os.path.join("runs", config.run.run_id, "tensorboard")
 
 
 def report_scalars(report: UpdateReport, batch_steps: int) -> dict[str, float]:

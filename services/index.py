@@ -20,7 +20,7 @@ from league.arrays import CheckpointError, short
 from league.match import MatchRules, load_player
 from league.ratings import fit_ratings, plot_ratings
 from league.results import ResultsCache, tournament_path
-from league.store import LeagueStore
+from league.store import LeagueStore, run_config_value
 from league.tournament import (
     TournamentError,
     TournamentPlan,
@@ -109,7 +109,7 @@ class LeagueIndex:
             rows.append(
                 {
                     "run": run,
-                    "algo": config.get("algo"),
+                    "algo": run_config_value(config, "algo"),
                     "snapshots": len(steps),
                     "latest_step": steps[-1] if steps else None,
                 }

@@ -14,7 +14,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from league.arrays import flatten_state
-from league.store import LeagueStore
+from league.store import LeagueStore, run_config_value
 
 pytestmark = pytest.mark.multiprocess
 
@@ -76,17 +76,19 @@ def test_the_self_play_draw_rate_is_that_of_the_games_against_latest_even_if_the
 
 
 def test_each_ablation_knob_but_lr_reverts_something_the_fast_settings_change_and_lr_is_refused(tmp_path):
-    from selfplay.presets import SETTINGS, preset
+    from selfplay.presets import preset, settings_changes
 
     bench_module = load_bench()
-    fast = preset("pc", "fast")
+    fast = preset("pc", "fast").flat()
     changed = {
         knob
         for knob, fields in bench_module.ABLATION_KNOBS.items()
-        if any(fast.get(f, bench_module.paper_value("pc", f)) != bench_module.paper_value("pc", f) for f in fields)
+        if any(fast[f] != bench_module.paper_value("pc", f) for f in fields)
     }
     assert changed == set(bench_module.ABLATION_KNOBS) - {"lr"}  # fast keeps the paper's step size
-    assert "action_bound_coef" in SETTINGS["fast"] and bench_module.paper_value("pc", "action_bound_coef") == 0.0
+    assert (
+        "action_bound_coef" in settings_changes("fast") and bench_module.paper_value("pc", "action_bound_coef") == 0.0
+    )
     command = [
         sys.executable,
         os.path.join(ROOT, "bench", "learning.py"),
@@ -216,7 +218,7 @@ def test_the_fall_rule_knobs_run_plays_the_settings_final_under_the_settings_fal
     output = done.communicate(timeout=300)[0]
     assert done.returncode == 0 and " vs_settings=" in output, output
     store = LeagueStore(str(tmp_path / "league"))
-    assert store.read_run_config("clip-seed0-no-fall-rule")["fall_z_offset"] == 0.0
+    assert run_config_value(store.read_run_config("clip-seed0-no-fall-rule"), "fall_z_offset") == 0.0
     tournaments = tmp_path / "league" / "tournaments"
     [finals] = tournaments.glob("finals_*.parquet")
     [row] = pq.read_table(finals).to_pylist()
@@ -294,37 +296,39 @@ def test_the_recent_score_averages_the_last_snapshots_and_the_row_has_a_cell_for
 
 
 def test_an_ablation_row_of_another_batch_saves_its_snapshots_as_far_apart_in_steps_as_the_settings():
-    from selfplay.config import TrainConfig
-    from selfplay.presets import SETTINGS, preset
+    from selfplay.presets import preset
 
     module = load_bench()
-    settings = dict(preset("pc"), **dict(SETTINGS["fast"], total_steps=3_000_000))
-    fast = TrainConfig(**settings)
-    paper_batch = TrainConfig(**dict(settings, horizon=8192))
+    fast = preset("pc", "fast").replace(total_steps=3_000_000)
+    paper_batch = fast.replace(horizon=8192)
     every = module.ablation_save_every(paper_batch, fast)
-    assert (fast.save_every, fast.batch_steps, paper_batch.batch_steps, every) == (80, 2048, 131072, 1)
+    assert (fast.run.save_every, fast.recipe.batch_steps, paper_batch.recipe.batch_steps, every) == (
+        80,
+        2048,
+        131072,
+        1,
+    )
     assert paper_batch.num_updates // every >= 10  # a curve and a history to play, not the final snapshot only
-    assert module.ablation_save_every(fast, fast) == fast.save_every  # a row of the same batch: unchanged
-    half = TrainConfig(**dict(settings, horizon=64))
+    assert module.ablation_save_every(fast, fast) == fast.run.save_every  # a row of the same batch: unchanged
+    half = fast.replace(horizon=64)
     assert module.ablation_save_every(half, fast) == 160
 
 
 def test_a_bench_run_keeps_its_save_interval_when_it_continues():
-    from selfplay.config import TrainConfig
-    from selfplay.presets import SETTINGS, preset
+    from selfplay.presets import preset
 
     module = load_bench()
-    fast = TrainConfig(**dict(preset("pc"), **dict(SETTINGS["fast"], total_steps=3_000_000)))
-    paper_batch = TrainConfig(**dict(fast.to_dict(), horizon=8192))
+    fast = preset("pc", "fast").replace(total_steps=3_000_000)
+    paper_batch = fast.replace(horizon=8192)
     # a row of the ablation: the settings' spacing when it begins, its stored interval when it continues
     # (a resumed run refuses another interval: the batch row stopped midway once could not continue)
     assert module.save_interval(paper_batch, fast, None) == 1
     assert module.save_interval(paper_batch, fast, {"save_every": 1}) == 1
     assert module.save_interval(fast, fast, {"save_every": 80}) == 80
     # the preset's interval: about ten snapshots, as the stored run began when it continues with more steps
-    plain = TrainConfig(**dict(preset("pc"), total_steps=131072 * 30))  # the paper's batch: 30 updates
-    assert plain.save_every == 10 and module.save_interval(plain, None, None) == 3
+    plain = preset("pc").replace(total_steps=131072 * 30)  # the paper's batch: 30 updates
+    assert plain.run.save_every == 10 and module.save_interval(plain, None, None) == 3
     assert module.save_interval(plain, None, {"save_every": 2}) == 2
     # a row of the ablation of settings at the preset's interval keeps the settings' run's ten snapshots
-    assert module.save_interval(TrainConfig(**dict(plain.to_dict(), horizon=plain.horizon * 3)), plain, None) == 1
-    assert module.save_interval(TrainConfig(**dict(fast.to_dict(), save_every=7)), None, None) == 7  # asked
+    assert module.save_interval(plain.replace(horizon=plain.recipe.horizon * 3), plain, None) == 1
+    assert module.save_interval(fast.replace(save_every=7), None, None) == 7  # asked

@@ -93,7 +93,7 @@ def collectors(shaping: str, features: str, opponents: dict, learn_from: str = "
 def test_the_device_rollout_collects_the_batch_of_the_c_rollout(shaping, features, opponents, learn_from):
     c, device = collectors(shaping, features, opponents, learn_from)
     torch.manual_seed(3)
-    policy = Policy.build(TrainConfig(num_policies=3, features=features, init_log_std=-1.0).network_spec())
+    policy = Policy.build(TrainConfig().replace(num_policies=3, features=features, init_log_std=-1.0).network_spec())
     for start in (0, 72):  # two collections: the games (and their returns) carry over
         c_batch, c_stats = c.collect(policy, start, torch.Generator().manual_seed(start))
         d_batch, d_stats = device.collect(policy, start, torch.Generator().manual_seed(start))
@@ -137,7 +137,7 @@ def test_device_opponents_are_drawn_by_the_mixture_and_play_as_their_kind():
     random = played[kinds == 3, 1]
     assert np.all(np.abs(random) <= 1.0) and len(np.unique(random)) == random.size
     torch.manual_seed(0)
-    policy = Policy.build(TrainConfig(num_policies=1).network_spec())
+    policy = Policy.build(TrainConfig().replace(num_policies=1).network_spec())
     _, stats = collector.collect(policy, 0, torch.Generator().manual_seed(0))
     assert stats.games == 64 and sum(c[0] for c in stats.by_opponent.values()) == 64
     assert set(stats.by_opponent) <= {"latest", "still", "random"}
@@ -158,7 +158,7 @@ def test_device_history_opponents_play_their_snapshot_from_the_pool_on_the_devic
     history, latest = 1, 0  # OPPONENT_KINDS' indices
     assert set(collector.kind.tolist()) == {latest}  # nothing stored yet: the current policy, as on C
     torch.manual_seed(0)
-    snapshots = [Policy.build(TrainConfig(num_policies=1).network_spec()) for _ in range(3)]
+    snapshots = [Policy.build(TrainConfig().replace(num_policies=1).network_spec()) for _ in range(3)]
     for snapshot in snapshots:
         collector.pool.add(snapshot)
     collector.draw_opponents(torch.ones(64, dtype=torch.bool))
@@ -174,7 +174,7 @@ def test_device_history_opponents_play_their_snapshot_from_the_pool_on_the_devic
     with pytest.raises(ValueError, match="pfsp"):
         DeviceRolloutCollector(TorchGames(2), dataclasses.replace(settings, history_weighting="pfsp"))
     with pytest.raises(ValueError, match="--history-weighting must be uniform with --backend warp"):
-        TrainConfig(backend="warp", opponents="latest=0.5,history=0.5", history_weighting="pfsp").validate()
+        TrainConfig().replace(backend="warp", opponents="latest=0.5,history=0.5", history_weighting="pfsp").validate()
 
 
 def test_a_cuda_device_is_refused_where_there_is_none_and_on_ray_without_gpus(tmp_path, monkeypatch):
@@ -182,15 +182,17 @@ def test_a_cuda_device_is_refused_where_there_is_none_and_on_ray_without_gpus(tm
     from selfplay.distributed import ray_backend
 
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
-    config = TrainConfig(
-        device="cuda", league=str(tmp_path), num_envs=2, horizon=4, minibatches=1, total_steps=8
-    ).validate()
+    config = (
+        TrainConfig()
+        .replace(device="cuda", league=str(tmp_path), num_envs=2, horizon=4, minibatches=1, total_steps=8)
+        .validate()
+    )
     with pytest.raises(ValueError, match="--device cuda"):
         Trainer(config)
-    assert not LeagueStore(str(tmp_path)).has_run(config.run_id)  # nothing written, the lease given back
+    assert not LeagueStore(str(tmp_path)).has_run(config.run.run_id)  # nothing written, the lease given back
     with pytest.raises(ValueError, match="--learner-gpus"):
         ray_backend(config)
-    warp = TrainConfig(device="cuda", backend="warp", learner_gpus=0.5, league=str(tmp_path)).validate()
+    warp = TrainConfig().replace(device="cuda", backend="warp", learner_gpus=0.5, league=str(tmp_path)).validate()
     with pytest.raises(ValueError, match="--rollout-gpus"):
         ray_backend(warp)
 
@@ -222,17 +224,14 @@ def test_gae_and_the_normalisers_agree_on_arrays_and_tensors():
 
 def test_the_learner_updates_alike_on_a_batch_of_tensors():
     c, _ = collectors("dense", "egocentric", {"latest": 1.0})
-    config = TrainConfig(
-        **dict(
-            preset("pc"),
-            num_policies=3,
-            num_envs=3,
-            horizon=24,
-            minibatches=4,
-            epochs=2,
-            normalise_rewards=True,
-            features="egocentric",
-        )
+    config = preset("pc").replace(
+        num_policies=3,
+        num_envs=3,
+        horizon=24,
+        minibatches=4,
+        epochs=2,
+        normalise_rewards=True,
+        features="egocentric",
     )
     torch.manual_seed(1)
     policy = Policy.build(config.network_spec())
@@ -254,7 +253,6 @@ def test_the_learner_updates_alike_on_a_batch_of_tensors():
 # --- training on MuJoCo Warp (its CPU device) ----------------------------------------------------
 def warp_config(tmp_path, **overrides) -> TrainConfig:
     values = dict(
-        preset("pc"),
         backend="warp",
         num_envs=4,
         horizon=8,
@@ -275,7 +273,7 @@ def warp_config(tmp_path, **overrides) -> TrainConfig:
         run_id="warp",
     )
     values.update(overrides)
-    return TrainConfig(**values).validate()
+    return preset("pc").replace(**values).validate()
 
 
 def train(config, stop_after=None):

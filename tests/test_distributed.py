@@ -34,9 +34,9 @@ SMALL = dict(num_envs=4, num_workers=2, horizon=128, minibatches=4, epochs=2, sa
 
 
 def small_config(tmp_path, **overrides) -> TrainConfig:
-    values = dict(preset("pc"), **SMALL, total_steps=3 * 4 * 128, league=str(tmp_path / "league"), seed=5)
+    values = dict(**SMALL, total_steps=3 * 4 * 128, league=str(tmp_path / "league"), seed=5)
     values.update(overrides)
-    return TrainConfig(**values).validate()
+    return preset("pc").replace(**values).validate()
 
 
 def train_on_ray(config):
@@ -54,9 +54,9 @@ def test_ray_run_trains_saves_and_samples_exactly_the_batch_asked(connected, tmp
     config = small_config(tmp_path, learn_from="both")
     reports = train_on_ray(config)
     assert [r.learner.samples for r in reports] == [4 * 128 * 2] * 3
-    store = LeagueStore(config.league)
-    assert [s.step for s in store.snapshots(config.run_id)] == [512, 1024, 1536]
-    policy = load_policy(store, config.run_id)
+    store = LeagueStore(config.run.league)
+    assert [s.step for s in store.snapshots(config.run.run_id)] == [512, 1024, 1536]
+    policy = load_policy(store, config.run.run_id)
     assert policy.act(np.zeros(120)).shape == (8,)
 
 
@@ -64,7 +64,7 @@ def test_overlapped_collection_trains_on_whole_batches(connected, tmp_path):
     config = small_config(tmp_path, overlap=True, total_steps=4 * 512)
     reports = train_on_ray(config)
     assert [r.learner.samples for r in reports] == [512] * 4
-    assert [s.step for s in LeagueStore(config.league).snapshots(config.run_id)] == [512, 1024, 1536, 2048]
+    assert [s.step for s in LeagueStore(config.run.league).snapshots(config.run.run_id)] == [512, 1024, 1536, 2048]
     assert all(np.isfinite(r.learner.loss) for r in reports)
 
 
@@ -91,7 +91,7 @@ def test_an_overlapped_run_reproduces_itself(connected, tmp_path):
         config = small_config(tmp_path / name, overlap=True, num_workers=1, torch_threads=1, total_steps=4 * 512)
         train_on_ray(config)
         torch.set_num_threads(threads)
-        finals.append(flatten_state(LeagueStore(config.league).load_snapshot(config.run_id)[0]))
+        finals.append(flatten_state(LeagueStore(config.run.league).load_snapshot(config.run.run_id)[0]))
     a, b = finals
     assert a and a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
 

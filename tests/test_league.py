@@ -16,7 +16,6 @@ from league import tournament
 from league.match import MatchResult, PlayerSpec, load_player, match_game_seed, play_match
 from league.ratings import fit_ratings
 from league.store import LeagueStore
-from selfplay.config import TrainConfig
 from selfplay.learner import Learner
 from selfplay.presets import preset
 
@@ -25,7 +24,7 @@ RULES = dict(games=4, max_steps=40, seed=3)
 
 def make_run(store: LeagueStore, run: str, steps, seed: int, algo: str = "pc"):
     """A run of snapshots with random networks (one per step), as the trainer would store them."""
-    config = TrainConfig(**preset(algo), run_id=run, seed=seed)
+    config = preset(algo).replace(run_id=run, seed=seed)
     store.write_run_config(run, config.to_dict())
     for i, step in enumerate(steps):
         torch.manual_seed(seed * 100 + i)

@@ -42,13 +42,17 @@ def bandit_batch(model: Policy, generator: torch.Generator, rng: np.random.Gener
     )
 
 
+def bandit_learner(algo: str, **changes) -> Learner:
+    """A learner of ``algo``'s preset on the bandit's batches (updates of 512 samples, 4 epochs of 4 minibatches)."""
+    config = preset(algo).replace(epochs=4, minibatches=4, num_envs=8, horizon=64, total_steps=512, seed=0, **changes)
+    config.validate()
+    torch.manual_seed(0)
+    return Learner(config, policy=Policy.build(config.network_spec(), obs_size=OBS, action_size=ACT))
+
+
 @pytest.mark.parametrize("algo", ["pc", "fixed_kl", "adaptive_kl", "clip"])
 def test_every_algorithm_moves_its_policy_to_the_best_action(algo):
-    config = TrainConfig(
-        **preset(algo), lr=3e-3, epochs=4, minibatches=4, num_envs=8, horizon=64, total_steps=512, seed=0
-    ).validate()
-    torch.manual_seed(0)
-    learner = Learner(config, policy=Policy.build(config.network_spec(), obs_size=OBS, action_size=ACT))
+    learner = bandit_learner(algo, lr=3e-3)
     model = learner.policy
     generator, rng = torch.Generator().manual_seed(0), np.random.default_rng(0)
     probe = rng.normal(size=(256, OBS)).astype(np.float32)
@@ -74,19 +78,7 @@ def test_the_bound_loss_brings_a_mean_beyond_the_motors_range_back():
 
     def train_out_of_range(coef: float):
         """30 updates without reward from a policy whose first two mean actions are about +3 and -3."""
-        config = TrainConfig(
-            **preset("clip"),
-            lr=1e-2,
-            epochs=4,
-            minibatches=4,
-            num_envs=8,
-            horizon=64,
-            total_steps=512,
-            action_bound_coef=coef,
-            seed=0,
-        ).validate()
-        torch.manual_seed(0)
-        learner = Learner(config, policy=Policy.build(config.network_spec(), obs_size=OBS, action_size=ACT))
+        learner = bandit_learner("clip", lr=1e-2, action_bound_coef=coef)
         with torch.no_grad():
             learner.policy.cascade.mean_head.biases[0][0] += torch.tensor([3.0, -3.0, 0.0])
         assert np.abs(learner.policy.distributions(probe)[0][0][:, :2]).min() > 2.0
@@ -111,20 +103,7 @@ def test_the_adaptive_learning_rate_holds_the_kl_per_update_near_its_target(algo
     one below half of it multiplies them; the cascade keeps its omega ratios; a reloaded learner continues."""
 
     def learner_for(kl_target: float) -> Learner:
-        config = TrainConfig(
-            **preset(algo),
-            lr=3e-3,
-            epochs=4,
-            minibatches=4,
-            num_envs=8,
-            horizon=64,
-            total_steps=512,
-            seed=0,
-            lr_schedule="adaptive",
-            kl_target=kl_target,
-        ).validate()
-        torch.manual_seed(0)
-        return Learner(config, policy=Policy.build(config.network_spec(), obs_size=OBS, action_size=ACT))
+        return bandit_learner(algo, lr=3e-3, lr_schedule="adaptive", kl_target=kl_target)
 
     def step_sizes(learner: Learner) -> list[float]:
         return learner.optimiser.step_sizes()
@@ -142,10 +121,10 @@ def test_the_adaptive_learning_rate_holds_the_kl_per_update_near_its_target(algo
     again.load_state_dict(state, metadata)
     assert again.lr_scale == learner.lr_scale and step_sizes(again) == step_sizes(learner)
     # a KL within [target / 2, 2 x target] changes nothing; the scale is bounded
-    learner.adapt_learning_rate(learner.config.kl_target)
+    learner.adapt_learning_rate(learner.config.recipe.kl_target)
     assert step_sizes(learner) == step_sizes(again)
     for _ in range(100):
         learner.adapt_learning_rate(0.0)
     assert learner.lr_scale == Learner.LR_SCALE_RANGE[1]
     with pytest.raises(ValueError, match="kl_target|kl-target"):
-        TrainConfig(kl_target=0.0).validate()
+        TrainConfig().replace(kl_target=0.0).validate()

@@ -138,7 +138,7 @@ def test_split_value_streams_mix_each_streams_advantage_by_alpha(normalise):
 
     batch = split_batch()
     learner = Learner(
-        TrainConfig(
+        TrainConfig().replace(
             algo="clip", num_policies=1, num_envs=3, value_streams="split", normalise_rewards=normalise, compile=False
         )
     )
@@ -173,7 +173,9 @@ def test_split_advantages_at_a_constant_alpha_are_the_advantages_of_the_mixed_re
 
     batch = split_batch()
     batch.alpha = np.full(30, 0.7)
-    learner = Learner(TrainConfig(algo="clip", num_policies=1, num_envs=3, value_streams="split", compile=False))
+    learner = Learner(
+        TrainConfig().replace(algo="clip", num_policies=1, num_envs=3, value_streams="split", compile=False)
+    )
     advantages, _ = learner.split_advantages(batch)
     mixed = lambda main, shaping: 0.7 * shaping + 0.3 * main  # noqa: E731
     expected, _ = compute_gae(

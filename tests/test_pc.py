@@ -226,7 +226,7 @@ def test_a_separate_value_trunk_is_clipped_apart_from_the_policy():
 def test_the_value_net_is_part_of_what_describes_a_policy_and_unknown_ones_are_refused():
     from agent.policy import Policy
 
-    policy = Policy.build(TrainConfig(value_net="separate").network_spec())
+    policy = Policy.build(TrainConfig().replace(value_net="separate").network_spec())
     assert policy.describe()["value_net"] == "separate"
     loaded = Policy.from_state(policy.state_dict(), policy.metadata)
     inputs = torch.randn(4, policy.cascade.obs_size)
@@ -237,13 +237,13 @@ def test_the_value_net_is_part_of_what_describes_a_policy_and_unknown_ones_are_r
     with pytest.raises(ValueError, match="arrays the declared model does not have: cascade/policies.0.value_trunk"):
         Policy.from_state(policy.state_dict(), dict(policy.metadata, value_net="shared"))
     with pytest.raises(ValueError, match="--value-net must be one of shared, separate, got 'deep'"):
-        TrainConfig(value_net="deep").validate()
+        TrainConfig().replace(value_net="deep").validate()
 
 
 def test_split_value_streams_are_two_outputs_that_describe_and_reload_the_policy():
     from agent.policy import Policy
 
-    policy = Policy.build(TrainConfig(value_streams="split").network_spec())
+    policy = Policy.build(TrainConfig().replace(value_streams="split").network_spec())
     inputs = torch.randn(4, policy.cascade.obs_size)
     assert policy.describe()["value_streams"] == "split" and policy.values(inputs).shape == (4, 2)
     loaded = Policy.from_state(policy.state_dict(), policy.metadata)
@@ -263,7 +263,7 @@ def test_a_network_spec_is_the_configs_network_fields_with_its_defaults():
 
     defaults = TrainConfig()
     assert NetworkSpec() == defaults.network_spec()  # the spec's defaults are TrainConfig's
-    config = TrainConfig(
+    config = TrainConfig().replace(
         num_policies=3,
         hidden=16,
         features="egocentric",
@@ -274,7 +274,7 @@ def test_a_network_spec_is_the_configs_network_fields_with_its_defaults():
         obs_clip=5.0,
     )
     spec = config.network_spec()
-    assert dataclasses.asdict(spec) == {field.name: getattr(config, field.name) for field in dataclasses.fields(spec)}
+    assert dataclasses.asdict(spec) == {field.name: config.flat()[field.name] for field in dataclasses.fields(spec)}
     policy = Policy.build(spec)
     assert policy.describe() == dict(
         num_policies=3,
@@ -412,7 +412,7 @@ def random_batch(seed=0, steps=64, streams=4, num_policies=1, learner=None):
 def updated_parameters(config):
     torch.manual_seed(0)
     learner = Learner(config)
-    batch = random_batch(learner=learner, num_policies=config.num_policies)
+    batch = random_batch(learner=learner, num_policies=config.algo.num_policies)
     learner.update(batch)
     return [p[0].detach().clone() for p in learner.cascade.parameters()], learner
 
@@ -424,11 +424,11 @@ def test_the_compiled_loss_updates_as_the_eager_one(algo):
     config = dict(epochs=2, minibatches=4, num_envs=4, horizon=64, total_steps=256)
     results = []
     for compiled in (True, False):
-        learner_config = TrainConfig(**preset(algo), **config, compile=compiled).validate()
+        learner_config = preset(algo).replace(**config, compile=compiled).validate()
         torch.manual_seed(0)
         learner = Learner(learner_config)
         metrics = [
-            learner.update(random_batch(seed=s, learner=learner, num_policies=learner_config.num_policies))
+            learner.update(random_batch(seed=s, learner=learner, num_policies=learner_config.algo.num_policies))
             for s in range(2)
         ]
         results.append((learner.cascade.arrays(), metrics[-1]))
@@ -441,18 +441,22 @@ def test_the_compiled_loss_updates_as_the_eager_one(algo):
 
 def test_pc_with_one_policy_and_no_history_equals_fixed_kl():
     common = dict(beta=0.7, epochs=2, minibatches=4, num_envs=4, horizon=64, total_steps=256)
-    pc, _ = updated_parameters(TrainConfig(algo="pc", num_policies=1, omega_12=0.0, **common).validate())
-    fixed, _ = updated_parameters(TrainConfig(algo="fixed_kl", num_policies=1, omega_12=0.0, **common).validate())
+    pc, _ = updated_parameters(TrainConfig().replace(algo="pc", num_policies=1, omega_12=0.0, **common).validate())
+    fixed, _ = updated_parameters(
+        TrainConfig().replace(algo="fixed_kl", num_policies=1, omega_12=0.0, **common).validate()
+    )
     for a, b in zip(pc, fixed):
         assert torch.equal(a, b)
     # and the cascade does change the update when it has hidden policies
-    cascade, _ = updated_parameters(TrainConfig(algo="pc", num_policies=3, omega_12=0.25, **common).validate())
+    cascade, _ = updated_parameters(
+        TrainConfig().replace(algo="pc", num_policies=3, omega_12=0.25, **common).validate()
+    )
     assert any(not torch.equal(a, b) for a, b in zip(cascade, fixed))
 
 
 def test_history_flows_one_level_deeper_per_update():
     """Hidden policies are pulled only by *old* neighbours, so update u moves policies 1 .. u."""
-    config = TrainConfig(**preset("pc"), epochs=2, minibatches=4, num_envs=4, horizon=64, total_steps=256).validate()
+    config = preset("pc").replace(epochs=2, minibatches=4, num_envs=4, horizon=64, total_steps=256).validate()
     torch.manual_seed(0)
     learner = Learner(config)
     levels = lambda: [[p[k].detach().clone() for p in learner.cascade.policy_parameters()] for k in range(8)]  # noqa: E731
@@ -468,7 +472,7 @@ def test_history_flows_one_level_deeper_per_update():
 
 
 def test_adaptive_beta_doubles_and_halves():
-    config = TrainConfig(**preset("adaptive_kl"), num_envs=4, horizon=64, total_steps=256, minibatches=4).validate()
+    config = preset("adaptive_kl").replace(num_envs=4, horizon=64, total_steps=256, minibatches=4).validate()
     learner = Learner(config)
     obs = torch.randn(32, OBS_SIZE)
     mean, log_std, _ = learner.cascade(obs)
@@ -484,7 +488,7 @@ def test_adaptive_beta_doubles_and_halves():
 
 
 def test_clip_loss_is_the_clipped_surrogate():
-    config = TrainConfig(**preset("clip"), num_envs=4, horizon=64, total_steps=256, minibatches=4).validate()
+    config = preset("clip").replace(num_envs=4, horizon=64, total_steps=256, minibatches=4).validate()
     learner = Learner(config)
     g = torch.Generator().manual_seed(0)
     obs, actions = torch.randn(16, OBS_SIZE, generator=g), torch.randn(16, ACTION_SIZE, generator=g)

@@ -27,7 +27,7 @@ from league.study import keep
 from league.tournament import TournamentError, plan_vs_history, plan_vs_reference
 from selfplay.config import OPPONENT_KINDS, TrainConfig, opponent_mixture, parse_args, parse_opponents
 from selfplay.opponent_draw import HISTORY_SCORE_RATE, OpponentDraw
-from selfplay.presets import FAST, SETTINGS, preset
+from selfplay.presets import SETTINGS, preset
 from selfplay.rollout import EpisodeStats, RolloutWorker, shaping_alpha
 from selfplay.shaping import DENSE_TERMS, DenseWeights, dense_terms
 from selfplay.trainer import Trainer
@@ -39,7 +39,6 @@ RECIPE = dict(
 
 def small_config(tmp_path, **overrides) -> TrainConfig:
     values = dict(
-        preset("pc"),
         num_envs=4,
         horizon=64,
         minibatches=4,
@@ -53,7 +52,7 @@ def small_config(tmp_path, **overrides) -> TrainConfig:
         **RECIPE,
     )
     values.update(overrides)
-    return TrainConfig(**values).validate()
+    return preset("pc").replace(**values).validate()
 
 
 # --- configuration ------------------------------------------------------------------------------
@@ -98,20 +97,30 @@ def test_bad_recipe_flags_are_refused_with_a_message_naming_them(argv, named, ca
 
 def test_defaults_are_the_papers_and_the_fast_preset_applies_under_flags():
     paper, _ = parse_args(["--local"])
-    assert (paper.shaping, paper.opponents, paper.features, paper.fall_z_offset) == ("robosumo", "latest=1", "raw", 0.0)
+    recipe = paper.recipe
+    assert (recipe.shaping, recipe.opponents, recipe.features, recipe.fall_z_offset) == (
+        "robosumo",
+        {"latest": 1.0},
+        "raw",
+        0.0,
+    )
     fast, _ = parse_args(["--local", "--settings", "fast", "--algo", "clip", "--horizon", "256"])
-    assert fast.algo == "clip" and fast.num_policies == 1 and fast.horizon == 256  # the flag wins
-    for key, value in FAST.items():
-        if key != "horizon":
-            assert getattr(fast, key) == value, key
+    assert fast.algo.algo == "clip" and fast.algo.num_policies == 1 and fast.recipe.horizon == 256  # the flag wins
+    assert fast.replace(horizon=128) == preset("clip", "fast")  # every other field: the preset's
     assert set(SETTINGS) == {"paper", "small-budget", "fast", "selfplay"}
 
 
 def test_the_selfplay_preset_meets_no_scripted_opponent_and_ends_on_the_main_reward():
     config, _ = parse_args(["--local", "--settings", "selfplay"])
-    assert config.drawn_opponents() == {"latest", "history"}
-    assert config.value_streams == "split" and config.features == "egocentric" and config.zero_sum_shaping
-    assert shaping_alpha(int(0.8 * config.total_steps), config.total_steps, config.shaping_fraction) == 0.0
+    assert config.recipe.drawn_opponents() == {"latest", "history"}
+    assert (
+        config.recipe.value_streams == "split"
+        and config.recipe.features == "egocentric"
+        and config.recipe.dense.zero_sum_shaping
+    )
+    assert (
+        shaping_alpha(int(0.8 * config.run.total_steps), config.run.total_steps, config.recipe.shaping_fraction) == 0.0
+    )
 
 
 # --- opponents ----------------------------------------------------------------------------------
@@ -184,7 +193,7 @@ def test_the_progress_line_and_tensorboard_show_the_hardest_past_self(tmp_path):
     assert "hardest past self" not in progress_line(reports[0], config)  # no snapshot in the pool yet
     hardest = trainer.sampler.worker.collector.opponents.scores(1).min()
     assert f"hardest past self {hardest:.2f}" in progress_line(reports[1], config)
-    assert report_scalars(reports[1], config.batch_steps)["opponents/history_hardest_score"] == hardest
+    assert report_scalars(reports[1], config.recipe.batch_steps)["opponents/history_hardest_score"] == hardest
 
 
 def test_the_opponent_mixture_moves_linearly_to_the_late_one_and_stays():
@@ -215,7 +224,7 @@ def test_games_started_later_draw_from_the_late_mixture(tmp_path):
     assert np.all(opponents.kind == OPPONENT_KINDS.index("still"))  # drawn at step 0
     _, stats = worker.collect(None, 1000)  # every game ends within 5 steps and draws again, past step 1000
     assert stats.by_opponent["still"][0] > 0 and np.all(opponents.kind == OPPONENT_KINDS.index("random"))
-    assert TrainConfig(**dict(dataclasses.asdict(config), opponents_late="history=1")).drawn_opponents() == {
+    assert config.replace(opponents_late="history=1").recipe.drawn_opponents() == {
         "still",
         "history",
     }
@@ -229,7 +238,7 @@ def test_each_kind_of_opponent_plays_seat_1(tmp_path):
     collector = worker.collector
     collector.opponents.kind[:] = [OPPONENT_KINDS.index(k) for k in OPPONENT_KINDS]
     collector.opponents.index[:] = [-1, 0, -1, -1]
-    inputs = policy_input(collector.obs, config.features)
+    inputs = policy_input(collector.obs, config.recipe.features)
     latest = np.full((4, 2, 8), 0.3)
     action = latest.copy()
     generator = torch.Generator().manual_seed(0)
@@ -411,7 +420,7 @@ def test_a_run_kept_in_another_league_continues_there_exactly(tmp_path):
     split = Trainer(small_config(tmp_path / "split", **history))
     split.run(stop_after=3)
     split.close()
-    run = split.config.run_id
+    run = split.config.run.run_id
     source, kept = LeagueStore(str(tmp_path / "split")), LeagueStore(str(tmp_path / "kept"))
     (tmp_path / "split" / f"{run}.log").write_text("the run's log\n")
     written = keep(source, kept, run)
@@ -436,14 +445,15 @@ def test_snapshots_play_under_the_fall_rule_they_trained_with(tmp_path):
     trainer.run()
     trainer.close()
     store = LeagueStore(str(tmp_path))
-    policy = load_policy(store, config.run_id)
+    policy = load_policy(store, config.run.run_id)
     assert policy.features == "egocentric" and policy.cascade.obs_size == 132
     assert policy.act(np.zeros((5, 120))).shape == (5, 8)  # acts on raw observations
-    plan = plan_vs_reference(store, config.run_id, "still", games=2, max_steps=20)
+    plan = plan_vs_reference(store, config.run.run_id, "still", games=2, max_steps=20)
     assert plan.fall_z_offset == -0.5
-    assert plan_vs_history(store, config.run_id, games=2, max_steps=20).fall_z_offset == -0.5
+    assert plan_vs_history(store, config.run.run_id, games=2, max_steps=20).fall_z_offset == -0.5
     assert (
-        plan_vs_reference(store, config.run_id, "still", games=2, max_steps=20, fall_z_offset=0.0).fall_z_offset == 0.0
+        plan_vs_reference(store, config.run.run_id, "still", games=2, max_steps=20, fall_z_offset=0.0).fall_z_offset
+        == 0.0
     )
     table = results_table(
         plan,
@@ -536,7 +546,7 @@ def test_a_log_std_floor_bounds_exploration_in_acting_learning_and_snapshots(tmp
     assert np.all(batch.old_log_std == -1.0)  # the behaviour distribution is the floored one
     trainer.save()
     trainer.close()
-    policy = load_policy(LeagueStore(str(tmp_path)), config.run_id)
+    policy = load_policy(LeagueStore(str(tmp_path)), config.run.run_id)
     assert policy.metadata["log_std_floor"] == -1.0 and policy.cascade.log_std_floor == -1.0
     with pytest.raises(SystemExit):
         parse_args(["--local", "--log-std-floor", "0.5"])  # above the initial log-std

@@ -17,7 +17,6 @@ from servers import free_port, wait_for_http
 from test_league import make_run
 
 from league.store import LeagueStore
-from selfplay.config import TrainConfig
 from selfplay.presets import preset
 from services.league_service import LeagueIndex, make_app, start_actor
 
@@ -170,7 +169,7 @@ def test_two_writers_of_one_run_register_every_snapshot_with_one_service(index, 
     """
     url, stop = serve_in_thread(make_app(index, TOKEN))
     store = index.store
-    config = TrainConfig(**preset("clip"), run_id="shared")
+    config = preset("clip").replace(run_id="shared")
     store.write_run_config("shared", config.to_dict())
     script = f"""
 import json, sys, urllib.request
@@ -181,7 +180,7 @@ from selfplay.presets import preset
 from selfplay.learner import Learner
 first = int(sys.argv[1])
 store = LeagueStore({store.uri!r})
-learner = Learner(TrainConfig(**preset("clip"), run_id="shared"))
+learner = Learner(preset("clip").replace(run_id="shared"))
 counts = []
 for step in range(first, 51, 2):
     store.save_snapshot("shared", step, learner.weights(), dict(learner.model_metadata(), algo="clip", step=step))

@@ -231,11 +231,10 @@ def policy_snapshot(store, run="victim", step=100, **metadata):
     """A real (clip, one policy) snapshot saved in ``store``; returns its path."""
     import torch
 
-    from selfplay.config import TrainConfig
     from selfplay.learner import Learner
     from selfplay.presets import preset
 
-    config = TrainConfig(**preset("clip"), run_id=run)
+    config = preset("clip").replace(run_id=run)
     store.write_run_config(run, config.to_dict())
     torch.manual_seed(0)
     learner = Learner(config)

@@ -28,10 +28,10 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = dict(num_envs=2, horizon=256, minibatches=4, epochs=2, save_every=2, quiet=True)
 
 
-def tiny_config(tmp_path, **overrides) -> TrainConfig:
-    values = dict(preset("pc"), **TINY, total_steps=4 * 512, league=str(tmp_path), seed=3)
+def tiny_config(tmp_path, algo="pc", **overrides) -> TrainConfig:
+    values = dict(TINY, total_steps=4 * 512, league=str(tmp_path), seed=3)
     values.update(overrides)
-    return TrainConfig(**values).validate()
+    return preset(algo).replace(**values).validate()
 
 
 def cascade_arrays(trainer):
@@ -41,17 +41,33 @@ def cascade_arrays(trainer):
 def test_presets_reproduce_the_papers_self_play_column():
     for algo in ("pc", "fixed_kl", "adaptive_kl", "clip"):
         config, _ = parse_args(["--local", "--algo", algo])
-        assert (config.num_envs, config.horizon, config.epochs, config.minibatches) == (16, 8192, 6, 32)
-        assert (config.gamma, config.gae_lambda, config.lr, config.vf_coef) == (0.995, 0.95, 1e-4, 0.5)
-        assert config.max_grad_norm == 0.5 and config.hidden == 64 and config.draw_reward == -2000.0
-        assert config.shaping_fraction == 0.15 and config.save_every == 10 and config.learn_from == "seat0"
-        assert config.algo == algo and config.run_id == f"{algo}-seed0"
+        assert (config.recipe.num_envs, config.recipe.horizon, config.recipe.epochs, config.recipe.minibatches) == (
+            16,
+            8192,
+            6,
+            32,
+        )
+        assert (config.recipe.gamma, config.recipe.gae_lambda, config.recipe.lr, config.recipe.vf_coef) == (
+            0.995,
+            0.95,
+            1e-4,
+            0.5,
+        )
+        assert (
+            config.recipe.max_grad_norm == 0.5 and config.recipe.hidden == 64 and config.recipe.draw_reward == -2000.0
+        )
+        assert (
+            config.recipe.shaping_fraction == 0.15
+            and config.run.save_every == 10
+            and config.recipe.learn_from == "seat0"
+        )
+        assert config.algo.algo == algo and config.run.run_id == f"{algo}-seed0"
     pc, _ = parse_args(["--local"])
-    assert (pc.num_policies, pc.beta, pc.omega_12, pc.omega) == (8, 0.1, 0.25, 4.0)
+    assert (pc.algo.num_policies, pc.algo.beta, pc.algo.omega_12, pc.algo.omega) == (8, 0.1, 0.25, 4.0)
     clip, _ = parse_args(["--local", "--algo", "clip", "--clip-coef", "0.3"])
-    assert clip.num_policies == 1 and clip.clip_coef == 0.3
+    assert clip.algo.num_policies == 1 and clip.algo.clip_coef == 0.3
     adaptive, _ = parse_args(["--local", "--algo", "adaptive_kl"])
-    assert adaptive.d_targ == 0.01
+    assert adaptive.algo.d_targ == 0.01
 
 
 @pytest.mark.parametrize(
@@ -94,9 +110,9 @@ def test_initial_log_std_and_reward_scaling_are_set_from_the_flags():
 
 
 def test_rewards_are_mixed_by_alpha_and_both_seats_can_be_learnt():
-    config = TrainConfig(
-        **preset("clip"), num_envs=2, horizon=64, total_steps=500, minibatches=4, learn_from="both"
-    ).validate()
+    config = (
+        preset("clip").replace(num_envs=2, horizon=64, total_steps=500, minibatches=4, learn_from="both").validate()
+    )
     learner = Learner(config)
     collector = RolloutCollector(
         SumoAntVectorEnv(2),
@@ -119,10 +135,10 @@ def test_short_seeded_run_saves_snapshots_that_load_and_act(tmp_path):
     trainer.run()
     trainer.close()
     store = LeagueStore(str(tmp_path))
-    assert store.runs() == [config.run_id]
-    assert [s.step for s in store.snapshots(config.run_id)] == [1024, 2048]
-    policy = load_policy(store, config.run_id)
-    assert policy.step == 2048 and policy.algo == "pc" and policy.metadata["config"]["seed"] == 3
+    assert store.runs() == [config.run.run_id]
+    assert [s.step for s in store.snapshots(config.run.run_id)] == [1024, 2048]
+    policy = load_policy(store, config.run.run_id)
+    assert policy.step == 2048 and policy.algo == "pc" and policy.metadata["config"]["run"]["seed"] == 3
     assert policy.cascade.num_policies == 8
     for k, (a, b) in enumerate(
         zip(policy.cascade.state_dict().values(), trainer.learner.cascade.state_dict().values())
@@ -167,7 +183,7 @@ def test_seeded_runs_are_reproducible(tmp_path):
     ],
 )
 def test_resume_continues_exactly(tmp_path, algo, first, options):
-    overrides = dict(preset(algo), **options)
+    overrides = dict(algo=algo, **options)
     straight = Trainer(tiny_config(tmp_path / "straight", **overrides))
     straight.run()
     split = Trainer(tiny_config(tmp_path / "split", **overrides))
@@ -187,8 +203,8 @@ def test_resume_continues_exactly(tmp_path, algo, first, options):
     if options.get("value_streams") == "split":
         assert straight.learner.shaping_normaliser.scale == resumed.learner.shaping_normaliser.scale
     a, b = LeagueStore(str(tmp_path / "straight")), LeagueStore(str(tmp_path / "split"))
-    arrays_a = flatten_state(a.load_snapshot(straight.config.run_id)[0])
-    arrays_b = flatten_state(b.load_snapshot(straight.config.run_id)[0])
+    arrays_a = flatten_state(a.load_snapshot(straight.config.run.run_id)[0])
+    arrays_b = flatten_state(b.load_snapshot(straight.config.run.run_id)[0])
     assert all(np.array_equal(arrays_a[k], arrays_b[k]) for k in arrays_a)
 
 
@@ -239,7 +255,7 @@ def test_a_run_that_died_before_its_first_save_resumes_from_the_beginning(tmp_pa
     assert resumed.steps == 0
     resumed.run()
     resumed.close()
-    assert [s.step for s in LeagueStore(str(tmp_path)).snapshots(resumed.config.run_id)] == [1024]
+    assert [s.step for s in LeagueStore(str(tmp_path)).snapshots(resumed.config.run.run_id)] == [1024]
 
 
 def test_a_non_finite_loss_stops_training_and_keeps_the_last_good_snapshot(tmp_path):
@@ -256,8 +272,8 @@ def test_a_non_finite_loss_stops_training_and_keeps_the_last_good_snapshot(tmp_p
         trainer.run()
     trainer.close()
     store = LeagueStore(str(tmp_path))
-    assert [s.step for s in store.snapshots(trainer.config.run_id)] == [512]
-    assert store.load_training_state(trainer.config.run_id)[1]["step"] == 512
+    assert [s.step for s in store.snapshots(trainer.config.run.run_id)] == [512]
+    assert store.load_training_state(trainer.config.run.run_id)[1]["step"] == 512
 
 
 @pytest.mark.multiprocess
@@ -448,20 +464,23 @@ def test_the_sampling_rate_is_the_workers_own_when_the_learner_barely_waited_for
     trainer.close()
     assert report.worker_seconds > 0 and report.sampling_seconds == report.worker_seconds
     overlapped = dataclasses.replace(report, collect_seconds=1e-6, worker_seconds=2.0)  # the batch was waiting
-    assert report_scalars(overlapped, config.batch_steps)["charts/sampling_steps_per_second"] == config.batch_steps / 2
-    assert f"(sampling {config.batch_steps / 2:,.0f}, " in progress_line(overlapped, config)
+    assert (
+        report_scalars(overlapped, config.recipe.batch_steps)["charts/sampling_steps_per_second"]
+        == config.recipe.batch_steps / 2
+    )
+    assert f"(sampling {config.recipe.batch_steps / 2:,.0f}, " in progress_line(overlapped, config)
     unmeasured = dataclasses.replace(report, collect_seconds=4.0, worker_seconds=0.0)
-    assert f"(sampling {config.batch_steps / 4:,.0f}, " in progress_line(unmeasured, config)
+    assert f"(sampling {config.recipe.batch_steps / 4:,.0f}, " in progress_line(unmeasured, config)
 
 
 def test_a_shaping_fraction_above_one_leaves_alpha_above_zero_at_the_end():
-    config = TrainConfig(shaping_fraction=5.0, total_steps=1_000_000).validate()
-    assert shaping_alpha(0, config.total_steps, 5.0) == 1.0
-    assert shaping_alpha(config.total_steps, config.total_steps, 5.0) == pytest.approx(0.8)
-    assert shaping_alpha(config.total_steps // 2, config.total_steps, 5.0) == pytest.approx(0.9)
+    config = TrainConfig().replace(shaping_fraction=5.0, total_steps=1_000_000).validate()
+    assert shaping_alpha(0, config.run.total_steps, 5.0) == 1.0
+    assert shaping_alpha(config.run.total_steps, config.run.total_steps, 5.0) == pytest.approx(0.8)
+    assert shaping_alpha(config.run.total_steps // 2, config.run.total_steps, 5.0) == pytest.approx(0.9)
     for bad_value in (-0.1, math.inf, math.nan):
         with pytest.raises(ValueError, match="shaping_fraction|shaping-fraction"):
-            TrainConfig(shaping_fraction=bad_value).validate()
+            TrainConfig().replace(shaping_fraction=bad_value).validate()
 
 
 @pytest.mark.multiprocess

@@ -29,7 +29,7 @@ from selfplay.config import TrainConfig
 from selfplay.presets import preset
 from selfplay.trainer import Trainer
 
-CONFIG = dict(preset("pc"), num_policies=3, hidden=8, num_envs=2, horizon=32, minibatches=2, epochs=1,
+CONFIG = dict(num_policies=3, hidden=8, num_envs=2, horizon=32, minibatches=2, epochs=1,
               total_steps=3 * 64, save_every=1, quiet=True, seed=11, run_id="old-run", features="egocentric",
               shaping="dense", opponents="latest=0.5,history=0.3,still=0.1,random=0.1", normalise_rewards=True,
               fall_z_offset=-0.5, max_cycles=20)
@@ -75,12 +75,12 @@ def record_continuation(out: str, label: str) -> None:
 
 def main(out: str) -> None:
     with tempfile.TemporaryDirectory() as league:
-        trainer = Trainer(TrainConfig(**CONFIG, league=league).validate())
+        trainer = Trainer(preset("pc").replace(**CONFIG, league=league).validate())
         trainer.run(stop_after=2)
         trainer.close()
         shutil.copytree(os.path.join(league, "old-run"), os.path.join(out, "run"),
                         ignore=shutil.ignore_patterns("owner.json", ".tmp-*"))
-        resumed = Trainer(TrainConfig(**CONFIG, league=league, resume=True).validate())
+        resumed = Trainer(preset("pc").replace(**CONFIG, league=league, resume=True).validate())
         resumed.run()
         resumed.close()
         arrays, metadata = LeagueStore(league).load_snapshot("old-run")
