@@ -110,7 +110,11 @@ def test_a_field_changed_by_name_lands_in_its_group_and_the_default_run_id_follo
 def test_every_field_has_one_name_in_the_tree_and_the_dense_weights_read_theirs():
     from selfplay.shaping import DenseWeights
 
-    assert len(GROUP_OF) == 67 and GROUP_OF["lr"] == ("recipe",) and GROUP_OF["approach_coef"] == ("recipe", "dense")
+    groups = (AlgoConfig, RecipeConfig, DenseConfig, RunConfig, ClusterConfig)
+    names = [f.name for group in groups for f in dataclasses.fields(group) if f.name != "dense"]
+    assert sorted(GROUP_OF) == sorted(names) and len(set(names)) == len(names)  # each name once in the tree
+    assert GROUP_OF["lr"] == ("recipe",) and GROUP_OF["approach_coef"] == ("recipe", "dense")
+    assert GROUP_OF["algo"] == ("algo",) and GROUP_OF["seed"] == ("run",) and GROUP_OF["backend"] == ("cluster",)
     assert set(DenseWeights.weight_fields()) <= {f.name for f in dataclasses.fields(DenseConfig)}
     dense = DenseConfig(approach_coef=3.0, zero_sum_shaping=True)
     assert DenseWeights.from_config(dense) == DenseWeights(approach=3.0, zero_sum=True)
