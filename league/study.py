@@ -418,7 +418,8 @@ def agents_table(store: LeagueStore, runs: list[str]) -> list[str]:
         whole_text = "all" if len(whole) == len(snapshots) else ", ".join(f"{step:,}" for step in whole) or "none"
         span = f"{snapshots[0].step:,}, {snapshots[-1].step:,}" if snapshots else "-"
         lines.append(
-            f"| {run} | {config.get('algo')} | {config.get('seed')} | {trained:,} | {int(config.get('total_steps', 0)):,} "
+            f"| {run} | {run_config_value(config, 'algo')} | {run_config_value(config, 'seed')} | {trained:,} "
+            f"| {int(run_config_value(config, 'total_steps', 0)):,} "
             f"| {len(snapshots)} | {span} | {whole_text} |"
         )
     return lines

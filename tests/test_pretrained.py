@@ -8,7 +8,7 @@ import pathlib
 import pytest
 
 from league.match import PlayerSpec, load_player, load_policy, play_match
-from league.store import LeagueStore
+from league.store import LeagueStore, run_config_value
 
 PRETRAINED = LeagueStore(str(pathlib.Path(__file__).resolve().parent.parent / "league" / "pretrained"))
 PROBLEMS: list[str] = []
@@ -19,7 +19,8 @@ def test_the_repository_league_holds_the_study_runs_and_nothing_else():
     assert RUNS and not PROBLEMS, (RUNS, PROBLEMS)
     for run in RUNS:
         config = PRETRAINED.read_run_config(run)
-        assert run == f"{config['algo']}-seed{config['seed']}"  # the study's names (Makefile: STUDY_RUNS)
+        algo, seed = run_config_value(config, "algo"), run_config_value(config, "seed")
+        assert run == f"{algo}-seed{seed}"  # the study's names (Makefile: STUDY_RUNS)
 
 
 @pytest.mark.parametrize("run", RUNS)
@@ -30,7 +31,7 @@ def test_every_snapshot_of_a_shipped_run_loads_and_plays(run):
     assert steps, f"{run} has no snapshot"
     for step in steps:
         policy = load_policy(PRETRAINED, run, step)
-        assert (policy.step, policy.algo) == (step, config["algo"])
+        assert (policy.step, policy.algo) == (step, run_config_value(config, "algo"))
         result = play_match(
             policy,
             still,
@@ -38,7 +39,7 @@ def test_every_snapshot_of_a_shipped_run_loads_and_plays(run):
             max_steps=6,
             player_spec=PlayerSpec(run, step),
             opponent_spec=PlayerSpec("still"),
-            fall_z_offset=config["fall_z_offset"],
+            fall_z_offset=run_config_value(config, "fall_z_offset"),
         )
         assert result.games == 2 and 0 < result.steps <= 12 and math.isfinite(result.closest_approach)
     if PRETRAINED.exists(PRETRAINED.training_state_path(run)):  # a run in progress: it continues from here
