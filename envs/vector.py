@@ -47,6 +47,15 @@ class SumoAntVectorEnv:
     def model(self):
         return self.games.model
 
+    @property
+    def start_radius(self) -> float:
+        """Start radius of the games reset from now on (``SumoAntGames.start_radius``), as the device games have it."""
+        return self.games.start_radius
+
+    @start_radius.setter
+    def start_radius(self, value: float) -> None:
+        self.games.start_radius = value
+
     def reset(self, seed: int | Sequence[int] | None = None) -> np.ndarray:
         """Start every game afresh; game m is seeded with ``seed + m`` (or ``seed[m]``)."""
         if seed is not None:

@@ -1,9 +1,9 @@
 """The rollout on one device: MuJoCo Warp games, the policy's actions and the batch never leave it.
 
 ``DeviceRolloutCollector`` is ``selfplay.rollout.RolloutCollector`` for the games of
-``envs.warp_vector.WarpSumoAntVectorEnv``: the same loop (pi_1 acts in both seats, seat 1's
-opponent drawn per game, the same shaping and features, alpha * shaping + (1 - alpha) * main), on
-torch tensors. Nothing is read back to the host while it steps: the finished games are counted
+``envs.warp_vector.WarpSumoAntVectorEnv``: the same loop, ``selfplay.collect.Collector.collect``
+(pi_1 acts in both seats, seat 1's opponent drawn per game, the same shaping and features,
+alpha * shaping + (1 - alpha) * main), on torch tensors; this module holds its torch pieces. Nothing is read back to the host while it steps: the finished games are counted
 into tensors and read once at the end of the collection, so a GPU runs the whole horizon without
 waiting for Python. The ``Batch`` it returns holds tensors on the device, which
 ``selfplay.learner.Learner`` on the same device takes as it is.
@@ -23,17 +23,15 @@ What differs from the C rollout, and why:
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import torch
 
-from agent.features import input_size, policy_input
 from agent.opponents import SCRIPTED
 from agent.policy import Policy
 from agent.pool import SnapshotPool
 from envs.game import ACTION_SIZE, Outcome
 from selfplay.batch import Batch, StepBuffers
+from selfplay.collect import Collector
 from selfplay.config import OPPONENT_KINDS, TrainConfig
 from selfplay.rollout import CollectorSettings, EpisodeStats
 
@@ -46,126 +44,43 @@ def device_seed(run_seed: int, worker: int, stream: int) -> int:
     return int(np.random.SeedSequence([run_seed, 4, worker, stream]).generate_state(1)[0])
 
 
-class DeviceRolloutCollector:
-    """Plays self-play games on the device of a ``WarpSumoAntVectorEnv`` and gathers the batch of one update."""
+class DeviceTally:
+    """The device's count of a collection's finished games: tensors on the device, added to at every step
+    without a look at which games ended, and read in one copy to the host at the end (``stats``)."""
 
-    def __init__(self, env, settings: CollectorSettings, opponent_seed: int = 0):
-        if settings.opponents_late:
-            raise ValueError("--backend warp plays one opponent mixture (no --opponents-late)")
-        if settings.history_weighting != "uniform":
-            raise ValueError("--backend warp draws history opponents uniformly (no --history-weighting pfsp)")
-        self.env = env
-        self.settings = settings
-        self.device = env.device
-        self.kinds = torch.tensor([OPPONENT_KINDS.index(k) for k in settings.mixture], device=self.device)
-        self.probabilities = torch.tensor(list(settings.mixture.values()), dtype=torch.float64, device=self.device)
-        self.scripted = [(OPPONENT_KINDS.index(name), SCRIPTED[name]) for name in settings.mixture if name in SCRIPTED]
-        """(code, player) of the scripted kinds the mixture draws."""
-        self.opponent_rng = torch.Generator(device=self.device).manual_seed(opponent_seed)
-        """Draws of opponents and the random opponent's actions."""
-        self.kind = torch.zeros(env.num_games, dtype=torch.int64, device=self.device)
-        """Index into OPPONENT_KINDS of each game's opponent in seat 1."""
-        self.plays_history = "history" in settings.mixture
-        self.pool = SnapshotPool(self.device)
-        """The run's stored snapshots, oldest first, that history opponents are drawn from."""
-        self.snapshot = torch.zeros(env.num_games, dtype=torch.int64, device=self.device)
-        """For history opponents: the snapshot's place in the pool (0 for the other games)."""
-        self.obs: torch.Tensor | None = None
-        self.main_return = torch.zeros(env.num_games, dtype=torch.float64, device=self.device)
-        self.shaping_return = torch.zeros(env.num_games, dtype=torch.float64, device=self.device)
-
-    def draw_opponents(self, games: torch.Tensor) -> None:
-        """New opponents for the games of the mask ``games`` (M,) (drawn for all, kept where the mask is set)."""
-        if self.settings.latest_only:
-            return
-        M = self.env.num_games
-        drawn = self.kinds[torch.multinomial(self.probabilities, M, replacement=True, generator=self.opponent_rng)]
-        if self.plays_history:
-            history = drawn == OPPONENT_KINDS.index("history")
-            if len(self.pool):  # the pool's size is known here: nothing is read from the device
-                snapshot = torch.randint(len(self.pool), (M,), generator=self.opponent_rng, device=self.device)
-                self.snapshot = torch.where(games & history, snapshot, self.snapshot)
-            else:  # nothing stored yet: the current policy, as on C
-                drawn = torch.where(history, OPPONENT_KINDS.index("latest"), drawn)
-        self.kind = torch.where(games, drawn, self.kind)
-
-    def reset(self, seed: int, alpha: float = 1.0) -> None:
-        self.env.start_radius = self.settings.start_radius(alpha)
-        self.obs = self.env.reset(seed=seed)
-        self.main_return.zero_()
-        self.shaping_return.zero_()
-        self.draw_opponents(torch.ones(self.env.num_games, dtype=torch.bool, device=self.device))
-
-    def opponent_actions(self, action: torch.Tensor, inputs: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
-        """Seat 1's actions (M, 2, A) replaced in the games whose opponent is not the current policy;
-        ``inputs`` (M, 2, input) the step's policy inputs, ``generator`` the action noise's."""
-        if self.settings.latest_only:
-            return action
-        seat1 = action[:, 1]
-        if self.plays_history and len(self.pool):
-            pooled = self.pool.sample(inputs[:, 1], self.snapshot, generator, check=False)
-            seat1 = torch.where((self.kind == OPPONENT_KINDS.index("history"))[:, None], pooled, seat1)
-        for code, scripted in self.scripted:  # masks, not indices: nothing waits for the device
-            actions = scripted.torch_actions(tuple(seat1.shape), self.opponent_rng, self.device)
-            seat1 = torch.where((self.kind == code)[:, None], actions, seat1)
-        return torch.stack([action[:, 0], seat1], dim=1)
-
-    @torch.no_grad()
-    def collect(self, policy: Policy, start_step: int, generator: torch.Generator) -> tuple[Batch, EpisodeStats]:
-        """``horizon`` control steps of every game, from env step ``start_step`` of the run."""
-        if self.obs is None:
-            raise RuntimeError("call reset(seed) before collect()")
-        begin = time.perf_counter()
-        env, settings, device = self.env, self.settings, self.device
-        seats, T, features = settings.seats, settings.horizon, settings.features
-        M, S = env.num_games, settings.seats_learnt
-        in_size = input_size(features)
+    def __init__(self, device: torch.device):
         zeros = lambda *shape, dtype=torch.float32: torch.zeros(shape, dtype=dtype, device=device)  # noqa: E731
-        buffers = StepBuffers.on_device(device, T, M, seats, in_size, ACTION_SIZE, policy.cascade.value_outputs)
-        alpha = np.zeros(T)
-        counts = zeros(len(OPPONENT_KINDS) * OUTCOMES, dtype=torch.int64)
+        self.counts = zeros(len(OPPONENT_KINDS) * OUTCOMES, dtype=torch.int64)
         """Seat 0's finished games by (opponent kind, outcome)."""
-        total_length = zeros(dtype=torch.int64)
-        total_main, total_shaping = zeros(dtype=torch.float64), zeros(dtype=torch.float64)
-        term_sums = {}
-        for t in range(T):
-            alpha[t] = settings.alpha(start_step + t * settings.run_games)
-            env.start_radius = settings.start_radius(alpha[t])  # for the games that end at this step
-            inputs = policy_input(self.obs, features)
-            action, logp, value = policy.sample(inputs.reshape(M * 2, in_size), generator)
-            action = self.opponent_actions(action.reshape(M, 2, ACTION_SIZE), inputs, generator)
-            step = env.step(action)
-            terms, shaping = settings.step_shaping(self.obs, step, action, env.config.max_cycles)
-            buffers.write(t, inputs, action, logp, value, step.main_reward, shaping, step.terminated)
-            for name, term in terms.items():
-                term_sums[name] = term_sums.get(name, 0.0) + term[:, seats].sum(dtype=torch.float64)
-            self.main_return += step.main_reward[:, 0]
-            self.shaping_return += shaping[:, 0]
-            ended = step.terminated
-            counts.index_add_(0, self.kind * OUTCOMES + step.outcome[:, 0].to(torch.int64), ended.to(torch.int64))
-            total_length += (step.episode_length * ended).sum()
-            total_main += (self.main_return * ended).sum()
-            total_shaping += (self.shaping_return * ended).sum()
-            self.main_return.masked_fill_(ended, 0.0)
-            self.shaping_return.masked_fill_(ended, 0.0)
-            self.draw_opponents(ended)
-            self.obs = step.obs
-        batch = buffers.batch(
-            policy, policy_input(self.obs, features), torch.as_tensor(alpha, dtype=torch.float32, device=device)
-        )
-        stats = self._stats(counts, total_length, total_main, total_shaping, term_sums, M * S * T, float(alpha[-1]))
-        stats.seconds = time.perf_counter() - begin
-        return batch, stats
+        self.total_length = zeros(dtype=torch.int64)
+        self.total_main, self.total_shaping = zeros(dtype=torch.float64), zeros(dtype=torch.float64)
+        self.term_sums = {}
 
-    def _stats(self, counts, total_length, total_main, total_shaping, term_sums, samples, alpha) -> EpisodeStats:
+    def add_terms(self, terms: dict, seats: slice) -> None:
+        for name, term in terms.items():
+            self.term_sums[name] = self.term_sums.get(name, 0.0) + term[:, seats].sum(dtype=torch.float64)
+
+    def count_games(self, ended, step, main_return, shaping_return, kind) -> None:
+        self.counts.index_add_(0, kind * OUTCOMES + step.outcome[:, 0].to(torch.int64), ended.to(torch.int64))
+        self.total_length += (step.episode_length * ended).sum()
+        self.total_main += (main_return * ended).sum()
+        self.total_shaping += (shaping_return * ended).sum()
+
+    def stats(self, alpha: float, samples: int) -> EpisodeStats:
         """The collection's ``EpisodeStats`` from the device's counters, read in one copy to the host
         (as float64: the counts are exact in it)."""
+        counts, term_sums = self.counts, self.term_sums
         names = list(term_sums)
         read = torch.cat(
             [
                 counts.to(torch.float64),
                 torch.stack(
-                    [total_length.to(torch.float64), total_main, total_shaping, *(term_sums[n] for n in names)]
+                    [
+                        self.total_length.to(torch.float64),
+                        self.total_main,
+                        self.total_shaping,
+                        *(term_sums[n] for n in names),
+                    ]
                 ),
             ]
         )
@@ -200,6 +115,84 @@ class DeviceRolloutCollector:
             term_sums={k: float(v) for k, v in term_sums.items()},
             samples=samples,
         )
+
+
+class DeviceRolloutCollector(Collector):
+    """``Collector`` on the games of a ``WarpSumoAntVectorEnv``: torch tensors on its device, opponents drawn
+    and played by masks over every game, the finished games counted in a ``DeviceTally``."""
+
+    xp = torch
+
+    def __init__(self, env, settings: CollectorSettings, opponent_seed: int = 0):
+        if settings.opponents_late:
+            raise ValueError("--backend warp plays one opponent mixture (no --opponents-late)")
+        if settings.history_weighting != "uniform":
+            raise ValueError("--backend warp draws history opponents uniformly (no --history-weighting pfsp)")
+        self.env = env
+        self.settings = settings
+        self.device = env.device
+        self.kinds = torch.tensor([OPPONENT_KINDS.index(k) for k in settings.mixture], device=self.device)
+        self.probabilities = torch.tensor(list(settings.mixture.values()), dtype=torch.float64, device=self.device)
+        self.scripted = [(OPPONENT_KINDS.index(name), SCRIPTED[name]) for name in settings.mixture if name in SCRIPTED]
+        """(code, player) of the scripted kinds the mixture draws."""
+        self.opponent_rng = torch.Generator(device=self.device).manual_seed(opponent_seed)
+        """Draws of opponents and the random opponent's actions."""
+        self.kind = torch.zeros(env.num_games, dtype=torch.int64, device=self.device)
+        """Index into OPPONENT_KINDS of each game's opponent in seat 1."""
+        self.plays_history = "history" in settings.mixture
+        self.pool = SnapshotPool(self.device)
+        """The run's stored snapshots, oldest first, that history opponents are drawn from."""
+        self.snapshot = torch.zeros(env.num_games, dtype=torch.int64, device=self.device)
+        """For history opponents: the snapshot's place in the pool (0 for the other games)."""
+        self.obs: torch.Tensor | None = None
+        self.main_return = torch.zeros(env.num_games, dtype=torch.float64, device=self.device)
+        self.shaping_return = torch.zeros(env.num_games, dtype=torch.float64, device=self.device)
+
+    def draw_opponents(self, games: torch.Tensor, run_step: int = 0) -> None:
+        """New opponents for the games of the mask ``games`` (M,) (drawn for all, kept where the mask is set);
+        one mixture for the whole run, whatever ``run_step``."""
+        if self.settings.latest_only:
+            return
+        M = self.env.num_games
+        drawn = self.kinds[torch.multinomial(self.probabilities, M, replacement=True, generator=self.opponent_rng)]
+        if self.plays_history:
+            history = drawn == OPPONENT_KINDS.index("history")
+            if len(self.pool):  # the pool's size is known here: nothing is read from the device
+                snapshot = torch.randint(len(self.pool), (M,), generator=self.opponent_rng, device=self.device)
+                self.snapshot = torch.where(games & history, snapshot, self.snapshot)
+            else:  # nothing stored yet: the current policy, as on C
+                drawn = torch.where(history, OPPONENT_KINDS.index("latest"), drawn)
+        self.kind = torch.where(games, drawn, self.kind)
+
+    def reset(self, seed: int, alpha: float = 1.0) -> None:
+        self.env.start_radius = self.settings.start_radius(alpha)
+        self.obs = self.env.reset(seed=seed)
+        self.main_return.zero_()
+        self.shaping_return.zero_()
+        self.draw_opponents(torch.ones(self.env.num_games, dtype=torch.bool, device=self.device))
+
+    def opponent_actions(self, action: torch.Tensor, inputs: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        """Seat 1's actions (M, 2, A) replaced in the games whose opponent is not the current policy;
+        ``inputs`` (M, 2, input) the step's policy inputs, ``generator`` the action noise's."""
+        if self.settings.latest_only:
+            return action
+        seat1 = action[:, 1]
+        if self.plays_history and len(self.pool):
+            pooled = self.pool.sample(inputs[:, 1], self.snapshot, generator, check=False)
+            seat1 = torch.where((self.kind == OPPONENT_KINDS.index("history"))[:, None], pooled, seat1)
+        for code, scripted in self.scripted:  # masks, not indices: nothing waits for the device
+            actions = scripted.torch_actions(tuple(seat1.shape), self.opponent_rng, self.device)
+            seat1 = torch.where((self.kind == code)[:, None], actions, seat1)
+        return torch.stack([action[:, 0], seat1], dim=1)
+
+    def new_buffers(self, horizon: int, games: int, in_size: int, values: int) -> StepBuffers:
+        return StepBuffers.on_device(self.device, horizon, games, self.settings.seats, in_size, ACTION_SIZE, values)
+
+    def alpha_array(self, alpha: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(alpha, dtype=torch.float32, device=self.device)
+
+    def new_tally(self) -> DeviceTally:
+        return DeviceTally(self.device)
 
     def state_dict(self) -> dict[str, np.ndarray]:
         """The games, the returns so far and the opponents, as host arrays."""

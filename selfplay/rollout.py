@@ -1,6 +1,7 @@
 """The rollout loop: sumo games with both seats played by the current visible policy.
 
-``RolloutCollector`` steps a ``SumoAntVectorEnv`` for ``horizon`` control steps with stochastic
+``RolloutCollector`` (the loop of ``selfplay.collect.Collector`` on NumPy arrays, with its host
+pieces here) steps a ``SumoAntVectorEnv`` for ``horizon`` control steps with stochastic
 actions of pi_1 in both seats, keeps the experience of the seats learnt from (seat 0, or both),
 mixes the reward as the paper does (alpha * shaping + (1 - alpha) * main, alpha from
 ``shaping_alpha``), and returns a ``Batch`` that also holds every cascade level's distribution at
@@ -16,18 +17,17 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import time
 
 import numpy as np
 import torch
 
-from agent.features import input_size, policy_input
 from agent.opponents import SCRIPTED
 from agent.policy import Policy
 from agent.pool import SnapshotPool
-from envs.game import START_RADIUS, Outcome
+from envs.game import ACTION_SIZE, START_RADIUS, Outcome
 from envs.vector import SumoAntVectorEnv
 from selfplay.batch import Batch, StepBuffers
+from selfplay.collect import Collector
 from selfplay.config import OPPONENT_KINDS, TrainConfig, plays_latest_only, shaping_span
 from selfplay.opponent_draw import GAME_SCORE, OpponentDraw
 from selfplay.shaping import DENSE_TERMS, DenseWeights, dense_terms
@@ -244,13 +244,47 @@ class EpisodeStats:
         return summary
 
 
-class RolloutCollector:
-    """Plays self-play games and gathers the batch of one update.
+class HostTally:
+    """The host's count of a collection's finished games: Python numbers in an ``EpisodeStats``, and seat 0's
+    score of each game against a history snapshot recorded at once (``OpponentDraw.record``: pfsp draws by it)."""
 
-    Seat 0 is played by the current policy; seat 1 by the current policy too (the paper), or by
-    the opponent each game drew (``opponents``). The shaping paid is the environment's
-    (``robosumo``) or ``selfplay.shaping.dense_terms`` (``dense``).
+    def __init__(self, opponents: OpponentDraw, pool_size: int):
+        self.opponents, self.pool_size = opponents, pool_size
+        self.episodes = EpisodeStats(by_opponent={}, term_sums={})
+
+    def add_terms(self, terms: dict, seats: slice) -> None:
+        for name, term in terms.items():
+            self.episodes.term_sums[name] = self.episodes.term_sums.get(name, 0.0) + float(term[:, seats].sum())
+
+    def count_games(self, ended, step, main_return, shaping_return, kind) -> None:
+        games = np.flatnonzero(ended)
+        if not len(games):
+            return
+        kinds = kind[games]
+        self.episodes.count_games(
+            step.outcome[games, 0], step.episode_length[games], main_return[games], shaping_return[games], kinds
+        )
+        for m in games[kinds == OPPONENT_KINDS.index("history")]:
+            score = GAME_SCORE.get(Outcome(int(step.outcome[m, 0])))
+            if score is not None:
+                self.opponents.record(int(self.opponents.index[m]), score)
+
+    def stats(self, alpha: float, samples: int) -> EpisodeStats:
+        self.episodes.alpha, self.episodes.samples = alpha, samples
+        if self.pool_size:
+            self.episodes.history_hardest = float(self.opponents.scores(self.pool_size).min())
+        return self.episodes
+
+
+class RolloutCollector(Collector):
+    """``Collector`` on the C games (``SumoAntVectorEnv``): NumPy arrays on the host.
+
+    Seat 1's opponents are drawn by ``OpponentDraw`` (from its NumPy generator) and played by the
+    indices of their games. The shaping paid is the environment's (``robosumo``) or
+    ``selfplay.shaping.dense_terms`` (``dense``).
     """
+
+    xp = np
 
     def __init__(self, env: SumoAntVectorEnv, settings: CollectorSettings, opponent_seed=0):
         self.env = env
@@ -262,17 +296,33 @@ class RolloutCollector:
         self.main_return = np.zeros(env.num_games)
         self.shaping_return = np.zeros(env.num_games)
 
+    @property
+    def kind(self) -> np.ndarray:
+        """Index into OPPONENT_KINDS of each game's opponent (``OpponentDraw.kind``)."""
+        return self.opponents.kind
+
     def reset(self, seed, alpha: float = 1.0, run_step: int = 0) -> None:
         """New games; ``alpha`` and ``run_step``: the run's shaping weight and env step, which choose
         the games' start radius and opponents."""
-        self.env.games.start_radius = self.settings.start_radius(alpha)
+        self.env.start_radius = self.settings.start_radius(alpha)
         self.obs = self.env.reset(seed=seed)
         self.main_return[:] = 0.0
         self.shaping_return[:] = 0.0
         self.opponents.draw(range(self.env.num_games), len(self.pool), run_step)
 
-    def opponent_actions(self, action: np.ndarray, inputs: np.ndarray, generator: torch.Generator) -> None:
-        """Replace seat 1's actions (M, 2, A) of the games whose opponent is not the current policy."""
+    def new_buffers(self, horizon: int, games: int, in_size: int, values: int) -> StepBuffers:
+        return StepBuffers.on_host(horizon, games, self.settings.seats, in_size, ACTION_SIZE, values)
+
+    def alpha_array(self, alpha: np.ndarray) -> np.ndarray:
+        return alpha
+
+    def new_tally(self) -> HostTally:
+        return HostTally(self.opponents, len(self.pool))
+
+    def opponent_actions(self, action: np.ndarray, inputs: np.ndarray, generator: torch.Generator) -> np.ndarray:
+        """Seat 1's actions (M, 2, A) replaced, in place, in the games whose opponent is not the current policy."""
+        if self.opponents.latest_only:
+            return action
         kind, index = self.opponents.kind, self.opponents.index
         for name, scripted in SCRIPTED.items():
             games = np.flatnonzero(kind == OPPONENT_KINDS.index(name))
@@ -281,60 +331,12 @@ class RolloutCollector:
         history = np.flatnonzero(kind == OPPONENT_KINDS.index("history"))
         if len(history):  # one forward for all of them, each game against its own snapshot
             action[history, 1] = self.pool.sample(inputs[history, 1], index[history], generator).numpy()
+        return action
 
-    def collect(self, policy: Policy, start_step: int, generator: torch.Generator) -> tuple[Batch, EpisodeStats]:
-        """``horizon`` control steps of every game, from env step ``start_step`` of the run."""
-        if self.obs is None:
-            raise RuntimeError("call reset(seed) before collect()")
-        begin = time.perf_counter()
-        env, settings = self.env, self.settings
-        seats, T, features = settings.seats, settings.horizon, settings.features
-        M, S = env.num_games, settings.seats_learnt
-        in_size, action_size = input_size(features), env.single_action_space.shape[0]
-        buffers = StepBuffers.on_host(T, M, seats, in_size, action_size, policy.cascade.value_outputs)
-        alpha = np.zeros(T)
-        stats = EpisodeStats(by_opponent={}, term_sums={})
-        max_cycles = env.config.max_cycles
-        for t in range(T):
-            alpha[t] = settings.alpha(start_step + t * settings.run_games)
-            env.games.start_radius = settings.start_radius(alpha[t])  # for the games that end at this step
-            inputs = policy_input(self.obs, features)
-            action, logp, value = policy.sample(inputs.reshape(M * 2, in_size), generator)
-            action = action.numpy().reshape(M, 2, action_size)
-            if not self.opponents.latest_only:
-                self.opponent_actions(action, inputs, generator)
-            step = env.step(action)
-            terms, shaping = settings.step_shaping(self.obs, step, action, max_cycles)
-            buffers.write(t, inputs, action, logp.numpy(), value.numpy(), step.main_reward, shaping, step.terminated)
-            for name, term in terms.items():
-                stats.term_sums[name] = stats.term_sums.get(name, 0.0) + float(term[:, seats].sum())
-            stats.samples += M * S
-            self.main_return += step.main_reward[:, 0]
-            self.shaping_return += shaping[:, 0]
-            ended = np.flatnonzero(step.terminated)
-            if len(ended):
-                kinds = self.opponents.kind[ended]
-                stats.count_games(
-                    step.outcome[ended, 0],
-                    step.episode_length[ended],
-                    self.main_return[ended],
-                    self.shaping_return[ended],
-                    kinds,
-                )
-                for m in ended[kinds == OPPONENT_KINDS.index("history")]:
-                    score = GAME_SCORE.get(Outcome(int(step.outcome[m, 0])))
-                    if score is not None:
-                        self.opponents.record(int(self.opponents.index[m]), score)
-                self.main_return[ended] = 0.0
-                self.shaping_return[ended] = 0.0
-                self.opponents.draw(ended, len(self.pool), start_step + t * settings.run_games)
-            self.obs = step.obs
-        stats.alpha = float(alpha[-1])
-        if self.pool:
-            stats.history_hardest = float(self.opponents.scores(len(self.pool)).min())
-        batch = buffers.batch(policy, policy_input(self.obs, features), alpha)
-        stats.seconds = time.perf_counter() - begin
-        return batch, stats
+    def draw_opponents(self, games: np.ndarray, run_step: int = 0) -> None:
+        ended = np.flatnonzero(games)
+        if len(ended):
+            self.opponents.draw(ended, len(self.pool), run_step)
 
     def get_state(self) -> dict:
         opponent_arrays, opponent_rng = self.opponents.get_state()

@@ -17,6 +17,7 @@ from agent.networks import ReturnNormaliser, RunningNormaliser
 from agent.policy import Policy
 from envs.vector import SumoAntVectorEnv, VectorStep
 from selfplay.batch import Batch
+from selfplay.collect import Collector
 from selfplay.config import TrainConfig
 from selfplay.device_rollout import DeviceRolloutCollector
 from selfplay.learner import Learner, compute_gae, explained_variance
@@ -80,6 +81,13 @@ def collectors(shaping: str, features: str, opponents: dict, learn_from: str = "
     device = DeviceRolloutCollector(TorchGames(3, max_cycles=30, fall_z_offset=-0.5), settings)
     device.reset(seed=11)
     return c, device
+
+
+def test_both_rollouts_run_the_one_collect_loop():
+    """A change to the collection step is made once: neither collector has a loop of its own."""
+    assert RolloutCollector.collect is Collector.collect
+    assert DeviceRolloutCollector.collect is Collector.collect
+    assert (RolloutCollector.xp, DeviceRolloutCollector.xp) == (np, torch)
 
 
 @pytest.mark.parametrize(
