@@ -44,4 +44,4 @@ def test_every_snapshot_of_a_shipped_run_loads_and_plays(run):
         assert result.games == 2 and 0 < result.steps <= 12 and math.isfinite(result.closest_approach)
     if PRETRAINED.exists(PRETRAINED.training_state_path(run)):  # a run in progress: it continues from here
         _, metadata = PRETRAINED.load_training_state(run)
-        assert metadata["step"] == steps[-1]
+        assert metadata["step"] >= steps[-1]  # a run stopped between saves keeps its state at the stop
