@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import functools
 import logging
 import math
 
@@ -290,6 +291,34 @@ class Judgement:
 
 _SWAP = [1, 0]
 """Indexes each game's pair of agents the other way round (each agent's view of its opponent)."""
+_SWAP_NUMPY = np.array(_SWAP)
+"""The same as a NumPy index array, which NumPy gathers with in half the time of a list."""
+
+
+def _outcomes_of_case(case: int) -> tuple[Outcome, Outcome]:
+    """How a game ended for each seat, from its case number: 1 if seat 0 lost (fell or stepped out), + 2 if seat 1
+    lost, + 4 at the step limit, + 8 if its physics failed."""
+    lost_0, lost_1, at_limit, unstable = case & 1, case >> 1 & 1, case >> 2 & 1, case >> 3 & 1
+    if unstable:  # no result for anyone
+        return Outcome.UNSTABLE, Outcome.UNSTABLE
+    if lost_0 and lost_1:  # both at once
+        return Outcome.DRAW, Outcome.DRAW
+    if lost_0 or lost_1:  # one of the two lost (at the step limit too)
+        return (Outcome.LOSS, Outcome.WIN) if lost_0 else (Outcome.WIN, Outcome.LOSS)
+    return (Outcome.DRAW, Outcome.DRAW) if at_limit else (Outcome.NONE, Outcome.NONE)
+
+
+_OUTCOMES_BY_CASE = tuple(_outcomes_of_case(case) for case in range(16))
+
+
+@functools.lru_cache(maxsize=16)
+def _result_tables(xp, dtype, device, win_reward: float, lose_reward: float, draw_reward: float):
+    """(16, 2) outcome codes and (16, 2) main rewards by case, as arrays of ``xp`` on ``device``: built once per
+    library, device and rewards, so a step on a GPU copies nothing to it."""
+    reward = {Outcome.WIN: win_reward, Outcome.LOSS: lose_reward, Outcome.DRAW: draw_reward}
+    outcome = xp.asarray([[int(o) for o in row] for row in _OUTCOMES_BY_CASE], dtype=xp.int8, device=device)
+    main = xp.asarray([[reward.get(o, 0.0) for o in row] for row in _OUTCOMES_BY_CASE], dtype=dtype, device=device)
+    return outcome, main
 
 
 def judge(config: GameConfig, actions, xy_before, xy, torso_z, steps, unstable) -> Judgement:
@@ -302,11 +331,12 @@ def judge(config: GameConfig, actions, xy_before, xy, torso_z, steps, unstable) 
     """
     # Few array operations, each a ufunc called directly (np.clip, np.flip and np.astype are Python functions
     # around one: for one game each costs more than its arithmetic), reductions over the short axes as vecdot
-    # or a pair of slices, masks turned into values by where: the PettingZoo form's step is mostly these calls.
+    # or a pair of slices, the result of a game read from a table by its case: the PettingZoo form's step is
+    # mostly these calls.
     xp = array_namespace(xy)
     stable = ~unstable[:, None]  # (G, 1): a game whose physics failed gets no shaping and no result
     # Shaping: control cost, pushing the opponent away from the centre, moving towards it.
-    opp_xy = xy[:, _SWAP]
+    opp_xy = xy[:, _SWAP_NUMPY if xp is np else _SWAP]
     ctrl = -CTRL_COST * xp.vecdot(actions, actions)
     push = -PUSH_COEF * xp.exp(-xp.sqrt(xp.vecdot(opp_xy, opp_xy)))
     direction = opp_xy - xy_before  # towards the opponent, whose speed along it is paid
@@ -316,24 +346,18 @@ def judge(config: GameConfig, actions, xy_before, xy, torso_z, steps, unstable) 
     ctrl, push, move = xp.where(stable, ctrl, 0.0), xp.where(stable, push, 0.0), xp.where(stable, move, 0.0)
     shaping = ctrl + push + move
 
-    # The end of a game: out of bounds or fallen loses; both at once, or the step limit, draws.
-    out = xp.maximum(xp.abs(xy[..., 0]), xp.abs(xy[..., 1])) >= scene.OUT_OF_BOUNDS
-    lost = (torso_z < FALL_Z) | out  # (G, 2)
-    first, second = lost[:, :1], lost[:, 1:]  # (G, 1)
-    timeout = (steps >= config.max_cycles)[:, None]
-    draw = ((first & second) | (timeout & ~(first | second))) & stable
-    decided = (first ^ second) & stable  # one of the two lost (at the step limit too)
-    # The codes as sums of masks: WIN 1 (+1 for the one who lost: LOSS 2), DRAW 3, UNSTABLE 4, NONE 0.
-    outcome = xp.astype(
-        decided * (int(Outcome.WIN) + lost) + draw * int(Outcome.DRAW) + unstable[:, None] * int(Outcome.UNSTABLE),
-        xp.int8,
+    # The end of a game: out of bounds or fallen loses (``_outcomes_of_case`` says the rest).
+    beyond = xp.abs(xy) >= scene.OUT_OF_BOUNDS
+    lost = (torso_z < FALL_Z) | beyond[..., 0] | beyond[..., 1]  # (G, 2)
+    case = lost[:, 0] + 2 * lost[:, 1] + 4 * (steps >= config.max_cycles) + 8 * unstable  # (G,)
+    outcome_by_case, main_by_case = _result_tables(
+        xp, ctrl.dtype, xy.device, config.win_reward, config.lose_reward, config.draw_reward
     )
-    main = xp.where(
-        decided, xp.where(lost, config.lose_reward, config.win_reward), xp.where(draw, config.draw_reward, 0.0)
-    )
-    main = xp.astype(main, ctrl.dtype, copy=False)  # where of numbers alone gives the library's default float
     return Judgement(
-        shaping_terms=dict(zip(SHAPING_TERMS, (ctrl, push, move))), shaping=shaping, outcome=outcome, main=main
+        shaping_terms=dict(zip(SHAPING_TERMS, (ctrl, push, move))),
+        shaping=shaping,
+        outcome=outcome_by_case[case],
+        main=main_by_case[case],
     )
 
 
@@ -353,6 +377,9 @@ class SumoAntGames:
         self.datas = [mujoco.MjData(self.model) for _ in range(num_games)]
         self._warnings = [data.warning.number for data in self.datas]
         """Each game's warning counts, as live views of its MjData (read once per step for all games)."""
+        self._views = [(data.ctrl, data.qpos, data.qvel, data.cfrc_ext.reshape(-1)) for data in self.datas]
+        """Each game's ctrl, qpos, qvel and contact forces as live views of its MjData (an MjData never moves its
+        arrays), taken once: each attribute read builds a new NumPy view."""
         self.num_games = int(num_games)
         self._torso_qpos = torso_columns(self.model)
         self._torso_xy = self._torso_qpos[:, None] + np.arange(2)
@@ -369,10 +396,11 @@ class SumoAntGames:
     # --- physics ---------------------------------------------------------------------------
     def _read(self, game: int) -> None:
         """Copy one game's qpos, qvel and contact forces into the state vector."""
-        data, row = self.datas[game], self._state[game]
-        row[:_QVEL_AT] = data.qpos
-        row[_QVEL_AT:_FORCE_AT] = data.qvel
-        row[_FORCE_AT:] = data.cfrc_ext.reshape(-1)
+        _, qpos, qvel, forces = self._views[game]
+        row = self._state[game]
+        row[:_QVEL_AT] = qpos
+        row[_QVEL_AT:_FORCE_AT] = qvel
+        row[_FORCE_AT:] = forces
 
     def reset_game(self, game: int, rng: np.random.Generator) -> np.ndarray:
         """Start game ``game`` afresh with randomness from ``rng``; returns its (2, 120) observation."""
@@ -407,15 +435,19 @@ class SumoAntGames:
         xy_before = self._xy  # replaced, not written into, below
         playing = range(self.num_games) if active is None else np.flatnonzero(active)
         unstable = np.zeros(self.num_games, dtype=bool)
+        failed = []  # the games found unstable in this step
         for game in playing:
             data = self.datas[game]
-            data.ctrl[:] = actions[game].reshape(-1)
+            self._views[game][0][:] = actions[game].reshape(-1)
             mujoco.mj_step(model, data, nstep=scene.FRAME_SKIP)
             mujoco.mj_rnePostConstraint(model, data)
             self._read(game)
             # A game's warnings start at zero (mj_resetData), and it ends at its first instability.
-            unstable[game] = any(self._warnings[game][_INSTABILITY_SLICE].tolist())
-        for game in np.flatnonzero(unstable) if unstable.any() else ():
+            if any(self._warnings[game][_INSTABILITY_SLICE].tolist()):
+                failed.append(game)
+        if failed:
+            unstable[failed] = True
+        for game in failed:
             _log.warning(
                 "game %d: MuJoCo found the simulation unstable at step %d and reset it; the game "
                 "ends with outcome 'unstable' (no result)",

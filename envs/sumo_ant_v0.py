@@ -133,6 +133,7 @@ from envs.game import ACTION_SIZE, NUM_AGENTS, OBS_SIZE, SHAPING_TERMS, GameConf
 from envs.render import OffscreenRenderer
 
 AGENTS = ("ant_0", "ant_1")
+_AGENT_SET = frozenset(AGENTS)
 
 
 def observation_space() -> gymnasium.spaces.Box:
@@ -248,10 +249,11 @@ class SumoAntParallelEnv(ParallelEnv):
         """Advance both ants one control step; ``actions`` holds an action for each agent."""
         if not self.agents:
             raise RuntimeError("the game is over (or was never started): call reset() first")
-        missing = [agent for agent in AGENTS if agent not in actions]
-        unknown = [agent for agent in actions if agent not in AGENTS]
-        if missing or unknown:
-            raise KeyError(f"step needs one action for each of {AGENTS}; missing {missing}, unknown {unknown}")
+        if type(actions) is not dict or actions.keys() != _AGENT_SET:  # the usual dict passes in one test
+            missing = [agent for agent in AGENTS if agent not in actions]
+            unknown = [agent for agent in actions if agent not in AGENTS]
+            if missing or unknown:
+                raise KeyError(f"step needs one action for each of {AGENTS}; missing {missing}, unknown {unknown}")
         joint = np.empty((1, NUM_AGENTS, ACTION_SIZE))
         for i, agent in enumerate(AGENTS):
             action = real_numbers(actions[agent], f"the action of {agent}")

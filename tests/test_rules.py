@@ -91,3 +91,21 @@ def test_observe_and_start_positions_are_the_same_on_numpy_and_torch():
         expected = 1.15 * np.stack([np.cos(phi + i * np.pi), np.sin(phi + i * np.pi)], axis=1) + noise[:, adr : adr + 2]
         np.testing.assert_allclose(qpos[:, adr : adr + 2], expected, atol=1e-12)
         np.testing.assert_allclose(np.linalg.norm(qpos[:, adr + 3 : adr + 7], axis=1), 1.0, atol=1e-12)
+
+
+def test_judge_decides_the_corner_cases_as_written():
+    """A fall at the step limit still decides the game; a fall on both sides draws; an unstable game has no
+    result and no reward even where an ant fell or stepped out."""
+    config = GameConfig(max_cycles=5)
+    xy = np.array([[[1.0, 0.0], [-1.0, 0.0]]] * 4)
+    xy[3, 1, 1] = scene.OUT_OF_BOUNDS  # game 3: ant 1 steps out, but the game is unstable
+    torso_z = np.full((4, 2), 0.75)
+    torso_z[0, 1] = torso_z[1, :] = torso_z[2, 0] = FALL_Z - 0.01  # 0: ant 1 fell; 1: both; 2: ant 0
+    steps = np.array([5, 2, 5, 2])  # games 0 and 2 at the step limit
+    unstable = np.array([False, False, False, True])
+    judged = game.judge(config, np.zeros((4, 2, 8)), xy, xy, torso_z, steps, unstable)
+    W, L, D, U = Outcome.WIN, Outcome.LOSS, Outcome.DRAW, Outcome.UNSTABLE
+    assert judged.outcome.tolist() == [[W, L], [D, D], [L, W], [U, U]]
+    assert judged.main.tolist() == [[2000, -2000], [-1000, -1000], [-2000, 2000], [0, 0]]
+    assert judged.main.dtype == np.float64 and judged.outcome.dtype == np.int8
+    assert judged.shaping[3].tolist() == [0.0, 0.0]
