@@ -71,20 +71,25 @@ def batched_form(steps: int, actions: np.ndarray, max_cycles: int, num_games: in
     return batches * num_games / (time.process_time() - begin)
 
 
+def env_forms(args, actions: np.ndarray) -> dict:
+    """The environment's forms by name, each a call returning its control steps per second (of one game)."""
+    return {
+        "PettingZoo parallel_env": lambda: pettingzoo_form(args.steps, actions, args.max_cycles),
+        "batched, M = 8": lambda: batched_form(args.steps, actions, args.max_cycles, 8),
+        "batched, M = 16": lambda: batched_form(args.steps, actions, args.max_cycles, 16),
+    }
+
+
 def outside_physics(args, actions: np.ndarray) -> None:
     """Microseconds of CPU per control step of one game spent outside ``mj_step``, lowest over the rounds."""
-    forms = {
-        "PettingZoo parallel_env": lambda: pettingzoo_form(args.steps, actions, args.max_cycles),
-        "batched, M = 8 (per game)": lambda: batched_form(args.steps, actions, args.max_cycles, 8),
-        "batched, M = 16 (per game)": lambda: batched_form(args.steps, actions, args.max_cycles, 16),
-    }
-    with mock.patch.object(mujoco, "mj_step", lambda *args, **kwargs: None):
+    forms = env_forms(args, actions)
+    with mock.patch.object(mujoco, "mj_step", lambda *_, **__: None):
         for run in forms.values():  # warm-up
             run()
         best = {name: min(1e6 / run() for _ in range(args.rounds)) for name, run in forms.items()}
     print(f"CPU per control step outside the physics (mj_step replaced by nothing; lowest of {args.rounds} rounds)")
     for name, micros in best.items():
-        print(f"{name:<50} {micros:>8.1f} us")
+        print(f"{name + ' (per game)':<50} {micros:>8.1f} us")
 
 
 def main() -> None:
@@ -108,9 +113,7 @@ def main() -> None:
         return
     forms = {
         "bare physics (5 mj_step + mj_rnePostConstraint)": lambda: bare_physics(args.steps, actions, args.max_cycles),
-        "PettingZoo parallel_env": lambda: pettingzoo_form(args.steps, actions, args.max_cycles),
-        "batched, M = 8": lambda: batched_form(args.steps, actions, args.max_cycles, 8),
-        "batched, M = 16": lambda: batched_form(args.steps, actions, args.max_cycles, 16),
+        **env_forms(args, actions),
     }
     for run in forms.values():  # warm-up: compile, caches
         run()
