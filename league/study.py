@@ -41,6 +41,7 @@ import argparse
 import dataclasses
 import math
 import os
+import re
 import sys
 
 import numpy as np
@@ -425,6 +426,72 @@ def agents_table(store: LeagueStore, runs: list[str]) -> list[str]:
     return lines
 
 
+UPDATE_LINE = re.compile(r"^update \d+/\d+\s+steps ([\d,]+) .*?\bgames (\d+): win \S+ draw (\S+) ")
+"""An update's first line in a run's log, as ``selfplay/train.py``'s ``progress_line`` prints it: the step it
+reached, the training games that ended in it and the share of them seat 0 drew."""
+
+
+def training_draw_rates(log: str, every: int = 500_000, total: int = 0) -> tuple[dict[int, float], int]:
+    """Seat 0's draw rate in training by spans of ``every`` steps, from a run's log: span ``k`` holds the
+    updates that reached a step in (k * every, (k + 1) * every], each weighted by its games, and the last span
+    of the budget ``total`` (if given) also the update that passed it (a run ends on the first update at or
+    past its budget: 10,000,384 steps for 10M). A log holds every
+    session of a run; an update logged twice (run again after a resume from an earlier state) counts as its
+    last logging, the one the run went on from. Returns the rates by span and the last step logged."""
+    by_step: dict[int, tuple[int, float]] = {}
+    for line in log.splitlines():
+        match = UPDATE_LINE.match(line)
+        if match:
+            by_step[int(match.group(1).replace(",", ""))] = (int(match.group(2)), float(match.group(3)))
+    games: dict[int, int] = {}
+    draws: dict[int, float] = {}
+    for step, (count, rate) in by_step.items():
+        if count and math.isfinite(rate):
+            span = (step - 1) // every if total <= 0 else min((step - 1) // every, (total - 1) // every)
+            games[span] = games.get(span, 0) + count
+            draws[span] = draws.get(span, 0.0) + count * rate
+    return {span: draws[span] / games[span] for span in sorted(games)}, max(by_step, default=0)
+
+
+def training_draws_table(store: LeagueStore, runs: list[str], every: int = 500_000, per_column: int = 4) -> list[str]:
+    """A Markdown table of seat 0's draw rate in training (``training_draw_rates``) of each of ``runs`` whose log
+    the league holds (``<run>.log``, as ``keep`` stores it), ``per_column`` spans of ``every`` steps a column;
+    a span without games shows as "-", and a run not trained to its budget has its last span marked with the
+    step its log reaches."""
+    rows = []
+    width = every * per_column
+    columns = 0
+    for run in runs:
+        log = f"{store.root}/{run}.log"
+        if not store.exists(log):
+            continue
+        total = int(run_config_value(store.read_run_config(run), "total_steps", 0))
+        rates, last = training_draw_rates(store.read_bytes(log, limit=1 << 30).decode(errors="replace"), every, total)
+        if not rates:
+            continue
+        cells: dict[int, list[str]] = {}  # a span without games, before the last one, shows as "-"
+        for span in range(max(rates) + 1):
+            cells.setdefault(span // per_column, []).append(f"{rates[span]:.2f}" if span in rates else "-")
+        if last < total:
+            cells[max(cells)][-1] += f" (to {last / 1e6:.2f}M)"
+        columns = max(columns, max(cells) + 1)
+        rows.append((run, cells))
+    if not rows:
+        return []
+
+    def label(column: int) -> str:
+        low, high = column * width / 1e6, (column + 1) * width / 1e6
+        return f"to {high:g}M" if column == 0 else f"{low:g}-{high:g}M"
+
+    lines = [
+        "| run | " + " | ".join(label(c) for c in range(columns)) + " |",
+        "| --- |" + " --- |" * columns,
+    ]
+    for run, cells in rows:
+        lines.append(f"| {run} | " + " | ".join(", ".join(cells.get(c, [])) for c in range(columns)) + " |")
+    return lines
+
+
 # --- the command -------------------------------------------------------------------------------
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(
@@ -446,7 +513,11 @@ def main(argv=None) -> int:
         metavar="LEAGUE",
         help="only copy each run as it stands into LEAGUE, to continue there (its state, snapshots and log)",
     )
-    parser.add_argument("--agents", action="store_true", help="only print a table of the runs as the league holds them")
+    parser.add_argument(
+        "--agents",
+        action="store_true",
+        help="only print a table of the runs as the league holds them, and one of their training games' draw rate",
+    )
     parser.add_argument("--ray", action="store_true", help="spread the matches over Ray (ray.init())")
     parser.add_argument("--out", default="bench-results/study", help="folder of report.md, study.json, study.png")
     args = parser.parse_args(argv)
@@ -457,6 +528,10 @@ def main(argv=None) -> int:
         runs = [r for r in args.runs.split(",") if r] or store.runs()
         if args.agents:
             print("\n".join(agents_table(store, runs)))
+            draws = training_draws_table(store, runs)
+            if draws:
+                print(f"\nSeat 0's draw rate in training by {500_000:,} steps (the runs' logs):\n")
+                print("\n".join(draws))
             return 0
         if args.keep:
             target = LeagueStore(args.keep)

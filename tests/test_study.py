@@ -134,3 +134,43 @@ def test_keep_copies_a_run_to_continue_elsewhere_and_agents_tables_it(league, tm
     )
     assert study.main(["--league", league.uri, "--runs", "nobody", "--keep", kept.uri]) == 2
     assert "unknown run 'nobody'" in capsys.readouterr().err
+
+
+def test_training_draw_rates_come_from_the_logs_progress_lines(tmp_path, capsys):
+    import dataclasses
+
+    from selfplay.train import progress_line
+    from selfplay.trainer import Trainer
+    from tests.test_train import tiny_config
+
+    config = tiny_config(tmp_path / "train")
+    trainer = Trainer(config)
+    report = trainer.train_one_update()
+    trainer.close()
+
+    def line(steps, games, draw_rate):  # the trainer's own progress line of an update with these games
+        games_ = dict(report.games, games=games, draw_rate=draw_rate, win_rate=1 - draw_rate, loss_rate=0.0)
+        return progress_line(dataclasses.replace(report, steps=steps, games=games_), config)
+
+    store = LeagueStore(str(tmp_path / "league"))
+    for run in ("a", "b", "c"):
+        store.write_run_config(run, config.replace(run_id=run, total_steps=2_000_000).to_dict())
+    first_session = [line(500_000, 4, 0.5), line(1_000_000, 2, 0.0)]  # stopped; resumed from the state at 0.5M:
+    second_session = [line(1_000_000, 5, 0.2), line(1_500_000, 0, math.nan), line(2_000_384, 5, 0.4)]
+    log = "\n".join(first_session + ["stopped at step 1,000,000", "resumed"] + second_session)
+    store.write_bytes(f"{store.root}/a.log", log.encode())
+    store.write_bytes(f"{store.root}/b.log", line(500_000, 3, 1.0).encode())  # c has no log
+
+    rates, last = study.training_draw_rates(log, 500_000, 2_000_000)
+    # 0-0.5M: 2 of 4 drawn, 0.5-1M: 1 of 5 (the update run again counts once, as the run went on from it),
+    # 1-1.5M no games, the update past the budget counts in its last span
+    assert rates == {0: 0.5, 1: 0.2, 3: 0.4} and last == 2_000_384
+    assert study.training_draws_table(store, ["a", "b", "c"], 500_000, per_column=2) == [
+        "| run | to 1M | 1-2M |",
+        "| --- | --- | --- |",
+        "| a | 0.50, 0.20 | -, 0.40 |",
+        "| b | 1.00 (to 0.50M) |  |",
+    ]
+    assert study.main(["--league", store.uri, "--agents"]) == 0
+    out = capsys.readouterr().out
+    assert "draw rate in training" in out and "| a | 0.50, 0.20, -, 0.40 |" in out  # 2M a column
