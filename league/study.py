@@ -4,6 +4,7 @@
     python -m league.study --league LEAGUE --play --runs A,B,...   # play the matches first (those not stored)
     python -m league.study --league league/pretrained --recheck   # play the stored matches again and compare
     python -m league.study --league LEAGUE --runs A,B,... --ship league/pretrained   # copy what they rest on
+    python -m league.study --league league/pretrained --agents    # the runs as stored, their training draw rates
 
 The runs of a study share their snapshot steps (same batch, same ``save_every``). Its **stages** are
 ``--stages`` of those steps spread evenly, the last one (the *final*) included. What is played (every
