@@ -49,7 +49,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from league.arrays import decode_arrays
+from league.arrays import decode_arrays, flatten_state
 from league.match import PlayerSpec
 from league.ratings import fit_ratings
 from league.results import checked_results, load_all_results, tournament_path
@@ -336,7 +336,8 @@ def ship(study: Study, into: LeagueStore) -> list[str]:
     """Copy into ``into`` each run's run.json, its final snapshot (byte for byte), its snapshots at the other
     stages reduced to their visible policy (``agent.policy.visible_policy``: they play as the full ones
     do, at an eighth of a PC snapshot's size), and the study's results tables; returns the paths written
-    (each write atomic). What ``into`` holds of other runs is left alone."""
+    (each write atomic). What ``into`` holds of other runs is left alone, and so is a stage's snapshot it
+    already holds with the same visible policy (a whole one kept by ``keep`` stays whole)."""
     from agent.policy import visible_policy
 
     written = []
@@ -348,7 +349,10 @@ def ship(study: Study, into: LeagueStore) -> list[str]:
             if step == study.final:
                 into.write_bytes(target, study.store.read_bytes(source))
             else:
-                into.save_snapshot(run, step, *visible_policy(*study.store.load_snapshot(run, step)))
+                reduced = visible_policy(*study.store.load_snapshot(run, step))
+                if into.exists(target) and _same_policy(visible_policy(*into.load_snapshot(run, step)), reduced):
+                    continue
+                into.save_snapshot(run, step, *reduced)
             written.append(target)
     rows = study_rows(study)
     for tournament_id in sorted({r["tournament"] for r in rows}):
@@ -359,6 +363,12 @@ def ship(study: Study, into: LeagueStore) -> list[str]:
         into.write_bytes(path, sink.getvalue().to_pybytes())
         written.append(path)
     return written
+
+
+def _same_policy(a: tuple[dict, dict], b: tuple[dict, dict]) -> bool:
+    """Whether two (state, metadata) pairs hold the same arrays (the same names, shapes and values)."""
+    first, second = flatten_state(a[0]), flatten_state(b[0])
+    return first.keys() == second.keys() and all(np.array_equal(first[k], second[k]) for k in first)
 
 
 def keep(store: LeagueStore, into: LeagueStore, run: str) -> list[str]:

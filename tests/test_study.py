@@ -92,11 +92,18 @@ def test_a_study_plays_measures_ships_and_rechecks(league, tmp_path):
     assert any(line.startswith("| pc | 2 |") for line in lines) and (tmp_path / "out" / "study.png").stat().st_size
 
     shipped = LeagueStore(str(tmp_path / "shipped"))
+    # already there: pc-s1's stage 300 whole (kept so), and at pc-s2's stage 100 another policy (replaced)
+    shipped.write_bytes(shipped.snapshot_path("pc-s1", 300), league.read_bytes(league.snapshot_path("pc-s1", 300)))
+    shipped.save_snapshot("pc-s2", 100, *league.load_snapshot("pc-s1", 100))
     study.ship(s, shipped)
     assert sorted(shipped.runs()) == sorted(runs)
     assert [i.step for i in shipped.snapshots("pc-s1")] == [100, 300, 500]
     final, earlier = load_policy(shipped, "pc-s1", 500), load_policy(shipped, "pc-s1", 100)
     assert final.cascade.num_policies == 8 and earlier.cascade.num_policies == 1  # the visible policy alone
+    assert load_policy(shipped, "pc-s1", 300).cascade.num_policies == 8
+    obs = np.random.default_rng(1).normal(size=(4, 120))
+    replaced, original = load_policy(shipped, "pc-s2", 100), load_policy(league, "pc-s2", 100)
+    assert replaced.cascade.num_policies == 1 and np.array_equal(replaced.act(obs), original.act(obs))
     # the shipped league alone gives the same measures, and its matches played again give the stored results
     again = study.Study.of(shipped, runs, stages=3, rules=RULES)
     assert study.measure(again) == m
