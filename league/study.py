@@ -15,6 +15,7 @@ match deterministic, seeded, under the fall rule the runs trained with):
 | generalisation | each final against ``still`` and ``random`` (30 games, 500 steps) |
 | history (figure 5a) | each final against its own run's snapshots at the earlier stages (20 of them; 10 games of 5000 steps each) |
 | ladder | at every stage every run against every other, and each run's snapshot against its own of the stage before |
+| curve | every snapshot the runs have in common against ``still`` (10 games, 500 steps): the approach over training |
 
 From them, each with a 95 % interval over seeds (Student's t, the seeds of an algorithm as its units):
 
@@ -27,11 +28,14 @@ From them, each with a 95 % interval over seeds (Student's t, the seeds of an al
   against training step per algorithm; the **growth over the second half** is each run's rating at its
   final minus at the stage nearest half of it;
 - **generalisation**: each final's score against ``still`` and ``random`` and its closest approach to ``still``;
+- **the curve against still**: each run's snapshots by fifth of the final (mean score, wins, median closest
+  approach), and per algorithm each fifth's mean score with its interval over seeds (these games are left out
+  of the ratings: they would tie every snapshot to ``still``);
 - **how games ended**, both sides: wins by toppling the opponent and by pushing it out, losses by falling
   and by stepping out, draws (frozen ones apart), per algorithm over its finals' matches.
 
 The report (``report.md``, ``study.json``, PNG plots) goes to ``--out``. ``--ship DIR`` copies each run's
-``run.json``, its final snapshot, its other stages' snapshots (their visible policy) and the study's results
+``run.json``, its final snapshot, its other snapshots (their visible policy) and the study's results
 tables into the league ``DIR`` (the repository's ``league/pretrained``): the measures are then computed from it alone, and ``--recheck`` plays again every
 stored match whose players are shipped and reports any that differ (matches are seeded: none should).
 """
@@ -78,6 +82,9 @@ class StudyRules:
     deterministic final that freezes plays each draw to the limit, so 30 a match would cost hours)."""
     ladder: tuple[int, int] = (30, 500)
     """The ladder's matches."""
+    curve: tuple[int, int] = (10, 500)
+    """Every snapshot against still: 10 games a snapshot (a run has a hundred or more; 30 would triple the
+    cost for a curve that is read by fifths of the run, 200 or more games each)."""
 
     def of(self, kind: str) -> dict:
         games, max_steps = getattr(self, kind)
@@ -86,6 +93,10 @@ class StudyRules:
 
 STAGES = 21
 """The final and 20 earlier stages: the history the final meets, and the ladder's rungs."""
+CURVE_SPANS = 5
+"""The curve against still is read by fifths of the final's step."""
+CURVE_KIND = "curve_vs_still"
+"""The kind of the curve's rows (apart from the finals' ``vs_still``, and left out of the ratings)."""
 
 
 @dataclasses.dataclass
@@ -97,6 +108,8 @@ class Study:
     """Algorithm -> its runs, in the order given (one per seed)."""
     stages: list[int]
     """The snapshot steps every run has, spread evenly; the last is the final."""
+    steps: list[int]
+    """Every snapshot step the runs have in common (the curve's)."""
     rules: StudyRules = StudyRules()
 
     @classmethod
@@ -115,7 +128,7 @@ class Study:
         if not common:
             raise TournamentError(f"runs {runs} have no snapshot step in common")
         ordered = dict(sorted(by_algo.items(), key=lambda item: (item[0] != "pc", item[0])))  # PC first: "pc vs clip"
-        return cls(store, ordered, sample_evenly(sorted(common), stages), rules)
+        return cls(store, ordered, sample_evenly(sorted(common), stages), sorted(common), rules)
 
     @property
     def all_runs(self) -> list[str]:
@@ -139,6 +152,17 @@ class Study:
             pairings=[(final, PlayerSpec(run, s)) for s in self.stages[:-1]],
         )
 
+    def curve_plan(self, run: str) -> TournamentPlan:
+        """The run's snapshots at every step of the study against still (its id names the last step, so a run
+        that trained on is a new curve, not a stale one)."""
+        plan = plan_vs_reference(self.store, run, "still", **self.rules.of("curve"))
+        return dataclasses.replace(
+            plan,
+            tournament_id=f"study-curve-{plan.tournament_id}_to{self.final}",
+            kind=CURVE_KIND,
+            pairings=[(PlayerSpec(run, s), PlayerSpec("still")) for s in self.steps],
+        )
+
     def plans(self) -> list[TournamentPlan]:
         """Every tournament the measures need (ids fixed by the runs, steps and rules: stored once)."""
         plans = []
@@ -146,6 +170,7 @@ class Study:
             for opponent in ("still", "random"):
                 plans.append(plan_vs_reference(self.store, run, opponent, at=self.final, **self.rules.of("reference")))
             plans.append(self.history_plan(run))
+            plans.append(self.curve_plan(run))
         if len(self.all_runs) > 1:
             plans.append(plan_ladder(self.store, self.all_runs, self.stages, **self.rules.of("ladder")))
         return plans
@@ -251,8 +276,8 @@ def measure(study: Study) -> dict:
         }
     out["history"] = history
 
-    # ratings: all the study's games together
-    ratings = fit_ratings(pa.Table.from_pylist(rows))
+    # ratings: all the study's games together but the curve's
+    ratings = fit_ratings(pa.Table.from_pylist([r for r in rows if r["kind"] != CURVE_KIND]))
     by_player = {(r.run, r.step): r.rating for r in ratings if r.policy_index == 0}
     half = min(study.stages, key=lambda s: abs(s - study.final / 2))
     out["ratings"] = {
@@ -288,6 +313,28 @@ def measure(study: Study) -> dict:
                 "stages": last_third,
             }
     out["cross"] = cross
+
+    # the curve against still, by fifth of the final
+    bounds = [study.final * i / CURVE_SPANS for i in range(CURVE_SPANS + 1)]
+    curve = {}
+    for run in study.all_runs:
+        games = sorted((r for r in kind(CURVE_KIND) if r["player_run"] == run), key=lambda r: r["player_step"])
+        spans = []
+        for low, high in zip(bounds, bounds[1:]):
+            part = [r for r in games if low < r["player_step"] <= high]
+            spans.append(
+                {
+                    "score": float(np.mean([r["score"] for r in part])) if part else None,
+                    "wins": int(sum(r["wins"] for r in part)),
+                    "games": int(sum(r["games"] for r in part)),
+                    "closest_approach": float(np.median([r["closest_approach"] for r in part])) if part else None,
+                }
+            )
+        curve[run] = {
+            "points": [[int(r["player_step"]), float(r["score"]), float(r["closest_approach"])] for r in games],
+            "spans": spans,
+        }
+    out["curve"] = {"bounds": bounds, "runs": curve, "rules": list(study.rules.curve)}
 
     # how games ended, for both sides, over each algorithm's finals' matches (references and history)
     ended = {}
@@ -325,6 +372,10 @@ def measure(study: Study) -> dict:
             "vs_history": dataclasses.asdict(Interval.of([history[r]["mean"] for r in runs])),
             "history_slope": dataclasses.asdict(Interval.of([history[r]["slope_per_million_steps"] for r in runs])),
             "rating_growth": dataclasses.asdict(Interval.of([out["rating_growth"][r] for r in runs])),
+            "curve_spans": [
+                dataclasses.asdict(Interval.of([curve[r]["spans"][i]["score"] for r in runs]))
+                for i in range(CURVE_SPANS)
+            ],
         }
         for algo, runs in study.runs.items()
     }
@@ -333,10 +384,10 @@ def measure(study: Study) -> dict:
 
 # --- shipping ----------------------------------------------------------------------------------
 def ship(study: Study, into: LeagueStore) -> list[str]:
-    """Copy into ``into`` each run's run.json, its final snapshot (byte for byte), its snapshots at the other
-    stages reduced to their visible policy (``agent.policy.visible_policy``: they play as the full ones
+    """Copy into ``into`` each run's run.json, its final snapshot (byte for byte), its other snapshots at the
+    study's steps (the curve plays them all) reduced to their visible policy (``agent.policy.visible_policy``: they play as the full ones
     do, at an eighth of a PC snapshot's size), and the study's results tables; returns the paths written
-    (each write atomic). What ``into`` holds of other runs is left alone, and so is a stage's snapshot it
+    (each write atomic). What ``into`` holds of other runs is left alone, and so is a snapshot it
     already holds with the same visible policy (a whole one kept by ``keep`` stays whole)."""
     from agent.policy import visible_policy
 
@@ -344,7 +395,7 @@ def ship(study: Study, into: LeagueStore) -> list[str]:
     for run in study.all_runs:
         into.write_run_config(run, study.store.read_run_config(run))
         written.append(into.run_path(run) + "/run.json")
-        for step in study.stages:
+        for step in study.steps:
             source, target = study.store.snapshot_path(run, step), into.snapshot_path(run, step)
             if step == study.final:
                 into.write_bytes(target, study.store.read_bytes(source))

@@ -32,7 +32,7 @@ class Interval:
 
     @classmethod
     def of(cls, values) -> "Interval":
-        values = np.asarray([v for v in values if not math.isnan(v)], dtype=float)
+        values = np.asarray([v for v in values if v is not None and not math.isnan(v)], dtype=float)
         if len(values) == 0:
             return cls(math.nan, math.nan, math.nan, 0)
         mean = float(values.mean())
@@ -42,6 +42,8 @@ class Interval:
         return cls(mean, mean - half, mean + half, len(values))
 
     def __str__(self) -> str:
+        if self.n == 0:
+            return "-"
         if self.n < 2:
             return f"{self.mean:.2f} (n={self.n})"
         return f"{self.mean:.2f} [{self.low:.2f}, {self.high:.2f}] (n={self.n})"
@@ -96,6 +98,27 @@ def report_lines(measures: dict) -> list[str]:
             f"{h['slope_per_million_steps']:+.3f} | {rating.get(measures['half'], math.nan):.0f} | "
             f"{rating.get(measures['final'], math.nan):.0f} |"
         )
+    curve = measures["curve"]
+    games, max_steps = curve["rules"]
+    spans = [f"{low / 1e6:.1f}-{high / 1e6:.1f}M" for low, high in zip(curve["bounds"], curve["bounds"][1:])]
+    lines += [
+        "",
+        f"Every snapshot against still ({games} games of {max_steps} steps each), by fifth of the final; cells: "
+        "mean score, wins/games, median closest approach:",
+        "",
+        "| run | " + " | ".join(spans) + " |",
+        "| --- |" + " --- |" * len(spans),
+    ]
+    for run, c in curve["runs"].items():
+        cells = [
+            f"{p['score']:.2f}, {p['wins']}/{p['games']}, {p['closest_approach']:.2f}" if p["games"] else "-"
+            for p in c["spans"]
+        ]
+        lines.append(f"| {run} | " + " | ".join(cells) + " |")
+    lines += ["", "Its mean score per algorithm:", "", "| algo | " + " | ".join(spans) + " |"]
+    lines.append("| --- |" + " --- |" * len(spans))
+    for algo, m in measures["by_algo"].items():
+        lines.append(f"| {algo} | " + " | ".join(interval_text(v) for v in m["curve_spans"]) + " |")
     lines += [
         "",
         "How the finals' games ended (against still, random and their history):",
@@ -112,14 +135,17 @@ def report_lines(measures: dict) -> list[str]:
 
 
 def plot(measures: dict) -> bytes:
-    """Rating against training step per algorithm (mean and the band of its seeds), and each run's score
-    against its history by the opponent's step."""
+    """Rating against training step per algorithm (mean and the band of its seeds), each run's score
+    against its history by the opponent's step, and the score against still over training per algorithm
+    (the mean of its seeds by fifth of the final, the band their range)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4), dpi=100)
+    fig, (left, right, still) = plt.subplots(1, 3, figsize=(15, 4), dpi=100)
+    bounds = measures["curve"]["bounds"]
+    middles = [(low + high) / 2 for low, high in zip(bounds, bounds[1:])]
     for algo, runs in measures["runs"].items():
         curves = [dict((s, v) for s, v in measures["ratings"][run]) for run in runs]
         steps = measures["stages"]
@@ -131,6 +157,13 @@ def plot(measures: dict) -> bytes:
         for run in runs:
             curve = np.array(measures["history"][run]["curve"])
             right.plot(curve[:, 0], curve[:, 1], ".-", color=line.get_color(), alpha=0.7)
+        spans = np.array(
+            [[p["score"] for p in measures["curve"]["runs"][run]["spans"]] for run in runs], dtype=float
+        )  # an empty fifth (None) is NaN
+        still.plot(middles, np.nanmean(spans, axis=0), "o-", color=line.get_color(), label=algo)
+        still.fill_between(
+            middles, np.nanmin(spans, axis=0), np.nanmax(spans, axis=0), alpha=0.2, color=line.get_color()
+        )
     for name, rating in measures["references"].items():
         left.axhline(rating, linestyle=":", color="grey")
         left.annotate(name, (0, rating), fontsize=8, color="grey")
@@ -140,6 +173,14 @@ def plot(measures: dict) -> bytes:
     right.set(
         xlabel="opponent's training step", ylabel="final's score", ylim=(0, 1), title="each final against its history"
     )
+    still.axhline(0.5, linestyle=":", color="grey")
+    still.set(
+        xlabel="training step",
+        ylabel="score against still",
+        ylim=(0, 1),
+        title="every snapshot against still, by fifth",
+    )
+    still.legend(fontsize=8)
     fig.tight_layout()
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png")

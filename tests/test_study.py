@@ -3,19 +3,21 @@
 import math
 
 import numpy as np
+import pyarrow as pa
 import pytest
 from scipy import stats
 
 from agent.policy import Policy, visible_policy
 from league import study, study_report
 from league.match import PlayerSpec, load_player, load_policy
+from league.ratings import fit_ratings
 from league.results import load_all_results
 from league.store import LeagueStore
 from league.tournament import TournamentError, plan_ladder
 from tests.test_league import make_run
 
 STEPS = [100, 200, 300, 400, 500]
-RULES = study.StudyRules(reference=(4, 40), history=(4, 60), ladder=(2, 40))
+RULES = study.StudyRules(reference=(4, 40), history=(4, 60), ladder=(2, 40), curve=(2, 40))
 
 
 @pytest.fixture
@@ -54,7 +56,7 @@ def test_a_study_plays_measures_ships_and_rechecks(league, tmp_path):
     with pytest.raises(TournamentError, match="not stored: play them first"):
         study.measure(s)
     played = study.play(s, progress=False)
-    assert len(played) == 4 * 3 + 1 and study.play(s, progress=False) == []  # stored: not played twice
+    assert len(played) == 4 * 4 + 1 and study.play(s, progress=False) == []  # stored: not played twice
     m = study.measure(s)
     rows = [r for r in load_all_results(league).to_pylist() if r["kind"] == "ladder"]
     # cross-play: pc against clip at the last third's stages (here only the final), from either seat
@@ -88,6 +90,26 @@ def test_a_study_plays_measures_ships_and_rechecks(league, tmp_path):
             e["wins"] + e["draws"] + e["losses"] <= e["games"] and e["opponent_falls"] + e["opponent_outs"] == e["wins"]
         )
     assert m["by_algo"]["pc"]["vs_still"]["n"] == 2
+    # the curve: every snapshot against still, one in each fifth of the final; its games are not in the ratings
+    for run in runs:
+        mine = {
+            r["player_step"]: r
+            for r in load_all_results(league).to_pylist()
+            if r["kind"] == study.CURVE_KIND and r["player_run"] == run
+        }
+        assert sorted(mine) == STEPS and all(r["games"] == 2 and r["opponent_run"] == "still" for r in mine.values())
+        spans = m["curve"]["runs"][run]["spans"]
+        assert [p["score"] for p in spans] == pytest.approx([mine[s]["score"] for s in STEPS])
+        assert [p["wins"] for p in spans] == [mine[s]["wins"] for s in STEPS]
+    assert m["by_algo"]["clip"]["curve_spans"][4]["mean"] == pytest.approx(
+        np.mean([m["curve"]["runs"][r]["spans"][4]["score"] for r in ("clip-s1", "clip-s2")])
+    )
+    # the ratings are fitted without the curve's games (with them, still's rating moves)
+    rows = study.study_rows(s)
+    still = lambda table: next(r.rating for r in fit_ratings(table) if r.run == "still")  # noqa: E731
+    without = pa.Table.from_pylist([r for r in rows if r["kind"] != study.CURVE_KIND])
+    assert m["references"]["still"] == pytest.approx(still(without))
+    assert m["references"]["still"] != pytest.approx(still(pa.Table.from_pylist(rows)), abs=1e-3)
     lines = study_report.write_report(m, str(tmp_path / "out"))
     assert any(line.startswith("| pc | 2 |") for line in lines) and (tmp_path / "out" / "study.png").stat().st_size
 
@@ -97,7 +119,7 @@ def test_a_study_plays_measures_ships_and_rechecks(league, tmp_path):
     shipped.save_snapshot("pc-s2", 100, *league.load_snapshot("pc-s1", 100))
     study.ship(s, shipped)
     assert sorted(shipped.runs()) == sorted(runs)
-    assert [i.step for i in shipped.snapshots("pc-s1")] == [100, 300, 500]
+    assert [i.step for i in shipped.snapshots("pc-s1")] == STEPS  # every step: the curve plays them all
     final, earlier = load_policy(shipped, "pc-s1", 500), load_policy(shipped, "pc-s1", 100)
     assert final.cascade.num_policies == 8 and earlier.cascade.num_policies == 1  # the visible policy alone
     assert load_policy(shipped, "pc-s1", 300).cascade.num_policies == 8
