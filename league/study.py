@@ -318,7 +318,7 @@ def measure(study: Study) -> dict:
     bounds = [study.final * i / CURVE_SPANS for i in range(CURVE_SPANS + 1)]
     curve = {}
     for run in study.all_runs:
-        games = sorted((r for r in kind(CURVE_KIND) if r["player_run"] == run), key=lambda r: r["player_step"])
+        games = [r for r in kind(CURVE_KIND) if r["player_run"] == run]
         spans = []
         for low, high in zip(bounds, bounds[1:]):
             part = [r for r in games if low < r["player_step"] <= high]
@@ -330,10 +330,7 @@ def measure(study: Study) -> dict:
                     "closest_approach": float(np.median([r["closest_approach"] for r in part])) if part else None,
                 }
             )
-        curve[run] = {
-            "points": [[int(r["player_step"]), float(r["score"]), float(r["closest_approach"])] for r in games],
-            "spans": spans,
-        }
+        curve[run] = {"spans": spans}
     out["curve"] = {"bounds": bounds, "runs": curve, "rules": list(study.rules.curve)}
 
     # how games ended, for both sides, over each algorithm's finals' matches (references and history)
