@@ -46,17 +46,21 @@ NUM_WORKERS ?= $(shell n=$$(nproc); [ $$n -gt 15 ] && n=15; echo $$n)
 train: $(STAMP)
 	$(VPY) selfplay/train.py --settings fast --num-workers $(NUM_WORKERS) --overlap --final-eval $(ARGS)
 
-# The self-play study (docs/learning.md): each run of STUDY_RUNS (ALGO-seedN) trained with --settings selfplay at
-# commit STUDY_CODE, STUDY_JOBS at a time, one process and one torch thread each, its log beside it; a run in the league
-# continues (--resume), and one that is only in STUDY_KEPT (the repository's copy, made by `make study-keep`)
-# is first copied from there. Then its measures: python bench/learning.py study --league $(STUDY_LEAGUE) --play.
-STUDY_LEAGUE ?= runs/study
-STUDY_KEPT ?= league/pretrained
+# The self-play study (docs/learning.md): each run of STUDY_RUNS (ALGO-seedN) trained with --settings selfplay and
+# STUDY_FLAGS at commit STUDY_CODE, STUDY_JOBS at a time, one process and one torch thread each, its log beside it; a
+# run in the league continues (--resume), and one that is only in STUDY_KEPT (the repository's copy, made by
+# `make study-keep`) is first copied from there. Then its measures: python bench/learning.py study --league $(STUDY_LEAGUE) --play.
+# The defaults are the second study's (training); the first (complete, in league/pretrained) is
+# make study STUDY_CODE=1a7b81c STUDY_LEAGUE=runs/study STUDY_KEPT=league/pretrained STUDY_FLAGS= \
+#     STUDY_RUNS="pc-seed0 clip-seed0 pc-seed1 clip-seed1 pc-seed2 clip-seed2"
+STUDY_LEAGUE ?= runs/study2
+STUDY_KEPT ?= league/study2
 # The commit the study's runs train with, in every session, while main moves on: its tree is unpacked once into
 # runs/study-code/ and put first on the runs' PYTHONPATH (the measures and copies use this checkout's code).
-STUDY_CODE ?= 1a7b81c
+STUDY_CODE ?= 448180e
 STUDY_TREE := runs/study-code/$(STUDY_CODE)
-STUDY_RUNS ?= pc-seed0 clip-seed0 pc-seed1 clip-seed1 pc-seed2 clip-seed2
+STUDY_RUNS ?= pc-seed1 pc-seed2 pc-seed3 clip-seed1 clip-seed2 clip-seed3
+STUDY_FLAGS ?= --gamma 0.999 --shaping-fraction 1.25
 STUDY_JOBS ?= $(shell nproc)
 $(STUDY_TREE):
 	rm -rf $@.partial && mkdir -p $@.partial && git archive $(STUDY_CODE) | tar -x -C $@.partial && mv $@.partial $@
@@ -69,7 +73,7 @@ study: $(STAMP) $(STUDY_TREE)
 			$(VPY) -m league.study --league $(STUDY_KEPT) --runs RUN --keep $(STUDY_LEAGUE) || exit 1; fi; \
 		resume=$$(test -f $(STUDY_LEAGUE)/RUN/run.json && echo --resume); \
 		PYTHONPATH=$(abspath $(STUDY_TREE)) $(VPY) $(STUDY_TREE)/selfplay/train.py --local --settings selfplay --algo $$algo --seed $$seed --run-id RUN \
-			--league $(STUDY_LEAGUE) --torch-threads 1 $$resume $(ARGS) >> $(STUDY_LEAGUE)/RUN.log 2>&1; \
+			--league $(STUDY_LEAGUE) --torch-threads 1 $$resume $(STUDY_FLAGS) $(ARGS) >> $(STUDY_LEAGUE)/RUN.log 2>&1; \
 		echo "RUN: exit $$? (log: $(STUDY_LEAGUE)/RUN.log)"'
 
 # The study's runs as they stand, into the repository (stop them first, or copy while they train: each run's
