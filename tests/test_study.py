@@ -37,6 +37,8 @@ def test_the_interval_is_students_t_over_seeds():
     assert interval.excludes_zero() and not study_report.Interval.of([-0.2, 0.1, 0.4]).excludes_zero()
     one = study_report.Interval.of([0.5, math.nan])  # a missing value is not a seed
     assert one.n == 1 and math.isnan(one.low) and str(one) == "0.50 (n=1)"
+    empty = study_report.Interval.of([None, math.nan])  # e.g. a fifth of training no snapshot fell in
+    assert empty.n == 0 and str(empty) == "-" and not empty.excludes_zero()
 
 
 def test_the_ladder_ties_runs_at_equal_stages_and_each_run_along_its_stages(league):
