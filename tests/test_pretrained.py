@@ -1,7 +1,8 @@
-"""The repository's league, ``league/pretrained`` (the self-play study's runs, docs/learning.md): every snapshot in
-it loads and plays a game under its run's rules, each run's training state reads back, so that ``make study``
-continues it and ``--league league/pretrained`` plays it from a fresh clone, and its results tables give the
-study's report in docs/figures/study (the README's Learning figures)."""
+"""The repository's leagues, ``league/pretrained`` and ``league/study2`` (the two self-play studies' runs,
+docs/learning.md): every snapshot in them loads and plays a game under its run's rules, each run's training state
+reads back, so that ``make study`` continues it and ``--league league/pretrained`` plays it from a fresh clone, and
+each league's results tables give its study's report (docs/figures/study, the README's Learning figures, and
+docs/figures/study2)."""
 
 import math
 import pathlib
@@ -14,27 +15,31 @@ from league.store import LeagueStore, run_config_value
 from league.study_report import report_lines
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-PRETRAINED = LeagueStore(str(ROOT / "league" / "pretrained"))
-PROBLEMS: list[str] = []
-RUNS = PRETRAINED.runs(PROBLEMS)
+# Each shipped league and the folder of its study's report.
+REPORTS = {"pretrained": "study", "study2": "study2"}
+LEAGUES = {name: LeagueStore(str(ROOT / "league" / name)) for name in REPORTS}
+PROBLEMS: dict[str, list[str]] = {name: [] for name in REPORTS}
+RUNS = {name: league.runs(PROBLEMS[name]) for name, league in LEAGUES.items()}
 
 
-def test_the_repository_league_holds_the_study_runs_and_nothing_else():
-    assert RUNS and not PROBLEMS, (RUNS, PROBLEMS)
-    for run in RUNS:
-        config = PRETRAINED.read_run_config(run)
+@pytest.mark.parametrize("name", REPORTS)
+def test_a_repository_league_holds_its_study_runs_and_nothing_else(name):
+    assert RUNS[name] and not PROBLEMS[name], (RUNS[name], PROBLEMS[name])
+    for run in RUNS[name]:
+        config = LEAGUES[name].read_run_config(run)
         algo, seed = run_config_value(config, "algo"), run_config_value(config, "seed")
         assert run == f"{algo}-seed{seed}"  # the study's names (Makefile: STUDY_RUNS)
 
 
-@pytest.mark.parametrize("run", RUNS)
-def test_every_snapshot_of_a_shipped_run_loads_and_plays(run):
-    config = PRETRAINED.read_run_config(run)
+@pytest.mark.parametrize(("name", "run"), [(name, run) for name, runs in RUNS.items() for run in runs])
+def test_every_snapshot_of_a_shipped_run_loads_and_plays(name, run):
+    league = LEAGUES[name]
+    config = league.read_run_config(run)
     still = load_player(None, PlayerSpec("still"))
-    steps = [snapshot.step for snapshot in PRETRAINED.snapshots(run)]
+    steps = [snapshot.step for snapshot in league.snapshots(run)]
     assert steps, f"{run} has no snapshot"
     for step in steps:
-        policy = load_policy(PRETRAINED, run, step)
+        policy = load_policy(league, run, step)
         assert (policy.step, policy.algo) == (step, run_config_value(config, "algo"))
         result = play_match(
             policy,
@@ -46,13 +51,14 @@ def test_every_snapshot_of_a_shipped_run_loads_and_plays(run):
             fall_z_offset=run_config_value(config, "fall_z_offset"),
         )
         assert result.games == 2 and 0 < result.steps <= 12 and math.isfinite(result.closest_approach)
-    if PRETRAINED.exists(PRETRAINED.training_state_path(run)):  # a run in progress: it continues from here
-        _, metadata = PRETRAINED.load_training_state(run)
+    if league.exists(league.training_state_path(run)):  # a run in progress: it continues from here
+        _, metadata = league.load_training_state(run)
         assert metadata["step"] >= steps[-1]  # a run stopped between saves keeps its state at the stop
 
 
-def test_the_study_report_in_the_docs_is_what_the_shipped_tables_give():
-    measures = study.measure(study.Study.of(PRETRAINED, RUNS))
+@pytest.mark.parametrize("name", REPORTS)
+def test_the_study_report_in_the_docs_is_what_the_shipped_tables_give(name):
+    measures = study.measure(study.Study.of(LEAGUES[name], RUNS[name]))
     assert sorted(measures["runs"]) == ["clip", "pc"] and all(len(r) == 3 for r in measures["runs"].values())
-    report = (ROOT / "docs" / "figures" / "study" / "report.md").read_text().splitlines()
+    report = (ROOT / "docs" / "figures" / REPORTS[name] / "report.md").read_text().splitlines()
     assert report_lines(measures) == report
