@@ -50,7 +50,7 @@ train: $(STAMP)
 # STUDY_FLAGS at commit STUDY_CODE, STUDY_JOBS at a time, one process and one torch thread each, its log beside it; a
 # run in the league continues (--resume), and one that is only in STUDY_KEPT (the repository's copy, made by
 # `make study-keep`) is first copied from there. Then its measures: python bench/learning.py study --league $(STUDY_LEAGUE) --play.
-# The defaults are the second study's (training); the first (complete, in league/pretrained) is
+# The defaults are the second study's (complete, in league/study2); the first (complete, in league/pretrained) is
 # make study STUDY_CODE=1a7b81c STUDY_LEAGUE=runs/study STUDY_KEPT=league/pretrained STUDY_FLAGS= \
 #     STUDY_RUNS="pc-seed0 clip-seed0 pc-seed1 clip-seed1 pc-seed2 clip-seed2"
 STUDY_LEAGUE ?= runs/study2
