@@ -111,6 +111,11 @@ def check_model(state: dict, metadata: dict) -> None:
         raise ValueError(f"arrays the declared model does not have: {', '.join(unknown[:5])}")
 
 
+def snapshot_log_std_floor(metadata: dict) -> float:
+    """The log-std floor a snapshot was saved with (its metadata's; none for snapshots older than the floor)."""
+    return float(metadata.get("log_std_floor", NO_LOG_STD_FLOOR))
+
+
 def _declared_cascade(metadata: dict) -> Cascade:
     """The declared cascade on torch's meta device: shapes only, nothing allocated or initialised."""
     with torch.device("meta"):
@@ -119,7 +124,7 @@ def _declared_cascade(metadata: dict) -> Cascade:
             metadata["obs_size"],
             metadata["action_size"],
             metadata["hidden"],
-            log_std_floor=metadata.get("log_std_floor", NO_LOG_STD_FLOOR),
+            log_std_floor=snapshot_log_std_floor(metadata),
             value_net=metadata.get("value_net", "shared"),
             value_streams=metadata.get("value_streams", "combined"),
         )
@@ -307,3 +312,13 @@ def visible_state(state: dict) -> dict:
     prefix = "policies.0."
     cascade = {name: array for name, array in state["cascade"].items() if name.startswith(prefix)}
     return {"cascade": cascade, "normaliser": dict(state["normaliser"])}
+
+
+def acting_state(state: dict, log_std_floor: float) -> dict:
+    """``visible_state`` with the log-std raised to ``log_std_floor`` as the policy acted with it: a snapshot as
+    a history opponent plays it (``agent.pool.SnapshotPool``), with its own floor, whatever the floor of the run
+    that plays against it now (a resumed run may have changed its floor)."""
+    acting = visible_state(state)
+    name = "policies.0.log_std"
+    acting["cascade"][name] = np.maximum(np.asarray(acting["cascade"][name]), np.float32(log_std_floor))
+    return acting

@@ -18,7 +18,7 @@ import dataclasses
 import numpy as np
 import torch
 
-from agent.networks import ACTIVATION
+from agent.networks import ACTIVATION, NO_LOG_STD_FLOOR
 from agent.policy import NetworkSpec, Policy, visible_state
 
 SHAPE_KEYS = ("features", "obs_size", "action_size", "hidden")
@@ -53,9 +53,10 @@ class SnapshotPool:
         return int(self.log_std.shape[0]) if self.describe is not None else 0
 
     def add_state(self, spec: NetworkSpec, state: dict) -> None:
-        """Append a snapshot of a run made by ``spec`` from its state (``Policy.state_dict``: the whole cascade, or
-        its visible policy alone, as ``agent.policy.visible_policy`` keeps a stored history)."""
-        opponent = Policy.build(dataclasses.replace(spec, num_policies=1))
+        """Append a snapshot of a run made by ``spec`` from its acting state (``agent.policy.acting_state``: its
+        log-std already raised to the floor it was saved with, which is how it plays; no floor is applied here,
+        so a run that changed its floor plays each past self as it was)."""
+        opponent = Policy.build(dataclasses.replace(spec, num_policies=1, log_std_floor=NO_LOG_STD_FLOOR))
         opponent.load_state_dict(visible_state(state))
         self.add(opponent)
 

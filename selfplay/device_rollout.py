@@ -269,8 +269,8 @@ class DeviceRolloutWorker:
         )
 
     def add_opponent(self, weights: dict) -> None:
-        """A snapshot's weights (``Policy.state_dict``: the whole cascade or its visible policy) join the history
-        opponents' pool."""
+        """A snapshot's acting state (``agent.policy.acting_state``: its visible policy, floored as it was saved)
+        joins the history opponents' pool."""
         self.collector.pool.add_state(self.config.network_spec(), weights)
 
     def set_opponent_pool(self, *pool: dict) -> None:

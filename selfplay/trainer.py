@@ -21,7 +21,7 @@ from typing import Callable
 import numpy as np
 import torch
 
-from agent.policy import visible_state
+from agent.policy import acting_state, snapshot_log_std_floor
 from league.arrays import CheckpointError
 from league.store import LeagueStore
 from selfplay.backend import Backend, local_backend
@@ -198,7 +198,7 @@ class Trainer:
         path = self.store.save_snapshot(self.config.run.run_id, self.steps, weights, self.snapshot_metadata())
         self.save_training_state()
         if self.uses_history:  # only its visible policy plays (an eighth of a PC snapshot to send to the workers)
-            self.sampler.add_opponent(visible_state(weights))
+            self.sampler.add_opponent(acting_state(weights, self.learner.model_metadata()["log_std_floor"]))
         return path
 
     def save_training_state(self) -> str:
@@ -225,11 +225,11 @@ class Trainer:
         self.updates = int(metadata["updates"])
         if self.uses_history:  # the pool as it was: every snapshot saved up to this step, in order (kept whole or
             # reduced to its visible policy, as league.study --keep keeps a run in progress: the same opponent)
+            # with the floor each was saved with, which a resumed run may since have changed
             for info in self.store.snapshots(self.config.run.run_id):
                 if info.step <= self.steps:
-                    self.sampler.add_opponent(
-                        visible_state(self.store.load_snapshot(self.config.run.run_id, info.step)[0])
-                    )
+                    state, metadata = self.store.load_snapshot(self.config.run.run_id, info.step)
+                    self.sampler.add_opponent(acting_state(state, snapshot_log_std_floor(metadata)))
 
     def close(self) -> None:
         """Stop the workers (a collection still under way is dropped) and give the run's lease back."""

@@ -550,3 +550,26 @@ def test_a_log_std_floor_bounds_exploration_in_acting_learning_and_snapshots(tmp
     assert policy.metadata["log_std_floor"] == -1.0 and policy.cascade.log_std_floor == -1.0
     with pytest.raises(SystemExit):
         parse_args(["--local", "--log-std-floor", "0.5"])  # above the initial log-std
+
+
+def test_a_resumed_run_may_lower_its_floor_and_its_past_selves_play_with_theirs(tmp_path):
+    """--log-std-floor is resumable: the run acts and learns with the new floor from then on, while each earlier
+    snapshot keeps the floor it was saved with, in its metadata and as a history opponent (rebuilt on resume)."""
+    history = dict(opponents="history=0.7,latest=0.3", init_log_std=-0.5, total_steps=4 * 256)
+    first = Trainer(small_config(tmp_path, log_std_floor=-1.0, **history))
+    first.learner.cascade.log_std.data.fill_(-3.0)  # below both floors: the floor is what acts
+    first.run(stop_after=2)
+    first.close()
+    resumed = Trainer(small_config(tmp_path, log_std_floor=-2.5, resume=True, **history))
+    pool = resumed.sampler.worker.collector.pool
+    assert len(pool) == 2 and torch.all(pool.log_std == -1.0)  # the past selves as they played
+    assert resumed.learner.cascade.log_std_floor == -2.5
+    batch, _ = resumed.sampler.worker.collect(resumed.learner.weights(), resumed.steps)
+    assert np.all(batch.old_log_std == -2.5)  # the run itself now acts with the lower floor
+    resumed.run()
+    run = resumed.config.run.run_id
+    store = LeagueStore(str(tmp_path))
+    floors = [store.load_snapshot(run, s.step)[1]["log_std_floor"] for s in store.snapshots(run)]
+    assert floors == [-1.0, -1.0, -2.5, -2.5]
+    assert torch.all(pool.log_std[:2] == -1.0) and torch.all(pool.log_std[2:] < -1.0)
+    assert load_policy(store, run, store.snapshots(run)[0].step).cascade.log_std_floor == -1.0

@@ -206,8 +206,8 @@ class RecipeConfig:
     """The value head on pi_1's trunk (shared: the paper) or on a trunk of its own, its gradient clipped apart (separate: the value's fit of outcomes it cannot predict then moves neither pi_1's features nor its gradient budget)."""
     value_streams: ValueStreams = "combined"
     """combined: one value, of the return of what the learner is paid (alpha * shaping + (1 - alpha) * main; the paper); split: two outputs of the value head, the main reward's return and the shaping's, each fitted (and with --normalise-rewards scaled) on its own, the advantage alpha * A_shaping + (1 - alpha) * A_main in reward units: neither value's target moves as alpha falls, and the game's outcome is predicted apart from the shaping's dense terms."""
-    log_std_floor: float = -20.0
-    """Every policy acts and learns with max(log_std, this floor): exploration that cannot collapse, and PC's KL terms, measured in units of the std, that cannot explode (-20: none)."""
+    log_std_floor: float = resumable(-20.0)
+    """Every policy acts and learns with max(log_std, this floor): exploration that cannot collapse, and PC's KL terms, measured in units of the std, that cannot explode (-20: none). A resumed run may change it (lowered for the last part of training, the mean actions carry more of what the noise did): each snapshot keeps the floor it was saved with and plays with it, as a history opponent too."""
     obs_clip: float = 10.0
     """Normalised observations are clipped to [-obs_clip, obs_clip]."""
     features: Features = "raw"
