@@ -18,6 +18,7 @@ mat by itself, so it has to be pushed).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import typing
 
@@ -157,6 +158,21 @@ class MatchResult:
         }
 
 
+@contextlib.contextmanager
+def one_torch_thread():
+    """Torch on one intra-op thread for the block, as before after it. A match's forward passes are of small
+    networks on at most one row per game: more threads only wait on each other, and beside another busy
+    process (a training run) they slow the match severalfold (docs/league.md). Matches run side by side
+    come from Ray's tasks, one core each."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+
+
+@one_torch_thread()
 def play_match(
     player: Player,
     opponent: Player,

@@ -69,6 +69,23 @@ def test_seats_alternate_and_every_game_is_counted():
     assert result.steps <= 4 * 20
 
 
+def test_a_match_plays_on_one_torch_thread_and_gives_the_callers_back():
+    threads = []
+
+    class Counter(Still):
+        def act(self, obs, generator):
+            threads.append(torch.get_num_threads())
+            return super().act(obs, generator)
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        play_match(Counter(), Random(), games=2, max_steps=5, seed=1)
+        assert set(threads) == {1} and torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_a_match_is_reproducible_and_the_draw_fires_at_max_steps():
     a = play_match(Still(), Still(), games=3, max_steps=15, seed=1)
     assert (a.wins, a.draws, a.losses, a.steps) == (0, 3, 0, 45)  # nobody moves: three draws at the limit
