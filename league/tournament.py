@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import io
+import json
 import math
 import sys
 
@@ -245,11 +246,13 @@ def play_tournament(
     progress: bool = True,
     console: Console | None = None,
     should_stop=None,
+    on_result=None,
 ) -> list[MatchResult]:
     """Every match of ``plan``, in this process or as Ray tasks, with a progress bar.
 
     ``should_stop()`` True (asked every control step here, every second on Ray) abandons the
-    tournament with ``MatchCancelled``; its Ray tasks are cancelled.
+    tournament with ``MatchCancelled``; its Ray tasks are cancelled. ``on_result(result)`` is called
+    as each match ends (in the order they end).
     """
     console = console or Console(stderr=True)
     results: list[MatchResult] = []
@@ -272,6 +275,8 @@ def play_tournament(
                 for ref in ready:
                     done[order[ref]] = ray.get(ref)
                     bar.advance(job)
+                    if on_result is not None:
+                        on_result(done[order[ref]])
             results = done
         else:
             job = bar.add_task(f"{plan.kind}: games", total=len(plan.pairings) * plan.rules.games)
@@ -279,6 +284,8 @@ def play_tournament(
                 results.append(
                     run_match(store, a, b, plan, on_game_end=lambda: bar.advance(job), should_stop=should_stop)
                 )
+                if on_result is not None:
+                    on_result(results[-1])
     return results
 
 
@@ -360,6 +367,58 @@ def plot_results(plan: TournamentPlan, results: list[MatchResult], window: int =
     return buffer.getvalue()
 
 
+# --- a tournament's progress, kept while it plays ---------------------------------------------
+def progress_path(store: LeagueStore, tournament_id: str) -> str:
+    """The matches played so far of a tournament not yet stored: JSON lines, one ``MatchResult`` each (not a
+    ``.parquet`` file, so no reader of the results takes it for a table)."""
+    return tournament_path(store, tournament_id, "progress.jsonl")
+
+
+def _result_line(result: MatchResult) -> str:
+    return json.dumps(dataclasses.asdict(result), sort_keys=True)
+
+
+def _result_of(line: str) -> MatchResult:
+    """The ``MatchResult`` of a progress line (``ValueError`` or ``TypeError`` when it is not one)."""
+    values = json.loads(line)
+    player, opponent = (PlayerSpec(**values.pop(seat)) for seat in ("player", "opponent"))
+    result = MatchResult(player, opponent, **values)
+    counts = {
+        k: v for k, v in dataclasses.asdict(result).items() if k not in ("player", "opponent", "closest_approach")
+    }
+    specs = (player.run, player.step, player.policy_index, opponent.run, opponent.step, opponent.policy_index)
+    if (
+        not all(type(v) is int and v >= 0 for v in counts.values())
+        or [type(v) for v in specs] != [str, int, int, str, int, int]
+        or type(result.closest_approach) not in (int, float)
+        or result.wins + result.draws + result.losses + result.unstable > result.games
+    ):
+        raise ValueError(f"not a match's result: {line[:200]!r}")
+    return result
+
+
+def played_so_far(store: LeagueStore, plan: TournamentPlan, problems: list[str] | None = None) -> dict:
+    """The matches of ``plan`` a stopped run of it played (its progress file), by pairing: only those of its
+    pairings under its rules. A progress file that cannot be read is ignored whole (and said in ``problems``):
+    its matches are played again."""
+    path = progress_path(store, plan.tournament_id)
+    if not store.exists(path):
+        return {}
+    try:
+        results = [_result_of(line) for line in store.read_bytes(path).decode().splitlines() if line.strip()]
+    except (CheckpointError, OSError, UnicodeDecodeError, ValueError, TypeError, AttributeError) as error:
+        if problems is not None:
+            problems.append(f"{path}: ignored, its matches are played again ({str(error)[:200]})")
+        return {}
+    wanted, rules = set(plan.pairings), plan.rules
+    return {
+        (r.player, r.opponent): r
+        for r in results
+        if (r.player, r.opponent) in wanted
+        and (r.games, r.seed, r.max_steps) == (rules.games, rules.seed, rules.max_steps)
+    }
+
+
 def run_tournament(
     store: LeagueStore,
     plan: TournamentPlan,
@@ -370,19 +429,42 @@ def run_tournament(
     console: Console | None = None,
     should_stop=None,
 ) -> tuple[list[MatchResult], str, str]:
-    """Play, store the table and the plot; returns the results and both paths (nothing stored if cancelled)."""
-    results = play_tournament(
-        store,
-        plan,
-        use_ray=use_ray,
-        s3_endpoint=s3_endpoint,
-        progress=progress,
-        console=console,
-        should_stop=should_stop,
-    )
+    """Play, store the table and the plot; returns the results and both paths.
+
+    Each match is kept as it ends (``progress_path``): a tournament stopped part way (cancelled, killed, the
+    machine gone) plays only the matches it lacks when it is run again, and its table is the same. The
+    progress file goes once the table is stored."""
+    console = console or Console(stderr=True)
+    problems: list[str] = []
+    done = played_so_far(store, plan, problems)
+    for problem in problems:
+        console.print(problem)
+    if done:
+        console.print(f"{plan.tournament_id}: {len(done)} of {len(plan.pairings)} matches played before, kept")
+    path = progress_path(store, plan.tournament_id)
+
+    def keep(result: MatchResult) -> None:
+        done[(result.player, result.opponent)] = result
+        store.write_bytes(path, "".join(_result_line(r) + "\n" for r in done.values()).encode())
+
+    todo = [pairing for pairing in plan.pairings if pairing not in done]
+    if todo:
+        play_tournament(
+            store,
+            dataclasses.replace(plan, pairings=todo),
+            use_ray=use_ray,
+            s3_endpoint=s3_endpoint,
+            progress=progress,
+            console=console,
+            should_stop=should_stop,
+            on_result=keep,
+        )
+    results = [done[pairing] for pairing in plan.pairings]
     table_path = save_results(store, results_table(plan, results))
     plot_path = tournament_path(store, plan.tournament_id, "png")
     store.write_bytes(plot_path, plot_results(plan, results))
+    if store.exists(path):
+        store.fs.delete_file(path)
     return results, table_path, plot_path
 
 

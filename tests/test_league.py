@@ -1,5 +1,6 @@
 """Matches, tournaments, stored results, plots and ratings."""
 
+import dataclasses
 import io
 import math
 
@@ -13,7 +14,7 @@ from agent.opponents import Random, Still
 from envs.game import GameConfig, SumoAntGames
 from league import results as result_tables
 from league import tournament
-from league.match import MatchResult, PlayerSpec, load_player, match_game_seed, play_match
+from league.match import MatchCancelled, MatchResult, PlayerSpec, load_player, match_game_seed, play_match
 from league.ratings import fit_ratings
 from league.store import LeagueStore
 from selfplay.learner import Learner
@@ -137,6 +138,41 @@ def test_vs_history_tournament_stores_results_and_plot(league):
     assert league.read_bytes(plot_path).startswith(b"\x89PNG")
     again, _, _ = tournament.run_tournament(league, plan, progress=False)
     assert [(r.wins, r.draws, r.losses) for r in again] == [(r.wins, r.draws, r.losses) for r in results]
+
+
+def test_a_stopped_tournament_keeps_its_matches_and_plays_only_the_rest(league, monkeypatch):
+    plan = tournament.plan_vs_history(league, "pc-a", **RULES)
+    straight, _, _ = tournament.run_tournament(league, plan, progress=False)
+    league.fs.delete_file(result_tables.tournament_path(league, plan.tournament_id, "parquet"))
+    played = []
+    real = tournament.run_match
+
+    def counted(store, a, b, plan, **kwargs):
+        played.append((a.step, b.step))
+        return real(store, a, b, plan, **kwargs)
+
+    monkeypatch.setattr(tournament, "run_match", counted)
+    with pytest.raises(MatchCancelled):  # stopped in its second match (the machine gone, say)
+        tournament.run_tournament(league, plan, progress=False, should_stop=lambda: len(played) > 1)
+    assert tournament.played_so_far(league, plan).keys() == {plan.pairings[0]}
+    stored = result_tables.load_all_results(league)
+    assert stored is None or plan.tournament_id not in set(stored.column("tournament").to_pylist())
+    # (the kept matches are no table: nothing reads the tournament as played)
+    played.clear()
+    results, table_path, _ = tournament.run_tournament(league, plan, progress=False)
+    assert played == [(400, 200), (400, 300)]  # the first match is not played again
+    assert [dataclasses.asdict(r) for r in results] == [dataclasses.asdict(r) for r in straight]
+    assert not league.exists(tournament.progress_path(league, plan.tournament_id))
+    table = pq.read_table(io.BytesIO(league.read_bytes(table_path)))
+    assert table.column("opponent_step").to_pylist() == [100, 200, 300]
+    # a progress file that is not one is said and ignored: every match is played again, nothing is lost
+    league.fs.delete_file(table_path)
+    league.write_bytes(tournament.progress_path(league, plan.tournament_id), b'{"player": 7}\n')
+    problems = []
+    assert tournament.played_so_far(league, plan, problems) == {} and "ignored" in problems[0]
+    played.clear()
+    again, _, _ = tournament.run_tournament(league, plan, progress=False)
+    assert len(played) == 3 and [r.wins for r in again] == [r.wins for r in straight]
 
 
 def test_cross_and_hidden_policy_and_reference_tournaments(league):
