@@ -69,5 +69,9 @@ class Random:
 
 SCRIPTED = {"still": Still(), "random": Random()}
 """The kinds that play without a network, by name."""
-KINDS = ("latest", "history", "still", "random")
+KINDS = ("latest", "history", "still", "random", "history-mean")
 """Every kind, in the order of their codes (an index into this tuple is what a training state stores)."""
+HISTORY_KINDS = ("history", "history-mean")
+"""The kinds one of the run's own snapshots plays: sampling its actions as it trained (``history``), or playing
+its mean action (``history-mean``), as matches play it: a past self without its exploration noise, which may
+stand frozen as a still ant does."""

@@ -94,12 +94,14 @@ class SnapshotPool:
         return torch.cat([stacked, self._one(tensor)])
 
     @torch.no_grad()
-    def sample(self, inputs, snapshot, generator: torch.Generator, check: bool = True) -> torch.Tensor:
+    def sample(self, inputs, snapshot, generator: torch.Generator, check: bool = True, mean_for=None) -> torch.Tensor:
         """Stochastic actions (n, A) for policy inputs (n, input), game i played by snapshot ``snapshot[i]``.
 
         ``inputs`` and ``snapshot`` are NumPy arrays or tensors on the pool's device; the noise is drawn
         from ``generator`` there. ``check=False`` skips the check of the indices (a read of them back to
-        the host: the device rollout draws its own, in range)."""
+        the host: the device rollout draws its own, in range). ``mean_for`` (n,) booleans, when given: the
+        games whose snapshot plays its mean action instead (``history-mean``); the noise is drawn for every
+        game all the same."""
         index = torch.as_tensor(snapshot, dtype=torch.long, device=self.device)
         if check and len(index) and (int(index.min()) < 0 or int(index.max()) >= len(self)):
             raise IndexError(f"snapshot indices must be in [0, {len(self)}), got {index.tolist()}")
@@ -111,4 +113,7 @@ class SnapshotPool:
             x = ACTIVATION(x) if activated else x
         mean = x.squeeze(1)
         noise = torch.randn(mean.shape, generator=generator, device=mean.device)
-        return mean + torch.exp(self.log_std[index]) * noise
+        sampled = mean + torch.exp(self.log_std[index]) * noise
+        if mean_for is None:
+            return sampled
+        return torch.where(torch.as_tensor(mean_for, device=self.device)[:, None], mean, sampled)

@@ -26,7 +26,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from agent.opponents import SCRIPTED
+from agent.opponents import HISTORY_KINDS, SCRIPTED
 from agent.policy import Policy
 from agent.pool import SnapshotPool
 from envs.game import ACTION_SIZE, Outcome
@@ -139,7 +139,9 @@ class DeviceRolloutCollector(Collector):
         """Draws of opponents and the random opponent's actions."""
         self.kind = torch.zeros(env.num_games, dtype=torch.int64, device=self.device)
         """Index into OPPONENT_KINDS of each game's opponent in seat 1."""
-        self.plays_history = "history" in settings.mixture
+        self.plays_history = bool(set(settings.mixture) & set(HISTORY_KINDS))
+        self.plays_mean = "history-mean" in settings.mixture
+        self.history_codes = torch.tensor([OPPONENT_KINDS.index(k) for k in HISTORY_KINDS], device=self.device)
         self.pool = SnapshotPool(self.device)
         """The run's stored snapshots, oldest first, that history opponents are drawn from."""
         self.snapshot = torch.zeros(env.num_games, dtype=torch.int64, device=self.device)
@@ -156,7 +158,7 @@ class DeviceRolloutCollector(Collector):
         M = self.env.num_games
         drawn = self.kinds[torch.multinomial(self.probabilities, M, replacement=True, generator=self.opponent_rng)]
         if self.plays_history:
-            history = drawn == OPPONENT_KINDS.index("history")
+            history = torch.isin(drawn, self.history_codes)
             if len(self.pool):  # the pool's size is known here: nothing is read from the device
                 snapshot = torch.randint(len(self.pool), (M,), generator=self.opponent_rng, device=self.device)
                 self.snapshot = torch.where(games & history, snapshot, self.snapshot)
@@ -178,8 +180,9 @@ class DeviceRolloutCollector(Collector):
             return action
         seat1 = action[:, 1]
         if self.plays_history and len(self.pool):
-            pooled = self.pool.sample(inputs[:, 1], self.snapshot, generator, check=False)
-            seat1 = torch.where((self.kind == OPPONENT_KINDS.index("history"))[:, None], pooled, seat1)
+            mean_for = self.kind == OPPONENT_KINDS.index("history-mean") if self.plays_mean else None
+            pooled = self.pool.sample(inputs[:, 1], self.snapshot, generator, check=False, mean_for=mean_for)
+            seat1 = torch.where(torch.isin(self.kind, self.history_codes)[:, None], pooled, seat1)
         for code, scripted in self.scripted:  # masks, not indices: nothing waits for the device
             actions = scripted.torch_actions(tuple(seat1.shape), self.opponent_rng, self.device)
             seat1 = torch.where((self.kind == code)[:, None], actions, seat1)

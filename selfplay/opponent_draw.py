@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from agent.opponents import HISTORY_KINDS
 from envs.game import Outcome
 from selfplay.config import OPPONENT_KINDS, opponent_mixture, plays_latest_only
 
@@ -97,7 +98,7 @@ class OpponentDraw:
         for m in np.atleast_1d(games):
             kind = int(self.kinds[self.rng.choice(len(self.kinds), p=probabilities)])
             index = -1
-            if OPPONENT_KINDS[kind] == "history":
+            if OPPONENT_KINDS[kind] in HISTORY_KINDS:
                 if pool_size and self.history_weighting == "uniform":
                     index = int(self.rng.integers(pool_size))
                 elif pool_size:

@@ -21,7 +21,7 @@ import math
 import numpy as np
 import torch
 
-from agent.opponents import SCRIPTED
+from agent.opponents import HISTORY_KINDS, SCRIPTED
 from agent.policy import Policy
 from agent.pool import SnapshotPool
 from envs.game import ACTION_SIZE, START_RADIUS, Outcome
@@ -31,6 +31,9 @@ from selfplay.collect import Collector
 from selfplay.config import OPPONENT_KINDS, TrainConfig, plays_latest_only, shaping_span
 from selfplay.opponent_draw import GAME_SCORE, OpponentDraw
 from selfplay.shaping import DENSE_TERMS, DenseWeights, dense_terms
+
+HISTORY_CODES = [OPPONENT_KINDS.index(kind) for kind in HISTORY_KINDS]
+"""The codes of the kinds a stored snapshot plays (``agent.opponents.HISTORY_KINDS``)."""
 
 
 def shaping_alpha(step: int, total_steps: int, fraction: float) -> float:
@@ -264,7 +267,7 @@ class HostTally:
         self.episodes.count_games(
             step.outcome[games, 0], step.episode_length[games], main_return[games], shaping_return[games], kinds
         )
-        for m in games[kinds == OPPONENT_KINDS.index("history")]:
+        for m in games[np.isin(kinds, HISTORY_CODES)]:
             score = GAME_SCORE.get(Outcome(int(step.outcome[m, 0])))
             if score is not None:
                 self.opponents.record(int(self.opponents.index[m]), score)
@@ -328,9 +331,12 @@ class RolloutCollector(Collector):
             games = np.flatnonzero(kind == OPPONENT_KINDS.index(name))
             if len(games):
                 action[games, 1] = scripted.numpy_actions((len(games), action.shape[-1]), self.opponents.rng)
-        history = np.flatnonzero(kind == OPPONENT_KINDS.index("history"))
+        history = np.flatnonzero(np.isin(kind, HISTORY_CODES))
         if len(history):  # one forward for all of them, each game against its own snapshot
-            action[history, 1] = self.pool.sample(inputs[history, 1], index[history], generator).numpy()
+            mean_for = kind[history] == OPPONENT_KINDS.index("history-mean")
+            action[history, 1] = self.pool.sample(
+                inputs[history, 1], index[history], generator, mean_for=mean_for if mean_for.any() else None
+            ).numpy()
         return action
 
     def draw_opponents(self, games: np.ndarray, run_step: int = 0) -> None:

@@ -21,6 +21,7 @@ from typing import Callable
 import numpy as np
 import torch
 
+from agent.opponents import HISTORY_KINDS
 from agent.policy import acting_state, snapshot_log_std_floor
 from league.arrays import CheckpointError
 from league.store import LeagueStore
@@ -97,7 +98,7 @@ class Trainer:
         self.updates = 0
         self._pending = None
         """With ``overlap``: the collection under way for the next update."""
-        self.uses_history = "history" in config.recipe.drawn_opponents()
+        self.uses_history = bool(config.recipe.drawn_opponents() & set(HISTORY_KINDS))
         """Whether each snapshot joins the pool of history opponents of the rollout workers."""
         if config.run.resume and saved_state:
             try:

@@ -68,8 +68,12 @@ def test_a_resumed_run_compares_its_configuration_with_a_stored_one_of_either_fo
     store = LeagueStore(str(tmp_path))
     for form in ("flat", "nested"):
         run = f"run-{form}"
-        config = preset("pc", "selfplay").replace(league=str(tmp_path), run_id=run)
-        stored = flat_as_stored_before(config, "latest=0.5,history=0.5") if form == "flat" else config.to_dict()
+        config = preset("pc", "selfplay").replace(
+            league=str(tmp_path), run_id=run, opponents_late="history=1", opponents_late_steps=1000
+        )
+        stored = (
+            flat_as_stored_before(config, "latest=0.5,history=0.5", "history=1") if form == "flat" else config.to_dict()
+        )
         store.write_run_config(run, stored)
         asked = config.replace(resume=True, total_steps=2 * config.run.total_steps)
 
@@ -81,18 +85,24 @@ def test_a_resumed_run_compares_its_configuration_with_a_stored_one_of_either_fo
         )
         lease.release()
         assert not saved_state
-        with pytest.raises(
-            ValueError, match=r"--resume: .*opponents: stored \[\['latest', 0.5\], \['history', 0.5\]\]"
-        ):
+        with pytest.raises(ValueError, match=r"--resume: .*opponents_late: stored \[\['history', 1.0\]\]"):
             store.open_run(
                 run,
-                asked.replace(opponents="latest=1").flat(),
+                asked.replace(opponents_late="latest=1").flat(),
                 resume=True,
                 may_change=may_change,
                 stored_fields=stored_fields,
             )
-    assert {"total_steps", "league", "resume", "device", "num_workers"} <= set(resumable_fields())
-    assert "lr" not in resumable_fields() and "opponents" not in resumable_fields()
+        lease, _ = store.open_run(  # the mixture itself may change: the next games draw from the new one
+            run,
+            asked.replace(opponents="latest=1").flat(),
+            resume=True,
+            may_change=may_change,
+            stored_fields=stored_fields,
+        )
+        lease.release()
+    assert {"total_steps", "league", "resume", "device", "num_workers", "opponents"} <= set(resumable_fields())
+    assert "lr" not in resumable_fields() and "opponents_late" not in resumable_fields()
 
 
 def test_a_field_changed_by_name_lands_in_its_group_and_the_default_run_id_follows():

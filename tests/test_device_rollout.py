@@ -159,11 +159,11 @@ def test_device_history_opponents_play_their_snapshot_from_the_pool_on_the_devic
         total_steps=100,
         shaping_fraction=0.5,
         run_games=64,
-        opponents=(("latest", 0.5), ("history", 0.5)),
+        opponents=(("latest", 0.4), ("history", 0.3), ("history-mean", 0.3)),
     )
     collector = DeviceRolloutCollector(TorchGames(64, max_cycles=10), settings, opponent_seed=1)
     collector.reset(seed=0)
-    history, latest = 1, 0  # OPPONENT_KINDS' indices
+    history, latest, mean = 1, 0, 4  # OPPONENT_KINDS' indices
     assert set(collector.kind.tolist()) == {latest}  # nothing stored yet: the current policy, as on C
     torch.manual_seed(0)
     snapshots = [Policy.build(TrainConfig().replace(num_policies=1).network_spec()) for _ in range(3)]
@@ -171,7 +171,8 @@ def test_device_history_opponents_play_their_snapshot_from_the_pool_on_the_devic
         collector.pool.add(snapshot)
     collector.draw_opponents(torch.ones(64, dtype=torch.bool))
     kinds, drawn = collector.kind.numpy(), collector.snapshot.numpy()
-    assert set(kinds) == {latest, history} and set(drawn[kinds == history]) == {0, 1, 2}
+    assert set(kinds) == {latest, history, mean} and set(drawn[kinds == history]) == {0, 1, 2}
+    assert set(drawn[kinds == mean]) == {0, 1, 2}
     inputs = torch.randn(64, 2, 120)
     action = torch.full((64, 2, 8), 0.7)
     played = collector.opponent_actions(action, inputs, torch.Generator().manual_seed(5)).numpy()
@@ -179,6 +180,13 @@ def test_device_history_opponents_play_their_snapshot_from_the_pool_on_the_devic
     np.testing.assert_array_equal(played[kinds == latest, 1], np.float32(0.7))
     expected = collector.pool.sample(inputs[:, 1], drawn, torch.Generator().manual_seed(5)).numpy()
     np.testing.assert_array_equal(played[kinds == history, 1], expected[kinds == history])
+    means = collector.pool.sample(inputs[:, 1], drawn, torch.Generator(), mean_for=np.ones(64, bool)).numpy()
+    np.testing.assert_array_equal(played[kinds == mean, 1], means[kinds == mean])  # history-mean: no noise
+    snapshot = snapshots[drawn[kinds == mean][0]]
+    one = np.flatnonzero(kinds == mean)[0]
+    np.testing.assert_allclose(  # the snapshot's own mean action
+        played[one, 1], snapshot.act(inputs[one, 1].numpy()[None], deterministic=True)[0], rtol=1e-5, atol=1e-6
+    )
     with pytest.raises(ValueError, match="pfsp"):
         DeviceRolloutCollector(TorchGames(2), dataclasses.replace(settings, history_weighting="pfsp"))
     with pytest.raises(ValueError, match="--history-weighting must be uniform with --backend warp"):

@@ -80,9 +80,9 @@ def test_a_copied_or_reloaded_cascade_acts_with_its_own_weights():
 
 
 def test_every_scripted_kind_has_a_code_and_acts_alike_in_each_form():
-    from agent.opponents import KINDS, SCRIPTED
+    from agent.opponents import HISTORY_KINDS, KINDS, SCRIPTED
 
-    assert set(KINDS) == {"latest", "history", *SCRIPTED}  # a code for each, stored in training states
+    assert set(KINDS) == {"latest", *HISTORY_KINDS, *SCRIPTED}  # a code for each, stored in training states
     rng, generator = np.random.default_rng(0), torch.Generator().manual_seed(0)
     for name, player in SCRIPTED.items():
         forms = (

@@ -205,7 +205,7 @@ def test_the_opponent_mixture_moves_linearly_to_the_late_one_and_stays():
     draw = OpponentDraw(early, 8000, seed=1, late=late, late_steps=1000)
     for step, expected in ((0, early), (500, {"still": 0.5, "history": 0.25, "latest": 0.25}), (1000, late)):
         draw.draw(range(8000), pool_size=3, step=step)
-        counts = np.bincount(draw.kind, minlength=4) / 8000
+        counts = np.bincount(draw.kind, minlength=len(OPPONENT_KINDS)) / 8000
         for kind in OPPONENT_KINDS:
             assert abs(counts[OPPONENT_KINDS.index(kind)] - expected.get(kind, 0.0)) < 0.02, (step, kind)
     mixture = {"latest": 0.4, "still": 0.6}  # without a late mixture: the same draws as before it existed
@@ -232,27 +232,30 @@ def test_games_started_later_draw_from_the_late_mixture(tmp_path):
 
 def test_each_kind_of_opponent_plays_seat_1(tmp_path):
     config = small_config(tmp_path)
-    worker = RolloutWorker(config, 0, 0, 4)
+    worker = RolloutWorker(config, 0, 0, 5)
     other = RolloutWorker(small_config(tmp_path, seed=9), 0, 0, 4)
     worker.add_opponent(other.policy.state_dict())
     collector = worker.collector
     collector.opponents.kind[:] = [OPPONENT_KINDS.index(k) for k in OPPONENT_KINDS]
-    collector.opponents.index[:] = [-1, 0, -1, -1]
+    collector.opponents.index[:] = [-1, 0, -1, -1, 0]
     inputs = policy_input(collector.obs, config.recipe.features)
-    latest = np.full((4, 2, 8), 0.3)
+    latest = np.full((5, 2, 8), 0.3)
     action = latest.copy()
     generator = torch.Generator().manual_seed(0)
     collector.opponent_actions(action, inputs, generator)
     np.testing.assert_array_equal(action[:, 0], latest[:, 0])  # seat 0 is always the learner
     np.testing.assert_array_equal(action[0, 1], latest[0, 1])  # latest: the current policy's action
-    expected = other.policy.sample(inputs[[1], 1], torch.Generator().manual_seed(0))[0].numpy()[0]
+    # the pool draws the noise of both of its games at once, the mean-playing one's too (unused)
+    expected = other.policy.sample(inputs[[1, 4], 1], torch.Generator().manual_seed(0))[0].numpy()[0]
     np.testing.assert_allclose(action[1, 1], expected, rtol=1e-5, atol=1e-6)  # history: the stored policy, sampled
     assert np.all(action[2, 1] == 0.0)  # still
     assert np.all(np.abs(action[3, 1]) <= 1.0) and not np.allclose(action[3, 1], 0.3)  # random
+    mean = other.policy.act(collector.obs[[4], 1], deterministic=True)[0]
+    np.testing.assert_allclose(action[4, 1], mean, rtol=1e-5, atol=1e-6)  # history-mean: the stored policy's mean
 
 
 def test_a_collection_meets_every_kind_and_reports_scores_per_kind(tmp_path):
-    config = small_config(tmp_path, max_cycles=10, opponents="latest=1,history=1,still=1,random=1")
+    config = small_config(tmp_path, max_cycles=10, opponents="latest=1,history=1,still=1,random=1,history-mean=1")
     worker = RolloutWorker(config, 0, 0, 4)
     worker.add_opponent(worker.policy.state_dict())
     batch, stats = worker.collect(None, 0)
@@ -573,3 +576,15 @@ def test_a_resumed_run_may_lower_its_floor_and_its_past_selves_play_with_theirs(
     assert floors == [-1.0, -1.0, -2.5, -2.5]
     assert torch.all(pool.log_std[:2] == -1.0) and torch.all(pool.log_std[2:] < -1.0)
     assert load_policy(store, run, store.snapshots(run)[0].step).cascade.log_std_floor == -1.0
+
+
+def test_a_resumed_run_may_change_its_opponents_and_the_next_games_draw_from_the_new_mixture(tmp_path):
+    first = Trainer(small_config(tmp_path, opponents="latest=1", max_cycles=10))
+    first.run(stop_after=2)
+    first.close()
+    resumed = Trainer(small_config(tmp_path, opponents="history-mean=1", max_cycles=10, resume=True))
+    collector = resumed.sampler.worker.collector
+    assert len(collector.pool) == 2  # its snapshots join the pool it now plays against
+    _, stats = resumed.sampler.worker.collect(resumed.learner.weights(), resumed.steps)
+    assert set(stats.by_opponent) == {"latest", "history-mean"}  # the games under way, then the new kind only
+    assert np.all(collector.kind == OPPONENT_KINDS.index("history-mean"))

@@ -18,6 +18,7 @@ import re
 import typing
 from typing import Literal
 
+from agent.opponents import HISTORY_KINDS
 from selfplay.config.mixtures import LateMixture, Mixture, mixture_error
 
 Algorithm = Literal["pc", "fixed_kl", "adaptive_kl", "clip"]
@@ -41,9 +42,10 @@ FLOAT32_MAX = 3.4028234663852886e38
 PAPER_BATCH = 16 * 8192
 
 
-def resumable(default):
-    """A field a resumed run may change (``--resume`` refuses a change of any other)."""
-    return dataclasses.field(default=default, metadata={"resumable": True})
+def resumable(default=dataclasses.MISSING, *, factory=dataclasses.MISSING):
+    """A field a resumed run may change (``--resume`` refuses a change of any other); ``factory`` for a
+    mutable default."""
+    return dataclasses.field(default=default, default_factory=factory, metadata={"resumable": True})
 
 
 def flag(name: str) -> str:
@@ -238,8 +240,8 @@ class RecipeConfig:
     """The dense shaping's weights."""
 
     # --- opponents ---
-    opponents: Mixture = dataclasses.field(default_factory=lambda: {"latest": 1.0})
-    """Who plays seat 1 of each training game, drawn when a game starts: a mixture of latest (the current policy), history (one of this run's snapshots, drawn as --history-weighting says), still, random, e.g. latest=0.5,history=0.2,still=0.2,random=0.1."""
+    opponents: Mixture = resumable(factory=lambda: {"latest": 1.0})
+    """Who plays seat 1 of each training game, drawn when a game starts: a mixture of latest (the current policy), history (one of this run's snapshots, drawn as --history-weighting says), history-mean (one drawn the same way, playing its mean action as matches play it: a past self without its noise, which may stand frozen), still, random, e.g. latest=0.5,history=0.2,still=0.2,random=0.1. A resumed run may change it: the games under way keep their opponents, the next ones draw from the new mixture."""
     opponents_late: LateMixture = dataclasses.field(default_factory=dict)
     """A second mixture like --opponents that the weights move to, linearly in env steps, reaching it at --opponents-late-steps and keeping it after (e.g. mostly still opponents early, to learn to walk up and push, and mostly history late, to learn to beat the pushers it became); empty: --opponents throughout."""
     opponents_late_steps: int = 0
@@ -273,7 +275,7 @@ class RecipeConfig:
         if self.opponents_late_steps and not self.opponents_late:
             refuse(self, "opponents_late_steps", "needs --opponents-late (the mixture reached at that step)")
         drawn = self.drawn_opponents()
-        if self.history_weighting != "uniform" and "history" not in drawn:
+        if self.history_weighting != "uniform" and not drawn & set(HISTORY_KINDS):
             refuse(self, "history_weighting", "needs history opponents in --opponents or --opponents-late")
         if self.learn_from == "both" and drawn != {"latest"}:
             refuse(
