@@ -1,8 +1,9 @@
 """The repository's leagues, ``league/pretrained`` and ``league/study2`` (the two self-play studies' runs,
-docs/learning.md): every snapshot in them loads and plays a game under its run's rules, each run's training state
-reads back, so that ``make study`` continues it and ``--league league/pretrained`` plays it from a fresh clone, and
-each league's results tables give its study's report (docs/figures/study, the README's Learning figures, and
-docs/figures/study2)."""
+docs/learning.md), and the lab's (``league/screens``: screens in progress; ``league/probes/*``: the finals of the
+probes after the second study): every snapshot in them loads and plays a game under its run's rules, each run's
+training state reads back, so that ``make study`` (or ``--resume``) continues it and ``--league league/pretrained``
+plays it from a fresh clone, and each study league's results tables give its study's report (docs/figures/study,
+the README's Learning figures, and docs/figures/study2)."""
 
 import math
 import pathlib
@@ -17,14 +18,18 @@ from league.study_report import report_lines
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 # Each shipped league and the folder of its study's report.
 REPORTS = {"pretrained": "study", "study2": "study2"}
-LEAGUES = {name: LeagueStore(str(ROOT / "league" / name)) for name in REPORTS}
-PROBLEMS: dict[str, list[str]] = {name: [] for name in REPORTS}
+LAB = ["screens", *sorted(f"probes/{p.name}" for p in (ROOT / "league" / "probes").iterdir() if p.is_dir())]
+"""The lab's leagues: runs kept for the lab notes of docs/learning.md, not a study's."""
+LEAGUES = {name: LeagueStore(str(ROOT / "league" / name)) for name in [*REPORTS, *LAB]}
+PROBLEMS: dict[str, list[str]] = {name: [] for name in LEAGUES}
 RUNS = {name: league.runs(PROBLEMS[name]) for name, league in LEAGUES.items()}
 
 
-@pytest.mark.parametrize("name", REPORTS)
+@pytest.mark.parametrize("name", LEAGUES)
 def test_a_repository_league_holds_its_study_runs_and_nothing_else(name):
     assert RUNS[name] and not PROBLEMS[name], (RUNS[name], PROBLEMS[name])
+    if name in LAB:  # named as their lab notes name them
+        return
     for run in RUNS[name]:
         config = LEAGUES[name].read_run_config(run)
         algo, seed = run_config_value(config, "algo"), run_config_value(config, "seed")
