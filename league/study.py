@@ -4,7 +4,7 @@
     python -m league.study --league LEAGUE --play --runs A,B,...   # play the matches first (those not stored)
     python -m league.study --league league/pretrained --recheck   # play the stored matches again and compare
     python -m league.study --league LEAGUE --runs A,B,... --ship league/pretrained   # copy what they rest on
-    python -m league.study --league league/pretrained --agents    # the runs as stored, their training draw rates
+    python -m league.study --league league/pretrained --agents    # the runs as stored: draw rates, curve by 1M
 
 The runs of a study share their snapshot steps (same batch, same ``save_every``). Its **stages** are
 ``--stages`` of those steps spread evenly, the last one (the *final*) included. What is played (every
@@ -321,15 +321,7 @@ def measure(study: Study) -> dict:
         games = [r for r in kind(CURVE_KIND) if r["player_run"] == run]
         spans = []
         for low, high in zip(bounds, bounds[1:]):
-            part = [r for r in games if low < r["player_step"] <= high]
-            spans.append(
-                {
-                    "score": float(np.mean([r["score"] for r in part])) if part else None,
-                    "wins": int(sum(r["wins"] for r in part)),
-                    "games": int(sum(r["games"] for r in part)),
-                    "closest_approach": float(np.median([r["closest_approach"] for r in part])) if part else None,
-                }
-            )
+            spans.append(curve_cell([r for r in games if low < r["player_step"] <= high]))
         curve[run] = {"spans": spans}
     out["curve"] = {"bounds": bounds, "runs": curve, "rules": list(study.rules.curve)}
 
@@ -377,6 +369,82 @@ def measure(study: Study) -> dict:
         for algo, runs in study.runs.items()
     }
     return out
+
+
+def curve_cell(rows: list[dict]) -> dict:
+    """One cell of a curve against still, over the snapshots' matches in ``rows``: their mean score, the wins
+    and games summed, and their median closest approach (score and approach None when there are none)."""
+    return {
+        "score": float(np.mean([r["score"] for r in rows])) if rows else None,
+        "wins": int(sum(r["wins"] for r in rows)),
+        "games": int(sum(r["games"] for r in rows)),
+        "closest_approach": float(np.median([r["closest_approach"] for r in rows])) if rows else None,
+    }
+
+
+def curve_by_span(
+    rows: list[dict], run: str, every: int = 1_000_000, total: int = 0, rules: StudyRules = StudyRules()
+) -> dict[int, dict]:
+    """A run's curve against still by spans of ``every`` steps, from stored result ``rows``: its snapshots'
+    deterministic matches against still under the curve's rules (``StudyRules.curve``, whichever tournament
+    played them: the study's curve or ``league.tournament --opponent still``), one per snapshot (the latest
+    stored). Span ``k`` holds the snapshots at steps in (k * every, (k + 1) * every] (step 0 in span 0, and a
+    snapshot past the budget ``total``, if given, in its last span, as ``training_draw_rates`` counts), each span a
+    ``curve_cell``. Lets a run be read over training before it is part of a study, or when it is one alone."""
+    games, max_steps = rules.curve
+    latest: dict[int, dict] = {}
+    for r in rows:
+        if (
+            r["player_run"] == run
+            and r["player_policy_index"] == 0
+            and r["opponent_run"] == "still"
+            and r["kind"] in ("vs_still", CURVE_KIND)
+            and (r["games"], r["max_steps"]) == (games, max_steps)
+            and not r["stochastic"]
+        ):
+            step = r["player_step"]
+            if step not in latest or r["created_at"] > latest[step]["created_at"]:
+                latest[step] = r
+    spans: dict[int, list[dict]] = {}
+    for step, r in latest.items():
+        span = max(step - 1, 0) // every
+        if total > 0:
+            span = min(span, (total - 1) // every)
+        spans.setdefault(span, []).append(r)
+    return {span: curve_cell(spans[span]) for span in sorted(spans)}
+
+
+def curve_table(
+    store: LeagueStore, runs: list[str], every: int = 1_000_000, problems: list[str] | None = None
+) -> list[str]:
+    """A Markdown table of each of ``runs``' curve against still (``curve_by_span``) from the league's stored
+    results, a column per span of ``every`` steps (cells: mean score, wins/games, median closest approach; "-"
+    where no snapshot of the span was played). Empty when none of the runs has a snapshot played so. A results
+    table that cannot be read is skipped and said in ``problems``."""
+    results = load_all_results(store, problems)
+    rows = [] if results is None else results.to_pylist()
+    curves = {}
+    for run in runs:
+        total = int(run_config_value(store.read_run_config(run), "total_steps", 0))
+        curve = curve_by_span(rows, run, every, total)
+        if curve:
+            curves[run] = curve
+    if not curves:
+        return []
+    columns = max(max(curve) for curve in curves.values()) + 1
+
+    def label(span: int) -> str:
+        return f"{span * every / 1e6:g}-{(span + 1) * every / 1e6:g}M"
+
+    def text(cell: dict | None) -> str:
+        if cell is None:
+            return "-"
+        return f"{cell['score']:.2f} {cell['wins']}/{cell['games']} {cell['closest_approach']:.2f}"
+
+    lines = ["| run | " + " | ".join(label(c) for c in range(columns)) + " |", "| --- |" + " --- |" * columns]
+    for run, curve in curves.items():
+        lines.append(f"| {run} | " + " | ".join(text(curve.get(c)) for c in range(columns)) + " |")
+    return lines
 
 
 # --- shipping ----------------------------------------------------------------------------------
@@ -575,7 +643,8 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--agents",
         action="store_true",
-        help="only print a table of the runs as the league holds them, and one of their training games' draw rate",
+        help="only print tables of the runs as the league holds them, their training games' draw rate and their "
+        "snapshots' score against still by 1M steps (those played)",
     )
     parser.add_argument("--ray", action="store_true", help="spread the matches over Ray (ray.init())")
     parser.add_argument("--out", default="bench-results/study", help="folder of report.md, study.json, study.png")
@@ -591,6 +660,17 @@ def main(argv=None) -> int:
             if draws:
                 print(f"\nSeat 0's draw rate in training by {500_000:,} steps (the runs' logs):\n")
                 print("\n".join(draws))
+            problems: list[str] = []
+            curve = curve_table(store, runs, problems=problems)
+            for problem in problems:
+                print(f"warning: {problem}", file=sys.stderr)
+            if curve:
+                games, max_steps = StudyRules().curve
+                print(
+                    f"\nEvery snapshot played against still ({games} games of {max_steps} steps, deterministic) "
+                    f"by {1_000_000:,} steps; cells: mean score, wins/games, median closest approach:\n"
+                )
+                print("\n".join(curve))
             return 0
         if args.keep:
             target = LeagueStore(args.keep)

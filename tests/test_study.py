@@ -205,3 +205,51 @@ def test_training_draw_rates_come_from_the_logs_progress_lines(tmp_path, capsys)
     assert study.main(["--league", store.uri, "--agents"]) == 0
     out = capsys.readouterr().out
     assert "draw rate in training" in out and "| a | 0.50, 0.20, -, 0.40 |" in out  # 2M a column
+
+
+def test_a_runs_curve_against_still_by_span_comes_from_the_stored_results(tmp_path, capsys):
+    from league.results import checked_results, save_results
+    from selfplay.presets import preset
+
+    store = LeagueStore(str(tmp_path / "league"))
+    for run, total in (("a", 2_000_000), ("b", 4_000_000), ("c", 2_000_000)):
+        store.write_run_config(run, preset("pc").replace(run_id=run, total_steps=total).to_dict())
+
+    def row(run, step, score, wins, approach, **changes):
+        base = dict(tournament="t", kind="vs_still", player_run=run, player_step=step, player_policy_index=0,
+                    opponent_run="still", opponent_step=-1, opponent_policy_index=0, games=10, wins=wins,
+                    draws=10 - wins, losses=0, score=score, closest_approach=approach, seed=0, max_steps=500,
+                    stochastic=False, created_at="2026-01-01T00:00:00+00:00")  # fmt: skip
+        return dict(base, **changes)
+
+    rows = [
+        row("a", 500_000, 0.5, 0, 2.0),
+        row("a", 1_000_000, 0.7, 4, 1.0),
+        row("a", 1_000_000, 0.9, 8, 0.5, created_at="2026-01-02T00:00:00+00:00"),  # played again: the latest counts
+        row("a", 1_500_000, 0.6, 2, 1.5, kind=study.CURVE_KIND),  # a study's curve counts as well
+        row("a", 2_000_384, 1.0, 10, 0.4),  # the update past the budget: its last span
+        row("a", 1_200_000, 0.0, 0, 9.0, stochastic=True),  # not under the curve's rules: left out
+        row("a", 1_200_000, 0.0, 0, 9.0, games=30),
+        row("a", 1_200_000, 0.0, 0, 9.0, max_steps=5000),
+        row("a", 1_200_000, 0.0, 0, 9.0, opponent_run="random", kind="vs_random"),
+        row("b", 3_200_000, 0.55, 1, 1.1),
+    ]
+    spans = study.curve_by_span(rows, "a", 1_000_000, 2_000_000)
+    assert list(spans) == [0, 1]
+    assert spans[0] == {"score": pytest.approx(0.7), "wins": 8, "games": 20, "closest_approach": pytest.approx(1.25)}
+    assert spans[1] == {"score": pytest.approx(0.8), "wins": 12, "games": 20, "closest_approach": pytest.approx(0.95)}
+    assert list(study.curve_by_span(rows, "a", 1_000_000)) == [0, 1, 2]  # no budget given: 2,000,384 in 2-3M
+
+    save_results(store, checked_results(pa.Table.from_pylist(rows)))
+    store.write_bytes(f"{store.root}/tournaments/broken.parquet", b"not parquet")
+    problems = []
+    assert study.curve_table(store, ["a", "b", "c"], problems=problems) == [
+        "| run | 0-1M | 1-2M | 2-3M | 3-4M |",
+        "| --- | --- | --- | --- | --- |",
+        "| a | 0.70 8/20 1.25 | 0.80 12/20 0.95 | - | - |",
+        "| b | - | - | - | 0.55 1/10 1.10 |",
+    ]  # c has no snapshot played against still: no row
+    assert len(problems) == 1 and "broken.parquet" in problems[0]
+    assert study.main(["--league", store.uri, "--agents"]) == 0
+    out, err = capsys.readouterr()
+    assert "| a | 0.70 8/20 1.25 | 0.80 12/20 0.95 | - | - |" in out and "broken.parquet" in err
