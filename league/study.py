@@ -407,10 +407,7 @@ def curve_by_span(
                 latest[step] = r
     spans: dict[int, list[dict]] = {}
     for step, r in latest.items():
-        span = max(step - 1, 0) // every
-        if total > 0:
-            span = min(span, (total - 1) // every)
-        spans.setdefault(span, []).append(r)
+        spans.setdefault(span_of(step, every, total), []).append(r)
     return {span: curve_cell(spans[span]) for span in sorted(spans)}
 
 
@@ -558,6 +555,14 @@ UPDATE_LINE = re.compile(r"^update \d+/\d+\s+steps ([\d,]+) .*?\bgames (\d+): wi
 reached, the training games that ended in it and the share of them seat 0 drew."""
 
 
+def span_of(step: int, every: int, total: int = 0) -> int:
+    """The span of ``every`` steps that ``step`` falls in: span ``k`` holds (k * every, (k + 1) * every], step 0
+    span 0, and a step past the budget ``total`` (if given) its last span (a run ends on the first update at or
+    past its budget: 10,000,384 steps for 10M)."""
+    span = max(step - 1, 0) // every
+    return span if total <= 0 else min(span, (total - 1) // every)
+
+
 def training_draw_rates(log: str, every: int = 500_000, total: int = 0) -> tuple[dict[int, float], int]:
     """Seat 0's draw rate in training by spans of ``every`` steps, from a run's log: span ``k`` holds the
     updates that reached a step in (k * every, (k + 1) * every], each weighted by its games, and the last span
@@ -574,7 +579,7 @@ def training_draw_rates(log: str, every: int = 500_000, total: int = 0) -> tuple
     draws: dict[int, float] = {}
     for step, (count, rate) in by_step.items():
         if count and math.isfinite(rate):
-            span = (step - 1) // every if total <= 0 else min((step - 1) // every, (total - 1) // every)
+            span = span_of(step, every, total)
             games[span] = games.get(span, 0) + count
             draws[span] = draws.get(span, 0.0) + count * rate
     return {span: draws[span] / games[span] for span in sorted(games)}, max(by_step, default=0)
