@@ -123,6 +123,10 @@ class GameConfig:
     """Added to the torso z before the fall test and in the observation (the original's demos: -0.5)."""
     start_radius: float = START_RADIUS
     """Distance of each torso from the centre at a reset (the rules: 1.15; trainers may start games closer)."""
+    win_needs_contact: bool = False
+    """A training rule, as Bansal et al. (2018) pay a win: the winner is paid ``win_reward`` only if the two ants
+    touched during the game; a win without contact (the opponent fell or stepped out by itself) pays the winner
+    ``draw_reward``. The outcome is a win either way, and the loser is paid ``lose_reward``."""
 
     def __post_init__(self):
         if isinstance(self.max_cycles, bool) or not isinstance(self.max_cycles, (int, np.integer)):
@@ -135,6 +139,8 @@ class GameConfig:
                 raise TypeError(f"{name} must be a number, got {value!r}")
             if not math.isfinite(value):
                 raise ValueError(f"{name} must be finite, got {value}")
+        if not isinstance(self.win_needs_contact, (bool, np.bool_)):
+            raise TypeError(f"win_needs_contact must be a bool, got {self.win_needs_contact!r}")
         if not MIN_START_RADIUS <= self.start_radius <= START_RADIUS:
             raise ValueError(f"start_radius must be in [{MIN_START_RADIUS}, {START_RADIUS}], got {self.start_radius}")
 
@@ -159,6 +165,8 @@ class StepResult:
     """(M, 2) int8 ``Outcome`` codes of each agent."""
     episode_length: np.ndarray
     """(M,) control steps played in each game, this one included."""
+    touched: np.ndarray | None = None
+    """(M,) bool: the two ants have touched since the game began (tracked with ``win_needs_contact`` only)."""
 
 
 def _agent_indices(model: mujoco.MjModel):
@@ -241,6 +249,23 @@ def torso_columns(model: mujoco.MjModel) -> np.ndarray:
     return np.array(qpos)
 
 
+def geom_agent_bits(model: mujoco.MjModel) -> np.ndarray:
+    """(ngeom,) int: 1 for a geom of ant 0, 2 for one of ant 1, 0 for the rest (the floor, the mat): a contact
+    between the two ants is one whose geoms' bits OR to 3."""
+    bits = np.zeros(model.ngeom, dtype=np.int64)
+    for bit, prefix in ((1, scene.ANT_PREFIXES[0]), (2, scene.ANT_PREFIXES[1])):
+        for geom in range(model.ngeom):
+            if model.body(model.geom_bodyid[geom]).name.startswith(prefix):
+                bits[geom] = bit
+    return bits
+
+
+def ants_touching(data: mujoco.MjData, geom_bits: np.ndarray) -> bool:
+    """Whether any of the contacts of ``data`` (its state after a step) is between a geom of each ant."""
+    geoms = data.contact.geom  # (ncon, 2)
+    return bool(len(geoms)) and bool(np.any((geom_bits[geoms[:, 0]] | geom_bits[geoms[:, 1]]) == 3))
+
+
 def array_namespace(x):
     """NumPy itself for NumPy arrays (NumPy 2 implements the array API; its compat wrapper costs a
     third of a single game's step), else array-api-compat's namespace (torch)."""
@@ -321,13 +346,14 @@ def _result_tables(xp, dtype, device, win_reward: float, lose_reward: float, dra
     return outcome, main
 
 
-def judge(config: GameConfig, actions, xy_before, xy, torso_z, steps, unstable) -> Judgement:
+def judge(config: GameConfig, actions, xy_before, xy, torso_z, steps, unstable, touched=None) -> Judgement:
     """The rewards and the end of G games after a control step.
 
     ``actions`` (G, 2, 8) as given (before clamping); ``xy_before`` and ``xy`` (G, 2, 2) each
     torso's x, y before and after the step; ``torso_z`` (G, 2) each torso's z plus
     ``fall_z_offset``; ``steps`` (G,) control steps played, this one included; ``unstable`` (G,)
-    bool, games whose physics failed (no result, no shaping).
+    bool, games whose physics failed (no result, no shaping); ``touched`` (G,) bool, whether the
+    ants have touched since each game began (needed with ``config.win_needs_contact``).
     """
     # Few array operations, each a ufunc called directly (np.clip, np.flip and np.astype are Python functions
     # around one: for one game each costs more than its arithmetic), reductions over the short axes as vecdot
@@ -353,11 +379,17 @@ def judge(config: GameConfig, actions, xy_before, xy, torso_z, steps, unstable) 
     outcome_by_case, main_by_case = _result_tables(
         xp, ctrl.dtype, xy.device, config.win_reward, config.lose_reward, config.draw_reward
     )
+    outcome, main = outcome_by_case[case], main_by_case[case]
+    if config.win_needs_contact:
+        if touched is None:
+            raise ValueError("win_needs_contact needs each game's touched flag")
+        contactless_win = (outcome == int(Outcome.WIN)) & ~touched[:, None]
+        main = xp.where(contactless_win, config.draw_reward, main)
     return Judgement(
         shaping_terms=dict(zip(SHAPING_TERMS, (ctrl, push, move))),
         shaping=shaping,
-        outcome=outcome_by_case[case],
-        main=main_by_case[case],
+        outcome=outcome,
+        main=main,
     )
 
 
@@ -392,6 +424,10 @@ class SumoAntGames:
         """Control steps played in each game since its reset."""
         self.start_radius = float(self.config.start_radius)
         """Distance of the torsos from the centre at the next resets (a trainer's curriculum may change it)."""
+        self._geom_bits = geom_agent_bits(self.model)
+        self.touched = np.zeros(num_games, dtype=bool)
+        """Whether the two ants of each game have touched since its reset, at the end of some control step (tracked
+        with ``config.win_needs_contact`` only: a contact checked once per control step, not per physics step)."""
 
     # --- physics ---------------------------------------------------------------------------
     def _read(self, game: int) -> None:
@@ -417,6 +453,7 @@ class SumoAntGames:
         self._read(game)
         self._xy[game] = qpos[self._torso_xy]
         self.steps[game] = 0
+        self.touched[game] = False
         return observe(self._state[[game]], self._obs_index, self._obs_offset)[0]
 
     def check_actions(self, actions) -> np.ndarray:
@@ -436,12 +473,15 @@ class SumoAntGames:
         playing = range(self.num_games) if active is None else np.flatnonzero(active)
         unstable = np.zeros(self.num_games, dtype=bool)
         failed = []  # the games found unstable in this step
+        track_contact = self.config.win_needs_contact
         for game in playing:
             data = self.datas[game]
             self._views[game][0][:] = actions[game].reshape(-1)
             mujoco.mj_step(model, data, nstep=scene.FRAME_SKIP)
             mujoco.mj_rnePostConstraint(model, data)
             self._read(game)
+            if track_contact and not self.touched[game]:
+                self.touched[game] = ants_touching(data, self._geom_bits)
             # A game's warnings start at zero (mj_resetData), and it ends at its first instability.
             if any(self._warnings[game][_INSTABILITY_SLICE].tolist()):
                 failed.append(game)
@@ -462,7 +502,7 @@ class SumoAntGames:
         xy = self._xy = qpos[:, self._torso_xy]  # a new array (an index array's gather)
         torso_z = qpos[:, self._torso_z] + self.config.fall_z_offset
         obs = observe(self._state, self._obs_index, self._obs_offset)
-        judged = judge(self.config, actions, xy_before, xy, torso_z, self.steps, unstable)
+        judged = judge(self.config, actions, xy_before, xy, torso_z, self.steps, unstable, self.touched)
         return StepResult(
             obs=obs,
             reward=judged.main + judged.shaping,
@@ -472,6 +512,7 @@ class SumoAntGames:
             terminated=judged.outcome[:, 0] != int(Outcome.NONE),  # an int: an enum member costs a conversion
             outcome=judged.outcome,
             episode_length=self.steps.copy(),
+            touched=self.touched.copy() if track_contact else None,
         )
 
     # --- saving and restoring -------------------------------------------------------------
@@ -483,7 +524,7 @@ class SumoAntGames:
         physics = np.zeros((self.num_games, size))
         for game, data in enumerate(self.datas):
             mujoco.mj_getState(self.model, data, physics[game], self._STATE_SIG)
-        return {"physics": physics, "steps": self.steps.copy(), "xy": self._xy.copy()}
+        return {"physics": physics, "steps": self.steps.copy(), "xy": self._xy.copy(), "touched": self.touched.copy()}
 
     def set_state(self, state: dict[str, np.ndarray]) -> None:
         """Restore what ``get_state`` returned (from games on the same scene)."""
@@ -498,3 +539,4 @@ class SumoAntGames:
             self._read(game)
         self.steps[:] = state["steps"]
         self._xy[:] = state["xy"]
+        self.touched[:] = state["touched"]

@@ -112,6 +112,8 @@ class WarpSumoAntVectorEnv:
         if isinstance(num_games, bool) or not isinstance(num_games, (int, np.integer)) or num_games < 1:
             raise ValueError(f"num_games must be a positive integer, got {num_games!r}")
         self.config = GameConfig(**game_kwargs)
+        if self.config.win_needs_contact:
+            raise ValueError("win_needs_contact is not played by the MuJoCo Warp games yet (they track no contacts)")
         for name, value in (("nconmax", nconmax), ("njmax", njmax)):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")

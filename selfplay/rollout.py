@@ -379,6 +379,7 @@ class RolloutWorker:
             max_cycles=config.recipe.max_cycles,
             draw_reward=config.recipe.draw_reward,
             fall_z_offset=config.recipe.fall_z_offset,
+            win_needs_contact=config.recipe.win_needs_contact,
         )
         self.collector = RolloutCollector(
             self.env, CollectorSettings.from_config(config), opponent_seed=opponent_seed(config.run.seed, worker_index)
@@ -420,6 +421,7 @@ class RolloutWorker:
             "physics": env["games"]["physics"],
             "steps": env["games"]["steps"],
             "xy": env["games"]["xy"],
+            "touched": env["games"]["touched"],
             "obs": env["obs"],
             "main_return": state["main_return"],
             "shaping_return": state["shaping_return"],
@@ -432,7 +434,13 @@ class RolloutWorker:
         self.collector.set_state(
             {
                 "env": {
-                    "games": {"physics": arrays["physics"], "steps": arrays["steps"], "xy": arrays["xy"]},
+                    "games": {
+                        "physics": arrays["physics"],
+                        "steps": arrays["steps"],
+                        "xy": arrays["xy"],
+                        # a state saved before the contact rule has none: no game tracked it
+                        "touched": arrays.get("touched", np.zeros(len(arrays["steps"]), dtype=bool)),
+                    },
                     "rngs": metadata["rngs"],
                     "obs": arrays["obs"],
                 },

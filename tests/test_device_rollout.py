@@ -57,6 +57,8 @@ class TorchGames:
             fields[f.name] = (
                 {k: torch.from_numpy(v) for k, v in value.items()}
                 if isinstance(value, dict)
+                else None
+                if value is None
                 else torch.from_numpy(np.asarray(value))
             )
         return VectorStep(**fields)
@@ -191,6 +193,8 @@ def test_device_history_opponents_play_their_snapshot_from_the_pool_on_the_devic
         DeviceRolloutCollector(TorchGames(2), dataclasses.replace(settings, history_weighting="pfsp"))
     with pytest.raises(ValueError, match="--history-weighting must be uniform with --backend warp"):
         TrainConfig().replace(backend="warp", opponents="latest=0.5,history=0.5", history_weighting="pfsp").validate()
+    with pytest.raises(ValueError, match="--win-needs-contact is not played by --backend warp"):
+        TrainConfig().replace(backend="warp", win_needs_contact=True).validate()
 
 
 def test_a_cuda_device_is_refused_where_there_is_none_and_on_ray_without_gpus(tmp_path, monkeypatch):

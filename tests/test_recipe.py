@@ -392,8 +392,9 @@ def test_egocentric_features_of_a_turned_ant():
         {},
         dict(opponents="still=1", opponents_late="history=0.6,latest=0.2,random=0.2", opponents_late_steps=512),
         dict(opponents="history=0.8,latest=0.2", history_weighting="pfsp", max_cycles=12),
+        dict(win_needs_contact=True, close_start_radius=0.6),
     ],
-    ids=["fixed", "late-mixture", "pfsp"],
+    ids=["fixed", "late-mixture", "pfsp", "contact-wins"],
 )
 def test_resume_continues_exactly_with_opponents_and_dense_shaping(tmp_path, late):
     straight = Trainer(small_config(tmp_path / "straight", **late))

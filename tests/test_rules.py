@@ -109,3 +109,69 @@ def test_judge_decides_the_corner_cases_as_written():
     assert judged.main.tolist() == [[2000, -2000], [-1000, -1000], [-2000, 2000], [0, 0]]
     assert judged.main.dtype == np.float64 and judged.outcome.dtype == np.int8
     assert judged.shaping[3].tolist() == [0.0, 0.0]
+
+
+def test_a_win_without_contact_pays_the_winner_the_draw_reward():
+    """``win_needs_contact`` (Bansal et al.'s rule): the winner is paid only if the ants touched; the outcome and the
+    loser's reward are unchanged, and without the rule a win pays whatever happened."""
+    xy = np.array([[[1.0, 0.0], [-1.0, 0.0]]] * 4)
+    xy[:2, 1, 0] = -scene.OUT_OF_BOUNDS  # games 0 and 1: ant 1 steps out
+    xy[2, 0, 0] = scene.OUT_OF_BOUNDS  # game 2: ant 0 steps out
+    torso_z, steps, unstable = np.full((4, 2), 0.75), np.array([3, 3, 3, 5]), np.zeros(4, dtype=bool)
+    touched = np.array([True, False, False, False])  # game 3 is a draw at the step limit
+    rules = GameConfig(max_cycles=5, draw_reward=-1500.0, win_needs_contact=True)
+    judged = game.judge(rules, np.zeros((4, 2, 8)), xy, xy, torso_z, steps, unstable, touched)
+    W, L, D = Outcome.WIN, Outcome.LOSS, Outcome.DRAW
+    assert judged.outcome.tolist() == [[W, L], [W, L], [L, W], [D, D]]
+    assert judged.main.tolist() == [[2000, -2000], [-1500, -2000], [-2000, -1500], [-1500, -1500]]
+    on_torch = game.judge(
+        rules,
+        *(torch.as_tensor(x) for x in (np.zeros((4, 2, 8)), xy, xy, torso_z, steps)),
+        torch.as_tensor(unstable),
+        torch.as_tensor(touched),
+    )
+    np.testing.assert_array_equal(on_torch.main.numpy(), judged.main)
+    plain = game.judge(
+        GameConfig(max_cycles=5, draw_reward=-1500.0), np.zeros((4, 2, 8)), xy, xy, torso_z, steps, unstable, touched
+    )
+    assert plain.main.tolist() == [[2000, -2000], [2000, -2000], [-2000, 2000], [-1500, -1500]]
+    with pytest.raises(ValueError, match="touched"):
+        game.judge(rules, np.zeros((4, 2, 8)), xy, xy, torso_z, steps, unstable)
+
+
+def _touching_by_name(model, data) -> bool:
+    """Whether two geoms of different ants are in contact, by the bodies' names (not the bit table)."""
+    owner = [model.body(model.geom_bodyid[g]).name.split("/")[0] for g in range(model.ngeom)]
+    pairs = {tuple(sorted((owner[c.geom1], owner[c.geom2]))) for c in data.contact}
+    return ("ant0", "ant1") in pairs
+
+
+def test_the_games_track_whether_the_ants_have_touched_and_a_saved_state_keeps_it():
+    rules = GameConfig(max_cycles=60, win_needs_contact=True, start_radius=0.6)
+    games = game.SumoAntGames(8, rules)
+    rng = np.random.default_rng(1)
+    for m in range(8):
+        games.reset_game(m, rng)
+    assert not games.touched.any()
+    seen = np.zeros(8, dtype=bool)  # touched since the reset, by the names of the contacts' bodies
+    saved = None
+    for t in range(40):
+        result = games.step(rng.uniform(-1, 1, size=(8, 2, 8)))
+        seen |= [_touching_by_name(games.model, d) for d in games.datas]
+        np.testing.assert_array_equal(result.touched, seen)
+        if t == 10:
+            saved = games.get_state()
+        for m in np.flatnonzero(result.terminated):
+            games.reset_game(m, rng)
+            seen[m] = False
+    assert 0 < seen.sum() and saved["touched"].any()  # close starts touch; the rule saw it
+    again = game.SumoAntGames(8, rules)
+    again.set_state(saved)
+    np.testing.assert_array_equal(again.touched, saved["touched"])
+    far = game.SumoAntGames(4, GameConfig(win_needs_contact=True))  # the rules' start, standing: no contact
+    for m in range(4):
+        far.reset_game(m, rng)
+    for _ in range(20):
+        result = far.step(np.zeros((4, 2, 8)))
+    assert not result.touched.any()
+    assert game.SumoAntGames(2).step(np.zeros((2, 2, 8))).touched is None  # not tracked without the rule
