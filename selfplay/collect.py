@@ -2,9 +2,10 @@
 
 ``Collector.collect`` is the rollout loop of one update, as CleanRL writes it: for each of
 ``horizon`` control steps, the policy's inputs, a stochastic action of pi_1 for both seats, seat 1's
-actions replaced where its opponent is not the current policy, the env's step, the shaping, the
-buffers' write, the episode returns, and for the games that ended: their count, their returns set
-back to zero and their next opponents drawn. A change to the collection step is made here, once.
+actions replaced where its opponent is not the current policy, the env's step, the shaping (and the
+closing term paid with the main reward), the buffers' write, the episode returns, and for the games
+that ended: their count, their returns set back to zero and their next opponents drawn. A change to
+the collection step is made here, once.
 
 Its array library is its ``xp`` (``numpy`` on the host, ``torch`` on the device), and what the two
 do differently is in small named pieces of the subclasses (``selfplay.rollout.RolloutCollector``,
@@ -109,9 +110,10 @@ class Collector:
             action = self.opponent_actions(xp.asarray(action).reshape(M, 2, ACTION_SIZE), inputs, generator)
             step = env.step(action)
             terms, shaping = settings.step_shaping(self.obs, step, action, env.config.max_cycles)
-            buffers.write(
-                t, inputs, action, xp.asarray(logp), xp.asarray(value), step.main_reward, shaping, step.terminated
-            )
+            main, potential = settings.step_main(self.obs, step)  # the game's main reward (+ the closing term)
+            if potential is not None:
+                terms = {**terms, "potential": potential}
+            buffers.write(t, inputs, action, xp.asarray(logp), xp.asarray(value), main, shaping, step.terminated)
             tally.add_terms(terms, seats)
             samples += M * settings.seats_learnt
             # seat 0's returns; the games that ended are counted, start again from 0 and draw their next opponent

@@ -30,7 +30,7 @@ from selfplay.batch import Batch, StepBuffers
 from selfplay.collect import Collector
 from selfplay.config import OPPONENT_KINDS, TrainConfig, plays_latest_only, shaping_span
 from selfplay.opponent_draw import GAME_SCORE, OpponentDraw
-from selfplay.shaping import DENSE_TERMS, DenseWeights, dense_terms
+from selfplay.shaping import DENSE_TERMS, DenseWeights, approach_potential_term, dense_terms
 
 HISTORY_CODES = [OPPONENT_KINDS.index(kind) for kind in HISTORY_KINDS]
 """The codes of the kinds a stored snapshot plays (``agent.opponents.HISTORY_KINDS``)."""
@@ -97,6 +97,10 @@ class CollectorSettings:
     """How a history opponent is drawn from the pool (``OpponentDraw``)."""
     close_start_radius: float = START_RADIUS
     """Start radius of games reset while alpha is 1; it moves out to the rules' as alpha falls."""
+    approach_potential: float = 0.0
+    """The potential-based closing term's coefficient (``selfplay.shaping.approach_potential_term``); 0: none."""
+    gamma: float = 0.995
+    """The discount of the learner's returns, which the potential-based term must use to leave them unchanged."""
 
     DERIVED = ("run_games", "dense_weights", "opponents", "opponents_late")
     """The fields made from the configuration's; every other is ``TrainConfig``'s field of the same name, so a new
@@ -159,6 +163,14 @@ class CollectorSettings:
             self.dense_weights, obs_before, step.final_obs, action, step.outcome, step.episode_length, max_cycles
         )
         return terms, sum(terms[name] for name in DENSE_TERMS)
+
+    def step_main(self, obs_before, step):
+        """The main reward the learner is paid for one control step (M, 2): the game's, plus the potential-based
+        closing term with ``approach_potential``; and that term, or None."""
+        if not self.approach_potential:
+            return step.main_reward, None
+        term = approach_potential_term(self.approach_potential, self.gamma, obs_before, step.final_obs, step.terminated)
+        return step.main_reward + term, term
 
 
 @dataclasses.dataclass

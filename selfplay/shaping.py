@@ -23,6 +23,15 @@ what it is not pushed, and survival nothing while both stand (a win pays the ali
 left, a loss costs it): a stand-off, in which both approach and survive, pays nothing but the control
 cost. ``ctrl`` and ``centre`` stay the agent's own.
 
+``approach_potential`` is apart from the dense terms and from alpha: a potential-based closing term
+``k * (d - gamma * d')``, d and d' the torsos' distance before and after a control step, d' taken as 0
+on the step a game ends, added to the main reward (so weighted as it is, by 1 - alpha). Its potential
+is ``-k * d``: over a game the discounted sum telescopes to ``k * d_start``, the same whatever is
+played, so it cannot change which policy is best for winning (Ng, Harada & Russell 1999; in general-sum
+games it keeps the Nash equilibria, Devlin & Kudenko 2011); what it changes is that closing in pays at
+once rather than only through the game's end. Both seats are paid it (the distance is shared): in
+self-play it pays neither side more, against a still ant it pays walking up.
+
 The alive bonus pays survival the way the survival bonus of Bansal et al. (2018) does, and the
 remaining steps of a won game keep winning early from costing the bonus it would have earned.
 A loss only ends the bonus (worth at most alive_bonus / (1 - gamma) ahead): ``loss_penalty`` makes
@@ -102,3 +111,18 @@ def dense_terms(weights: DenseWeights, obs_before, obs_after, actions, outcome, 
         for name in ZERO_SUM_TERMS:
             terms[name] = terms[name] - xp.flip(terms[name], axis=1)
     return terms
+
+
+def approach_potential_term(coef: float, gamma: float, obs_before, obs_after, terminated):
+    """(M, 2) the potential-based closing term of one control step: ``coef * (d - gamma * d')``, d and d' the
+    torsos' distance in ``obs_before`` and ``obs_after`` (M, 2, 120), d' = 0 for the games of ``terminated``
+    (M,) (a game's end has potential 0). NumPy or torch, as the observations."""
+    xp = array_namespace(obs_before)
+
+    def distance(obs):
+        to_opponent = obs[:, 0, OPPONENT_XY] - obs[:, 0, OWN_XY]
+        return xp.linalg.vector_norm(to_opponent, axis=-1)
+
+    after = xp.where(terminated, 0.0, distance(obs_after))
+    term = coef * (distance(obs_before) - gamma * after)
+    return xp.stack([term, term], axis=1)

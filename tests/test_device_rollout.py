@@ -64,8 +64,10 @@ class TorchGames:
         return VectorStep(**fields)
 
 
-def collectors(shaping: str, features: str, opponents: dict, learn_from: str = "seat0"):
+def collectors(shaping: str, features: str, opponents: dict, learn_from: str = "seat0", approach_potential=0.0):
     settings = CollectorSettings(
+        approach_potential=approach_potential,
+        gamma=0.99,
         horizon=24,
         learn_from=learn_from,
         total_steps=400,
@@ -93,15 +95,17 @@ def test_both_rollouts_run_the_one_collect_loop():
 
 
 @pytest.mark.parametrize(
-    "shaping, features, opponents, learn_from",
+    "shaping, features, opponents, learn_from, approach_potential",
     [
-        ("robosumo", "raw", {"latest": 1.0}, "seat0"),
-        ("dense", "egocentric", {"still": 1.0}, "seat0"),
-        ("dense", "raw", {"latest": 1.0}, "both"),
+        ("robosumo", "raw", {"latest": 1.0}, "seat0", 0.0),
+        ("dense", "egocentric", {"still": 1.0}, "seat0", 0.0),
+        ("dense", "raw", {"latest": 1.0}, "both", 50.0),
     ],
 )
-def test_the_device_rollout_collects_the_batch_of_the_c_rollout(shaping, features, opponents, learn_from):
-    c, device = collectors(shaping, features, opponents, learn_from)
+def test_the_device_rollout_collects_the_batch_of_the_c_rollout(
+    shaping, features, opponents, learn_from, approach_potential
+):
+    c, device = collectors(shaping, features, opponents, learn_from, approach_potential)
     torch.manual_seed(3)
     policy = Policy.build(TrainConfig().replace(num_policies=3, features=features, init_log_std=-1.0).network_spec())
     for start in (0, 72):  # two collections: the games (and their returns) carry over

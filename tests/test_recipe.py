@@ -29,7 +29,7 @@ from selfplay.config import OPPONENT_KINDS, TrainConfig, opponent_mixture, parse
 from selfplay.opponent_draw import HISTORY_SCORE_RATE, OpponentDraw
 from selfplay.presets import SETTINGS, preset
 from selfplay.rollout import EpisodeStats, RolloutWorker, shaping_alpha
-from selfplay.shaping import DENSE_TERMS, DenseWeights, dense_terms
+from selfplay.shaping import DENSE_TERMS, DenseWeights, approach_potential_term, dense_terms
 from selfplay.trainer import Trainer
 
 RECIPE = dict(
@@ -75,6 +75,8 @@ def test_opponent_mixtures_are_parsed_and_normalised():
         (["--fall-z-offset", "nan"], "--fall-z-offset"),
         (["--loss-penalty", "-1"], "--loss-penalty"),
         (["--loss-penalty", "inf"], "--loss-penalty"),
+        (["--approach-potential", "-5"], "--approach-potential"),
+        (["--approach-potential", "nan"], "--approach-potential"),
         (["--settings", "fastest"], "--settings"),
         (["--opponents-late", "best=1", "--opponents-late-steps", "10"], "--opponents-late"),
         (["--opponents-late", "still=1"], "--opponents-late-steps"),
@@ -353,6 +355,50 @@ def test_a_dense_batch_pays_the_sum_of_the_dense_terms(tmp_path):
     robosumo = small_config(tmp_path, opponents="latest=1", shaping="robosumo", run_id="r")
     _, plain = RolloutWorker(robosumo, 0, 0, 4).collect(None, 0)
     assert set(plain.term_sums) == {"ctrl_reward", "push_opp_reward", "move_to_opp_reward"}
+
+
+def test_the_closing_term_sums_over_a_game_to_its_start_distance_whatever_is_played():
+    """Potential-based: each game's discounted sum of coef * (d - gamma * d') is coef * (its start distance), for
+    every seat and every way the game went (played to its end with random actions, some games decided early)."""
+    coef, gamma, games = 30.0, 0.97, 6
+    env = SumoAntVectorEnv(games, max_cycles=40, fall_z_offset=-0.5, start_radius=0.8)
+    obs = env.reset(seed=2)
+    rng = np.random.default_rng(4)
+    start = np.linalg.norm(obs[:, 0, OPPONENT_XY] - obs[:, 0, OWN_XY], axis=-1)
+    total, discount, finished = np.zeros((games, 2)), np.ones(games), {}
+    lengths = []
+    while len(finished) < games:
+        step = env.step(rng.uniform(-1, 1, size=(games, 2, 8)))
+        term = approach_potential_term(coef, gamma, obs, step.final_obs, step.terminated)
+        torch_term = approach_potential_term(
+            coef, gamma, torch.as_tensor(obs), torch.as_tensor(step.final_obs), torch.as_tensor(step.terminated)
+        )
+        np.testing.assert_allclose(torch_term.numpy(), term, rtol=1e-12)
+        np.testing.assert_array_equal(term[:, 0], term[:, 1])  # the distance is shared: both seats alike
+        total += discount[:, None] * term
+        discount *= gamma
+        for m in np.flatnonzero(step.terminated):
+            if m not in finished:
+                finished[m] = total[m].copy()
+                lengths.append(int(step.episode_length[m]))
+        obs = step.obs
+    for m, paid in finished.items():
+        np.testing.assert_allclose(paid, coef * start[m], rtol=1e-9)
+    assert min(lengths) < 40 <= max(lengths)  # decided games and games to the limit alike
+
+
+def test_the_closing_term_is_paid_with_the_main_reward_and_logged(tmp_path):
+    config = small_config(tmp_path, opponents="latest=1", approach_potential=40.0, gamma=0.99)
+    plain = small_config(tmp_path, opponents="latest=1", run_id="plain")
+    torch.manual_seed(0)  # both workers' initial policies alike
+    batch, stats = RolloutWorker(config, 0, 0, 4).collect(None, 0)
+    torch.manual_seed(0)
+    without, plain_stats = RolloutWorker(plain, 0, 0, 4).collect(None, 0)
+    assert "potential" in stats.term_sums and "potential" not in plain_stats.term_sums
+    np.testing.assert_array_equal(batch.shaping_rewards, without.shaping_rewards)  # the same games, same shaping
+    added = batch.main_rewards - without.main_rewards
+    assert added.sum() == pytest.approx(stats.term_sums["potential"])
+    assert stats.total_main_return == plain_stats.total_main_return  # the games' own results, as logged
 
 
 # --- features -----------------------------------------------------------------------------------

@@ -157,13 +157,17 @@ class DenseConfig:
     """dense: cost paid once, on the step the agent loses (falls, steps out): without it a loss only ends the survival bonus."""
     zero_sum_shaping: bool = False
     """dense: pay the approach, push, alive and loss terms as the agent's own minus its opponent's (selfplay/shaping.py): a stand-off in which both approach and survive pays nothing, a win pays the survival the opponent lost."""
+    approach_potential: float = 0.0
+    """Either shaping: a potential-based closing term paid with the main reward (weighted 1 - alpha, as it is, not faded by alpha): this coefficient * (d - gamma * d') per step, d and d' the torsos' distance before and after it, d' taken as 0 when the game ends (selfplay/shaping.py). Its discounted sum over a game is the constant coefficient * (the start distance), so it changes no policy's value ordering (Ng et al. 1999; in games it keeps the Nash equilibria, Devlin & Kudenko 2011), only how soon closing in is paid. 0: none."""
 
     def validate(self) -> DenseConfig:
         from selfplay.shaping import DenseWeights  # here, not above: --help imports no MuJoCo
 
-        check_finite(self, DenseWeights.weight_fields())
+        check_finite(self, (*DenseWeights.weight_fields(), "approach_potential"))
         if self.loss_penalty < 0:
             refuse(self, "loss_penalty", "must be >= 0 (a negative penalty would pay for losing)")
+        if self.approach_potential < 0:
+            refuse(self, "approach_potential", "must be >= 0 (a negative one would pay for keeping away)")
         return self
 
 
