@@ -1,0 +1,73 @@
+"""How many of a run's decided self-play games the ants touched in: what ``--win-needs-contact`` would change.
+
+``--win-needs-contact`` pays a training game's win only if the two ants touched during it (Bansal et al. 2018).
+That changes the learner's reward only for the games that were decided without contact. This plays, for each
+pair of a run's snapshots (``--pairs STEP:OPPONENT_STEP,...``), ``--games`` games of ``--max-steps`` steps with
+sampled actions (as training games are played), seats alternated, the run's own fall rule, and prints how many
+were decided (won or lost) and in how many of those the ants had touched by the end.
+
+    python bench/contact_wins.py --league league/study2 --run pc-seed1 \\
+        --pairs 1310720:655360,3031040:1966080,7864320:7372800,10000384:5079040
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import torch
+
+from envs.game import ACTION_SIZE, GameConfig, Outcome, SumoAntGames
+from league.match import PlayerSpec, load_player, match_game_seed, one_torch_thread
+from league.store import LeagueStore, run_config_value
+
+
+def play(player, opponent, games: int, max_steps: int, fall_z_offset: float, seed: int = 0) -> tuple[int, int]:
+    """(decided games, decided games in which the ants had touched) of ``games`` sampled games, seats alternated."""
+    core = SumoAntGames(games, GameConfig(max_cycles=max_steps, fall_z_offset=fall_z_offset, win_needs_contact=True))
+    obs = np.stack([core.reset_game(g, np.random.default_rng(match_game_seed(seed, g))) for g in range(games)])
+    seat = np.arange(games) % 2
+    active = np.ones(games, dtype=bool)
+    actions = np.zeros((games, 2, ACTION_SIZE))
+    generator = torch.Generator().manual_seed(seed)
+    decided = touched = 0
+    while active.any():
+        idx = np.flatnonzero(active)
+        actions[idx, seat[idx]] = player.act(obs[idx, seat[idx]], generator)
+        actions[idx, 1 - seat[idx]] = opponent.act(obs[idx, 1 - seat[idx]], generator)
+        result = core.step(actions, active)
+        obs[idx] = result.obs[idx]
+        for g in idx[result.terminated[idx]]:
+            if result.outcome[g, 0] in (int(Outcome.WIN), int(Outcome.LOSS)):
+                decided += 1
+                touched += int(result.touched[g])
+            active[g] = False
+    return decided, touched
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--league", default="league/study2")
+    parser.add_argument("--run", default="pc-seed1")
+    parser.add_argument("--pairs", default="1310720:655360,3031040:1966080,7864320:7372800,10000384:5079040")
+    parser.add_argument("--games", type=int, default=40)
+    parser.add_argument("--max-steps", type=int, default=500)
+    args = parser.parse_args()
+    pairs = [tuple(int(x) for x in pair.split(":")) for pair in args.pairs.split(",")]
+    store = LeagueStore(args.league)
+    fall_z_offset = float(run_config_value(store.read_run_config(args.run), "fall_z_offset", 0.0))
+    print(
+        f"{args.run}: {args.games} games of {args.max_steps} steps each, sampled actions, fall offset {fall_z_offset}"
+    )
+    print("| snapshot | opponent | decided | with contact |")
+    print("| --- | --- | --- | --- |")
+    with one_torch_thread():
+        for step, opponent_step in pairs:
+            player = load_player(store, PlayerSpec(args.run, step), stochastic=True)
+            opponent = load_player(store, PlayerSpec(args.run, opponent_step), stochastic=True)
+            decided, touched = play(player, opponent, args.games, args.max_steps, fall_z_offset)
+            print(f"| {step:,} | {opponent_step:,} | {decided} | {touched} |")
+
+
+if __name__ == "__main__":
+    main()
