@@ -112,8 +112,6 @@ class WarpSumoAntVectorEnv:
         if isinstance(num_games, bool) or not isinstance(num_games, (int, np.integer)) or num_games < 1:
             raise ValueError(f"num_games must be a positive integer, got {num_games!r}")
         self.config = GameConfig(**game_kwargs)
-        if self.config.win_needs_contact:
-            raise ValueError("win_needs_contact is not played by the MuJoCo Warp games yet (they track no contacts)")
         for name, value in (("nconmax", nconmax), ("njmax", njmax)):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
@@ -140,6 +138,9 @@ class WarpSumoAntVectorEnv:
         self._warmstart, self._ctrl = wp.to_torch(d.qacc_warmstart), wp.to_torch(d.ctrl)
         self._time = wp.to_torch(d.time)
         self._cfrc_ext, self._overflow = wp.to_torch(d.cfrc_ext), wp.to_torch(d.overflow)
+        self._contact_geom, self._contact_world = wp.to_torch(d.contact.geom), wp.to_torch(d.contact.worldid)
+        self._nacon = wp.to_torch(d.nacon)
+        self._contact_slot = torch.arange(self._contact_world.shape[0], device=self.device)
         self._reset_mask = torch.zeros(self.num_games, dtype=torch.bool, device=self.device)
         self._reset_mask_wp = wp.from_torch(self._reset_mask)
 
@@ -154,6 +155,10 @@ class WarpSumoAntVectorEnv:
         self._xy = torch.zeros((self.num_games, NUM_AGENTS, 2), device=self.device)
         self.steps = torch.zeros(self.num_games, dtype=torch.int64, device=self.device)
         """Control steps played in each game since its reset."""
+        self._geom_bits = torch.as_tensor(game.geom_agent_bits(self.model), device=self.device)
+        self.touched = torch.zeros(self.num_games, dtype=torch.bool, device=self.device)
+        """Whether the two ants of each game have touched since its reset, at the end of some control step (tracked
+        with ``config.win_needs_contact`` only, as ``envs.game.SumoAntGames.touched``)."""
         self.start_radius = float(self.config.start_radius)
         """Distance of the torsos from the centre at the next resets (a trainer's curriculum may change it)."""
         self.generator = torch.Generator(device=self.device)
@@ -246,6 +251,16 @@ class WarpSumoAntVectorEnv:
         """(M, nq + nv + 6 nbody) rows [qpos, qvel, cfrc_ext], the layout ``game.observe`` reads."""
         return torch.cat([self._qpos, self._qvel, self._cfrc_ext.reshape(self.num_games, -1)], dim=1)
 
+    def _touching(self) -> torch.Tensor:
+        """(M,) bool: the worlds in which a contact is between a geom of each ant, after the last step (read on the
+        device: the contacts of all worlds are one list, each tagged with its world, the first ``nacon`` valid)."""
+        geom = self._contact_geom.clamp(min=0).long()  # slots past nacon hold stale values
+        between = (self._geom_bits[geom[:, 0]] | self._geom_bits[geom[:, 1]]) == 3
+        between &= self._contact_slot < self._nacon
+        world = torch.where(between, self._contact_world.long(), 0)
+        counts = torch.zeros(self.num_games, device=self.device).index_add_(0, world, between.to(torch.float32))
+        return counts > 0
+
     def _unstable(self) -> torch.Tensor:
         """(M,) bool: worlds whose state MuJoCo would call unstable, or that dropped contacts."""
         bad = (self._overflow & _CAPACITY_OVERFLOWS) != 0
@@ -276,6 +291,7 @@ class WarpSumoAntVectorEnv:
         self._warmstart.copy_(torch.where(rows, self._warmstart, warmstart))  # the others continue as they were
         self._xy.copy_(torch.where(mask[:, None, None], self._qpos[:, self._torso_xy], self._xy))
         self.steps.masked_fill_(mask, 0)
+        self.touched.masked_fill_(mask, False)
         return game.observe(self._state_rows(), self._obs_index, self._obs_offset)
 
     # --- the games -------------------------------------------------------------------------
@@ -313,6 +329,9 @@ class WarpSumoAntVectorEnv:
         xy_before = self._xy.clone()
         self.physics_step(actions)
         self.steps += 1
+        track_contact = self.config.win_needs_contact
+        if track_contact:
+            self.touched |= self._touching()
         unstable = self._unstable()
         state = self._state_rows()
         qpos = state[:, : self.model.nq]
@@ -320,9 +339,10 @@ class WarpSumoAntVectorEnv:
         torso_z = qpos[:, self._torso_z] + self.config.fall_z_offset
         final_obs = game.observe(state, self._obs_index, self._obs_offset)
         final_obs = torch.where(unstable[:, None, None], torch.zeros_like(final_obs), final_obs)
-        judged = game.judge(self.config, actions, xy_before, self._xy, torso_z, self.steps, unstable)
+        judged = game.judge(self.config, actions, xy_before, self._xy, torso_z, self.steps, unstable, self.touched)
         terminated = judged.outcome[:, 0] != int(Outcome.NONE)
         episode_length = self.steps.clone()
+        touched = self.touched.clone() if track_contact else None
         obs = torch.where(terminated[:, None, None], self._reset_worlds(terminated), final_obs)
         self._obs = obs
         return VectorStep(
@@ -334,6 +354,7 @@ class WarpSumoAntVectorEnv:
             terminated=terminated,
             outcome=judged.outcome,
             episode_length=episode_length,
+            touched=touched,
             final_obs=final_obs,
         )
 
@@ -350,6 +371,7 @@ class WarpSumoAntVectorEnv:
             "time": self._time.clone(),
             "steps": self.steps.clone(),
             "xy": self._xy.clone(),
+            "touched": self.touched.clone(),
             "obs": None if self._obs is None else self._obs.clone(),
             "generator": self.generator.get_state(),
         }
@@ -374,6 +396,8 @@ class WarpSumoAntVectorEnv:
                 raise ValueError(f"state[{key!r}] must have shape {tuple(target.shape)}, got {tuple(value.shape)}")
         for key, target in targets.items():
             target.copy_(torch.as_tensor(state[key]))
+        # a state saved before the contact rule holds no flags: no game tracked them
+        self.touched.copy_(torch.as_tensor(state.get("touched", torch.zeros(self.num_games, dtype=torch.bool))))
         self._overflow.zero_()
         self.generator.set_state(state["generator"])
         self._obs = None if state["obs"] is None else torch.as_tensor(state["obs"], device=self.device).clone()

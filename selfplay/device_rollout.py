@@ -248,6 +248,7 @@ class DeviceRolloutWorker:
             max_cycles=config.recipe.max_cycles,
             draw_reward=config.recipe.draw_reward,
             fall_z_offset=config.recipe.fall_z_offset,
+            win_needs_contact=config.recipe.win_needs_contact,
         )
         self.device = self.env.device
         self.collector = DeviceRolloutCollector(

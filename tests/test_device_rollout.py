@@ -197,8 +197,6 @@ def test_device_history_opponents_play_their_snapshot_from_the_pool_on_the_devic
         DeviceRolloutCollector(TorchGames(2), dataclasses.replace(settings, history_weighting="pfsp"))
     with pytest.raises(ValueError, match="--history-weighting must be uniform with --backend warp"):
         TrainConfig().replace(backend="warp", opponents="latest=0.5,history=0.5", history_weighting="pfsp").validate()
-    with pytest.raises(ValueError, match="--win-needs-contact is not played by --backend warp"):
-        TrainConfig().replace(backend="warp", win_needs_contact=True).validate()
 
 
 def test_a_cuda_device_is_refused_where_there_is_none_and_on_ray_without_gpus(tmp_path, monkeypatch):
@@ -345,8 +343,16 @@ def test_games_saved_on_another_kind_of_device_are_not_continued(tmp_path):
     assert torch.equal(worker.collector.obs, other.collector.obs)
 
 
-SELFPLAY_ON_WARP = dict(opponents="latest=0.5,history=0.5", value_streams="split", zero_sum_shaping=True)
-"""The self-play study's own levers: history opponents (played from the pool on the device), split values."""
+SELFPLAY_ON_WARP = dict(
+    opponents="latest=0.5,history=0.5",
+    value_streams="split",
+    zero_sum_shaping=True,
+    win_needs_contact=True,
+    approach_potential=50.0,
+    close_start_radius=0.6,  # the ants meet
+)
+"""The self-play study's own levers: history opponents (played from the pool on the device), split values, and
+the screens' wins only by contact (its flags part of the games' saved state) and closing term."""
 
 
 @pytest.mark.warp

@@ -154,6 +154,39 @@ def test_warp_rewards_are_the_c_rules_on_warp_states(recorded, one_step):
     np.testing.assert_array_equal(result.episode_length.numpy(), recorded["steps"] + 1)
 
 
+def test_warp_finds_the_ants_touching_where_c_does():
+    """``win_needs_contact``'s flag, one control step from C states in which the ants meet (48 games started 0.6
+    from the centre, their first four steps): the same worlds touching after the step as in C (measured: all 192
+    alike, 38 touching)."""
+    games = SumoAntGames(48, GameConfig(max_cycles=1000, start_radius=0.6))
+    reset_rng, rng = np.random.default_rng(0), np.random.default_rng(1)
+    for m in range(48):
+        games.reset_game(m, reset_rng)
+    bits = game.geom_agent_bits(games.model)
+    rows = {"qpos": [], "qvel": [], "qacc_warmstart": [], "xy": [], "steps": [], "actions": [], "touching": []}
+    for _ in range(4):
+        rows["qpos"].append(np.stack([d.qpos.copy() for d in games.datas]))
+        rows["qvel"].append(np.stack([d.qvel.copy() for d in games.datas]))
+        rows["qacc_warmstart"].append(np.stack([d.qacc_warmstart.copy() for d in games.datas]))
+        rows["xy"].append(games._xy.copy())
+        rows["steps"].append(games.steps.copy())
+        rows["actions"].append(_actions(rng, 48))
+        games.step(rows["actions"][-1])
+        rows["touching"].append(np.array([game.ants_touching(d, bits) for d in games.datas]))
+    states = {key: np.concatenate(value) for key, value in rows.items()}
+    env = _warp_from(states, win_needs_contact=True)
+    assert not env.touched.any()
+    result = env.step(torch.as_tensor(states["actions"], dtype=torch.float32))
+    expected = states["touching"]
+    assert 10 < expected.sum() < len(expected) - 10
+    mismatches = int((result.touched.numpy() != expected).sum())
+    assert mismatches <= 3, f"{mismatches} of {len(expected)} worlds disagree with C on the ants' contact"
+    np.testing.assert_array_equal(env.get_state()["touched"].numpy(), result.touched.numpy())
+    env.reset(seed=1)
+    assert not env.touched.any()  # a new game has not touched yet
+    assert _warp_from(states).step(torch.as_tensor(states["actions"], dtype=torch.float32)).touched is None
+
+
 @pytest.mark.parametrize("case", ["ant0_out", "ant1_out", "both_out", "step_limit"])
 def test_the_ends_of_games_are_those_of_the_c_backend(case):
     """The same prepared state played one step on each backend ends the same way."""

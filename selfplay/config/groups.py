@@ -231,7 +231,7 @@ class RecipeConfig:
     draw_reward: float = -2000.0
     """Main reward of a draw (the paper's training counts a draw as a loss)."""
     win_needs_contact: bool = False
-    """Pay a training game's win only if the two ants touched during it (Bansal et al. 2018): a win without contact, the opponent falling or stepping out by itself, pays the winner --draw-reward (the loser still loses). Standing off while a noisy opponent leaves the mat then wins nothing. Matches are not changed (a win is a win). --backend mujoco only."""
+    """Pay a training game's win only if the two ants touched during it (Bansal et al. 2018): a win without contact, the opponent falling or stepping out by itself, pays the winner --draw-reward (the loser still loses). Standing off while a noisy opponent leaves the mat then wins nothing. Matches are not changed (a win is a win)."""
     fall_z_offset: float = 0.0
     """Training games' fall rule: added to the torso z before the fall test (RoboSumo's demos: -0.5, so a flipped ant on the mat loses); matches of the run's snapshots use the same value."""
     close_start_radius: float = 1.15

@@ -72,11 +72,6 @@ class TrainConfig:
                 "--opponents-late is not played by --backend warp (its opponents' weights are fixed), "
                 f"got {recipe.opponents_late!r}"
             )
-        if cluster.backend == "warp" and recipe.win_needs_contact:
-            raise ValueError(
-                "--win-needs-contact is not played by --backend warp yet (its games do not track the ants' contacts), "
-                f"got --win-needs-contact with --backend {cluster.backend!r}"
-            )
         if cluster.backend == "warp" and recipe.history_weighting != "uniform":
             raise ValueError(
                 "--history-weighting must be uniform with --backend warp (pfsp keeps a running score per snapshot "
