@@ -260,10 +260,16 @@ def geom_agent_bits(model: mujoco.MjModel) -> np.ndarray:
     return bits
 
 
+def between_ants(geom_bits, geoms):
+    """(K,) bool: which of K contacts, their geom pairs ``geoms`` (K, 2), are between a geom of each ant (NumPy or
+    torch, ``geom_bits`` from ``geom_agent_bits`` in the same library)."""
+    return (geom_bits[geoms[:, 0]] | geom_bits[geoms[:, 1]]) == 3
+
+
 def ants_touching(data: mujoco.MjData, geom_bits: np.ndarray) -> bool:
     """Whether any of the contacts of ``data`` (its state after a step) is between a geom of each ant."""
     geoms = data.contact.geom  # (ncon, 2)
-    return bool(len(geoms)) and bool(np.any((geom_bits[geoms[:, 0]] | geom_bits[geoms[:, 1]]) == 3))
+    return bool(len(geoms)) and bool(np.any(between_ants(geom_bits, geoms)))
 
 
 def array_namespace(x):

@@ -255,8 +255,7 @@ class WarpSumoAntVectorEnv:
         """(M,) bool: the worlds in which a contact is between a geom of each ant, after the last step (read on the
         device: the contacts of all worlds are one list, each tagged with its world, the first ``nacon`` valid)."""
         geom = self._contact_geom.clamp(min=0).long()  # slots past nacon hold stale values
-        between = (self._geom_bits[geom[:, 0]] | self._geom_bits[geom[:, 1]]) == 3
-        between &= self._contact_slot < self._nacon
+        between = game.between_ants(self._geom_bits, geom) & (self._contact_slot < self._nacon)
         world = torch.where(between, self._contact_world.long(), 0)
         counts = torch.zeros(self.num_games, device=self.device).index_add_(0, world, between.to(torch.float32))
         return counts > 0
