@@ -14,35 +14,8 @@ from __future__ import annotations
 
 import argparse
 
-import numpy as np
-import torch
-
-from envs.game import ACTION_SIZE, GameConfig, Outcome, SumoAntGames
-from league.match import PlayerSpec, load_player, match_game_seed, one_torch_thread
+from league.match import PlayerSpec, load_player, one_torch_thread, play_match
 from league.store import LeagueStore, run_config_value
-
-
-def play(player, opponent, games: int, max_steps: int, fall_z_offset: float, seed: int = 0) -> tuple[int, int]:
-    """(decided games, decided games in which the ants had touched) of ``games`` sampled games, seats alternated."""
-    core = SumoAntGames(games, GameConfig(max_cycles=max_steps, fall_z_offset=fall_z_offset, win_needs_contact=True))
-    obs = np.stack([core.reset_game(g, np.random.default_rng(match_game_seed(seed, g))) for g in range(games)])
-    seat = np.arange(games) % 2
-    active = np.ones(games, dtype=bool)
-    actions = np.zeros((games, 2, ACTION_SIZE))
-    generator = torch.Generator().manual_seed(seed)
-    decided = touched = 0
-    while active.any():
-        idx = np.flatnonzero(active)
-        actions[idx, seat[idx]] = player.act(obs[idx, seat[idx]], generator)
-        actions[idx, 1 - seat[idx]] = opponent.act(obs[idx, 1 - seat[idx]], generator)
-        result = core.step(actions, active)
-        obs[idx] = result.obs[idx]
-        for g in idx[result.terminated[idx]]:
-            if result.outcome[g, 0] in (int(Outcome.WIN), int(Outcome.LOSS)):
-                decided += 1
-                touched += int(result.touched[g])
-            active[g] = False
-    return decided, touched
 
 
 def main() -> None:
@@ -65,8 +38,16 @@ def main() -> None:
         for step, opponent_step in pairs:
             player = load_player(store, PlayerSpec(args.run, step), stochastic=True)
             opponent = load_player(store, PlayerSpec(args.run, opponent_step), stochastic=True)
-            decided, touched = play(player, opponent, args.games, args.max_steps, fall_z_offset)
-            print(f"| {step:,} | {opponent_step:,} | {decided} | {touched} |")
+            result = play_match(
+                player,
+                opponent,
+                games=args.games,
+                max_steps=args.max_steps,
+                fall_z_offset=fall_z_offset,
+                track_contact=True,
+            )
+            decided = result.wins + result.losses
+            print(f"| {step:,} | {opponent_step:,} | {decided} | {decided - result.decided_without_contact} |")
 
 
 if __name__ == "__main__":

@@ -139,6 +139,10 @@ class MatchResult:
     frozen_draws: int = 0
     """Of the draws, games in which the player's torso moved less than ``FROZEN_DISTANCE`` over the last
     tenth of the step limit (it stood still to the end: a fixed point of the mean policy, or a still player)."""
+    decided_without_contact: int = -1
+    """Of the wins and losses, games in which the two ants never touched (one fell or walked out by itself): the
+    games ``--win-needs-contact`` would pay as draws in training. Counted with ``play_match(track_contact=True)``
+    only, -1 otherwise; not kept in the results tables."""
 
     @property
     def score(self) -> float:
@@ -185,18 +189,22 @@ def play_match(
     on_game_end=None,
     should_stop=None,
     fall_z_offset: float = 0.0,
+    track_contact: bool = False,
 ) -> MatchResult:
     """``games`` games of ``player`` against ``opponent``, seats alternated; see the module docstring.
 
     ``should_stop()``, when given, is asked before every control step; True raises ``MatchCancelled``.
     ``fall_z_offset``: the fall rule (``envs.game.GameConfig``), which should be the one the
-    players trained with.
+    players trained with. ``track_contact``: count the decided games in which the ants never touched
+    (``MatchResult.decided_without_contact``; a contact check a control step until the first touch).
     """
     if games < 1:
         raise ValueError(f"--games must be >= 1, got {games}")
     if max_steps < 1:
         raise ValueError(f"--max-steps must be >= 1, got {max_steps}")
-    core = SumoAntGames(games, GameConfig(max_cycles=max_steps, fall_z_offset=fall_z_offset))
+    # The contact rule changes only the games' rewards, which a match does not read: here it only tracks contact.
+    config = GameConfig(max_cycles=max_steps, fall_z_offset=fall_z_offset, win_needs_contact=track_contact)
+    core = SumoAntGames(games, config)
     obs = np.stack([core.reset_game(g, np.random.default_rng(match_game_seed(seed, g))) for g in range(games)])
     player_seat = np.arange(games) % 2
     active = np.ones(games, dtype=bool)
@@ -206,6 +214,7 @@ def play_match(
     last_tenth = max_steps - max(1, max_steps // 10)  # the game step from which a draw's stillness is measured
     xy_at_last_tenth = obs[np.arange(games), player_seat][:, OWN_XY].copy()
     wins = draws = losses = unstable = falls = outs = opponent_falls = opponent_outs = frozen_draws = steps = 0
+    decided_without_contact = 0 if track_contact else -1
     game_step = 0
     while active.any():
         if should_stop is not None and should_stop():
@@ -238,6 +247,8 @@ def play_match(
                 opponent_falls += int(not out)
             if outcome == Outcome.DRAW and game_step >= max_steps:  # a draw at the step limit
                 frozen_draws += int(np.linalg.norm(own_xy - xy_at_last_tenth[g]) < FROZEN_DISTANCE)
+            if track_contact and outcome in (Outcome.WIN, Outcome.LOSS):
+                decided_without_contact += int(not result.touched[g])
             active[g] = False
             if on_game_end is not None:
                 on_game_end()
@@ -258,6 +269,7 @@ def play_match(
         opponent_falls,
         opponent_outs,
         frozen_draws,
+        decided_without_contact,
     )
 
 

@@ -388,7 +388,7 @@ def _result_of(line: str) -> MatchResult:
     }
     specs = (player.run, player.step, player.policy_index, opponent.run, opponent.step, opponent.policy_index)
     if (
-        not all(type(v) is int and v >= 0 for v in counts.values())
+        not all(type(v) is int and v >= (-1 if k == "decided_without_contact" else 0) for k, v in counts.items())
         or [type(v) for v in specs] != [str, int, int, str, int, int]
         or type(result.closest_approach) not in (int, float)
         or result.wins + result.draws + result.losses + result.unstable > result.games

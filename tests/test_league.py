@@ -112,6 +112,17 @@ def test_losses_are_told_apart_as_falls_and_steps_out():
     assert 0 < still.frozen_draws <= still.draws  # a bumped still ant moved in some of its draws, not all
 
 
+def test_a_match_can_count_the_decided_games_without_contact():
+    # A random ant falls inside the ring or walks out in all six games; in some it first bumped the still one.
+    untracked = play_match(Random(), Still(), games=6, max_steps=200, seed=0, fall_z_offset=-0.5)
+    tracked = play_match(Random(), Still(), games=6, max_steps=200, seed=0, fall_z_offset=-0.5, track_contact=True)
+    assert untracked.decided_without_contact == -1
+    assert dataclasses.replace(tracked, decided_without_contact=-1) == untracked  # tracking changes no game
+    assert tracked.losses == 6 and 0 < tracked.decided_without_contact < tracked.losses
+    nobody_moves = play_match(Still(), Still(), games=2, max_steps=15, seed=1, track_contact=True)
+    assert nobody_moves.draws == 2 and nobody_moves.decided_without_contact == 0  # draws are not counted
+
+
 def test_tables_stored_before_game_ends_were_counted_load_with_them_unknown(league):
     plan = tournament.plan_vs_reference(league, "clip-b", "still", **RULES)
     results, table_path, _ = tournament.run_tournament(league, plan, progress=False)
