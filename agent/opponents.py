@@ -41,7 +41,7 @@ class Still:
 
         return torch.zeros(shape, device=device)
 
-    def act(self, obs: np.ndarray, generator: torch.Generator) -> np.ndarray:
+    def act(self, obs: np.ndarray, generator: torch.Generator, time_left=None) -> np.ndarray:
         from envs.game import ACTION_SIZE
 
         return self.numpy_actions((obs.shape[0], ACTION_SIZE), None)
@@ -60,7 +60,7 @@ class Random:
 
         return 2.0 * torch.rand(shape, generator=generator, device=device) - 1.0
 
-    def act(self, obs: np.ndarray, generator: torch.Generator) -> np.ndarray:
+    def act(self, obs: np.ndarray, generator: torch.Generator, time_left=None) -> np.ndarray:
         """From the match's generator, so a seeded match repeats."""
         from envs.game import ACTION_SIZE
 

@@ -278,16 +278,19 @@ class Policy:
         *,
         deterministic: bool | None = None,
         policy_index: int | None = None,
+        time_left=None,
     ) -> np.ndarray:
         """Actions for raw observations (..., 120): the mean, or a sample when not deterministic.
 
         By default as it plays (``playing``): policy ``policy_index``, deterministic unless ``stochastic``.
+        ``time_left``: the fraction of the game's step limit still to play (``agent.features.time_left``),
+        which a policy with timed features needs and the others ignore.
         """
         policy_index = self.policy_index if policy_index is None else policy_index
         deterministic = not self.stochastic if deterministic is None else deterministic
         if not 0 <= policy_index < self.cascade.num_policies:
             raise ValueError(f"policy_index must be in [0, {self.cascade.num_policies}), got {policy_index}")
-        obs = policy_input(obs, self.features)
+        obs = policy_input(obs, self.features, time_left)
         x = self.normaliser.normalise(torch.from_numpy(obs.reshape(-1, obs.shape[-1])))
         mean, log_std = self.cascade.level(policy_index, x)
         if not deterministic:

@@ -48,6 +48,11 @@ class SumoAntVectorEnv:
         return self.games.model
 
     @property
+    def steps(self) -> np.ndarray:
+        """(M,) control steps each game has played since its reset (``SumoAntGames.steps``)."""
+        return self.games.steps
+
+    @property
     def start_radius(self) -> float:
         """Start radius of the games reset from now on (``SumoAntGames.start_radius``), as the device games have it."""
         return self.games.start_radius

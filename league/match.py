@@ -25,6 +25,7 @@ import typing
 import numpy as np
 import torch
 
+from agent.features import time_left
 from agent.opponents import SCRIPTED
 from agent.policy import Policy
 from envs.game import ACTION_SIZE, OPPONENT_XY, OWN_XY, GameConfig, Outcome, SumoAntGames
@@ -78,10 +79,11 @@ class PlayerSpec:
 
 class Player(typing.Protocol):
     """What plays a seat of a match: actions (B, 8) for observations (B, 120) of B games, drawing any randomness
-    from the match's ``generator`` (so a seeded match repeats). A snapshot's ``agent.policy.Policy`` is one
+    from the match's ``generator`` (so a seeded match repeats), told the fraction of the game's step limit
+    still to play (``time_left``, for policies that see it). A snapshot's ``agent.policy.Policy`` is one
     (``playing`` chooses its policy and whether it samples), and so are the references below."""
 
-    def act(self, obs: np.ndarray, generator: torch.Generator) -> np.ndarray: ...
+    def act(self, obs: np.ndarray, generator: torch.Generator, time_left=None) -> np.ndarray: ...
 
 
 def load_policy(store: LeagueStore, run_id: str, step: int | None = None) -> Policy:
@@ -221,8 +223,9 @@ def play_match(
             raise MatchCancelled(f"match cancelled after {steps} game steps")
         idx = np.flatnonzero(active)
         seat = player_seat[idx]
-        actions[idx, seat] = player.act(obs[idx, seat], generator)
-        actions[idx, 1 - seat] = opponent.act(obs[idx, 1 - seat], generator)
+        left = time_left(game_step, max_steps)  # every game of a match is at the same step
+        actions[idx, seat] = player.act(obs[idx, seat], generator, time_left=left)
+        actions[idx, 1 - seat] = opponent.act(obs[idx, 1 - seat], generator, time_left=left)
         result = core.step(actions, active)
         obs[idx] = result.obs[idx]
         closest[idx] = np.minimum(closest[idx], torso_distance(obs[idx]))

@@ -17,6 +17,7 @@ import sys
 
 import torch
 
+from agent.features import time_left
 from envs import sumo_ant_v0
 from envs.render import RenderBackendError
 from league.arrays import CheckpointError
@@ -71,9 +72,10 @@ def record_game(
     infos = {}
     step = 0
     while env.agents:
+        left = time_left(step, max_steps)
         actions = {
-            "ant_0": player.act(observations["ant_0"][None], generator)[0],
-            "ant_1": opponent.act(observations["ant_1"][None], generator)[0],
+            "ant_0": player.act(observations["ant_0"][None], generator, time_left=left)[0],
+            "ant_1": opponent.act(observations["ant_1"][None], generator, time_left=left)[0],
         }
         observations, _, _, _, infos = env.step(actions)
         step += 1

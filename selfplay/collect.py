@@ -28,7 +28,7 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 import torch
 
-from agent.features import input_size, policy_input
+from agent.features import TIMED_FEATURES, input_size, policy_input, time_left
 from agent.policy import Policy
 from envs.game import ACTION_SIZE
 from selfplay.batch import Batch, StepBuffers
@@ -86,6 +86,11 @@ class Collector:
         """New opponents for the games of the mask ``games`` (M,), from the mixture at env step ``run_step``."""
         raise NotImplementedError
 
+    def games_time_left(self):
+        """(M, 1): the fraction of each game's step limit still to play (its steps so far in ``env.steps``), for
+        the timed features; one number a game, shared by its two seats."""
+        return time_left(self.env.steps, self.env.config.max_cycles)[:, None]
+
     @torch.no_grad()
     def collect(self, policy: Policy, start_step: int, generator: torch.Generator) -> tuple[Batch, EpisodeStats]:
         """``horizon`` control steps of every game, from env step ``start_step`` of the run: the update's
@@ -100,12 +105,13 @@ class Collector:
         tally = self.new_tally()
         alpha = np.zeros(T)
         samples = 0
+        timed = features in TIMED_FEATURES
         for t in range(T):
             run_step = start_step + t * settings.run_games
             alpha[t] = settings.alpha(run_step)
             env.start_radius = settings.start_radius(alpha[t])  # for the games that end at this step
             # both seats act with pi_1; seat 1's actions are then its opponent's
-            inputs = policy_input(self.obs, features)
+            inputs = policy_input(self.obs, features, self.games_time_left() if timed else None)
             action, logp, value = policy.sample(inputs.reshape(M * 2, in_size), generator)
             action = self.opponent_actions(xp.asarray(action).reshape(M, 2, ACTION_SIZE), inputs, generator)
             step = env.step(action)
@@ -125,7 +131,8 @@ class Collector:
             self.shaping_return = xp.where(ended, 0.0, self.shaping_return)
             self.draw_opponents(ended, run_step)
             self.obs = step.obs
-        batch = buffers.batch(policy, policy_input(self.obs, features), self.alpha_array(alpha))
+        last_inputs = policy_input(self.obs, features, self.games_time_left() if timed else None)
+        batch = buffers.batch(policy, last_inputs, self.alpha_array(alpha))
         stats = tally.stats(float(alpha[-1]), samples)
         stats.seconds = time.perf_counter() - begin
         return batch, stats

@@ -46,6 +46,10 @@ class TorchGames:
     def start_radius(self, value):
         self.c.games.start_radius = value
 
+    @property
+    def steps(self):
+        return torch.from_numpy(self.c.steps.copy())
+
     def reset(self, seed):
         return torch.from_numpy(self.c.reset(seed=seed))
 
@@ -100,6 +104,7 @@ def test_both_rollouts_run_the_one_collect_loop():
         ("robosumo", "raw", {"latest": 1.0}, "seat0", 0.0),
         ("dense", "egocentric", {"still": 1.0}, "seat0", 0.0),
         ("dense", "raw", {"latest": 1.0}, "both", 50.0),
+        ("dense", "egocentric-timed", {"latest": 1.0}, "seat0", 0.0),
     ],
 )
 def test_the_device_rollout_collects_the_batch_of_the_c_rollout(
@@ -350,9 +355,10 @@ SELFPLAY_ON_WARP = dict(
     win_needs_contact=True,
     approach_potential=50.0,
     close_start_radius=0.6,  # the ants meet
+    features="egocentric-timed",
 )
 """The self-play study's own levers: history opponents (played from the pool on the device), split values, and
-the screens' wins only by contact (its flags part of the games' saved state) and closing term."""
+the screens' wins only by contact (its flags part of the games' saved state), closing term and timed inputs."""
 
 
 @pytest.mark.warp

@@ -56,10 +56,13 @@ def test_seats_alternate_and_every_game_is_counted():
     seen = []
 
     class Recorder(Still):
-        def act(self, obs, generator):
+        def act(self, obs, generator, time_left=None):
             if not seen:
                 seen.append(obs.copy())
+            times.append(time_left)
             return super().act(obs, generator)
+
+    times = []
 
     result = play_match(Recorder(), Random(), games=4, max_steps=20, seed=9)
     core = SumoAntGames(4, GameConfig(max_cycles=20))
@@ -68,13 +71,14 @@ def test_seats_alternate_and_every_game_is_counted():
     assert np.array_equal(seen[0], expected)
     assert result.wins + result.draws + result.losses == 4
     assert result.steps <= 4 * 20
+    assert times[:3] == pytest.approx([1.0, 0.95, 0.9])  # the time left, for policies that see it
 
 
 def test_a_match_plays_on_one_torch_thread_and_gives_the_callers_back():
     threads = []
 
     class Counter(Still):
-        def act(self, obs, generator):
+        def act(self, obs, generator, time_left=None):
             threads.append(torch.get_num_threads())
             return super().act(obs, generator)
 

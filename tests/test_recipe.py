@@ -16,7 +16,8 @@ import pytest
 import torch
 from test_train import cascade_arrays
 
-from agent.features import egocentric, input_size, policy_input, to_body_frame
+from agent.features import egocentric, input_size, policy_input, time_left, to_body_frame
+from agent.opponents import Still
 from envs.game import OPPONENT_XY, OWN_XY, Outcome
 from envs.scene import OUT_OF_BOUNDS
 from envs.vector import SumoAntVectorEnv
@@ -431,6 +432,50 @@ def test_egocentric_features_of_a_turned_ant():
         policy_input(np.zeros((3, 100)), "raw")
 
 
+def test_the_timed_features_add_the_time_left_and_need_it():
+    obs = np.random.default_rng(0).normal(size=(3, 2, 120))
+    left = time_left(np.array([0, 250, 600]), 500)[:, None]  # (games, 1): one number a game, both seats
+    np.testing.assert_allclose(left[:, 0], (1.0, 0.5, 0.0))  # clipped past the limit
+    timed = policy_input(obs, "egocentric-timed", left)
+    assert timed.shape == (3, 2, input_size("egocentric-timed")) == (3, 2, 133)
+    np.testing.assert_array_equal(timed[..., :132], policy_input(obs, "egocentric"))
+    np.testing.assert_allclose(timed[..., 132], [[1.0, 1.0], [0.5, 0.5], [0.0, 0.0]])
+    on_torch = policy_input(
+        torch.as_tensor(obs), "egocentric-timed", time_left(torch.tensor([0, 250, 600]), 500)[:, None]
+    )
+    np.testing.assert_allclose(on_torch.numpy(), timed, rtol=1e-6, atol=1e-6)
+    with pytest.raises(ValueError, match="egocentric-timed"):
+        policy_input(obs, "egocentric-timed")
+
+
+def test_a_timed_run_sees_each_games_time_left_and_its_snapshots_play_with_it(tmp_path):
+    config = small_config(tmp_path, features="egocentric-timed", max_cycles=10, total_steps=2 * 256)
+    worker = RolloutWorker(config, 0, 0, 4)
+    batch, _ = worker.collect(None, 0)
+    time = np.asarray(batch.obs)[..., 132]  # (T, learnt-from seats)
+    assert np.all(time[0] == 1.0)  # every game starts at step 0
+    step = np.diff(time, axis=0)
+    # a step later the time is a tenth less (a tenth of max_cycles 10), or the game ended and one began afresh
+    assert np.all(np.isclose(step, -0.1, atol=1e-6) | np.isclose(time[1:], 1.0))
+    assert np.isclose(time[1:], 1.0).any() and np.isclose(step, -0.1, atol=1e-6).any()
+    np.testing.assert_allclose(  # where the collection stopped: the env's own step counts
+        policy_input(worker.collector.obs, "egocentric-timed", worker.collector.games_time_left())[..., 132],
+        np.repeat(1.0 - worker.collector.env.steps[:, None] / 10, 2, axis=1),
+        atol=1e-6,
+    )
+    trainer = Trainer(config)
+    trainer.run()
+    trainer.close()
+    policy = load_policy(LeagueStore(str(tmp_path)), config.run.run_id)
+    assert policy.features == "egocentric-timed" and policy.cascade.obs_size == 133
+    with pytest.raises(ValueError, match="time_left"):
+        policy.act(np.zeros((5, 120)))
+    late = policy.act(np.zeros((5, 120)), time_left=0.1)
+    assert late.shape == (5, 8) and not np.allclose(late, policy.act(np.zeros((5, 120)), time_left=1.0))
+    result = play_match(policy, Still(), games=2, max_steps=20)  # the match tells it the time
+    assert result.wins + result.draws + result.losses + result.unstable == 2
+
+
 # --- runs, resume, evaluation under the run's rules ----------------------------------------------
 @pytest.mark.parametrize(
     "late",
@@ -439,8 +484,9 @@ def test_egocentric_features_of_a_turned_ant():
         dict(opponents="still=1", opponents_late="history=0.6,latest=0.2,random=0.2", opponents_late_steps=512),
         dict(opponents="history=0.8,latest=0.2", history_weighting="pfsp", max_cycles=12),
         dict(win_needs_contact=True, close_start_radius=0.6),
+        dict(features="egocentric-timed", max_cycles=12),
     ],
-    ids=["fixed", "late-mixture", "pfsp", "contact-wins"],
+    ids=["fixed", "late-mixture", "pfsp", "contact-wins", "timed"],
 )
 def test_resume_continues_exactly_with_opponents_and_dense_shaping(tmp_path, late):
     straight = Trainer(small_config(tmp_path / "straight", **late))

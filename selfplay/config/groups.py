@@ -23,7 +23,7 @@ from selfplay.config.mixtures import LateMixture, Mixture, mixture_error
 
 Algorithm = Literal["pc", "fixed_kl", "adaptive_kl", "clip"]
 Shaping = Literal["robosumo", "dense"]
-Features = Literal["raw", "egocentric"]
+Features = Literal["raw", "egocentric", "egocentric-timed"]
 ValueNet = Literal["shared", "separate"]
 ValueStreams = Literal["combined", "split"]
 KLDirection = Literal["reverse", "forward"]
@@ -217,7 +217,7 @@ class RecipeConfig:
     obs_clip: float = 10.0
     """Normalised observations are clipped to [-obs_clip, obs_clip]."""
     features: Features = "raw"
-    """Policy input: raw (the 120 observed numbers) or egocentric (plus the opponent, the centre and the own velocity in the torso's frame, and distances to the edge: agent/features.py)."""
+    """Policy input: raw (the 120 observed numbers), egocentric (plus the opponent, the centre and the own velocity in the torso's frame, and distances to the edge: agent/features.py) or egocentric-timed (plus the fraction of the game's step limit still to play: a draw at the limit is then foreseen)."""
 
     # --- the training games ---
     num_envs: int = 16
